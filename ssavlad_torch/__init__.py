@@ -1,0 +1,55 @@
+"""ssavlad_torch: indoor robot localization combining feature clustering (SSA-VLAD image retrieval)
+with a wireless sensor network, fused by a batched extended Kalman filter.
+
+The package reads like the data flow (see docs/ and DESIGN):
+
+    features -> codebook -> encoders -> retrieval   (vision fix)
+    wsn                                              (centroid fix)
+    motion, observation -> ekf -> fusion             (filtering)
+    datasets, sim                                    (data)
+
+Public names are imported lazily, so ``import ssavlad_torch`` stays fast and a CLI call only loads
+what it uses.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+__version__ = "0.1.0"
+
+# public name -> submodule that defines it
+_LAZY: dict[str, str] = {
+    # vision
+    "SIFTConfig": "features",
+    "extract_sift": "features",
+    "to_gray_uint8": "features",
+    "read_image": "features",
+    "list_images": "features",
+    "extract_folder": "features",
+    "FeatureSet": "features",
+    "FeatureCache": "features",
+    "pad_descriptors": "features",
+    "Codebook": "codebook",
+    "train_codebook": "codebook",
+    "kmeans_plusplus": "codebook",
+    "VLAD": "encoders",
+    "RNNVLAD": "encoders",
+    "SSAVLAD": "encoders",
+}
+
+__all__ = ["__version__", *_LAZY]
+
+
+def __getattr__(name: str) -> Any:
+    mod = _LAZY.get(name)
+    if mod is None:
+        raise AttributeError(f"module 'ssavlad_torch' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"ssavlad_torch.{mod}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

@@ -1,0 +1,60 @@
+"""The ``ssavlad`` command line: one subcommand per job, each a thin argparse layer over one package
+call. Subcommands live in their own modules (``add_arguments(parser)`` + ``run(args) -> int``) and
+are imported only when used, so ``ssavlad --help`` is instant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from typing import Sequence
+
+# subcommand -> (module under ssavlad_torch.cli, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "train-codebook": ("train_codebook", "extract SIFT from an image folder and train a k-means codebook"),
+    "fit-pca": ("fit_pca", "fit the PCA ('dimension length') of an encoder on training images"),
+    "make-world": ("make_world", "generate a synthetic indoor world dataset from a YAML config"),
+    "mrclam": ("mrclam", "run the EKF / WSN-centroid variants on an MRCLAM dataset folder"),
+    "eval": ("eval", "run an evaluation sweep from a YAML config (Table 1, Figs 1-4)"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="ssavlad",
+        description="Indoor robot localization: SSA-VLAD retrieval + WSN centroid + batched EKF.",
+    )
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv: debug)")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (_, help_) in COMMANDS.items():
+        sub.add_parser(name, help=help_, add_help=False)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    top = build_parser()
+    # Parse only the global part first, so a subcommand's module is imported only when it runs.
+    cmd_at = next((i for i, a in enumerate(argv) if a in COMMANDS), None)
+    if cmd_at is None:
+        top.parse_args(argv)  # handles --help / errors
+        top.print_help()
+        return 2
+    glob = top.parse_args(argv[:cmd_at])
+    name = argv[cmd_at]
+    mod = importlib.import_module(f"ssavlad_torch.cli.{COMMANDS[name][0]}")
+    sub = argparse.ArgumentParser(prog=f"ssavlad {name}", description=COMMANDS[name][1])
+    sub.add_argument("-v", "--verbose", action="count", default=glob.verbose)
+    mod.add_arguments(sub)
+    args = sub.parse_args(argv[cmd_at + 1 :])
+    logging.basicConfig(
+        level=logging.WARNING - 10 * min(int(args.verbose) + 1, 2),
+        format="%(levelname)s %(name)s: %(message)s",
+    )
+    return int(mod.run(args) or 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

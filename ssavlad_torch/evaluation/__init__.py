@@ -1,0 +1,1 @@
+"""Evaluation: metrics, the MRCLAM real-data experiment, and the sweep that writes Table 1 and Figs 1-4."""
