@@ -1,5 +1,18 @@
-"""Datasets: one in-memory structure (:mod:`.types`) and loaders that fill it."""
+"""Datasets: one in-memory structure (:mod:`.types`) and loaders that fill it.
 
+- :func:`load_dataset` / :func:`write_dataset`: the project's on-disk format (docs/datasets.md);
+  the synthetic world (:mod:`ssavlad_torch.sim`) is written in it.
+- :func:`load_corridor`: the Corridor image dataset (ref/query traversals, frame correspondences).
+- :func:`load_image_folder`: any image folder with a poses CSV.
+"""
+
+from ._csv import DatasetFormatError
+from .corridor import load_corridor
+from .folder import load_image_folder
+from .format import load_dataset, write_dataset
 from .types import Beacons, Dataset, Frames, Odometry, PointSet, PoseTrack, RobotLog, Sightings
 
-__all__ = ["Beacons", "Dataset", "Frames", "Odometry", "PointSet", "PoseTrack", "RobotLog", "Sightings"]
+__all__ = [
+    "Beacons", "Dataset", "Frames", "Odometry", "PointSet", "PoseTrack", "RobotLog", "Sightings",
+    "DatasetFormatError", "load_dataset", "write_dataset", "load_corridor", "load_image_folder",
+]

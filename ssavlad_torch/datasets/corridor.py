@@ -1,0 +1,106 @@
+"""Loader for the Corridor dataset (Milford, IJRR 2013; as redistributed by VPR-Bench).
+
+Layout: ``ref/*.jpg`` (the database traversal), ``query/*.jpg`` (a second traversal of the same
+corridor), ``ground_truth_new.npy`` (object array (Q, 2): ``[query index, list of ref indices]``).
+There are no poses or timestamps: frame poses are NaN, ``t`` is the frame index, and the ground
+truth is ``Dataset.correspondences`` (for query frame ``i``, the ref frames that show its place).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ._csv import DatasetFormatError
+from .types import Dataset, Frames, RobotLog
+
+__all__ = ["load_corridor"]
+
+_IMAGE_EXT = (".jpg", ".jpeg", ".png")
+
+
+def _images(folder: Path) -> list[Path]:
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: folder not found (expected the Corridor layout ref/, query/)")
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in _IMAGE_EXT)
+    if not files:
+        raise FileNotFoundError(f"{folder}: no images (.jpg, .png)")
+    return files
+
+
+def _frames(files: list[Path], traversal: str) -> Frames:
+    n = len(files)
+    nan = np.full(n, np.nan)
+    return Frames(
+        t=np.arange(n, dtype=np.float64), image=[str(p) for p in files], x=nan, y=nan.copy(),
+        theta=nan.copy(), traversal=[traversal] * n, frame=np.arange(n),
+    )
+
+
+def _read_ground_truth(path: Path, n_query: int, n_ref: int) -> list[list[int]]:
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: file not found (Corridor ground truth)")
+    # The file is an object array, which NumPy can only store pickled, so allow_pickle=True is
+    # unavoidable. Unpickling can run code; we accept it here because this file is shared, provenance-
+    # tracked data (see PROVENANCE.txt), and we check its structure strictly below before use.
+    try:
+        gt = np.load(path, allow_pickle=True)
+    except (ValueError, OSError, EOFError) as e:
+        raise DatasetFormatError(f"{path}: cannot read as .npy ({e})") from None
+    if not isinstance(gt, np.ndarray) or gt.ndim != 2 or gt.shape[1] != 2:
+        raise DatasetFormatError(
+            f"{path}: expected an array of shape (Q, 2) [query index, list of ref indices], "
+            f"got {getattr(gt, 'shape', type(gt).__name__)}"
+        )
+    if gt.shape[0] != n_query:
+        raise DatasetFormatError(f"{path}: {gt.shape[0]} rows, but query/ has {n_query} images")
+    out: list[list[int] | None] = [None] * n_query
+    for row, (q, refs) in enumerate(gt.tolist()):
+        if not isinstance(q, (int, np.integer)) or isinstance(q, bool) or not 0 <= int(q) < n_query:
+            raise DatasetFormatError(f"{path}: row {row}: query index {q!r} is not an integer in [0, {n_query})")
+        if out[int(q)] is not None:
+            raise DatasetFormatError(f"{path}: row {row}: query index {q} appears twice")
+        if isinstance(refs, np.ndarray):
+            refs = refs.tolist()
+        if not isinstance(refs, (list, tuple)):
+            raise DatasetFormatError(f"{path}: row {row}: expected a list of ref indices, got {type(refs).__name__}")
+        for r in refs:
+            if not isinstance(r, (int, np.integer)) or isinstance(r, bool) or not 0 <= int(r) < n_ref:
+                raise DatasetFormatError(f"{path}: row {row}: ref index {r!r} is not an integer in [0, {n_ref})")
+        out[int(q)] = [int(r) for r in refs]
+    return out  # type: ignore[return-value]  # every slot is filled: Q distinct indices in [0, Q)
+
+
+def load_corridor(root: str | os.PathLike) -> Dataset:
+    """Load the Corridor dataset.
+
+    Args:
+        root: the folder holding ``ref/``, ``query/`` and ``ground_truth_new.npy``.
+
+    Returns:
+        A :class:`Dataset` with two robots: ``"db"`` (the ``ref/`` frames, traversal ``"db"``) and
+        ``"query"`` (traversal ``"query"``); frames in file-name order, poses NaN, ``t`` = frame
+        index; ``correspondences[i]`` = the ref (db) indices matching query frame ``i``.
+
+    Raises:
+        FileNotFoundError: a folder or the ground-truth file is missing.
+        DatasetFormatError: the ground truth does not have the documented structure.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: Corridor folder not found")
+    ref, query = _images(root / "ref"), _images(root / "query")
+    corr = _read_ground_truth(root / "ground_truth_new.npy", len(query), len(ref))
+    return Dataset(
+        name="corridor",
+        root=root,
+        robots=[RobotLog("db", frames=_frames(ref, "db")), RobotLog("query", frames=_frames(query, "query"))],
+        correspondences=corr,
+        meta={
+            "source": "Milford, 'Vision-based place recognition: how low can you go?', IJRR 32(7), 2013; via VPR-Bench",
+            "units": {"t": "frame index"},
+            "poses": "none (ground truth is frame correspondences)",
+        },
+    )

@@ -1,0 +1,208 @@
+"""The synthetic world's configuration (one dataclass per YAML section) and its static scene.
+
+A YAML file maps onto :class:`WorldConfig`; nested sections map onto their dataclasses, lists onto
+tuples, and an unknown key is an error naming its full path (``robot.sped``). See
+``configs/world_small.yaml`` for a commented example.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import yaml
+
+from ..datasets.types import PointSet
+from .conditions import Condition
+from .floorplan import Floorplan, FloorplanConfig, build_floorplan
+from .landmarks import PosterConfig, Posters, SightingConfig, place_posters
+from .network import WSNConfig, place_anchors
+from .render import CameraConfig, Renderer, ShadingConfig
+from .robot import RobotConfig
+from .textures import TextureAtlas, TextureConfig, build_atlas
+
+__all__ = ["TrainConfig", "WorldConfig", "World", "load_world_config", "world_config_from_dict", "seeded_rng"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Frames for codebook training: ``count`` views at random free poses (at least ``clearance``
+    metres from walls), random headings."""
+
+    count: int = 60
+    clearance: float = 0.4
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Everything that defines a generated world; with ``seed``, it fixes the output bytes.
+
+    Attributes:
+        name: dataset name.
+        seed: master seed; every random stream is derived from it and a fixed stream number.
+        floorplan, textures, posters, camera, shading, robot, sightings, wsn: the sections.
+        route: waypoints (m) of the database traversal ``db``; queries follow it with offsets.
+        queries: one :class:`Condition` per query traversal ``query0``, ``query1``, ...
+        train: the ``train`` frames.
+    """
+
+    name: str = "world"
+    seed: int = 0
+    floorplan: FloorplanConfig = field(default_factory=FloorplanConfig)
+    textures: TextureConfig = field(default_factory=TextureConfig)
+    posters: PosterConfig = field(default_factory=PosterConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    shading: ShadingConfig = field(default_factory=ShadingConfig)
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    route: tuple[tuple[float, float], ...] = ()
+    queries: tuple[Condition, ...] = ()
+    train: TrainConfig = field(default_factory=TrainConfig)
+    sightings: SightingConfig = field(default_factory=SightingConfig)
+    wsn: WSNConfig = field(default_factory=WSNConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain nested dict (JSON / YAML serialisable) that :func:`world_config_from_dict` reads back."""
+        return _plain(dataclasses.asdict(self))
+
+
+def _plain(o: Any) -> Any:
+    if isinstance(o, dict):
+        return {k: _plain(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_plain(v) for v in o]
+    return o
+
+
+def _convert(tp: Any, value: Any, path: str) -> Any:
+    """Convert a YAML value to the annotated type ``tp``, naming ``path`` in errors."""
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        return _build(tp, value, path)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"{path}: expected a list, got {type(value).__name__} {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v, f"{path}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ValueError(f"{path}: expected {len(args)} values, got {len(value)}: {value!r}")
+        return tuple(_convert(a, v, f"{path}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        return None if value is None else _convert(args[0], value, path)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{path}: expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"{path}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{path}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ValueError(f"{path}: expected a string, got {value!r}")
+        return value
+    raise TypeError(f"{path}: unsupported config type {tp!r}")
+
+
+def _build(cls: type, data: Any, path: str) -> Any:
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ValueError(f"{path or 'config'}: expected a mapping, got {type(data).__name__} {data!r}")
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = [k for k in data if k not in names]
+    if unknown:
+        where = f"{path}." if path else ""
+        raise ValueError(f"{where}{unknown[0]}: unknown key; allowed in {path or 'the top level'}: {names}")
+    kwargs = {k: _convert(hints[k], v, f"{path}.{k}" if path else k) for k, v in data.items()}
+    try:
+        return cls(**kwargs)
+    except TypeError as e:  # a required key is missing
+        raise ValueError(f"{path or 'config'}: {e}") from None
+
+
+def world_config_from_dict(data: dict[str, Any]) -> WorldConfig:
+    """Build a :class:`WorldConfig` from a nested dict (a parsed YAML file); missing keys take the
+    defaults, unknown keys raise naming their path."""
+    return _build(WorldConfig, data, "")
+
+
+def load_world_config(path: str | os.PathLike, *, seed: int | None = None) -> WorldConfig:
+    """Read a world YAML file (``seed`` overrides the file's)."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"world config not found: {p}")
+    try:
+        data = yaml.safe_load(p.read_text(encoding="utf-8"))
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        at = f" line {mark.line + 1}, column {mark.column + 1}:" if mark is not None else ""
+        raise ValueError(f"{p}:{at} invalid YAML: {getattr(e, 'problem', e)}") from None
+    try:
+        cfg = world_config_from_dict(data or {})
+    except ValueError as e:
+        raise ValueError(f"{p}: {e}") from None
+    return dataclasses.replace(cfg, seed=int(seed)) if seed is not None else cfg
+
+
+# Fixed stream numbers: each random part of the world draws from its own stream, so changing one
+# part of the config does not reshuffle the others.
+STREAMS = {"textures": 1, "posters": 2, "train": 3, "odometry": 4, "sightings": 5, "beacons": 6, "images": 7}
+
+
+def seeded_rng(seed: int, stream: str, *sub: int) -> np.random.Generator:
+    """NumPy generator for a named stream (and sub-stream, e.g. a robot's index)."""
+    return np.random.default_rng(np.random.SeedSequence([int(seed), STREAMS[stream], *sub]))
+
+
+def seeded_torch(seed: int, stream: str, *sub: int) -> torch.Generator:
+    """CPU torch generator for a named stream."""
+    g = torch.Generator()
+    g.manual_seed(int(seeded_rng(seed, stream, *sub).integers(0, 2**62)))
+    return g
+
+
+@dataclass
+class World:
+    """The static scene of a config: walls, textures (with posters painted on), landmarks, anchors,
+    and a renderer.
+
+    Attributes:
+        config: the configuration.
+        floorplan: wall segments.
+        atlas: the textures.
+        posters: landmark posters (``posters.landmarks`` is the dataset's landmark set).
+        anchors: WSN anchor positions.
+        renderer: renders views (:meth:`Renderer.render`).
+    """
+
+    config: WorldConfig
+    floorplan: Floorplan
+    atlas: TextureAtlas
+    posters: Posters
+    anchors: PointSet
+    renderer: Renderer
+
+    @classmethod
+    def build(cls, config: WorldConfig, *, device: torch.device | str = "cpu") -> "World":
+        """Build the scene (seeded by ``config.seed``)."""
+        plan = build_floorplan(config.floorplan)
+        atlas = build_atlas(plan, config.textures, seeded_rng(config.seed, "textures"))
+        posters = place_posters(plan, atlas, config.posters, seeded_rng(config.seed, "posters"))
+        anchors = place_anchors(plan, config.wsn, atlas.visible)
+        renderer = Renderer(plan, atlas, config.camera, config.shading, device=device)
+        return cls(config, plan, atlas, posters, anchors, renderer)
+
