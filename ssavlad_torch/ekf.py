@@ -1,0 +1,559 @@
+"""Batched extended Kalman filter (Eqs. 8-13) over B trajectories, with an optional EKF-SLAM state.
+
+State ``x`` (B, n) and covariance ``P`` (B, n, n), float64 by default, on any device. The first three
+state columns are the robot pose (x, y, theta); in EKF-SLAM mode landmark ``i`` occupies columns
+``3 + 2 i`` and ``4 + 2 i`` and is initialised on its first sighting from the inverse observation.
+
+- :meth:`BatchedEKF.predict` (Eq. 12): ``x <- f(x, u)``, ``P <- F P F^T + Q`` on the pose block and
+  ``F P`` on the pose-landmark cross terms.
+- :meth:`BatchedEKF.update` (Eq. 13): ``S = H P H^T + R``, ``K = P H^T S^{-1}`` by Cholesky solves,
+  ``x <- x + K y``, ``P <- (I - K H) P (I - K H)^T + K R K^T`` (Joseph form), then symmetrised.
+
+Missing measurement components (mask False or NaN) are decoupled exactly: their rows of ``H`` and the
+residual are zeroed and their block of ``R`` set to the identity, so ``S`` is block diagonal and the
+gain for them is zero; the update of the remaining components is the reduced-dimension update. A
+trajectory with nothing to update, or whose measurement fails the chi-square gate, keeps its ``x`` and
+``P`` bit for bit.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import math
+from dataclasses import dataclass
+
+import torch
+
+from . import _smallmat as sm
+from ._checks import as_tensor, check_shape
+from .observation import ObservationModel, landmark_columns, wrap_angle
+
+__all__ = ["BatchedEKF", "UpdateDiagnostics", "chi2_quantile"]
+
+logger = logging.getLogger(__name__)
+
+POSE_DIM = 3
+
+
+@functools.lru_cache(maxsize=256)
+def chi2_quantile(p: float, dof: int) -> float:
+    """Quantile of the chi-square distribution (the Mahalanobis gate threshold), without scipy.
+
+    Bisection on the CDF ``P(dof/2, q/2)`` (``torch.special.gammainc``, the regularised lower
+    incomplete gamma function) in float64, to a relative width of 1e-15.
+
+    Args:
+        p: probability in (0, 1), e.g. 0.999.
+        dof: degrees of freedom >= 1.
+    """
+    if not 0.0 < p < 1.0:
+        raise ValueError(f"gate: expected a probability in (0, 1), got {p}")
+    if int(dof) < 1:
+        raise ValueError(f"dof: expected >= 1, got {dof}")
+    k = torch.tensor(0.5 * int(dof), dtype=torch.float64)
+
+    def cdf(q: float) -> float:
+        return float(torch.special.gammainc(k, torch.tensor(0.5 * q, dtype=torch.float64)))
+
+    lo, hi = 0.0, max(1.0, 2.0 * dof)
+    while cdf(hi) < p:
+        lo, hi = hi, 2.0 * hi
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if cdf(mid) < p:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo <= 1e-15 * hi:
+            break
+    return 0.5 * (lo + hi)
+
+
+@dataclass
+class UpdateDiagnostics:
+    """What one :meth:`BatchedEKF.update` saw, per trajectory.
+
+    Attributes:
+        innovation: (B, m) residual ``z - h(x)`` (angles wrapped), NaN on missing components.
+        S: (B, m, m) innovation covariance over the present components (identity rows elsewhere).
+        nis: (B,) normalised innovation squared ``y^T S^{-1} y``; NaN where nothing was present.
+        dof: (B,) number of present components.
+        active: (B,) a measurement was present (and its landmark initialised, in SLAM mode).
+        accepted: (B,) active and within the gate: the state was updated.
+        log_likelihood: (B,) ``-0.5 (nis + log det S + dof log 2 pi)``; NaN where not active.
+        n_nan: (B,) measurement components that were NaN (counted as missing).
+        initialized: (B,) a landmark was initialised from this measurement (SLAM mode).
+    """
+
+    innovation: torch.Tensor
+    S: torch.Tensor
+    nis: torch.Tensor
+    dof: torch.Tensor
+    active: torch.Tensor
+    accepted: torch.Tensor
+    log_likelihood: torch.Tensor
+    n_nan: torch.Tensor
+    initialized: torch.Tensor
+
+
+def _sym(P: torch.Tensor) -> torch.Tensor:
+    return 0.5 * (P + P.transpose(-1, -2))
+
+
+@functools.lru_cache(maxsize=64)
+def _gate_table(gate: float, m: int) -> tuple[float, ...]:
+    """Gate thresholds indexed by the number of present components (index 0: nothing present)."""
+    return (float("inf"),) + tuple(chi2_quantile(gate, k) for k in range(1, m + 1))
+
+
+# -- batch-last kernels (pose-only state): pure functions of tensors, no host syncs, so that
+# torch.compile can fuse each into one loop over the batch --------------------------------------------
+
+
+def _predict_kernel(motion, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor, Q_add: torch.Tensor | None):
+    """x (3, B), P (3, 3, B), u (B, k) -> new x (3, B), P (3, 3, B): ``F P F^T + Q`` (Eq. 12)."""
+    xv = x.T
+    if hasattr(motion, "transition_entries"):
+        pose, Fe, _, Qe = motion.transition_entries(xv, u)
+    else:
+        pose = list(motion.f(xv, u).unbind(1))
+        Fe = sm.entries(motion.jacobians(xv, u)[0])
+        Qe = sm.entries(motion.noise(xv, u))
+    if Q_add is not None:
+        Qa = sm.entries(Q_add)
+        Qe = [[sm.add(Qe[i][j], Qa[i][j]) for j in range(POSE_DIM)] for i in range(POSE_DIM)]
+    Pe = [list(r.unbind(0)) for r in P.unbind(0)]
+    FPFt = sm.mm_sym(sm.mm(Fe, Pe), sm.transpose(Fe))
+    # Upper triangle of F P F^T + Q, mirrored: exactly symmetric.
+    up = [[sm.add(FPFt[i][j], Qe[i][j]) for j in range(POSE_DIM)] for i in range(POSE_DIM)]
+    P_new = sm.batch_matrix([[up[min(i, j)][max(i, j)] for j in range(POSE_DIM)] for i in range(POSE_DIM)],
+                            x[0]).permute(1, 2, 0)
+    return torch.stack(pose), P_new
+
+
+def _update_kernel(model, landmark, x: torch.Tensor, P: torch.Tensor, z: torch.Tensor, R: torch.Tensor,
+                   act: torch.Tensor | None, want_factors: bool):
+    """Joseph update on batch-last storage. ``act`` (B, m) float presence, None when all present.
+
+    Returns new x (n, B), new P (n, n, B), innovation (B, m), nis (B,), Cholesky ok (B,), and when
+    ``want_factors`` the innovation covariance S and its factor L as (B, m, m) (else None).
+    """
+    n, m = x.shape[0], model.dim
+    xv = x.T
+    zhat = model.h(xv, landmark)
+    if act is None:
+        y = model.residual(z, zhat)
+    else:
+        y = model.residual(torch.where(act > 0, z, zhat), zhat) * act
+    a = None if act is None else list(act.T.unbind(0))
+    ye = list(y.T.unbind(0))
+    Re = sm.entries(R)
+    if a is not None:  # missing components: zero their R rows/columns and put 1 on the diagonal
+        Re = [[Re[i][j] * (a[i] * a[j]) + ((1.0 - a[i]) if i == j else 0.0) for j in range(m)] for i in range(m)]
+    Pe = [list(r.unbind(0)) for r in P.unbind(0)]
+    sel = model.selection
+    if sel is not None:
+        # H selects state columns: H P and H P H^T are picks, not products.
+        HP = [list(Pe[r]) if a is None else [p * a[k] for p in Pe[r]] for k, r in enumerate(sel)]
+        HPHt = [[HP[i][c] if a is None else HP[i][c] * a[j] for j, c in enumerate(sel)] for i in range(m)]
+    else:
+        He = sm.entries(model.jacobian(xv, landmark))
+        if a is not None:
+            He = [[h * a[i] for h in row] for i, row in enumerate(He)]
+        HP = sm.mm(He, Pe)
+        HPHt = sm.mm_sym(HP, sm.transpose(He))
+    S = [[sm.add(HPHt[min(i, j)][max(i, j)], Re[min(i, j)][max(i, j)]) for j in range(m)] for i in range(m)]
+    L, inv, ok = sm.cholesky(S)
+    Kt = sm.solve_upper_t(L, inv, sm.solve_lower(L, inv, HP))  # m x n: S^-1 H P = K^T
+    w = sm.solve_lower(L, inv, [[v] for v in ye])
+    nis = w[0][0] * w[0][0]
+    for r in range(1, m):
+        nis = torch.addcmul(nis, w[r][0], w[r][0])
+    x_new = [sm.sub_dot(x[j], [Kt[r][j] for r in range(m)], [-v for v in ye]) for j in range(n)]
+    x_new[2] = wrap_angle(x_new[2])
+    # Joseph form (I - KH) P (I - KH)^T + K R K^T, factored without forming I - KH:
+    # with AP = (I - KH) P it equals AP - (AP H^T - K R) K^T, for any gain K.
+    AP = [[sm.sub_dot(Pe[i][j], [Kt[r][i] for r in range(m)], [HP[r][j] for r in range(m)]) for j in range(n)]
+          for i in range(n)]
+    if sel is not None:
+        APHt = [[AP[i][c] if a is None else AP[i][c] * a[k] for k, c in enumerate(sel)] for i in range(n)]
+    else:
+        APHt = sm.mm(AP, sm.transpose(He))
+    D = [[sm.sub_dot(APHt[i][c], [Kt[r][i] for r in range(m)], [Re[r][c] for r in range(m)]) for c in range(m)]
+         for i in range(n)]
+    up = [[sm.sub_dot(AP[i][j], D[i], [Kt[c][j] for c in range(m)]) if j >= i else 0.0 for j in range(n)]
+          for i in range(n)]
+    P_new = sm.batch_matrix([[up[min(i, j)][max(i, j)] for j in range(n)] for i in range(n)], x[0])
+    S_t = L_t = None
+    if want_factors:
+        S_t, L_t = sm.batch_matrix(S, x[0]), sm.batch_matrix(L, x[0])
+    return torch.stack(x_new), P_new.permute(1, 2, 0), y, nis, ok, S_t, L_t
+
+
+_COMPILED: dict = {}
+
+
+def _compiled(fn):
+    """``torch.compile(fn)``, built once per process; None if compilation is unavailable."""
+    if fn not in _COMPILED:
+        try:
+            _COMPILED[fn] = torch.compile(fn, dynamic=None)
+        except Exception as e:  # noqa: BLE001 - any backend failure means: run eagerly
+            logger.warning("torch.compile unavailable (%s); the EKF runs eagerly", e)
+            _COMPILED[fn] = None
+    return _COMPILED[fn]
+
+
+class BatchedEKF:
+    """Extended Kalman filter over B trajectories at once (Eqs. 10-13).
+
+    Two internal layouts, the same maths. A pose-only filter (n = 3) keeps its state batch-last,
+    ``(n, B)`` and ``(n, n, B)``, and writes every small product, the Cholesky factor and the
+    solves out entry by entry (:mod:`ssavlad_torch._smallmat`): each operation is one vectorised
+    pass over the trajectories, several times faster on CPU than batched BLAS/LAPACK on 3x3
+    matrices, and with ``compile=True`` each predict/update fuses into one generated loop. A larger
+    state (EKF-SLAM) is kept batch-first and uses batched matmuls and LAPACK Cholesky. ``x`` and
+    ``P`` always read as (B, n) and (B, n, n) (possibly non-contiguous views).
+
+    Args:
+        x0: (B, 3) or (B, n) initial state (pose first). In SLAM mode, (B, 3): the landmark columns
+            are appended.
+        P0: (B, n0, n0) or (n0, n0) initial covariance of ``x0``.
+        num_landmarks: EKF-SLAM mode with this many landmarks (0: off).
+        dtype: state dtype (float64 default).
+        device: state device (default: ``x0``'s).
+        compile: fuse the pose-only kernels with ``torch.compile`` (needs a C++ compiler on CPU,
+            Triton on CUDA; the first call per shape compiles for seconds). Falls back to eager
+            execution, with a warning, where compilation fails.
+
+    Attributes:
+        x: (B, n) state estimate; ``x[:, 2]`` is kept wrapped to (-pi, pi].
+        P: (B, n, n) covariance, symmetric.
+        initialized: (B, L) which landmarks each trajectory has initialised (SLAM mode; (B, 0) else).
+        nan_components: (B,) running count of NaN measurement components met in updates.
+    """
+
+    def __init__(
+        self,
+        x0: torch.Tensor,
+        P0: torch.Tensor,
+        *,
+        num_landmarks: int = 0,
+        dtype: torch.dtype = torch.float64,
+        device: torch.device | str | None = None,
+        compile: bool = False,
+    ) -> None:
+        x0 = as_tensor(x0, "x0")
+        device = torch.device(device) if device is not None else x0.device
+        x0 = x0.to(device=device, dtype=dtype)
+        if x0.ndim != 2 or x0.shape[1] < POSE_DIM:
+            raise ValueError(f"x0: expected shape (B, n>={POSE_DIM}), got {tuple(x0.shape)}")
+        B, n0 = x0.shape
+        P0 = as_tensor(P0, "P0", dtype=dtype, device=device)
+        if P0.ndim == 2:
+            check_shape(P0, "P0", (n0, n0))
+            P0 = P0.expand(B, n0, n0)
+        else:
+            check_shape(P0, "P0", (B, n0, n0))
+        if int(num_landmarks) < 0:
+            raise ValueError(f"num_landmarks: expected >= 0, got {num_landmarks}")
+        if num_landmarks and n0 != POSE_DIM:
+            raise ValueError(f"x0: in SLAM mode expected shape (B, {POSE_DIM}), got {tuple(x0.shape)}")
+        n = n0 + 2 * int(num_landmarks)
+        self._batch_last = n == POSE_DIM
+        self.compile = bool(compile)
+        self.num_landmarks = int(num_landmarks)
+        x = torch.zeros(B, n, dtype=dtype, device=device)
+        x[:, :n0] = x0
+        x[:, 2] = wrap_angle(x[:, 2])
+        P = torch.zeros(B, n, n, dtype=dtype, device=device)
+        P[:, :n0, :n0] = _sym(P0)
+        self.x, self.P = x, P
+        self.initialized = torch.zeros(B, self.num_landmarks, dtype=torch.bool, device=device)
+        self.nan_components = torch.zeros(B, dtype=torch.long, device=device)
+
+    # -- state access: always (B, n) / (B, n, n), whatever the storage --------------------------------
+    @property
+    def x(self) -> torch.Tensor:
+        return self._x.T if self._batch_last else self._x
+
+    @x.setter
+    def x(self, value: torch.Tensor) -> None:
+        value = torch.as_tensor(value)
+        if hasattr(self, "_x"):
+            check_shape(value, "x", tuple(self.x.shape))
+            value = value.to(device=self._x.device, dtype=self._x.dtype)
+        self._x = value.T.contiguous() if self._batch_last else value.contiguous()
+
+    @property
+    def P(self) -> torch.Tensor:
+        return self._P.permute(2, 0, 1) if self._batch_last else self._P
+
+    @P.setter
+    def P(self, value: torch.Tensor) -> None:
+        value = torch.as_tensor(value)
+        if hasattr(self, "_P"):
+            check_shape(value, "P", tuple(self.P.shape))
+            value = value.to(device=self._P.device, dtype=self._P.dtype)
+        self._P = value.permute(1, 2, 0).contiguous() if self._batch_last else value.contiguous()
+
+    @property
+    def batch_size(self) -> int:
+        return self._x.shape[-1] if self._batch_last else self._x.shape[0]
+
+    @property
+    def state_dim(self) -> int:
+        return self._x.shape[0] if self._batch_last else self._x.shape[1]
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self._x.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self._x.device
+
+    def __repr__(self) -> str:
+        return (
+            f"BatchedEKF(B={self.batch_size}, n={self.state_dim}, num_landmarks={self.num_landmarks}, "
+            f"dtype={self.dtype}, device={self.device}, compile={self.compile})"
+        )
+
+    def _kernel(self, fn):
+        if self.compile:
+            c = _compiled(fn)
+            if c is not None:
+                return c
+        return fn
+
+    def _commit(self, x_new: torch.Tensor, P_new: torch.Tensor, keep: torch.Tensor | None) -> None:
+        """Store new storage-layout tensors, keeping the old values where ``keep`` (B,) is False."""
+        if keep is not None and not bool(keep.all()):
+            if self._batch_last:
+                x_new = torch.where(keep, x_new, self._x)
+                P_new = torch.where(keep, P_new, self._P)
+            else:
+                x_new = torch.where(keep[:, None], x_new, self._x)
+                P_new = torch.where(keep[:, None, None], P_new, self._P)
+        self._x, self._P = x_new, P_new
+
+    # -- time update ------------------------------------------------------------------------------------
+    def predict(
+        self, motion, u: torch.Tensor, mask: torch.Tensor | None = None, *, Q_add: torch.Tensor | None = None
+    ) -> None:
+        """Time update (Eq. 12) with a motion model (e.g. :class:`~ssavlad_torch.motion.DiffDrive`).
+
+        Args:
+            motion: provides ``f(x, u) -> (B, 3)``, ``jacobians(x, u) -> (F (B, 3, 3), G (B, 3, k))``
+                and ``noise(x, u) -> Q (B, 3, 3)`` (optionally ``transition_entries``, see
+                :meth:`~ssavlad_torch.motion.DiffDrive.transition_entries`).
+            u: (B, k) inputs (wheel travels for DiffDrive).
+            mask: (B,) bool; trajectories where it is False are left untouched.
+            Q_add: (B, 3, 3) or (3, 3) extra process noise on the pose (e.g. inflation after a
+                heading loss).
+        """
+        B = self.batch_size
+        u = as_tensor(u, "u", dtype=self.dtype, device=self.device)
+        if u.ndim != 2 or u.shape[0] != B:
+            raise ValueError(f"u: expected shape (B={B}, k), got {tuple(u.shape)}")
+        if mask is not None:
+            mask = as_tensor(mask, "mask", device=self.device)
+            check_shape(mask, "mask", ("B",), B=B)
+            mask = mask.bool()
+        if Q_add is not None:
+            Q_add = as_tensor(Q_add, "Q_add", dtype=self.dtype, device=self.device)
+            if Q_add.ndim == 2:
+                check_shape(Q_add, "Q_add", (POSE_DIM, POSE_DIM))
+            else:
+                check_shape(Q_add, "Q_add", ("B", POSE_DIM, POSE_DIM), B=B)
+        if self._batch_last:
+            x_new, P_new = self._kernel(_predict_kernel)(motion, self._x, self._P, u, Q_add)
+        else:
+            x, P = self._x, self._P
+            xp = motion.f(x, u)
+            F, _ = motion.jacobians(x, u)
+            Q = motion.noise(x, u)
+            if Q_add is not None:
+                Q = Q + Q_add
+            Ppp = _sym(F @ P[:, :POSE_DIM, :POSE_DIM] @ F.transpose(1, 2) + Q)
+            cross = F @ P[:, :POSE_DIM, POSE_DIM:]
+            top = torch.cat([Ppp, cross], dim=2)
+            bottom = torch.cat([cross.transpose(1, 2), P[:, POSE_DIM:, POSE_DIM:]], dim=2)
+            P_new = torch.cat([top, bottom], dim=1)
+            x_new = torch.cat([xp, x[:, POSE_DIM:]], dim=1)
+        self._commit(x_new, P_new, mask)
+
+    # -- measurement update ---------------------------------------------------------------------------
+    def update(
+        self,
+        z: torch.Tensor,
+        model: ObservationModel,
+        R: torch.Tensor,
+        mask: torch.Tensor | None = None,
+        *,
+        gate: float | None = None,
+        landmark: torch.Tensor | None = None,
+        diagnostics: bool = False,
+    ) -> UpdateDiagnostics | None:
+        """Measurement update (Eq. 13) in Joseph form, with gating, masks and NaN handling.
+
+        Args:
+            z: (B, m) measurements; NaN components are missing (and counted in ``nan_components``).
+            model: an :class:`~ssavlad_torch.observation.ObservationModel`.
+            R: (m, m) or (B, m, m) measurement covariance.
+            mask: (B,) or (B, m) bool: False marks a missing measurement or component.
+            gate: chi-square gate probability (e.g. 0.999): a measurement whose NIS exceeds the
+                quantile for its number of present components is rejected (state untouched).
+            landmark: (B,) landmark index per trajectory, for landmark models. In SLAM mode a
+                sighting of a landmark not yet initialised initialises it (no update from it).
+            diagnostics: return an :class:`UpdateDiagnostics`.
+
+        Returns:
+            The diagnostics if asked, else None.
+        """
+        B, n = self.batch_size, self.state_dim
+        m = model.dim
+        dev, dt = self.device, self.dtype
+        z = as_tensor(z, "z", dtype=dt, device=dev)
+        check_shape(z, "z", ("B", m), B=B)
+        R = as_tensor(R, "R", dtype=dt, device=dev)
+        if R.ndim == 2:
+            check_shape(R, "R", (m, m))
+        else:
+            check_shape(R, "R", ("B", m, m), B=B)
+        if gate is not None and not 0.0 < float(gate) < 1.0:
+            raise ValueError(f"gate: expected a probability in (0, 1), got {gate}")
+        finite = ~torch.isnan(z)
+        act = finite
+        if mask is not None:
+            mask = as_tensor(mask, "mask", device=dev).bool()
+            if mask.shape == (B,):
+                mask = mask[:, None].expand(B, m)
+            elif mask.shape != (B, m):
+                raise ValueError(f"mask: expected shape (B={B},) or (B={B}, m={m}), got {tuple(mask.shape)}")
+            act = act & mask
+            n_nan = (~finite & mask).sum(-1)
+        else:
+            n_nan = (~finite).sum(-1)
+        self.nan_components = self.nan_components + n_nan
+
+        init = None
+        if model.uses_landmark:
+            if landmark is None:
+                raise ValueError(f"landmark: {type(model).__name__} needs a landmark index per trajectory (B,)")
+            landmark = as_tensor(landmark, "landmark", device=dev)
+            check_shape(landmark, "landmark", ("B",), B=B)
+            if landmark.is_floating_point() or landmark.dtype == torch.bool:
+                raise ValueError(f"landmark: expected an integer tensor, got {landmark.dtype}")
+            landmark = landmark.long()
+            if model.in_state and self.num_landmarks == 0:
+                raise ValueError(f"model: {model!r} is in SLAM mode but the filter has no landmark columns")
+            n_lm = self.num_landmarks if model.in_state else model.table.shape[0]
+            bad = act.any(-1) & ((landmark < 0) | (landmark >= n_lm))
+            if bool(bad.any()):
+                raise ValueError(f"landmark: {int(bad.sum())} active measurements index outside [0, {n_lm})")
+            landmark = landmark.clamp(0, max(n_lm - 1, 0))
+            if model.in_state:
+                known = self.initialized.gather(1, landmark[:, None])[:, 0]
+                init = act.any(-1) & ~known & act[:, :2].all(-1)
+                act = act & known[:, None]
+        act_any = act.any(-1)
+        dense = bool(act.all())  # the common case skips every masking product; one reduction
+        a = None if dense else act.to(dt)
+        if self._batch_last:
+            x_new, P_new, y, nis, ok, S, L = self._kernel(_update_kernel)(
+                model, landmark, self._x, self._P, z, R, a, diagnostics)
+        else:
+            x_new, P_new, y, nis, ok, S, L = self._update_batch_first(model, landmark, z, R, a)
+        dof = act.sum(-1)
+        accepted = act_any & ok
+        if gate is not None:
+            thr = torch.tensor(_gate_table(float(gate), m), dtype=dt, device=dev)
+            accepted = accepted & (nis <= thr[dof])
+        self._commit(x_new, P_new, accepted)
+        if init is not None:
+            self._initialize(model, z, R if R.ndim == 3 else R.expand(B, m, m), landmark, init)
+        if not diagnostics:
+            return None
+        nan = torch.full((), float("nan"), dtype=dt, device=dev)
+        logdet = 2.0 * torch.log(torch.diagonal(L, dim1=1, dim2=2)).sum(-1)
+        ll = -0.5 * (nis + logdet + dof.to(dt) * math.log(2.0 * math.pi))
+        good = act_any & ok
+        return UpdateDiagnostics(
+            innovation=torch.where(act, y, nan),
+            S=S,
+            nis=torch.where(good, nis, nan),
+            dof=dof,
+            active=act_any,
+            accepted=accepted,
+            log_likelihood=torch.where(good, ll, nan),
+            n_nan=n_nan,
+            initialized=init if init is not None else torch.zeros(B, dtype=torch.bool, device=dev),
+        )
+
+    def _update_batch_first(self, model, landmark, z, R, a):
+        """Joseph update with batched matmuls and LAPACK Cholesky (any state size)."""
+        x, P = self._x, self._P
+        B, n = x.shape
+        m = model.dim
+        dt = self.dtype
+        R = R.expand(B, m, m) if R.ndim == 2 else R
+        zhat = model.h(x, landmark)
+        H = model.jacobian(x, landmark)
+        if a is None:
+            y = model.residual(z, zhat)
+            Rm = R
+        else:
+            y = model.residual(torch.where(a > 0, z, zhat), zhat) * a
+            Rm = R * (a[:, :, None] * a[:, None, :]) + torch.diag_embed(1.0 - a)
+            H = H * a[:, :, None]
+        PHt = P @ H.transpose(1, 2)
+        S = _sym(H @ PHt + Rm)
+        L, info = torch.linalg.cholesky_ex(S)
+        ok = info == 0
+        L = torch.where(ok[:, None, None], L, torch.eye(m, dtype=dt, device=x.device))
+        HP = PHt.transpose(1, 2)
+        Kt = torch.cholesky_solve(HP, L)  # (B, m, n) = S^-1 H P = K^T
+        w = torch.linalg.solve_triangular(L, y[:, :, None], upper=False)[:, :, 0]
+        nis = (w * w).sum(-1)
+        K = Kt.transpose(1, 2)
+        x_new = x + (K @ y[:, :, None])[:, :, 0]
+        x_new[:, 2] = wrap_angle(x_new[:, 2])
+        AP = P - K @ HP  # Joseph form, factored as in the batch-last kernel
+        P_new = _sym(torch.baddbmm(AP, AP @ H.transpose(1, 2) - K @ Rm, Kt, alpha=-1.0))
+        return x_new, P_new, y, nis, ok, S, L
+
+    # -- EKF-SLAM ---------------------------------------------------------------------------------------
+    def _initialize(
+        self, model: ObservationModel, z: torch.Tensor, R: torch.Tensor, landmark: torch.Tensor, init: torch.Tensor
+    ) -> None:
+        """Append-on-first-sighting (batched): landmark ``m = g(pose, z)`` with
+        ``P_mm = G_x P_pp G_x^T + G_z R G_z^T`` and cross terms ``P_m* = G_x P_p*``."""
+        x, P = self._x, self._P
+        B, n = x.shape
+        zz = torch.where(torch.isnan(z), torch.zeros_like(z), z)
+        m_xy = model.inverse(x, zz)
+        Gx, Gz = model.inverse_jacobians(x, zz)
+        rows = Gx @ P[:, :POSE_DIM, :]  # (B, 2, n)
+        Pmm = _sym(Gx @ P[:, :POSE_DIM, :POSE_DIM] @ Gx.transpose(1, 2) + Gz @ R @ Gz.transpose(1, 2))
+        cols = landmark_columns(landmark)  # (B, 2)
+        rows = rows.scatter(2, cols[:, None, :].expand(B, 2, 2), Pmm)
+        P_new = P.scatter(1, cols[:, :, None].expand(B, 2, n), rows)
+        P_new = P_new.scatter(2, cols[:, None, :].expand(B, n, 2), rows.transpose(1, 2))
+        x_new = x.scatter(1, cols, m_xy)
+        self._commit(x_new, P_new, init)
+        onehot = torch.nn.functional.one_hot(landmark, self.num_landmarks).bool()
+        self.initialized = self.initialized | (onehot & init[:, None])
+
+    def landmarks(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Estimated landmark positions (B, L, 2) and covariances (B, L, 2, 2), NaN where a trajectory
+        has not initialised the landmark (SLAM mode)."""
+        B, L = self.batch_size, self.num_landmarks
+        x, P = self.x, self.P
+        xy = x[:, POSE_DIM:].reshape(B, L, 2)
+        cols = landmark_columns(torch.arange(L, device=self.device))  # (L, 2)
+        cov = P[:, cols[:, :, None], cols[:, None, :]]  # (B, L, 2, 2)
+        nan = torch.full((), float("nan"), dtype=self.dtype, device=self.device)
+        return (torch.where(self.initialized[..., None], xy, nan),
+                torch.where(self.initialized[..., None, None], cov, nan))

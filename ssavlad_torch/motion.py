@@ -1,0 +1,244 @@
+"""Differential-drive motion model (Eqs. 14-19) with analytic Jacobians.
+
+Inputs are the wheel travels over one step, ``u = (S_L, S_R)`` (m). With wheel base ``b``:
+
+.. math::
+
+    S = (S_L + S_R) / 2, \\qquad \\Delta\\theta = (S_R - S_L) / b,
+
+    D = 2 \\frac{S}{\\Delta\\theta} \\sin\\frac{\\Delta\\theta}{2} = S\\,\\mathrm{sinc}(\\Delta\\theta / 2),
+
+    x' = x + D \\cos(\\theta + \\Delta\\theta/2), \\quad y' = y + D \\sin(\\theta + \\Delta\\theta/2),
+    \\quad \\theta' = \\theta + \\Delta\\theta.
+
+Convention: theta is counter-clockwise from the world x axis, so a faster right wheel turns left
+(``dtheta > 0``). The paper's Eq. 14 writes ``dtheta = S_L - S_R`` without the wheel base; that is a
+clockwise heading in units of the wheel base, and we use the dimensionally consistent CCW form above.
+The chord uses the unnormalised sinc ``sin(a)/a`` (``torch.sinc`` is stable at 0), so straight motion
+needs no special case. Headings are wrapped to (-pi, pi].
+
+Process noise (Eq. 19) is diagonal,
+``Q = diag(k_x |S cos theta|, k_y |S sin theta|, k_s_theta |S| + k_theta_theta |dtheta|)``, plus, if
+set, wheel-travel noise propagated through the input Jacobian, ``G Sigma_u G^T`` (Eq. 12), with
+``var(S_i) = input_var + input_var_per_m |S_i|``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from . import _smallmat as sm
+from ._checks import as_tensor, check_shape
+from .observation import wrap_angle
+
+__all__ = ["DiffDrive", "travels_from_velocity", "sinc", "sinc_derivative"]
+
+
+def sinc(a: torch.Tensor) -> torch.Tensor:
+    """Unnormalised sinc ``sin(a) / a`` (1 at 0), any shape."""
+    return torch.sinc(a / math.pi)
+
+
+def sinc_derivative(a: torch.Tensor) -> torch.Tensor:
+    """``d/da sin(a)/a = (a cos a - sin a) / a^2``, with a Taylor series for ``|a| < 0.1`` where the
+    closed form cancels (series truncation error < 1e-17 there)."""
+    a2 = a * a
+    series = a * (-1.0 / 3.0 + a2 * (1.0 / 30.0 + a2 * (-1.0 / 840.0 + a2 / 45360.0)))
+    small = a.abs() < 0.1
+    safe = torch.where(small, torch.ones_like(a), a)
+    exact = (safe * torch.cos(safe) - torch.sin(safe)) / (safe * safe)
+    return torch.where(small, series, exact)
+
+
+def travels_from_velocity(
+    v: torch.Tensor, omega: torch.Tensor, dt: torch.Tensor | float, wheel_base: float
+) -> torch.Tensor:
+    """Wheel travels from forward velocity ``v`` (m/s), CCW turn rate ``omega`` (rad/s) and ``dt`` (s).
+
+    ``S = v dt``, ``dtheta = omega dt``, ``S_L = S - b dtheta / 2``, ``S_R = S + b dtheta / 2``.
+
+    Args:
+        v, omega, dt: broadcastable tensors (or floats).
+        wheel_base: b (m).
+
+    Returns:
+        (..., 2) as (S_L, S_R).
+    """
+    v = torch.as_tensor(v)
+    s = v * dt
+    dth = torch.as_tensor(omega, dtype=s.dtype, device=s.device) * dt
+    half = 0.5 * wheel_base * dth
+    return torch.stack(torch.broadcast_tensors(s - half, s + half), dim=-1)
+
+
+class DiffDrive:
+    """Differential-drive motion model (Eqs. 14-19) on the pose part ``x[:, :3]`` of a state.
+
+    Args:
+        wheel_base: distance between the wheels b (m), > 0.
+        k_x, k_y: Eq. 19 coefficients of the x / y variance per metre travelled (m^2 / m).
+        k_s_theta: Eq. 19 heading variance per metre travelled (rad^2 / m).
+        k_theta_theta: Eq. 19 heading variance per radian turned (rad^2 / rad).
+        input_var: constant variance of each wheel travel per step (m^2), propagated as
+            ``G Sigma_u G^T`` (Eq. 12).
+        input_var_per_m: variance of each wheel travel per metre of that wheel's travel (m^2 / m).
+
+    Shape:
+        x (B, n) with n >= 3 (the first three columns are x, y, theta), u (B, 2) as (S_L, S_R).
+    """
+
+    pose_dim = 3
+
+    def __init__(
+        self,
+        wheel_base: float,
+        *,
+        k_x: float = 1e-3,
+        k_y: float = 1e-3,
+        k_s_theta: float = 1e-3,
+        k_theta_theta: float = 1e-3,
+        input_var: float = 0.0,
+        input_var_per_m: float = 0.0,
+    ) -> None:
+        if not wheel_base > 0:
+            raise ValueError(f"wheel_base: expected > 0, got {wheel_base}")
+        for name, val in (("k_x", k_x), ("k_y", k_y), ("k_s_theta", k_s_theta), ("k_theta_theta", k_theta_theta),
+                          ("input_var", input_var), ("input_var_per_m", input_var_per_m)):
+            if not (val >= 0 and math.isfinite(val)):
+                raise ValueError(f"{name}: expected a finite value >= 0, got {val}")
+        self.wheel_base = float(wheel_base)
+        self.k_x, self.k_y = float(k_x), float(k_y)
+        self.k_s_theta, self.k_theta_theta = float(k_s_theta), float(k_theta_theta)
+        self.input_var, self.input_var_per_m = float(input_var), float(input_var_per_m)
+
+    def __repr__(self) -> str:
+        return (
+            f"DiffDrive(wheel_base={self.wheel_base}, k_x={self.k_x}, k_y={self.k_y}, k_s_theta={self.k_s_theta}, "
+            f"k_theta_theta={self.k_theta_theta}, input_var={self.input_var}, input_var_per_m={self.input_var_per_m})"
+        )
+
+    def _check(self, x: torch.Tensor, u: torch.Tensor) -> None:
+        if x.ndim != 2 or x.shape[1] < 3:
+            raise ValueError(f"x: expected shape (B, n>=3), got {tuple(x.shape)}")
+        check_shape(u, "u", ("B", 2), B=x.shape[0])
+
+    def _terms(self, x: torch.Tensor, u: torch.Tensor):
+        s = 0.5 * (u[:, 0] + u[:, 1])
+        dth = (u[:, 1] - u[:, 0]) * (1.0 / self.wheel_base)
+        phi = x[:, 2] + 0.5 * dth
+        return s, dth, phi
+
+    @property
+    def has_input_noise(self) -> bool:
+        return self.input_var > 0 or self.input_var_per_m > 0
+
+    def transition_entries(
+        self, x: torch.Tensor, u: torch.Tensor, *, need_G: bool = False
+    ) -> tuple[list[torch.Tensor], sm.Grid, sm.Grid | None, sm.Grid]:
+        """Everything one step needs, sharing subexpressions, as entry grids (see
+        :mod:`ssavlad_torch._smallmat`; structural 0s and 1s are Python numbers).
+
+        Args:
+            x: (B, n) state, n >= 3.
+            u: (B, 2) wheel travels (S_L, S_R).
+            need_G: also return the input Jacobian (it is always computed for input noise).
+
+        Returns:
+            ``(pose, F, G, Q)``: the next pose as three (B,) tensors (x, y, theta wrapped), the state
+            Jacobian (3 x 3 grid), the input Jacobian (3 x 2 grid, or None when neither asked for
+            nor needed) and the process noise (3 x 3 grid, Eq. 19 plus ``G Sigma_u G^T``).
+        """
+        s, dth, phi = self._terms(x, u)
+        a = 0.5 * dth
+        sa = sinc(a)
+        d = s * sa
+        c, sn = torch.cos(phi), torch.sin(phi)
+        dc, ds = d * c, d * sn
+        pose = [x[:, 0] + dc, x[:, 1] + ds, wrap_angle(x[:, 2] + dth)]
+        F: sm.Grid = [[1.0, 0.0, -ds], [0.0, 1.0, dc], [0.0, 0.0, 1.0]]
+        th = x[:, 2]
+        Q: sm.Grid = [
+            [self.k_x * (s * torch.cos(th)).abs(), 0.0, 0.0],
+            [0.0, self.k_y * (s * torch.sin(th)).abs(), 0.0],
+            [0.0, 0.0, self.k_s_theta * s.abs() + self.k_theta_theta * dth.abs()],
+        ]
+        G: sm.Grid | None = None
+        if need_G or self.has_input_noise:
+            # dD/dS and dD/d(dtheta); then the chain through dS/dS_i = 1/2, d(dtheta)/dS_i = -+1/b.
+            dd_dth = 0.5 * s * sinc_derivative(a)
+            inv_b = 1.0 / self.wheel_base
+            cols = []
+            for dth_du in (-inv_b, inv_b):
+                dd = 0.5 * sa + dth_du * dd_dth
+                cols.append((dd * c - ds * (0.5 * dth_du), dd * sn + dc * (0.5 * dth_du), dth_du))
+            G = [[cols[0][r], cols[1][r]] for r in range(3)]
+        if self.has_input_noise:
+            var_u = [self.input_var + self.input_var_per_m * u[:, k].abs() for k in range(2)]
+            GS = [[sm.mul(g, v) for g, v in zip(row, var_u)] for row in G]
+            GSG = sm.mm_sym(GS, sm.transpose(G))
+            Q = [[sm.add(Q[i][j], GSG[i][j]) for j in range(3)] for i in range(3)]
+        return pose, F, G, Q
+
+    def f(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Next pose (Eqs. 14-18).
+
+        Args:
+            x: (B, n) state, n >= 3.
+            u: (B, 2) wheel travels (S_L, S_R).
+
+        Returns:
+            (B, 3) the new (x, y, theta), theta wrapped to (-pi, pi] (stored batch-last).
+        """
+        self._check(x, u)
+        s, dth, phi = self._terms(x, u)
+        d = s * sinc(0.5 * dth)
+        return torch.stack(
+            [x[:, 0] + d * torch.cos(phi), x[:, 1] + d * torch.sin(phi), wrap_angle(x[:, 2] + dth)], dim=0
+        ).T
+
+    def jacobians(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Analytic Jacobians of :meth:`f`.
+
+        Returns:
+            ``F`` (B, 3, 3) with respect to the pose and ``G`` (B, 3, 2) with respect to (S_L, S_R),
+            both stored batch-last.
+        """
+        self._check(x, u)
+        _, F, G, _ = self.transition_entries(x, u, need_G=True)
+        like = x[:, 0]
+        return sm.batch_matrix(F, like), sm.batch_matrix(G, like)
+
+    def noise(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Process noise covariance (Eq. 19, plus propagated input noise per Eq. 12).
+
+        Args:
+            x: (B, n) state.
+            u: (B, 2) wheel travels.
+
+        Returns:
+            Q (B, 3, 3), stored batch-last.
+        """
+        self._check(x, u)
+        return sm.batch_matrix(self.transition_entries(x, u)[3], x[:, 0])
+
+    def pose_trajectory(self, x0: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Dead reckoning: integrate ``u`` (B, T, 2) from ``x0`` (B, 3) -> poses (B, T + 1, 3).
+
+        Closed form (no loop over time): the heading is a cumulative sum of the turns, and the
+        positions are cumulative sums of the chords along the mid-step headings.
+        """
+        x0 = as_tensor(x0, "x0")
+        check_shape(x0, "x0", ("B", 3))
+        u = as_tensor(u, "u", dtype=x0.dtype, device=x0.device)
+        check_shape(u, "u", ("B", "T", 2), B=x0.shape[0])
+        s = 0.5 * (u[..., 0] + u[..., 1])
+        dth = (u[..., 1] - u[..., 0]) / self.wheel_base
+        th = x0[:, 2:3] + torch.cumsum(dth, dim=1)
+        phi = th - 0.5 * dth
+        d = s * sinc(0.5 * dth)
+        xs = x0[:, 0:1] + torch.cumsum(d * torch.cos(phi), dim=1)
+        ys = x0[:, 1:2] + torch.cumsum(d * torch.sin(phi), dim=1)
+        steps = torch.stack([xs, ys, wrap_angle(th)], dim=-1)
+        return torch.cat([x0[:, None], steps], dim=1)
