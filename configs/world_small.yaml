@@ -22,7 +22,7 @@ textures:
   texels_per_m: 100
 
 posters:
-  count: 10                   # the landmarks: framed pictures on the walls
+  count: 14                   # the landmarks: framed pictures on the walls
 
 camera:
   width: 320

@@ -9,6 +9,7 @@ truth is ``Dataset.correspondences`` (for query frame ``i``, the ref frames that
 from __future__ import annotations
 
 import os
+import pickle
 from pathlib import Path
 
 import numpy as np
@@ -44,10 +45,15 @@ def _read_ground_truth(path: Path, n_query: int, n_ref: int) -> list[list[int]]:
         raise FileNotFoundError(f"{path}: file not found (Corridor ground truth)")
     # The file is an object array, which NumPy can only store pickled, so allow_pickle=True is
     # unavoidable. Unpickling can run code; we accept it here because this file is shared, provenance-
-    # tracked data (see PROVENANCE.txt), and we check its structure strictly below before use.
+    # tracked data (see PROVENANCE.txt), we only unpickle a genuine .npy file (np.load would
+    # otherwise try any file as a raw pickle), and we check its structure strictly below before use.
+    with open(path, "rb") as f:
+        magic = f.read(6)
+    if magic != b"\x93NUMPY":
+        raise DatasetFormatError(f"{path}: cannot read as .npy (no NumPy header)")
     try:
         gt = np.load(path, allow_pickle=True)
-    except (ValueError, OSError, EOFError) as e:
+    except (ValueError, OSError, EOFError, pickle.UnpicklingError) as e:
         raise DatasetFormatError(f"{path}: cannot read as .npy ({e})") from None
     if not isinstance(gt, np.ndarray) or gt.ndim != 2 or gt.shape[1] != 2:
         raise DatasetFormatError(

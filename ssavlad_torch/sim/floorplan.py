@@ -83,10 +83,12 @@ class Floorplan:
         w, h = self.size
         return (xy[:, 0] >= margin) & (xy[:, 0] <= w - margin) & (xy[:, 1] >= margin) & (xy[:, 1] <= h - margin)
 
-    def crossings(self, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
+    def crossings(self, p0: np.ndarray, p1: np.ndarray, *, strict: bool = False) -> np.ndarray:
         """(N, S) whether the segment ``p0[n] -> p1[n]`` (N, 2) intersects wall segment ``s``.
 
-        Touching counts as crossing (closed segments), so a path that grazes a wall end is caught.
+        By default touching counts as crossing (closed segments), so a path that grazes a wall end
+        is caught. ``strict=True`` counts only proper crossings: the query segment's own end points
+        touching a wall (an anchor mounted on a wall) and collinear overlaps do not count.
         """
         p0 = np.asarray(p0, dtype=np.float64).reshape(-1, 2)[:, None]
         p1 = np.asarray(p1, dtype=np.float64).reshape(-1, 2)[:, None]
@@ -97,6 +99,8 @@ class Floorplan:
         with np.errstate(divide="ignore", invalid="ignore"):
             t = _cross(q, s) / denom
             u = _cross(q, r) / denom
+        if strict:
+            return (np.abs(denom) > _EPS) & (t > 1e-9) & (t < 1 - 1e-9) & (u >= -_EPS) & (u <= 1 + _EPS)
         proper = (np.abs(denom) > _EPS) & (t >= -_EPS) & (t <= 1 + _EPS) & (u >= -_EPS) & (u <= 1 + _EPS)
         # Parallel and collinear: overlap if the projections of the two segments overlap.
         coll = (np.abs(denom) <= _EPS) & (np.abs(_cross(q, r)) <= _EPS)
@@ -131,12 +135,13 @@ class Floorplan:
         return out
 
     def walls_between(self, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
-        """(N,) how many wall segments the straight line ``p0[n] -> p1[n]`` crosses."""
+        """(N,) how many wall segments the straight line ``p0[n] -> p1[n]`` properly crosses
+        (end points lying on a wall do not count)."""
         p0 = np.asarray(p0, dtype=np.float64).reshape(-1, 2)
         p1 = np.asarray(p1, dtype=np.float64).reshape(-1, 2)
         c = self._chunk()
         return np.concatenate(
-            [self.crossings(p0[i : i + c], p1[i : i + c]).sum(axis=1) for i in range(0, len(p0), c)]
+            [self.crossings(p0[i : i + c], p1[i : i + c], strict=True).sum(axis=1) for i in range(0, len(p0), c)]
             or [np.zeros(0, dtype=np.int64)]
         )
 

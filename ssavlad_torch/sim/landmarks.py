@@ -32,6 +32,8 @@ class PosterConfig:
         frame: dark frame width (m).
         margin: minimum distance from a wall piece's ends and between posters (m).
         pool: pictures to draw from (with replacement).
+        along_route: place posters only where the route sees them (in range, in front, in line of
+            sight of some route point), so the robots can sight them.
     """
 
     count: int = 10
@@ -41,6 +43,7 @@ class PosterConfig:
     frame: float = 0.04
     margin: float = 0.3
     pool: tuple[str, ...] = ("astronaut", "chelsea", "coffee", "rocket", "cat", "camera", "clock", "colorwheel", "logo")
+    along_route: bool = True
 
     def __post_init__(self) -> None:
         bad = [n for n in self.pool if n not in PHOTOS and n not in PROCEDURAL]
@@ -88,34 +91,70 @@ class Posters:
     picture: list[str]
 
 
-def place_posters(floorplan: Floorplan, atlas: TextureAtlas, cfg: PosterConfig, rng: np.random.Generator) -> Posters:
+def _poster_pose(floorplan: Floorplan, face: np.ndarray, s_along: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centre (N, 2) on the wall line and unit normal (N, 2) of posters at ``s_along`` on ``face``."""
+    seg = floorplan.segments[face // 2]
+    unit = (seg[:, 1] - seg[:, 0]) / np.linalg.norm(seg[:, 1] - seg[:, 0], axis=1)[:, None]
+    nl = floorplan.left_normals[face // 2]
+    return seg[:, 0] + s_along[:, None] * unit, np.where((face % 2 == 0)[:, None], nl, -nl)
+
+
+def _seen_from(floorplan: Floorplan, xy: np.ndarray, normal: np.ndarray, viewpoints: np.ndarray, max_range: float,
+               max_view_deg: float) -> bool:
+    rel = viewpoints - xy  # poster -> viewpoints
+    dist = np.linalg.norm(rel, axis=1)
+    front = (rel @ normal) >= np.cos(np.radians(max_view_deg)) * dist
+    cand = np.flatnonzero(front & (dist <= max_range) & (dist > 0))
+    if cand.size == 0:
+        return False
+    target = np.broadcast_to(xy + 0.02 * normal, (cand.size, 2))
+    return bool(floorplan.line_of_sight(viewpoints[cand], target).any())
+
+
+def place_posters(
+    floorplan: Floorplan,
+    atlas: TextureAtlas,
+    cfg: PosterConfig,
+    rng: np.random.Generator,
+    *,
+    viewpoints: np.ndarray | None = None,
+    max_range: float = np.inf,
+    max_view_deg: float = 70.0,
+) -> Posters:
     """Place ``cfg.count`` posters on visible wall faces and paint them into the atlas (level 0,
-    then the mip levels are rebuilt)."""
+    then the mip levels are rebuilt).
+
+    Args:
+        viewpoints: (N, 2) points (the route) from which each poster must be visible (within
+            ``max_range``, at most ``max_view_deg`` off its normal, line of sight); ``None``: anywhere.
+    """
     ppm = atlas.texels_per_m
-    seg = floorplan.segments
     lengths = atlas.length
     usable = np.where(atlas.visible, lengths - 2 * cfg.margin - cfg.width, 0.0).clip(min=0.0)
     placed: list[tuple[int, float]] = []
     for k in range(int(cfg.count)):
-        for _ in range(200):
+        for _ in range(500):
             if usable.sum() <= 0:
-                break
+                raise ValueError(f"posters: no wall face is long enough for a {cfg.width} m poster")
             f = int(rng.choice(len(usable), p=usable / usable.sum()))
             s = float(rng.uniform(cfg.margin + cfg.width / 2, lengths[f] - cfg.margin - cfg.width / 2))
-            if all(g != f or abs(s - s2) >= cfg.width + cfg.margin for g, s2 in placed):
-                placed.append((f, s))
-                break
+            if any(g == f and abs(s - s2) < cfg.width + cfg.margin for g, s2 in placed):
+                continue
+            if viewpoints is not None:
+                xy, n = _poster_pose(floorplan, np.array([f]), np.array([s]))
+                if not _seen_from(floorplan, xy[0], n[0], viewpoints, max_range, max_view_deg):
+                    continue
+            placed.append((f, s))
+            break
         else:
-            raise ValueError(f"posters: could not place poster {k + 1} of {cfg.count} (walls too short or full)")
-        if len(placed) <= k:
-            raise ValueError(f"posters: no wall face is long enough for a {cfg.width} m poster")
+            raise ValueError(
+                f"posters: could not place poster {k + 1} of {cfg.count} (walls too short or full"
+                + (", or too few seen from the route)" if viewpoints is not None else ")")
+            )
     face = np.array([f for f, _ in placed], dtype=np.int64)
     s_along = np.array([s for _, s in placed], dtype=np.float64)
     segment = face // 2
-    unit = (seg[segment, 1] - seg[segment, 0]) / np.linalg.norm(seg[segment, 1] - seg[segment, 0], axis=1)[:, None]
-    xy = seg[segment, 0] + s_along[:, None] * unit
-    nl = floorplan.left_normals[segment]
-    normal = np.where((face % 2 == 0)[:, None], nl, -nl)
+    xy, normal = _poster_pose(floorplan, face, s_along)
     theta = np.arctan2(normal[:, 1], normal[:, 0])
     pictures = [cfg.pool[int(i)] for i in rng.choice(len(cfg.pool), len(placed))] if placed else []
     level0 = atlas.levels[0]

@@ -25,6 +25,7 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from .._checks import as_tensor, check_shape
 from .floorplan import Floorplan
@@ -92,6 +93,23 @@ class ShadingConfig:
     fade_m: float = 6.0
 
 
+def _pack_pyramid(levels: list[np.ndarray]) -> tuple[np.ndarray, list[float], list[float]]:
+    """Pack mip levels into one image: level 0 on top, the others side by side below it (2-texel
+    gaps). Returns the image and each level's x and y offset."""
+    h0, w0 = levels[0].shape
+    rest_h = max((lv.shape[0] for lv in levels[1:]), default=0)
+    rest_w = sum(lv.shape[1] + 2 for lv in levels[1:])
+    packed = np.zeros((h0 + (2 + rest_h if len(levels) > 1 else 0), max(w0, rest_w)), np.float32)
+    packed[:h0, :w0] = levels[0]
+    xo, yo, x = [0.0], [0.0], 0
+    for lv in levels[1:]:
+        packed[h0 + 2 : h0 + 2 + lv.shape[0], x : x + lv.shape[1]] = lv
+        xo.append(float(x))
+        yo.append(float(h0 + 2))
+        x += lv.shape[1] + 2
+    return packed, xo, yo
+
+
 class RenderInfo(NamedTuple):
     """Per-column ray hits. All (B, W): ``t`` distance along the ray (m), ``z`` depth along the
     optical axis (m), ``face`` index of the face hit (``2 * segment + side``), ``s`` distance along
@@ -149,12 +167,14 @@ class Renderer:
         self.face_len = torch.as_tensor(atlas.length, **f64)
         self.ppm = float(atlas.texels_per_m)
         self.n_levels = len(atlas.levels)
-        self.tex = torch.as_tensor(np.concatenate([lv.reshape(-1) for lv in atlas.levels]), dtype=torch.float32,
-                                   device=self.device)
-        sizes = [lv.size for lv in atlas.levels]
-        self.lvl_off = torch.as_tensor(np.cumsum([0] + sizes[:-1]), dtype=torch.long, device=self.device)
-        self.lvl_w = torch.as_tensor([lv.shape[1] for lv in atlas.levels], dtype=torch.long, device=self.device)
-        self.lvl_h = torch.as_tensor([lv.shape[0] for lv in atlas.levels], dtype=torch.long, device=self.device)
+        packed, xo, yo = _pack_pyramid(atlas.levels)
+        self.tex = torch.as_tensor(packed, dtype=torch.float32, device=self.device)[None, None]  # (1, 1, Hp, Wp)
+        f32 = dict(dtype=torch.float32, device=self.device)
+        self.lvl_x0 = torch.as_tensor(xo, **f32)
+        self.lvl_y0 = torch.as_tensor(yo, **f32)
+        self.lvl_w = torch.as_tensor([lv.shape[1] for lv in atlas.levels], **f32)
+        self.lvl_h = torch.as_tensor([lv.shape[0] for lv in atlas.levels], **f32)
+        self.lvl_scale = torch.as_tensor([2.0**-k for k in range(self.n_levels)], **f32)
         cam = self.camera
         cols = torch.arange(cam.width, **f64)
         rows = torch.arange(cam.height, **f64)
@@ -176,7 +196,7 @@ class Renderer:
         c = self.camera
         return (
             f"Renderer({c.width}x{c.height}, hfov={c.hfov_deg} deg, segments={len(self.seg_len)}, "
-            f"atlas={tuple(int(v) for v in (self.lvl_h[0], self.lvl_w[0]))} x {self.n_levels} levels, "
+            f"atlas={int(self.lvl_h[0])}x{int(self.lvl_w[0])} x {self.n_levels} levels, "
             f"device={self.device})"
         )
 
@@ -202,25 +222,17 @@ class Renderer:
 
     def _sample(self, level: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """Bilinear texture lookup at mip ``level`` (B, 1, W) for level-0 texel coordinates
-        ``u`` (B, 1, W) and ``v`` (B, H, W)."""
-        scale = torch.exp2(-level.to(torch.float64))
-        w_l, h_l, off = self.lvl_w[level], self.lvl_h[level], self.lvl_off[level]
-        uu = u * scale - 0.5
-        vv = v * scale - 0.5
-        x0 = torch.floor(uu)
-        y0 = torch.floor(vv)
-        fx = (uu - x0).to(torch.float32)
-        fy = (vv - y0).to(torch.float32)
-        x0 = x0.long()
-        y0 = y0.long()
-        xa, xb = x0.clamp(0, None), (x0 + 1).clamp(0, None)
-        xa, xb = torch.minimum(xa, w_l - 1), torch.minimum(xb, w_l - 1)
-        ya, yb = torch.minimum(y0.clamp(0, None), h_l - 1), torch.minimum((y0 + 1).clamp(0, None), h_l - 1)
-        ra, rb = off + ya * w_l, off + yb * w_l
-        tex = self.tex
-        top = tex[ra + xa] * (1 - fx) + tex[ra + xb] * fx
-        bot = tex[rb + xa] * (1 - fx) + tex[rb + xb] * fx
-        return top * (1 - fy) + bot * fy
+        ``u`` (B, 1, W) and ``v`` (B, H, W); one fused ``grid_sample`` over the packed pyramid."""
+        scale = self.lvl_scale[level]
+        # Texel-centre coordinates inside the level, clamped so filtering never leaves its region.
+        x = torch.minimum((u * scale - 0.5).clamp_min(0), self.lvl_w[level] - 1) + self.lvl_x0[level]
+        y = torch.minimum((v * scale - 0.5).clamp_min(0), self.lvl_h[level] - 1) + self.lvl_y0[level]
+        hp, wp = self.tex.shape[-2:]
+        gx = (x * (2.0 / (wp - 1)) - 1.0).expand_as(y)
+        gy = y * (2.0 / (hp - 1)) - 1.0
+        grid = torch.stack([gx, gy], dim=-1).reshape(1, -1, y.shape[-1], 2)
+        out = F.grid_sample(self.tex, grid, mode="bilinear", padding_mode="border", align_corners=True)
+        return out.reshape(y.shape)
 
     def _render_chunk(self, poses: torch.Tensor) -> tuple[torch.Tensor, RenderInfo]:
         cam, sh = self.camera, self.shading
@@ -247,18 +259,20 @@ class Renderer:
         blend = (lod - l0).to(torch.float32)[:, None, :]
         # Height on the wall seen by each pixel, and the strip coverage of each pixel.
         zc = z[:, None, :]  # (B, 1, W)
-        h = cam.height_m + self.row_slope[None, :, None] * zc  # (B, H, W)
-        v = self.ppm * (self.wall_height - h)
-        u3, l03, l13 = u[:, None, :], l0[:, None, :], l1[:, None, :]
+        # v = ppm (H_wall - h) with the seen height h = h_cam + slope(row) z, in float32 per pixel.
+        v = (self.ppm * (self.wall_height - cam.height_m)
+             - (self.ppm * self.row_slope).to(torch.float32)[None, :, None] * zc.to(torch.float32))
+        u3 = u.to(torch.float32)[:, None, :]
+        l03, l13 = l0[:, None, :], l1[:, None, :]
         tex = self._sample(l03, u3, v) * (1 - blend) + self._sample(l13, u3, v) * blend
         light = sh.ambient + sh.diffuse * self._cos_incidence(poses, face)
         light = light * torch.exp(-torch.where(hit, t, torch.zeros_like(t)) / sh.falloff_m)
         wall = tex * light.to(torch.float32)[:, None, :]
-        rows = torch.arange(cam.height, dtype=torch.float64, device=self.device)[None, :, None]
-        top = cam.cy - (self.wall_height - cam.height_m) * cam.fy / zc
-        bottom = cam.cy + cam.height_m * cam.fy / zc
-        cover = (torch.minimum(rows + 0.5, bottom) - torch.maximum(rows - 0.5, top)).clamp(0, 1)
-        cover = torch.where(hit[:, None, :], cover, torch.zeros_like(cover)).to(torch.float32)
+        rows = torch.arange(cam.height, dtype=torch.float32, device=self.device)[None, :, None]
+        inv_z = torch.where(hit, 1.0 / z, torch.zeros_like(z))[:, None, :]  # no wall: empty strip
+        top = (cam.cy - (self.wall_height - cam.height_m) * cam.fy * inv_z).to(torch.float32)
+        bottom = (cam.cy + cam.height_m * cam.fy * inv_z).to(torch.float32)
+        cover = (torch.minimum(rows + 0.5, bottom) - torch.maximum(rows - 0.5, top)).clamp_(0, 1)
         bg = self.background[None, :, None]
         img = bg + cover * (wall - bg)
         return img.clamp_(0.0, 1.0), info

@@ -175,6 +175,16 @@ def seeded_torch(seed: int, stream: str, *sub: int) -> torch.Generator:
     return g
 
 
+def _densify(route: np.ndarray, step: float) -> np.ndarray:
+    """Points every ``step`` metres or less along a polyline (N, 2)."""
+    legs = [
+        route[k] + np.linspace(0.0, 1.0, max(2, int(np.ceil(np.linalg.norm(route[k + 1] - route[k]) / step)) + 1))[:, None]
+        * (route[k + 1] - route[k])
+        for k in range(len(route) - 1)
+    ]
+    return np.concatenate(legs)
+
+
 @dataclass
 class World:
     """The static scene of a config: walls, textures (with posters painted on), landmarks, anchors,
@@ -201,7 +211,13 @@ class World:
         """Build the scene (seeded by ``config.seed``)."""
         plan = build_floorplan(config.floorplan)
         atlas = build_atlas(plan, config.textures, seeded_rng(config.seed, "textures"))
-        posters = place_posters(plan, atlas, config.posters, seeded_rng(config.seed, "posters"))
+        viewpoints = None
+        if config.posters.along_route and len(config.route) >= 2:
+            viewpoints = _densify(np.asarray(config.route, dtype=np.float64), 0.5)
+        posters = place_posters(
+            plan, atlas, config.posters, seeded_rng(config.seed, "posters"), viewpoints=viewpoints,
+            max_range=config.sightings.max_range, max_view_deg=config.sightings.max_view_angle_deg,
+        )
         anchors = place_anchors(plan, config.wsn, atlas.visible)
         renderer = Renderer(plan, atlas, config.camera, config.shading, device=device)
         return cls(config, plan, atlas, posters, anchors, renderer)

@@ -1,0 +1,32 @@
+"""``ssavlad make-world``: generate a synthetic indoor world dataset from a YAML config."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", required=True, help="world YAML (e.g. configs/world_small.yaml)")
+    parser.add_argument("--out", required=True, help="dataset folder to write (replaced if it holds a dataset)")
+    parser.add_argument("--seed", type=int, default=None, help="override the config's seed")
+    parser.add_argument("--device", default="cpu", help="torch device to render on (default: cpu)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..sim.generate import generate_world
+
+    t0 = time.perf_counter()
+    ds = generate_world(args.config, args.out, seed=args.seed, progress=not args.no_progress, device=args.device)
+    dt = time.perf_counter() - t0
+    n = sum(len(r.frames) for r in ds.robots if r.frames is not None)
+    print(f"{ds.name}: {n} frames, {len(ds.landmarks)} landmarks, {len(ds.anchors)} anchors "
+          f"(seed {ds.meta['seed']}) written to {ds.root} in {dt:.1f} s")
+    for r in ds.robots:
+        parts = [f"{len(r.frames)} frames" if r.frames is not None else None]
+        for label, stream in (("odometry", r.odometry), ("sightings", r.sightings), ("beacons", r.beacons)):
+            if stream is not None:
+                parts.append(f"{len(stream)} {label}")
+        print(f"  {r.name:8s} " + ", ".join(p for p in parts if p))
+    return 0
