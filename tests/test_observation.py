@@ -1,0 +1,106 @@
+"""Observation models: values, analytic Jacobians vs autograd (known map and SLAM), inverses."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from torch.autograd.functional import jacobian
+
+from ssavlad_torch.observation import LandmarkPose, PoseFix, PositionFix, RangeBearing, wrap_angle
+
+
+def _states(n: int = 3, B: int = 8) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(0)
+    x = 3.0 * torch.randn(B, n, generator=gen, dtype=torch.float64)
+    x[:, 2] = (torch.rand(B, generator=gen, dtype=torch.float64) * 2 - 1) * math.pi
+    return x
+
+
+def _check_jacobian(model, x: torch.Tensor, idx: torch.Tensor | None) -> None:
+    H = model.jacobian(x, idx)
+    assert H.shape == (x.shape[0], model.dim, x.shape[1])
+    for b in range(x.shape[0]):
+        lm = None if idx is None else idx[b:b + 1]
+        Ha = jacobian(lambda xx: model.h(xx[None], lm)[0], x[b])
+        torch.testing.assert_close(H[b], Ha, rtol=1e-9, atol=1e-9)
+
+
+def test_wrap_angle() -> None:
+    a = torch.tensor([0.0, math.pi, -math.pi, 3 * math.pi, -3 * math.pi + 1e-9, 7.0, -7.0], dtype=torch.float64)
+    w = wrap_angle(a)
+    assert bool(((w > -math.pi) & (w <= math.pi)).all())
+    assert float(w[1]) == math.pi and float(w[2]) == math.pi
+    torch.testing.assert_close(torch.cos(w), torch.cos(a))
+    torch.testing.assert_close(torch.sin(w), torch.sin(a))
+
+
+def test_fix_models_and_residual_wrap() -> None:
+    x = _states()
+    torch.testing.assert_close(PositionFix().h(x), x[:, :2])
+    _check_jacobian(PositionFix(), x, None)
+    _check_jacobian(PoseFix(), x, None)
+    y = PoseFix().residual(torch.tensor([[0.0, 0.0, math.pi - 0.1]]), torch.tensor([[0.0, 0.0, -math.pi + 0.1]]))
+    torch.testing.assert_close(y, torch.tensor([[0.0, 0.0, -0.2]]))
+
+
+def test_range_bearing_values_jacobian_inverse() -> None:
+    lm = torch.tensor([[1.0, 1.0], [-2.0, 0.5], [0.0, -3.0]], dtype=torch.float64)
+    model = RangeBearing(lm)
+    x = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, math.pi / 2]], dtype=torch.float64)
+    z = model.h(x, torch.tensor([0, 0]))
+    torch.testing.assert_close(z, torch.tensor([[math.sqrt(2), math.pi / 4], [1.0, 0.0]], dtype=torch.float64))
+    xs = _states()
+    idx = torch.arange(8) % 3
+    _check_jacobian(model, xs, idx)
+    torch.testing.assert_close(model.inverse(xs, model.h(xs, idx)), lm[idx])
+
+
+def test_landmark_pose_eq20_values_jacobian_inverse() -> None:
+    poses = torch.tensor([[2.0, 1.0, 0.3], [-1.0, 4.0, 3.0]], dtype=torch.float64)
+    model = LandmarkPose(poses)
+    x = torch.tensor([[1.0, 1.0, math.pi / 2]], dtype=torch.float64)
+    # landmark 1 m along world +x = 1 m to the robot's right (-y in the robot frame)
+    torch.testing.assert_close(model.h(x, torch.tensor([0])),
+                               torch.tensor([[0.0, -1.0, 0.3 - math.pi / 2]], dtype=torch.float64))
+    xs = _states()
+    idx = torch.arange(8) % 2
+    _check_jacobian(model, xs, idx)
+    torch.testing.assert_close(model.inverse(xs, model.h(xs, idx)), poses[idx, :2])
+
+
+@pytest.mark.parametrize("kind", ["range_bearing", "landmark_pose"])
+def test_slam_mode_jacobians_and_inverse_jacobians(kind: str) -> None:
+    L = 4
+    x = _states(3 + 2 * L)
+    idx = torch.tensor([0, 1, 2, 3, 3, 2, 1, 0])
+    if kind == "range_bearing":
+        model = RangeBearing()
+    else:
+        model = LandmarkPose(landmark_theta=torch.tensor([0.1, -0.5, 2.0, 3.0], dtype=torch.float64))
+    assert model.in_state
+    _check_jacobian(model, x, idx)
+    H = model.jacobian(x, idx)
+    for b in range(8):  # nonzero only on the pose and on the sighted landmark's columns
+        cols = set(H[b].abs().sum(0).nonzero().flatten().tolist())
+        assert cols <= {0, 1, 2, 3 + 2 * int(idx[b]), 4 + 2 * int(idx[b])}
+        assert {3 + 2 * int(idx[b]), 4 + 2 * int(idx[b])} <= cols
+    pose = x[:, :3]
+    z = model.h(x, idx)
+    Gx, Gz = model.inverse_jacobians(pose, z)
+    for b in range(8):
+        Ja = jacobian(lambda p: model.inverse(p[None], z[b:b + 1])[0], pose[b])
+        Jz = jacobian(lambda zz: model.inverse(pose[b:b + 1], zz[None])[0], z[b])
+        torch.testing.assert_close(Gx[b], Ja)
+        torch.testing.assert_close(Gz[b], Jz)
+
+
+def test_landmark_pose_slam_needs_orientations() -> None:
+    with pytest.raises(ValueError, match="landmark_theta"):
+        LandmarkPose()
+
+
+def test_missing_landmark_index_is_an_error() -> None:
+    with pytest.raises(ValueError, match="landmark"):
+        RangeBearing(torch.zeros(2, 2)).h(torch.zeros(3, 3))
