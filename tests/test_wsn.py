@@ -30,7 +30,9 @@ def test_path_loss_formula_and_reception_falls_with_distance() -> None:
     r = pl.connection_range()
     assert abs(r - 10 ** (30 / 25)) < 1e-9
     assert abs(float(pl.reception_probability(torch.tensor(r))) - 0.9 * 0.5) < 1e-6
-    assert abs(float(pl.reception_probability(torch.tensor(1.0))) - 0.9 * 0.5 * (1 + math.erf(10 / math.sqrt(2)))) < 1e-9
+    margin = -40.0 - 25.0 * math.log10(12.0) + 70.0
+    want = 0.9 * 0.5 * (1 + math.erf(margin / 3.0 / math.sqrt(2)))
+    assert abs(float(pl.reception_probability(torch.tensor(12.0, dtype=torch.float64))) - want) < 1e-12
     # Defaults: a connection range of a few metres.
     assert 5.0 <= PathLoss().connection_range() <= 8.0
 
