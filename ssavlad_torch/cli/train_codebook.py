@@ -1,0 +1,96 @@
+"""``ssavlad train-codebook IMAGE_DIR -k 64 -o codebook.pt``: SIFT from a folder, then k-means."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+
+import torch
+
+from ..codebook import train_codebook
+from ..config import from_dict, load_yaml
+from ..features import SIFTConfig, extract_folder
+
+
+@dataclasses.dataclass
+class KMeansSection:
+    k: int = 64
+    seed: int = 0
+    backend: str = "torch"
+    n_iter: int = 50
+    tol: float = 1e-4
+    init_max_points: int | None = 100_000
+    faiss_max_points_per_centroid: int | None = None
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("image_dir", help="folder of training images")
+    p.add_argument("-o", "--out", required=True, help="output codebook file (.pt)")
+    p.add_argument("--config", help="YAML with sections 'sift' (SIFTConfig) and 'kmeans'; flags override it")
+    p.add_argument("-k", type=int, help="number of centers (default 64)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--backend", choices=["torch", "faiss"])
+    p.add_argument("--n-iter", type=int)
+    p.add_argument("--root-sift", action="store_true", default=None, help="RootSIFT descriptors")
+    p.add_argument("--max-keypoints", type=int, help="strongest keypoints kept per image (0 = all)")
+    p.add_argument("--resize", type=int, help="resize so the longer image side has this many pixels")
+    p.add_argument("--recursive", action="store_true", help="also read images in sub-folders")
+    p.add_argument("--on-error", choices=["raise", "skip"], default="raise", help="unreadable images")
+    p.add_argument("--workers", type=int, help="extraction worker processes (default: all cores)")
+    p.add_argument("--cache", help="feature cache folder")
+    p.add_argument("--device", default="cpu", help="torch device for k-means")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = load_yaml(args.config) if args.config else {}
+    unknown = sorted(set(cfg) - {"sift", "kmeans"})
+    if unknown:
+        raise SystemExit(f"{args.config}: unknown section(s) {unknown}; allowed: ['kmeans', 'sift']")
+    sift_d = dict(cfg.get("sift") or {})
+    for key, val in (("root_sift", args.root_sift), ("max_keypoints", args.max_keypoints), ("resize", args.resize)):
+        if val is not None:
+            sift_d[key] = val
+    km_d = dict(cfg.get("kmeans") or {})
+    for key, val in (("k", args.k), ("seed", args.seed), ("backend", args.backend), ("n_iter", args.n_iter)):
+        if val is not None:
+            km_d[key] = val
+    sift = from_dict(SIFTConfig, sift_d, "sift")
+    km = from_dict(KMeansSection, km_d, "kmeans")
+
+    t0 = time.perf_counter()
+    fs = extract_folder(
+        args.image_dir, sift, num_workers=args.workers, on_error=args.on_error, cache=args.cache,
+        recursive=args.recursive, progress=not args.no_progress,
+    )
+    t_feat = time.perf_counter() - t0
+    x = fs.stack()
+    cb = train_codebook(
+        x, km.k, seed=km.seed, backend=km.backend, n_iter=km.n_iter, tol=km.tol,  # type: ignore[arg-type]
+        init_max_points=km.init_max_points, faiss_max_points_per_centroid=km.faiss_max_points_per_centroid,
+        device=args.device, feature_type=sift.feature_type, train_files_hash=fs.files_hash(),
+        progress=not args.no_progress,
+    )
+    cb.meta.update({"sift": sift.as_dict(), "n_images": len(fs), "image_dir": str(args.image_dir)})
+    cb.save(args.out)
+
+    r = cb.radii
+    q = {f"q{lvl:g}": float(cb.radius_quantiles[i].median()) for i, lvl in enumerate(cb.quantile_levels.tolist())}
+    print(f"images       {len(fs)} read, {len(fs.skipped)} skipped, {fs.n_empty} without keypoints")
+    for path, why in fs.skipped:
+        print(f"  skipped    {path}: {why}")
+    print(f"descriptors  {x.shape[0]} x {x.shape[1]} ({sift.feature_type}), extracted in {t_feat:.1f} s"
+          f" ({fs.n_cached} from cache)")
+    print(f"k-means      K={cb.K}, backend={km.backend}, {cb.meta['n_iter']} iterations"
+          f" ({'converged' if cb.meta['converged'] else 'iteration limit'}), {cb.meta['train_seconds']:.1f} s")
+    print(f"objective    {cb.stats['objective']:.6g} (sum of squared distances)")
+    print(f"re-seeded    {cb.meta['n_reseeded']} empty clusters during training;"
+          f" {cb.stats['empty_clusters']} empty after the full pass")
+    print(f"radius (Eq.1) min {float(r.min()):.4g}  median {float(r.median()):.4g}  max {float(r.max()):.4g}")
+    print("radius quantiles (median over centers)  " + "  ".join(f"{k} {v:.4g}" for k, v in q.items()))
+    print(f"nn distance  median {cb.stats['nn_dist_median']:.4g}  mean {cb.stats['nn_dist_mean']:.4g}")
+    counts = cb.counts.to(torch.float64)
+    print(f"counts       min {int(counts.min())}  median {float(counts.median()):.0f}  max {int(counts.max())}")
+    print(f"wrote        {args.out}")
+    return 0

@@ -1,0 +1,549 @@
+"""The visual vocabulary: k-means centers plus the per-center hypersphere radii of the paper's Eq. 1.
+
+:func:`train_codebook` clusters local descriptors with either backend:
+
+- ``backend="torch"``: batched Lloyd iterations on CPU or GPU, greedy k-means++ seeding, distances
+  computed in chunks so memory stays bounded (``chunk_elems`` floats), empty clusters re-seeded at the
+  points farthest from their centers, deterministic for a seed, stopped when the relative decrease of
+  the objective falls below ``tol``;
+- ``backend="faiss"``: ``faiss.Kmeans``. faiss silently trains on at most
+  ``max_points_per_centroid * k`` points; here that cap is explicit (``faiss_max_points_per_centroid``,
+  default: no cap) and a warning says when it subsamples.
+
+Either way, after convergence ONE FULL PASS over all training descriptors (:meth:`Codebook.fit_stats`)
+assigns each to its nearest center and records per center
+
+.. math::  r_i = \\max_{x \\in X_i} \\lVert x - c_i \\rVert \\qquad \\text{(Eq. 1)}
+
+together with the count of assigned points, radius quantiles (a robust alternative to the max, which
+one outlier can blow up), the global distribution of nearest-center distances (used by SSA-VLAD's
+``sigma="auto"``) and the objective (sum of squared distances).
+
+Codebooks are saved with ``torch.save`` and loaded with ``weights_only=True`` (no code from the file
+runs), a checksum over every tensor, and shape checks.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import os
+import time
+import warnings
+from typing import Any, Iterable, Literal, Sequence
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from . import __version__
+from ._checks import check_choice, check_shape
+from ._io import atomic_open
+
+__all__ = ["Codebook", "CodebookFileError", "train_codebook", "kmeans_plusplus", "lloyd"]
+
+log = logging.getLogger(__name__)
+
+_FORMAT = "ssavlad_torch.codebook"
+_FORMAT_VERSION = 1
+DEFAULT_QUANTILES = (0.5, 0.9, 0.99)
+
+
+class CodebookFileError(ValueError):
+    """A codebook file that is missing, truncated, corrupt, or of the wrong shape."""
+
+
+def _chunk_rows(k: int, chunk_elems: int) -> int:
+    return max(256, chunk_elems // max(k, 1))
+
+
+def _as_matrix(descriptors: Any, name: str = "descriptors") -> torch.Tensor:
+    """An (N, D) tensor from a tensor, an array, or an iterable of (N_i, D) chunks."""
+    if isinstance(descriptors, torch.Tensor):
+        x = descriptors
+    elif isinstance(descriptors, np.ndarray):
+        x = torch.from_numpy(np.ascontiguousarray(descriptors))
+    else:
+        chunks = [torch.as_tensor(np.ascontiguousarray(c)) if isinstance(c, np.ndarray) else torch.as_tensor(c)
+                  for c in descriptors]
+        chunks = [c for c in chunks if c.numel()]
+        if not chunks:
+            raise ValueError(f"{name}: no descriptors (every chunk is empty)")
+        dims = {tuple(c.shape[1:]) for c in chunks}
+        if len(dims) != 1 or any(c.ndim != 2 for c in chunks):
+            raise ValueError(f"{name}: chunks must all be (N_i, D) with one D, got shapes {sorted(dims)}")
+        x = torch.cat(chunks)
+    check_shape(x, name, ("N", "D"))
+    if not x.is_floating_point():
+        x = x.float()
+    return x
+
+
+@torch.no_grad()
+def _nearest(
+    x: torch.Tensor, centers: torch.Tensor, chunk_elems: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Nearest center of every row: indices (N,) and exact squared distances (N,).
+
+    The assignment uses the expansion ``|c|^2/2 - x.c`` (one GEMM per chunk); the distance to the
+    chosen center is then recomputed directly, so it carries no cancellation error.
+    """
+    k = centers.shape[0]
+    cT = centers.T.contiguous()
+    half = 0.5 * (centers * centers).sum(1)
+    rows = _chunk_rows(k, chunk_elems)
+    idx = torch.empty(x.shape[0], dtype=torch.long, device=x.device)
+    d2 = torch.empty(x.shape[0], dtype=x.dtype, device=x.device)
+    for s in range(0, x.shape[0], rows):
+        xc = x[s : s + rows]
+        i = torch.addmm(half, xc, cT, alpha=-1).argmin(1)
+        idx[s : s + rows] = i
+        d2[s : s + rows] = ((xc - centers[i]) ** 2).sum(1)
+    return idx, d2
+
+
+@torch.no_grad()
+def kmeans_plusplus(
+    x: torch.Tensor, k: int, *, generator: torch.Generator, n_trials: int | None = None
+) -> torch.Tensor:
+    """Greedy k-means++ seeding (Arthur & Vassilvitskii 2007; greedy variant as in scikit-learn).
+
+    Each new center is the best, by the resulting potential, of ``n_trials`` candidates sampled with
+    probability proportional to the squared distance to the nearest center so far.
+
+    Args:
+        x: (N, D) points.
+        k: number of centers, ``k <= N``.
+        generator: the random source (on x's device), which makes the result deterministic.
+        n_trials: candidates per step; default ``2 + floor(log k)``.
+
+    Returns:
+        (k, D) initial centers (rows of ``x``).
+    """
+    n = x.shape[0]
+    if k > n:
+        raise ValueError(f"kmeans_plusplus: k={k} centers need at least k points, got {n}")
+    n_trials = n_trials or 2 + int(math.log(k))
+    first = int(torch.randint(n, (1,), generator=generator, device=generator.device))
+    idx = [first]
+    x_sq = (x * x).sum(1)
+    closest = (x_sq - 2 * x @ x[first] + x_sq[first]).clamp_min_(0)
+    for _ in range(1, k):
+        total = closest.sum()
+        if total <= 0:  # fewer distinct points than k: any point will do
+            cand = torch.randint(n, (n_trials,), generator=generator, device=generator.device)
+        else:
+            cand = torch.multinomial(closest / total, n_trials, replacement=True, generator=generator)
+        d = (x_sq[:, None] - 2 * x @ x[cand].T + x_sq[cand][None]).clamp_min_(0)  # (N, trials)
+        d = torch.minimum(d, closest[:, None])
+        best = int(d.sum(0).argmin())
+        idx.append(int(cand[best]))
+        closest = d[:, best].contiguous()
+    return x[torch.tensor(idx, device=x.device)].clone()
+
+
+@torch.no_grad()
+def lloyd(
+    x: torch.Tensor,
+    init: torch.Tensor,
+    *,
+    n_iter: int = 50,
+    tol: float = 1e-4,
+    chunk_elems: int = 1 << 22,
+    progress: bool = False,
+) -> tuple[torch.Tensor, dict[str, Any]]:
+    """Batched Lloyd iterations from given initial centers.
+
+    Each iteration assigns every point to its nearest center (one GEMM per chunk of rows, then a
+    row-wise min) and moves each center to the mean of its points (``index_add_``). A center left with
+    no points is re-seeded at the point currently farthest from its center (distinct points for
+    several empty clusters), so K centers always carry data. Iterations stop after ``n_iter`` or when
+    the objective decreased by less than ``tol`` (relative) in one iteration; ``tol=0`` runs all.
+
+    Args:
+        x: (N, D) points, float32 or float64, any device.
+        init: (K, D) initial centers.
+
+    Returns:
+        centers (K, D) and info: ``objective`` (per iteration, at assignment, float64 sums),
+        ``n_iter``, ``converged``, ``n_reseeded`` (total empty-cluster re-seeds).
+    """
+    n, d = x.shape
+    k = init.shape[0]
+    check_shape(init, "init", ("K", "D"), D=d)
+    c = init.to(dtype=x.dtype, device=x.device).clone()
+    rows = _chunk_rows(k, chunk_elems)
+    x_sq = (x * x).sum(1)
+    min_d2 = torch.empty(n, dtype=x.dtype, device=x.device)
+    buf = torch.empty(min(rows, n), k, dtype=x.dtype, device=x.device)
+    assign = torch.empty(n, dtype=torch.long, device=x.device)
+    objective: list[float] = []
+    n_reseeded, converged, it = 0, False, 0
+    bar = tqdm(total=n_iter, desc="k-means", unit="it", disable=not progress, leave=False)
+    for it in range(1, n_iter + 1):
+        cT = c.T.contiguous()
+        half = 0.5 * (c * c).sum(1)
+        sums = torch.zeros(k, d, dtype=x.dtype, device=x.device)
+        for s in range(0, n, rows):
+            xc = x[s : s + rows]
+            out = buf if xc.shape[0] == buf.shape[0] else None
+            mn, i = torch.addmm(half, xc, cT, alpha=-1, out=out).min(1)
+            # |x - c|^2 = |x|^2 + 2 (|c|^2/2 - x.c)
+            min_d2[s : s + rows] = (x_sq[s : s + rows] + 2 * mn).clamp_min_(0)
+            sums.index_add_(0, i, xc)
+            assign[s : s + rows] = i
+        counts = torch.bincount(assign, minlength=k)
+        objective.append(float(min_d2.sum(dtype=torch.float64)))
+        c = sums / counts.clamp_min(1).unsqueeze(1).to(x.dtype)
+        empty = torch.nonzero(counts == 0).flatten()
+        if empty.numel():
+            far = torch.topk(min_d2, min(int(empty.numel()), n)).indices
+            c[empty[: far.numel()]] = x[far]
+            n_reseeded += int(empty.numel())
+        bar.update(1)
+        bar.set_postfix(obj=f"{objective[-1]:.4g}")
+        if len(objective) > 1 and tol > 0 and empty.numel() == 0:
+            prev, cur = objective[-2], objective[-1]
+            if prev - cur <= tol * max(abs(cur), 1e-30):
+                converged = True
+                break
+    bar.close()
+    return c, {"objective": objective, "n_iter": it, "converged": converged, "n_reseeded": n_reseeded}
+
+
+class Codebook:
+    """K centers in D dimensions, with the hypersphere statistics of Eq. 1.
+
+    Build one with :func:`train_codebook`, or from centers trained elsewhere::
+
+        cb = Codebook(centers)       # (K, D)
+        cb.fit_stats(descriptors)    # radii, counts, quantiles: one full pass
+
+    Attributes:
+        centers: (K, D) tensor.
+        radii: (K,) ``max`` distance of each center's assigned training points (Eq. 1), or ``None``
+            before :meth:`fit_stats`. A center with no assigned point has radius 0.
+        counts: (K,) int64 number of assigned training points, or ``None``.
+        quantile_levels: (Q,) levels ``q`` of :attr:`radius_quantiles`.
+        radius_quantiles: (Q, K) the ``q``-quantile of each center's assigned distances (linear
+            interpolation, as ``numpy.quantile``), or ``None``.
+        stats: ``objective`` (sum of squared distances, float64), ``n_descriptors``,
+            ``nn_dist_median`` / ``nn_dist_mean`` (of every training point's distance to its nearest
+            center), ``empty_clusters``.
+        meta: K, D, feature type, number of training descriptors, hash of the training file list,
+            seed, backend, iterations, re-seeds, package version, ...
+    """
+
+    def __init__(
+        self,
+        centers: torch.Tensor | np.ndarray,
+        radii: torch.Tensor | np.ndarray | None = None,
+        *,
+        counts: torch.Tensor | None = None,
+        quantile_levels: Sequence[float] | torch.Tensor | None = None,
+        radius_quantiles: torch.Tensor | None = None,
+        stats: dict[str, Any] | None = None,
+        meta: dict[str, Any] | None = None,
+    ) -> None:
+        c = torch.as_tensor(centers)
+        sizes = check_shape(c, "centers", ("K", "D"))
+        if not c.is_floating_point():
+            raise ValueError(f"centers: expected a floating dtype, got {c.dtype}")
+        if not bool(torch.isfinite(c).all()):
+            raise ValueError("centers: holds NaN or inf")
+        self.centers = c
+        K = sizes["K"]
+        self.radii = None if radii is None else torch.as_tensor(radii).to(c.dtype)
+        if self.radii is not None:
+            check_shape(self.radii, "radii", ("K",), K=K)
+        self.counts = None if counts is None else torch.as_tensor(counts).long()
+        if self.counts is not None:
+            check_shape(self.counts, "counts", ("K",), K=K)
+        self.quantile_levels = torch.as_tensor(
+            DEFAULT_QUANTILES if quantile_levels is None else quantile_levels, dtype=torch.float64
+        ).reshape(-1)
+        self.radius_quantiles = None if radius_quantiles is None else torch.as_tensor(radius_quantiles).to(c.dtype)
+        if self.radius_quantiles is not None:
+            check_shape(self.radius_quantiles, "radius_quantiles", ("Q", "K"), Q=len(self.quantile_levels), K=K)
+        self.stats: dict[str, Any] = dict(stats or {})
+        self.meta: dict[str, Any] = {"K": K, "D": sizes["D"], **(meta or {})}
+
+    @property
+    def K(self) -> int:
+        return int(self.centers.shape[0])
+
+    @property
+    def D(self) -> int:
+        return int(self.centers.shape[1])
+
+    def __repr__(self) -> str:
+        ft = self.meta.get("feature_type", "?")
+        return f"Codebook(K={self.K}, D={self.D}, feature_type={ft!r}, radii={'yes' if self.radii is not None else 'no'})"
+
+    # -- statistics ---------------------------------------------------------------------------
+    @torch.no_grad()
+    def fit_stats(
+        self,
+        descriptors: Any,
+        *,
+        quantiles: Sequence[float] = DEFAULT_QUANTILES,
+        chunk_elems: int = 1 << 22,
+    ) -> "Codebook":
+        """One full pass over ``descriptors``: radii (Eq. 1), counts, radius quantiles, objective.
+
+        Args:
+            descriptors: (N, D) tensor or array, or an iterable of (N_i, D) chunks.
+            quantiles: the levels stored in :attr:`radius_quantiles`.
+
+        Returns:
+            ``self``, with :attr:`radii`, :attr:`counts`, :attr:`radius_quantiles` and :attr:`stats`
+            set.
+        """
+        x = _as_matrix(descriptors).to(self.centers.device)
+        check_shape(x, "descriptors", ("N", "D"), D=self.D)
+        if not bool(torch.isfinite(x).all()):
+            raise ValueError("descriptors: hold NaN or inf")
+        c = self.centers.to(x.dtype)
+        idx, d2 = _nearest(x, c, chunk_elems)
+        dist = d2.clamp_min(0).sqrt()
+        K, n = self.K, x.shape[0]
+        counts = torch.bincount(idx, minlength=K)
+        # Group the distances by center, ascending within each group (two stable sorts).
+        by_dist = torch.argsort(dist, stable=True)
+        grouped = by_dist[torch.argsort(idx[by_dist], stable=True)]
+        d_sorted = dist[grouped]
+        start = torch.cumsum(counts, 0) - counts
+        q = torch.as_tensor(list(quantiles), dtype=torch.float64, device=x.device)
+        pos = q[:, None] * (counts - 1).clamp_min(0).to(torch.float64)[None]  # (Q, K)
+        lo, hi = pos.floor().long(), pos.ceil().long()
+        frac = (pos - lo.to(torch.float64)).to(dist.dtype)
+        at = lambda j: d_sorted[(start[None] + j).clamp(max=max(n - 1, 0))]  # noqa: E731
+        rq = at(lo) + frac * (at(hi) - at(lo))
+        empty = counts == 0
+        self.radius_quantiles = torch.where(empty[None], torch.zeros_like(rq), rq)
+        self.quantile_levels = q.cpu()
+        last = (start + counts - 1).clamp(min=0, max=max(n - 1, 0))
+        self.radii = torch.where(empty, torch.zeros_like(dist[:1]).expand(K), d_sorted[last])
+        self.counts = counts
+        dist_sorted = dist[by_dist]
+        mid = 0.5 * (n - 1)
+        median = 0.5 * (float(dist_sorted[math.floor(mid)]) + float(dist_sorted[math.ceil(mid)]))
+        self.stats = {
+            "objective": float(d2.sum(dtype=torch.float64)),
+            "n_descriptors": int(n),
+            "nn_dist_median": median,
+            "nn_dist_mean": float(dist.mean(dtype=torch.float64)),
+            "empty_clusters": int(empty.sum()),
+        }
+        self.meta["n_descriptors"] = int(n)
+        return self
+
+    def radius(self, source: Literal["max"] | float = "max") -> torch.Tensor:
+        """Per-center radii: ``"max"`` (Eq. 1) or a stored quantile level such as 0.9. (K,)."""
+        if self.radii is None:
+            raise ValueError("codebook has no radii: call fit_stats(descriptors) first")
+        if source == "max":
+            return self.radii
+        if self.radius_quantiles is None:
+            raise ValueError("codebook has no radius quantiles: call fit_stats(descriptors) first")
+        hit = torch.isclose(self.quantile_levels, torch.tensor(float(source), dtype=torch.float64))
+        if not bool(hit.any()):
+            raise ValueError(
+                f"radius: quantile {source} not stored; have {self.quantile_levels.tolist()} or 'max'"
+            )
+        return self.radius_quantiles[int(hit.nonzero()[0])]
+
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> "Codebook":
+        """A copy with its tensors moved (float tensors cast to ``dtype``)."""
+        mv = lambda t: None if t is None else t.to(device=device, dtype=dtype if t.is_floating_point() else None)  # noqa: E731
+        return Codebook(
+            mv(self.centers), mv(self.radii), counts=mv(self.counts), quantile_levels=self.quantile_levels,
+            radius_quantiles=mv(self.radius_quantiles), stats=dict(self.stats), meta=dict(self.meta),
+        )
+
+    # -- persistence --------------------------------------------------------------------------
+    def _tensors(self) -> dict[str, torch.Tensor]:
+        t = {"centers": self.centers, "quantile_levels": self.quantile_levels}
+        for name in ("radii", "counts", "radius_quantiles"):
+            if getattr(self, name) is not None:
+                t[name] = getattr(self, name)
+        return {k: v.detach().cpu().contiguous() for k, v in t.items()}
+
+    @staticmethod
+    def _checksum(tensors: dict[str, torch.Tensor]) -> str:
+        h = hashlib.sha256()
+        for name in sorted(tensors):
+            t = tensors[name]
+            h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
+            h.update(t.numpy().tobytes())
+        return h.hexdigest()
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the codebook atomically (``torch.save`` of tensors and plain metadata)."""
+        tensors = self._tensors()
+        obj = {
+            "format": _FORMAT, "format_version": _FORMAT_VERSION, "tensors": tensors,
+            "stats": dict(self.stats), "meta": {**self.meta, "package_version": __version__},
+            "checksum": self._checksum(tensors),
+        }
+        with atomic_open(path, "wb") as f:
+            torch.save(obj, f)
+
+    @classmethod
+    def load(
+        cls, path: str | os.PathLike, *, expected_dim: int | None = None, map_location: Any = "cpu"
+    ) -> "Codebook":
+        """Read a codebook written by :meth:`save`.
+
+        Loading uses ``torch.load(weights_only=True)``, so no code stored in the file can run.
+
+        Raises:
+            CodebookFileError: the file is missing, truncated or corrupt, is not a codebook, fails
+                its checksum, or has D != ``expected_dim``.
+        """
+        p = os.fspath(path)
+        if not os.path.isfile(p):
+            raise CodebookFileError(f"codebook file not found: {p!r}")
+        try:
+            obj = torch.load(p, map_location=map_location, weights_only=True)
+        except Exception as e:  # torch raises many types for a damaged zip/pickle stream
+            raise CodebookFileError(f"codebook file {p!r} is truncated or corrupt: {type(e).__name__}: {e}") from None
+        if not isinstance(obj, dict) or obj.get("format") != _FORMAT:
+            raise CodebookFileError(f"{p!r} is not an ssavlad_torch codebook file")
+        if obj.get("format_version") != _FORMAT_VERSION:
+            raise CodebookFileError(f"{p!r}: unsupported codebook format version {obj.get('format_version')}")
+        tensors = obj.get("tensors")
+        if not isinstance(tensors, dict) or "centers" not in tensors:
+            raise CodebookFileError(f"{p!r}: codebook file has no centers")
+        cpu = {k: v.cpu() for k, v in tensors.items()}
+        if cls._checksum(cpu) != obj.get("checksum"):
+            raise CodebookFileError(f"{p!r}: checksum mismatch, the codebook file is corrupt")
+        try:
+            cb = cls(
+                tensors["centers"], tensors.get("radii"), counts=tensors.get("counts"),
+                quantile_levels=tensors.get("quantile_levels"), radius_quantiles=tensors.get("radius_quantiles"),
+                stats=obj.get("stats"), meta=obj.get("meta"),
+            )
+        except ValueError as e:
+            raise CodebookFileError(f"{p!r}: inconsistent codebook: {e}") from None
+        if expected_dim is not None and cb.D != expected_dim:
+            raise CodebookFileError(
+                f"{p!r}: codebook has descriptor dimension D={cb.D}, expected D={expected_dim}"
+            )
+        return cb
+
+
+def train_codebook(
+    descriptors: Any,
+    k: int,
+    *,
+    seed: int = 0,
+    backend: Literal["torch", "faiss"] = "torch",
+    n_iter: int = 50,
+    tol: float = 1e-4,
+    init: Literal["k-means++", "random"] | torch.Tensor = "k-means++",
+    init_max_points: int | None = 100_000,
+    faiss_max_points_per_centroid: int | None = None,
+    quantiles: Sequence[float] = DEFAULT_QUANTILES,
+    device: torch.device | str | None = None,
+    dtype: torch.dtype | None = None,
+    chunk_elems: int = 1 << 22,
+    feature_type: str = "sift",
+    train_files_hash: str | None = None,
+    progress: bool = False,
+) -> Codebook:
+    """Cluster descriptors into ``k`` centers, then compute the Eq. 1 statistics in one full pass.
+
+    Args:
+        descriptors: (N, D) tensor or array, or an iterable of (N_i, D) chunks (concatenated: Lloyd
+            needs several passes over the data).
+        k: number of centers.
+        seed: random seed; the same seed, data and device give the same codebook.
+        backend: ``"torch"`` (batched Lloyd, CPU or GPU) or ``"faiss"`` (``faiss.Kmeans``, CPU).
+        n_iter: maximum Lloyd iterations.
+        tol: stop when the objective decreases by less than this fraction in one iteration (torch
+            backend; faiss always runs ``n_iter``). ``0`` runs every iteration.
+        init: ``"k-means++"`` (greedy), ``"random"`` (k distinct points), or a (k, D) tensor of
+            initial centers (given to either backend).
+        init_max_points: k-means++ seeds from a seeded random subset of at most this many points
+            (``None``: all). Seeding costs ``k`` passes over its points, so on large sets it would
+            cost more than the clustering; Lloyd itself always uses every point.
+        faiss_max_points_per_centroid: faiss trains on at most this many points per center (its
+            default is 256); ``None`` trains on all points. A warning says when it subsamples.
+        quantiles: radius quantile levels to store.
+        device, dtype: where and in which precision to cluster (default: the input's).
+        chunk_elems: distance-matrix elements per chunk (memory bound: ``chunk_elems`` floats).
+        feature_type, train_files_hash: metadata stored with the codebook.
+        progress: show a progress bar over iterations.
+    """
+    check_choice(backend, "backend", ("torch", "faiss"))
+    x = _as_matrix(descriptors)
+    x = x.to(device=device or x.device, dtype=dtype or x.dtype)
+    n, d = x.shape
+    if not isinstance(k, int) or k < 1:
+        raise ValueError(f"k: expected a positive int, got {k!r}")
+    if n < k:
+        raise ValueError(f"descriptors: k={k} centers need at least {k} descriptors, got {n}")
+    if not bool(torch.isfinite(x).all()):
+        raise ValueError("descriptors: hold NaN or inf")
+    t0 = time.perf_counter()
+    gen = torch.Generator(device=x.device).manual_seed(seed)
+    if isinstance(init, torch.Tensor):
+        c0 = init.to(x)
+        check_shape(c0, "init", ("K", "D"), K=k, D=d)
+        init_name = "given"
+    elif init == "random":
+        c0 = x[torch.randperm(n, generator=gen, device=x.device)[:k]].clone()
+        init_name = "random"
+    elif init == "k-means++":
+        pool = x
+        if init_max_points is not None and n > init_max_points:
+            pool = x[torch.randperm(n, generator=gen, device=x.device)[:init_max_points]]
+            log.info("k-means++ seeds from %d of %d points (init_max_points)", init_max_points, n)
+        c0 = kmeans_plusplus(pool, k, generator=gen)
+        init_name = "k-means++"
+    else:
+        raise ValueError(f"init: expected 'k-means++', 'random' or a (k, D) tensor, got {init!r}")
+
+    if backend == "torch":
+        centers, info = lloyd(x, c0, n_iter=n_iter, tol=tol, chunk_elems=chunk_elems, progress=progress)
+    else:
+        centers, info = _faiss_kmeans(x, k, c0, seed, n_iter, faiss_max_points_per_centroid)
+    cb = Codebook(
+        centers,
+        meta={
+            "feature_type": feature_type, "train_files_hash": train_files_hash, "seed": seed,
+            "backend": backend, "init": init_name, "n_iter": info["n_iter"],
+            "converged": info["converged"], "n_reseeded": info["n_reseeded"],
+            "objective_history": info["objective"], "train_points": info.get("train_points", n),
+        },
+    )
+    cb.fit_stats(x, quantiles=quantiles, chunk_elems=chunk_elems)
+    cb.meta["train_seconds"] = time.perf_counter() - t0
+    return cb
+
+
+def _faiss_kmeans(
+    x: torch.Tensor, k: int, init: torch.Tensor, seed: int, n_iter: int, max_ppc: int | None
+) -> tuple[torch.Tensor, dict[str, Any]]:
+    import faiss  # imported here: only this backend needs it
+
+    n, d = x.shape
+    xn = np.ascontiguousarray(x.detach().cpu().numpy(), dtype=np.float32)
+    cap = max_ppc if max_ppc is not None else -(-n // k) + 1  # None: a cap above N, no subsampling
+    if n > cap * k:
+        warnings.warn(
+            f"faiss k-means trains on {cap * k} of {n} points (faiss_max_points_per_centroid={cap}); "
+            "radii and stats still use every point",
+            stacklevel=3,
+        )
+    km = faiss.Kmeans(d, k, niter=n_iter, seed=seed, max_points_per_centroid=cap, min_points_per_centroid=1)
+    km.train(xn, init_centroids=np.ascontiguousarray(init.detach().cpu().numpy(), dtype=np.float32))
+    centers = torch.from_numpy(np.array(km.centroids)).to(device=x.device, dtype=x.dtype)
+    stats = km.iteration_stats
+    return centers, {
+        "objective": [float(v) for v in km.obj], "n_iter": n_iter, "converged": False,
+        "n_reseeded": int(sum(s.get("nsplit", 0) for s in stats)) if stats else 0,
+        "train_points": min(n, cap * k),
+    }
