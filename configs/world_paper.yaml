@@ -36,7 +36,7 @@ robot:
   speed: 0.5
   odometry_rate_hz: 20.0
   camera_rate_hz: 1.0
-  odometry_noise: {k_s: 2.0e-4, k_stheta: 5.0e-5, k_thetatheta: 5.0e-4}
+  odometry_noise: {k_s: 2.0e-4, k_s_theta: 5.0e-5, k_theta_theta: 5.0e-4}
 
 route:
   - [1.5, 9.5]

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from ssavlad_torch.sim.conditions import Condition, apply_condition, to_uint8
-from ssavlad_torch.sim.floorplan import FloorplanConfig, WallConfig, build_floorplan
+from ssavlad_torch.sim.floorplan import FloorplanConfig, build_floorplan
 from ssavlad_torch.sim.render import CameraConfig, Renderer, ShadingConfig
 from ssavlad_torch.sim.robot import follow_route, offset_route
 from ssavlad_torch.sim.textures import TextureConfig, build_atlas
@@ -242,3 +242,13 @@ def test_condition_changes():
     assert 0.03 < float((n1 - img)[:, 10:-10, 10:-10].std()) < 0.06
     with pytest.raises(ValueError, match="gain"):
         Condition(gain=0.0)
+
+
+def test_render_on_device_matches_cpu(small_world, device):
+    # Run with --device cuda to check a GPU: geometry and texture sampling move with the renderer.
+    poses = torch.tensor([[1.5, 7.5, 0.0], [10.0, 12.0, 1.0]], dtype=torch.float64)
+    r = Renderer(small_world.floorplan, small_world.atlas, small_world.renderer.camera,
+                 small_world.renderer.shading, device=device)
+    img = r.render(poses.to(device))
+    assert img.device.type == torch.device(device).type
+    assert torch.allclose(img.cpu(), small_world.renderer.render(poses), atol=2e-3)

@@ -16,6 +16,7 @@ import yaml
 from ssavlad_torch.cli import main as cli_main
 from ssavlad_torch.datasets.format import load_dataset
 from ssavlad_torch.datasets.types import Odometry, PoseTrack
+from ssavlad_torch.motion import DiffDrive, travels_from_velocity
 from ssavlad_torch.sim.floorplan import FloorplanConfig, WallConfig, build_floorplan
 from ssavlad_torch.sim.generate import ensure_world, generate_world
 from ssavlad_torch.sim.landmarks import SightingConfig, simulate_sightings
@@ -117,14 +118,14 @@ def test_integrate_odometry_matches_a_loop(small_cfg):
 
 def test_odometry_noise_follows_eq19(small_cfg):
     run = follow_route(np.asarray(small_cfg.route), small_cfg.robot)
-    noise = OdometryNoise(k_s=4e-4, k_stheta=1e-4, k_thetatheta=1e-3)
+    noise = OdometryNoise(k_s=4e-4, k_s_theta=1e-4, k_theta_theta=1e-3)
     dt = np.diff(run.t)
     s, dth = run.v[:-1] * dt, run.omega[:-1] * dt
     rng = np.random.default_rng(1)
     # Per step: standardised residuals are N(0, 1) under the configured variances.
     o = noisy_odometry(run, noise, rng)
     es = (o.v[:-1] * dt - s)[s > 0] / np.sqrt(noise.k_s * s[s > 0])
-    var_th = noise.k_stheta * np.abs(s) + noise.k_thetatheta * np.abs(dth)
+    var_th = noise.k_s_theta * np.abs(s) + noise.k_theta_theta * np.abs(dth)
     eth = (o.omega[:-1] * dt - dth)[var_th > 0] / np.sqrt(var_th[var_th > 0])
     for e in (es, eth):
         assert abs(e.mean()) < 0.1 and 0.9 < e.var() < 1.1, (e.mean(), e.var())
@@ -136,7 +137,23 @@ def test_odometry_noise_follows_eq19(small_cfg):
     pos_err = np.linalg.norm(finals[:, :2] - run.pose[-1, :2], axis=1)
     one = np.linalg.norm(integrate_odometry(run.pose[0], o)[-1, :2] - run.pose[-1, :2])
     assert one <= np.quantile(pos_err, 0.999)
-    assert OdometryNoise().eq19() == {"k_x": 2e-4, "k_y": 2e-4, "k_stheta": 5e-5, "k_thetatheta": 5e-4}
+    assert OdometryNoise().eq19() == {"k_x": 2e-4, "k_y": 2e-4, "k_s_theta": 5e-5, "k_theta_theta": 5e-4}
+
+
+def test_generated_odometry_agrees_with_the_motion_model(tiny_world):
+    # The project's DiffDrive (Eqs. 14-19) dead-reckons the stored v / omega exactly as the
+    # generator's own integration does, and takes the meta.json Eq. 19 constants as they are.
+    meta = tiny_world.meta
+    model = DiffDrive(meta["wheel_base"], **meta["noise"]["odometry"]["eq19"])
+    r = tiny_world.robot("query0")
+    o, gt = r.odometry, r.ground_truth
+    dt = torch.as_tensor(np.diff(o.t))
+    u = travels_from_velocity(torch.as_tensor(o.v[:-1]), torch.as_tensor(o.omega[:-1]), dt, meta["wheel_base"])
+    x0 = torch.tensor([[gt.x[0], gt.y[0], gt.theta[0]]], dtype=torch.float64)
+    theirs = model.pose_trajectory(x0, u[None])[0].numpy()
+    ours = integrate_odometry(np.array([gt.x[0], gt.y[0], gt.theta[0]]), o)
+    np.testing.assert_allclose(theirs[:, :2], ours[:, :2], atol=1e-9)
+    np.testing.assert_allclose(np.angle(np.exp(1j * (theirs[:, 2] - ours[:, 2]))), 0, atol=1e-9)
 
 
 def test_generated_odometry_dead_reckons_within_noise(tiny_world):
@@ -151,7 +168,7 @@ def test_generated_odometry_dead_reckons_within_noise(tiny_world):
         # Position error after dead reckoning: bounded by 5 sigma of travel noise plus the lever
         # arm of 5 sigma of heading noise over the distance travelled.
         sig_s = math.sqrt(meta["k_s"] * s.sum())
-        sig_th = math.sqrt(meta["k_stheta"] * s.sum() + meta["k_thetatheta"] * np.abs(r.odometry.omega[:-1] * dt).sum())
+        sig_th = math.sqrt(meta["k_s_theta"] * s.sum() + meta["k_theta_theta"] * np.abs(r.odometry.omega[:-1] * dt).sum())
         err = np.linalg.norm(est[:, :2] - gt.xy, axis=1)
         assert err.max() < 5 * sig_s + 5 * sig_th * s.sum()
         assert err.max() > 0  # the noise is there

@@ -68,7 +68,7 @@ def world_meta(cfg: WorldConfig, world: World, conditions: dict[str, Condition])
         },
         "noise": {
             "odometry": {
-                "model": "per step: S_m = S + N(0, k_s |S|), dtheta_m = dtheta + N(0, k_stheta |S| + k_thetatheta |dtheta|)",
+                "model": "per step: S_m = S + N(0, k_s |S|), dtheta_m = dtheta + N(0, k_s_theta |S| + k_theta_theta |dtheta|)",
                 **dataclasses.asdict(noise),
                 "eq19": noise.eq19(),
             },

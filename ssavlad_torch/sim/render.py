@@ -284,7 +284,9 @@ class Renderer:
         return (torch.cos(ang) * nl[..., 0] + torch.sin(ang) * nl[..., 1]).abs()
 
     @torch.no_grad()
-    def render(self, poses: torch.Tensor | np.ndarray, *, return_info: bool = False):
+    def render(
+        self, poses: torch.Tensor | np.ndarray, *, return_info: bool = False
+    ) -> torch.Tensor | tuple[torch.Tensor, RenderInfo]:
         """Render the views from camera poses.
 
         Args:

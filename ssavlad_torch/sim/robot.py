@@ -9,7 +9,7 @@ The ground truth is that model applied to the true commands, so integrating nois
 returns it exactly.
 
 Odometry noise (consistent with Eq. 19): per step the measured travel and turn are
-``S_m = S + N(0, k_s |S|)`` and ``dtheta_m = dtheta + N(0, k_stheta |S| + k_thetatheta |dtheta|)``.
+``S_m = S + N(0, k_s |S|)`` and ``dtheta_m = dtheta + N(0, k_s_theta |S| + k_theta_theta |dtheta|)``.
 The heading part is Eq. 19's ``K_Stheta |S| + K_thetatheta |dtheta|`` exactly; the travel noise
 moves the robot along its heading, so its x / y variances are ``k_s |S| cos^2`` and
 ``k_s |S| sin^2``, which Eq. 19's ``K_x |S cos theta|``, ``K_y |S sin theta|`` with
@@ -38,22 +38,23 @@ class OdometryNoise:
 
     Attributes:
         k_s: travel variance per metre travelled (m^2 / m).
-        k_stheta: heading variance per metre travelled (rad^2 / m).
-        k_thetatheta: heading variance per radian turned (rad^2 / rad).
+        k_s_theta: heading variance per metre travelled (rad^2 / m).
+        k_theta_theta: heading variance per radian turned (rad^2 / rad).
     """
 
     k_s: float = 2e-4
-    k_stheta: float = 5e-5
-    k_thetatheta: float = 5e-4
+    k_s_theta: float = 5e-5
+    k_theta_theta: float = 5e-4
 
     def __post_init__(self) -> None:
-        for name in ("k_s", "k_stheta", "k_thetatheta"):
+        for name in ("k_s", "k_s_theta", "k_theta_theta"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"robot.odometry_noise.{name}: expected >= 0, got {getattr(self, name)}")
 
     def eq19(self) -> dict[str, float]:
-        """The Eq. 19 process-noise constants that match this noise (``K_x = K_y = k_s``)."""
-        return {"k_x": self.k_s, "k_y": self.k_s, "k_stheta": self.k_stheta, "k_thetatheta": self.k_thetatheta}
+        """The Eq. 19 process-noise constants that match this noise (``K_x = K_y = k_s``), keyed as
+        :class:`ssavlad_torch.motion.DiffDrive`'s keyword arguments."""
+        return {"k_x": self.k_s, "k_y": self.k_s, "k_s_theta": self.k_s_theta, "k_theta_theta": self.k_theta_theta}
 
 
 @dataclass(frozen=True)
@@ -161,7 +162,7 @@ def noisy_odometry(run: Run, noise: OdometryNoise, rng: np.random.Generator) -> 
     s, dth = run.v[:-1] * dt, run.omega[:-1] * dt
     eps = rng.standard_normal((2, len(dt)))
     s_m = s + np.sqrt(noise.k_s * np.abs(s)) * eps[0]
-    dth_m = dth + np.sqrt(noise.k_stheta * np.abs(s) + noise.k_thetatheta * np.abs(dth)) * eps[1]
+    dth_m = dth + np.sqrt(noise.k_s_theta * np.abs(s) + noise.k_theta_theta * np.abs(dth)) * eps[1]
     v = np.append(s_m / dt, 0.0)
     w = np.append(dth_m / dt, 0.0)
     return Odometry(run.t.copy(), v, w)
