@@ -4,7 +4,10 @@
   the synthetic world (:mod:`ssavlad_torch.sim`) is written in it.
 - :func:`load_corridor`: the Corridor image dataset (ref/query traversals, frame correspondences).
 - :func:`load_image_folder`: any image folder with a poses CSV.
+- :func:`load_mrclam`: UTIAS MRCLAM logs (:mod:`.mrclam`, imported on first use).
 """
+
+from typing import Any
 
 from ._csv import DatasetFormatError
 from .corridor import load_corridor
@@ -14,5 +17,14 @@ from .types import Beacons, Dataset, Frames, Odometry, PointSet, PoseTrack, Robo
 
 __all__ = [
     "Beacons", "Dataset", "Frames", "Odometry", "PointSet", "PoseTrack", "RobotLog", "Sightings",
-    "DatasetFormatError", "load_dataset", "write_dataset", "load_corridor", "load_image_folder",
+    "DatasetFormatError", "load_dataset", "write_dataset", "load_corridor", "load_image_folder", "load_mrclam",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    # The MRCLAM loader lives in its own module, loaded only when asked for.
+    if name == "load_mrclam":
+        from .mrclam import load_mrclam
+
+        return load_mrclam
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
