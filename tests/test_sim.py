@@ -272,6 +272,18 @@ def test_anchor_grid_is_centred():
     np.testing.assert_allclose(sorted(set(a.xy[:, 1])), [2.5, 7.5, 12.5])
 
 
+def test_anchors_on_walls(small_cfg):
+    world = World.build(small_cfg)
+    a = place_anchors(world.floorplan, WSNConfig(layout="walls", spacing=4.0), world.atlas.visible)
+    assert len(a) > 20
+    np.testing.assert_allclose(world.floorplan.distance(a.xy), 0.05, atol=1e-9)  # 5 cm in front of a wall
+    assert world.floorplan.inside(a.xy, margin=0.04).all()
+    with pytest.raises(ValueError, match="needs visible_faces"):
+        place_anchors(world.floorplan, WSNConfig(layout="walls"))
+    with pytest.raises(ValueError, match="wsn.layout"):
+        WSNConfig(layout="ring")
+
+
 def test_beacons_follow_path_loss_with_wall_attenuation():
     plan = build_floorplan(FloorplanConfig(size=(8, 5), walls=(WallConfig((4, 0), (4, 5)),)))
     anchors = place_anchors(plan, WSNConfig(spacing=3.0))

@@ -25,8 +25,8 @@ class WSNConfig:
     """Anchor layout and radio.
 
     Attributes:
-        layout: ``"grid"`` (a regular grid over the outline, centred) or ``"walls"`` (on the visible
-            wall faces, 5 cm in front of them).
+        layout: ``"grid"`` (a regular grid over the outline, centred) or ``"walls"`` (evenly along
+            the visible wall faces, 5 cm in front of them; spots where another wall joins are skipped).
         spacing: grid pitch, or distance between anchors along a wall (m).
         margin: grid distance from the outline (m).
         beacon_rate_hz: beacons per second per anchor.
@@ -84,6 +84,8 @@ def place_anchors(floorplan: Floorplan, cfg: WSNConfig, visible_faces: np.ndarra
             s = (np.arange(n) + 0.5) * length / max(n, 1)
             pts.append(a + s[:, None] / length * (b - a) + 0.05 * normal)
         xy = np.concatenate(pts) if pts else np.zeros((0, 2))
+        # Drop spots where another wall meets this one (the anchor would sit inside that wall).
+        xy = xy[floorplan.distance(xy) > 0.04]
     return PointSet(np.arange(1, len(xy) + 1), xy)
 
 
