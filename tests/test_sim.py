@@ -318,11 +318,15 @@ def test_config_errors_name_the_key(tmp_path):
     bad["camera"]["width"] = "wide"
     with pytest.raises(ValueError, match=r"camera\.width: expected an integer, got 'wide'"):
         world_config_from_dict(bad)
+    p = tmp_path / "typo.yaml"
+    p.write_text(yaml.safe_dump(bad))
+    with pytest.raises(ValueError, match=r"typo\.yaml: camera\.width: expected an integer"):
+        load_world_config(p)
     p = tmp_path / "w.yaml"
     p.write_text("name: x\nrobot: {speed: [1\n")
-    with pytest.raises(ValueError, match=r"w\.yaml: line \d+, column \d+: invalid YAML"):
+    with pytest.raises(ValueError, match=r"w\.yaml: line \d+, column \d+ invalid YAML"):
         load_world_config(p)
-    with pytest.raises(FileNotFoundError, match="world config not found"):
+    with pytest.raises(FileNotFoundError, match="config file not found: .*missing.yaml"):
         load_world_config(tmp_path / "missing.yaml")
 
 

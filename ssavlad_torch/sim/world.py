@@ -12,13 +12,12 @@ import os
 import types
 import typing
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-import yaml
 
+from ..config import load_yaml
 from ..datasets.types import PointSet
 from .conditions import Condition
 from .floorplan import Floorplan, FloorplanConfig, build_floorplan
@@ -141,20 +140,13 @@ def world_config_from_dict(data: dict[str, Any]) -> WorldConfig:
 
 
 def load_world_config(path: str | os.PathLike, *, seed: int | None = None) -> WorldConfig:
-    """Read a world YAML file (``seed`` overrides the file's)."""
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"world config not found: {p}")
+    """Read a world YAML file (``seed`` overrides the file's); errors name the file, and the line
+    for YAML syntax errors or the key path for bad values."""
+    data = load_yaml(path)
     try:
-        data = yaml.safe_load(p.read_text(encoding="utf-8"))
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        at = f" line {mark.line + 1}, column {mark.column + 1}:" if mark is not None else ""
-        raise ValueError(f"{p}:{at} invalid YAML: {getattr(e, 'problem', e)}") from None
-    try:
-        cfg = world_config_from_dict(data or {})
+        cfg = world_config_from_dict(data)
     except ValueError as e:
-        raise ValueError(f"{p}: {e}") from None
+        raise ValueError(f"{path}: {e}") from None
     return dataclasses.replace(cfg, seed=int(seed)) if seed is not None else cfg
 
 
