@@ -492,7 +492,7 @@ def pad_descriptors(
         mask (B, N) bool, True where a row is a real descriptor.
     """
     ts = [torch.as_tensor(s) for s in sets]
-    dims = {int(t.shape[1]) for t in ts if t.ndim == 2 and t.shape[0] > 0}
+    dims = {int(t.shape[1]) for t in ts if t.ndim == 2}
     for i, t in enumerate(ts):
         if t.ndim != 2 and not (t.ndim == 1 and t.numel() == 0):
             raise ValueError(f"sets[{i}]: expected shape (N, D), got {tuple(t.shape)}")

@@ -1,0 +1,625 @@
+r"""VLAD, RNN-VLAD and SSA-VLAD image descriptors (paper section 2.1, Eqs. 1-6) as batched tensor ops.
+
+All three share ONE aggregation core and differ only in the assignment weights
+:math:`W \in \mathbb{R}^{B \times N \times K}` they build from the squared distances
+:math:`d^2_{nk} = \lVert x_n \rVert^2 - 2 x_n \cdot c_k + \lVert c_k \rVert^2` (one GEMM, clamped at 0):
+
+.. math::  V_k = \sum_n W_{nk} (x_n - c_k) = (W^\top X)_k - (W^\top 1)_k \, c_k
+
+- **VLAD** (Jegou et al. 2010): :math:`W` is the one-hot of the nearest center.
+- **RNN-VLAD**: each descriptor goes to its ``r`` nearest centers with rank-decaying weights
+  :math:`w_j \propto \text{decay}^j` (j = 0 for the nearest), normalised to sum to 1. The paper does
+  not define RNN-VLAD precisely; this multiple-assignment reading (as in rank-based multiple assignment
+  for robust aggregation) is ours. ``r=1`` is VLAD.
+- **SSA-VLAD** (Eqs. 2-4): a descriptor is attributed to center ``i`` when it lies inside that center's
+  hypersphere, :math:`d_{ni} \le r_i` (Eq. 1 radii, or a stored quantile), and weighted by a Gaussian,
+
+  .. math::  w_{ni} = \frac{[d_{ni} \le r_i] \exp(-d^2_{ni} / 2\sigma^2)}
+                          {\sum_j [d_{nj} \le r_j] \exp(-d^2_{nj} / 2\sigma^2)} .
+
+  The exponent is taken relative to the descriptor's smallest attributed :math:`d^2` (a softmax), which
+  the normalisation cancels: SIFT :math:`d^2` is ~1e4-1e5, so the raw exponentials underflow to 0/0.
+  A descriptor inside no hypersphere is dropped (``no_sphere="drop"``, the paper's rule) or given to its
+  nearest center (``"nearest"``); how often that happens is counted (coverage).
+
+Sparse weights (VLAD: 1 center, RNN-VLAD: r) are aggregated by ``index_add_`` (a gather, no dense
+:math:`W`); SSA-VLAD's weights are dense and aggregated by ``bmm``. Nothing of shape (B, N, K, D) is
+ever built, and work is chunked over images and descriptors so at most ``max_elems`` distance entries
+exist at once.
+
+**Post-processing** follows VLFeat's ``vl_vlad`` order, each step switchable:
+
+1. ``mass``: divide each :math:`V_k` by its assigned weight :math:`\sum_n W_{nk}` (if > 0);
+2. ``power``: signed power :math:`\text{sign}(v)|v|^\alpha` (``0.5`` = signed square root; ``None``: off);
+3. ``intra``: L2-normalise each center's block :math:`V_k`;
+4. ``l2``: L2-normalise the whole (K D) vector;
+5. optional PCA (with whitening) to the paper's "dimension length" ``d``, then L2 again.
+
+An image with no descriptors gets the zero vector (after every step, PCA included) and is flagged.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Literal, NamedTuple
+
+import torch
+from torch import nn
+
+from ._checks import check_choice
+from .codebook import Codebook
+
+__all__ = [
+    "Encoding",
+    "squared_distances",
+    "aggregate",
+    "normalize_vlad",
+    "vlad",
+    "rnn_vlad",
+    "ssa_vlad",
+    "fit_pca",
+    "VLAD",
+    "RNNVLAD",
+    "SSAVLAD",
+]
+
+# Distance-matrix entries alive at once: 2M (8 MB in float32) keeps a chunk's several passes over
+# its (b, n, K) weights in cache, which measured faster than larger chunks on CPU.
+DEFAULT_MAX_ELEMS = 1 << 21
+
+
+class Encoding(NamedTuple):
+    """What an encoder returns besides the vectors.
+
+    Attributes:
+        vlad: (B, K*D) descriptors (or (B, d) after PCA).
+        empty: (B,) bool, images with no descriptor (their vector is zero).
+        n_descriptors: (B,) int64, real (unmasked) descriptors per image.
+        no_sphere: (B,) int64, SSA-VLAD descriptors that fell inside no hypersphere (0 otherwise).
+    """
+
+    vlad: torch.Tensor
+    empty: torch.Tensor
+    n_descriptors: torch.Tensor
+    no_sphere: torch.Tensor
+
+
+# ---------------------------------------------------------------------------------------------
+# functional core
+# ---------------------------------------------------------------------------------------------
+def squared_distances(x: torch.Tensor, centers: torch.Tensor) -> torch.Tensor:
+    """d2[b, n, k] = |x_bn - c_k|^2 via one GEMM, clamped at 0.  x (B, N, D), centers (K, D) -> (B, N, K)."""
+    B, N, D = x.shape
+    c_sq = (centers * centers).sum(1)
+    d2 = torch.addmm(c_sq, x.reshape(B * N, D), centers.T, alpha=-2.0).view(B, N, -1)
+    return d2.add_((x * x).sum(-1, keepdim=True)).clamp_min_(0)
+
+
+def _scores(x: torch.Tensor, centers: torch.Tensor) -> torch.Tensor:
+    """|c_k|^2/2 - x.c_k: orders centers like d2 for each descriptor, without the |x|^2 pass."""
+    B, N, D = x.shape
+    half = 0.5 * (centers * centers).sum(1)
+    return torch.addmm(half, x.reshape(B * N, D), centers.T, alpha=-1.0).view(B, N, -1)
+
+
+def aggregate(
+    x: torch.Tensor,
+    centers: torch.Tensor,
+    weights: torch.Tensor,
+    index: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    r"""The shared core: :math:`V = W^\top X - (W^\top 1) \odot C` and the mass :math:`W^\top 1`.
+
+    Args:
+        x: (B, N, D) descriptors (masked rows must carry zero weight).
+        centers: (K, D).
+        weights: dense (B, N, K) when ``index`` is None, else sparse (B, N, T): the weight of the
+            center ``index[b, n, t]``.
+        index: (B, N, T) int64 center indices, or None for dense ``weights``.
+
+    Returns:
+        V (B, K, D) residual sums and mass (B, K).
+    """
+    B, N, D = x.shape
+    K = centers.shape[0]
+    if index is None:
+        V = torch.bmm(weights.transpose(1, 2), x)
+        mass = weights.sum(1)
+    else:
+        # One index_add per slot t (T = 1 or r): a gather of rows, never a dense W.
+        flat = (index + (torch.arange(B, device=x.device) * K).view(B, 1, 1)).reshape(B * N, -1)
+        w = weights.reshape(B * N, -1)
+        xf = x.reshape(B * N, D)
+        Vf = torch.zeros(B * K, D, dtype=x.dtype, device=x.device)
+        for t in range(flat.shape[1]):
+            Vf.index_add_(0, flat[:, t], xf * w[:, t : t + 1])
+        mass = torch.zeros(B * K, dtype=x.dtype, device=x.device).index_add_(0, flat.reshape(-1), w.reshape(-1))
+        V, mass = Vf.view(B, K, D), mass.view(B, K)
+    return V - mass.unsqueeze(-1) * centers, mass
+
+
+def normalize_vlad(
+    V: torch.Tensor,
+    mass: torch.Tensor,
+    *,
+    power: float | None = 0.5,
+    intra: bool = False,
+    mass_norm: bool = False,
+    l2: bool = True,
+    eps: float = 1e-12,
+) -> torch.Tensor:
+    """Post-processing in VLFeat's order: mass, signed power, intra L2, global L2.
+
+    Args:
+        V: (B, K, D) residual sums; mass: (B, K).
+        power: exponent alpha of the signed power law ``sign(v) |v|^alpha``; None: off.
+        intra: L2-normalise each center's block.
+        mass_norm: divide each block by its mass (where the mass is > 0).
+        l2: L2-normalise the flattened vector.
+
+    Returns:
+        (B, K*D). A zero input row stays zero.
+    """
+    if mass_norm:
+        V = V / torch.where(mass > 0, mass, torch.ones_like(mass)).unsqueeze(-1)
+    if power is not None:
+        V = V.sign() * (V.abs().sqrt() if power == 0.5 else V.abs().pow(power))
+    if intra:
+        V = V / V.norm(dim=-1, keepdim=True).clamp_min(eps)
+    V = V.flatten(1)
+    if l2:
+        V = V / V.norm(dim=-1, keepdim=True).clamp_min(eps)
+    return V
+
+
+def _check_inputs(x: torch.Tensor, mask: torch.Tensor | None, centers: torch.Tensor) -> torch.Tensor:
+    if x.ndim != 3 or x.shape[-1] != centers.shape[1]:
+        raise ValueError(
+            f"x: expected shape (B, N, D={centers.shape[1]}) (D from the codebook), got {tuple(x.shape)}"
+        )
+    if mask is None:
+        mask = torch.ones(x.shape[:2], dtype=torch.bool, device=x.device)
+    if mask.shape != x.shape[:2]:
+        raise ValueError(f"mask: expected shape (B, N)={tuple(x.shape[:2])}, got {tuple(mask.shape)}")
+    if mask.dtype != torch.bool:
+        raise ValueError(f"mask: expected dtype torch.bool (True = real descriptor), got {mask.dtype}")
+    return mask
+
+
+def _finite_rows(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """(B, N) bool: rows free of NaN/inf (one reduction: a NaN or inf makes the row sum non-finite).
+    Raises naming the images whose real descriptors are not finite."""
+    finite = torch.isfinite(x.sum(-1))
+    bad = mask & ~finite
+    if bool(bad.any()):
+        rows = torch.nonzero(bad.any(-1)).flatten().tolist()
+        raise ValueError(f"x: descriptors of image(s) {rows[:10]}{' ...' if len(rows) > 10 else ''} hold NaN or inf")
+    return finite
+
+
+def _encode(
+    x: torch.Tensor,
+    mask: torch.Tensor | None,
+    centers: torch.Tensor,
+    assign: Any,
+    *,
+    power: float | None,
+    intra: bool,
+    mass_norm: bool,
+    l2: bool,
+    max_elems: int,
+    check: bool = True,
+) -> Encoding:
+    """Chunked driver shared by every encoder.
+
+    ``assign(x_chunk, mask_chunk) -> (weights, index_or_None, no_sphere (b,))`` builds the weights of
+    one chunk; the driver accumulates V and mass over descriptor chunks, then normalises.
+    """
+    mask = _check_inputs(x, mask, centers)
+    B, N, D = x.shape
+    K = centers.shape[0]
+    x = x.to(centers.dtype)
+    # Padding rows get zero weight; they only need zeroing when they hold NaN/inf (0 * inf = NaN).
+    if not check or not bool(_finite_rows(x, mask).all()):
+        x = x.masked_fill(~mask.unsqueeze(-1), 0)
+    n_chunk = max(1, min(N, max_elems // K)) if N else 1
+    b_chunk = max(1, max_elems // (max(N, 1) * K)) if n_chunk == N else 1
+    out, no_sphere = [], []
+    for b0 in range(0, B, b_chunk):
+        V = torch.zeros(min(b_chunk, B - b0), K, D, dtype=x.dtype, device=x.device)
+        mass = torch.zeros(V.shape[:2], dtype=x.dtype, device=x.device)
+        ns = torch.zeros(V.shape[0], dtype=torch.long, device=x.device)
+        for n0 in range(0, N, n_chunk):
+            xc, mc = x[b0 : b0 + b_chunk, n0 : n0 + n_chunk], mask[b0 : b0 + b_chunk, n0 : n0 + n_chunk]
+            w, idx, miss = assign(xc, mc)
+            v, m = aggregate(xc, centers, w, idx)
+            V, mass, ns = V + v, mass + m, ns + miss
+        out.append(normalize_vlad(V, mass, power=power, intra=intra, mass_norm=mass_norm, l2=l2))
+        no_sphere.append(ns)
+    n_desc = mask.sum(1)
+    vecs = torch.cat(out) if out else x.new_zeros(0, K * D)
+    ns = torch.cat(no_sphere) if no_sphere else n_desc.new_zeros(0)
+    return Encoding(vecs, n_desc == 0, n_desc, ns)
+
+
+def _hard(xc: torch.Tensor, mc: torch.Tensor, centers: torch.Tensor):
+    idx = _scores(xc, centers).min(-1, keepdim=True).indices  # min() beats argmin() on CPU
+    return mc.unsqueeze(-1).to(xc.dtype), idx, torch.zeros(xc.shape[0], dtype=torch.long, device=xc.device)
+
+
+def _rank_weights(r: int, decay: float, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    w = decay ** torch.arange(r, dtype=dtype, device=device)
+    return w / w.sum()
+
+
+def vlad(
+    x: torch.Tensor,
+    mask: torch.Tensor | None,
+    centers: torch.Tensor,
+    *,
+    power: float | None = 0.5,
+    intra: bool = False,
+    mass: bool = False,
+    l2: bool = True,
+    max_elems: int = DEFAULT_MAX_ELEMS,
+    check: bool = True,
+) -> Encoding:
+    """Hard-assignment VLAD.  x (B, N, D), mask (B, N) bool or None, centers (K, D) -> (B, K*D)."""
+    return _encode(
+        x, mask, centers, lambda xc, mc: _hard(xc, mc, centers),
+        power=power, intra=intra, mass_norm=mass, l2=l2, max_elems=max_elems, check=check,
+    )
+
+
+def rnn_vlad(
+    x: torch.Tensor,
+    mask: torch.Tensor | None,
+    centers: torch.Tensor,
+    *,
+    r: int = 3,
+    decay: float = 0.5,
+    power: float | None = 0.5,
+    intra: bool = False,
+    mass: bool = False,
+    l2: bool = True,
+    max_elems: int = DEFAULT_MAX_ELEMS,
+    check: bool = True,
+) -> Encoding:
+    """RNN-VLAD: each descriptor to its ``r`` nearest centers, weights ``decay**rank`` normalised to 1.
+
+    x (B, N, D), mask (B, N) bool or None, centers (K, D) -> (B, K*D).
+    """
+    K = centers.shape[0]
+    if not 1 <= r <= K:
+        raise ValueError(f"r: expected 1 <= r <= K={K}, got {r}")
+    if not 0 < decay <= 1:
+        raise ValueError(f"decay: expected 0 < decay <= 1, got {decay}")
+
+    def assign(xc: torch.Tensor, mc: torch.Tensor):
+        idx = _scores(xc, centers).topk(r, dim=-1, largest=False, sorted=True).indices
+        w = _rank_weights(r, decay, xc.dtype, xc.device) * mc.unsqueeze(-1).to(xc.dtype)
+        return w, idx, torch.zeros(xc.shape[0], dtype=torch.long, device=xc.device)
+
+    return _encode(x, mask, centers, assign, power=power, intra=intra, mass_norm=mass, l2=l2,
+                   max_elems=max_elems, check=check)
+
+
+def ssa_weights(
+    d2: torch.Tensor,
+    mask: torch.Tensor,
+    radii: torch.Tensor,
+    sigma: torch.Tensor | float,
+    no_sphere: Literal["drop", "nearest"] = "drop",
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """SSA-VLAD soft weights (Eqs. 2-4) from squared distances.
+
+    ``w = [d <= r] exp(-(d2 - m) / 2 sigma^2)``, L1-normalised, where ``m`` is the descriptor's smallest
+    attributed ``d2``: the shift cancels in the normalisation and keeps the largest weight at exactly 1,
+    so nothing underflows to 0/0. Computed in place in ``d2``'s memory (which it overwrites).
+
+    Args:
+        d2: (B, N, K) squared distances (overwritten); mask: (B, N) bool; radii: (K,);
+            sigma: finite, > 0.
+        no_sphere: what a descriptor inside no hypersphere does: ``"drop"`` (zero weights) or
+            ``"nearest"`` (one-hot of its nearest center).
+
+    Returns:
+        W (B, N, K), each real row summing to 1 (or 0 when dropped), and the per-image count (B,) of
+        real descriptors inside no hypersphere.
+    """
+    nearest = d2.argmin(-1, keepdim=True) if no_sphere == "nearest" else None
+    d2.masked_fill_(d2 > radii * radii, math.inf)  # outside every hypersphere: weight exp(-inf) = 0
+    m = d2.amin(-1, keepdim=True)
+    covered = torch.isfinite(m)
+    m = torch.where(covered, m, torch.zeros_like(m))  # uncovered rows: all inf -> all weights 0
+    gamma = 0.5 / torch.as_tensor(sigma, dtype=d2.dtype, device=d2.device) ** 2
+    W = d2.sub_(m).mul_(-gamma).exp_()
+    total = W.sum(-1, keepdim=True)
+    W.mul_(mask.unsqueeze(-1).to(W.dtype) / total.clamp_min(torch.finfo(W.dtype).tiny))
+    uncovered = mask.unsqueeze(-1) & ~covered
+    if nearest is not None:
+        W.scatter_add_(-1, nearest, uncovered.to(W.dtype))
+    return W, uncovered.squeeze(-1).sum(1)
+
+
+def ssa_vlad(
+    x: torch.Tensor,
+    mask: torch.Tensor | None,
+    centers: torch.Tensor,
+    radii: torch.Tensor,
+    sigma: torch.Tensor | float,
+    *,
+    no_sphere: Literal["drop", "nearest"] = "drop",
+    power: float | None = 0.5,
+    intra: bool = False,
+    mass: bool = False,
+    l2: bool = True,
+    max_elems: int = DEFAULT_MAX_ELEMS,
+    check: bool = True,
+) -> Encoding:
+    """SSA-VLAD: hypersphere attribution and Gaussian weights (Eqs. 2-6).
+
+    x (B, N, D), mask (B, N) bool or None, centers (K, D), radii (K,), sigma > 0 -> (B, K*D).
+    """
+    check_choice(no_sphere, "no_sphere", ("drop", "nearest"))
+    if radii.shape != centers.shape[:1]:
+        raise ValueError(f"radii: expected shape (K={centers.shape[0]},), got {tuple(radii.shape)}")
+    if isinstance(sigma, (int, float)) and not (0 < sigma < math.inf):
+        raise ValueError(f"sigma: expected a finite value > 0, got {sigma}")
+    radii = radii.to(centers.dtype)
+
+    def assign(xc: torch.Tensor, mc: torch.Tensor):
+        W, miss = ssa_weights(squared_distances(xc, centers), mc, radii, sigma, no_sphere)
+        return W, None, miss
+
+    return _encode(x, mask, centers, assign, power=power, intra=intra, mass_norm=mass, l2=l2,
+                   max_elems=max_elems, check=check)
+
+
+def fit_pca(
+    vectors: torch.Tensor, dim: int, *, whiten: bool = True, eps: float = 1e-9
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """PCA of training descriptors (rows of ``vectors``), computed in float64.
+
+    Uses the (n x n) Gram matrix when there are fewer vectors than dimensions (the usual case for
+    VLAD, K*D = 8192-32768), so it never forms a (K*D x K*D) covariance.
+
+    Args:
+        vectors: (n, F) training vectors; dim: output dimension, ``1 <= dim <= min(n - 1, F)``.
+        whiten: scale each component by ``1 / sqrt(eigenvalue + eps)``.
+
+    Returns:
+        mean (F,), projection (dim, F) (rows = components, whitening folded in), eigenvalues (dim,).
+    """
+    n, F = vectors.shape
+    if not 1 <= dim <= min(n - 1, F):
+        raise ValueError(f"dim: PCA of {n} vectors in {F} dimensions gives 1..{min(n - 1, F)} components, got {dim}")
+    v = vectors.to(torch.float64)
+    mean = v.mean(0)
+    c = v - mean
+    if n <= F:
+        evals, evecs = torch.linalg.eigh(c @ c.T)  # ascending
+        evals, evecs = evals.flip(0)[:dim].clamp_min(0), evecs.flip(1)[:, :dim]
+        comps = (c.T @ evecs) / evals.sqrt().clamp_min(1e-30)  # (F, dim), unit columns
+        evals = evals / (n - 1)
+    else:
+        evals, evecs = torch.linalg.eigh(c.T @ c / (n - 1))
+        evals, comps = evals.flip(0)[:dim].clamp_min(0), evecs.flip(1)[:, :dim]
+    proj = comps.T
+    if whiten:
+        proj = proj / (evals + eps).sqrt().unsqueeze(1)
+    return mean.to(vectors.dtype), proj.to(vectors.dtype), evals.to(vectors.dtype)
+
+
+# ---------------------------------------------------------------------------------------------
+# modules
+# ---------------------------------------------------------------------------------------------
+class _VLADBase(nn.Module):
+    """Shared module machinery: buffers, normalisation options, PCA, stats, dtype handling."""
+
+    def __init__(
+        self,
+        codebook: Codebook,
+        *,
+        power: float | None = 0.5,
+        intra: bool = False,
+        mass: bool = False,
+        l2: bool = True,
+        max_elems: int = DEFAULT_MAX_ELEMS,
+        check_inputs: bool = True,
+    ) -> None:
+        super().__init__()
+        if not isinstance(codebook, Codebook):
+            raise TypeError(f"codebook: expected a Codebook, got {type(codebook).__name__}")
+        self.register_buffer("centers", codebook.centers.detach().clone())
+        self.power, self.intra, self.mass, self.l2 = power, intra, mass, l2
+        self.max_elems, self.check_inputs = int(max_elems), bool(check_inputs)
+        self.register_buffer("pca_mean", None)
+        self.register_buffer("pca_proj", None)
+        self.last: Encoding | None = None  # stats of the last forward (empty rows, coverage)
+        self.feature_type = codebook.meta.get("feature_type")
+
+    @property
+    def K(self) -> int:
+        return int(self.centers.shape[0])
+
+    @property
+    def D(self) -> int:
+        return int(self.centers.shape[1])
+
+    @property
+    def out_dim(self) -> int:
+        return int(self.pca_proj.shape[0]) if self.pca_proj is not None else self.K * self.D
+
+    def _norm_kwargs(self) -> dict[str, Any]:
+        return {"power": self.power, "intra": self.intra, "mass": self.mass, "l2": self.l2,
+                "max_elems": self.max_elems, "check": self.check_inputs}
+
+    def _raw(self, x: torch.Tensor, mask: torch.Tensor | None, centers: torch.Tensor) -> Encoding:
+        raise NotImplementedError  # each encoder defines its assignment
+
+    def encode(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> Encoding:
+        """Like :meth:`forward`, but returns the :class:`Encoding` with per-image stats."""
+        compute = self.centers.dtype
+        if compute in (torch.float16, torch.bfloat16):
+            compute = torch.float32  # SIFT d2 reaches ~2.6e5: beyond float16's range
+        enc = self._raw(x, mask, self.centers.to(compute))
+        v = enc.vlad
+        if self.pca_proj is not None:
+            v = (v - self.pca_mean.to(compute)) @ self.pca_proj.to(compute).T
+            v = v / v.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+            v = v * (~enc.empty).unsqueeze(-1).to(v.dtype)  # an empty image stays the zero vector
+        enc = enc._replace(vlad=v.to(self.centers.dtype))
+        self.last = enc
+        return enc
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """x (B, N, D) local descriptors, mask (B, N) bool (True = real) -> (B, K*D) or (B, d).
+
+        Per-image stats of the call (empty rows, descriptors, no-sphere counts) are in :attr:`last`.
+        """
+        return self.encode(x, mask).vlad
+
+    @torch.no_grad()
+    def fit_pca(self, x: torch.Tensor, mask: torch.Tensor | None, dim: int, *, whiten: bool = True) -> torch.Tensor:
+        """Fit the optional PCA ("dimension length" ``dim``) on training images and store it in buffers.
+
+        Args:
+            x (B, N, D), mask (B, N): local descriptors of the training images (B > dim).
+            dim: output dimension; whiten: PCA-whitening (then L2, Jegou & Chum 2012).
+
+        Returns:
+            The eigenvalues (dim,) of the kept components.
+        """
+        self.pca_mean, self.pca_proj = None, None
+        enc = self._raw(x, mask, self.centers.to(torch.float64 if self.centers.dtype == torch.float64 else torch.float32))
+        v = enc.vlad[~enc.empty]
+        mean, proj, evals = fit_pca(v, dim, whiten=whiten)
+        self.pca_mean = mean.to(self.centers.dtype)
+        self.pca_proj = proj.to(self.centers.dtype)
+        return evals
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):  # type: ignore[override]
+        # A saved PCA creates the (initially absent) buffers of the right shape before loading.
+        for name in ("pca_mean", "pca_proj"):
+            t = state_dict.get(prefix + name)
+            if t is not None and getattr(self, name) is None:
+                setattr(self, name, torch.empty_like(t, dtype=self.centers.dtype, device=self.centers.device))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def extra_repr(self) -> str:
+        pca = f", pca={self.out_dim}" if self.pca_proj is not None else ""
+        return (f"K={self.K}, D={self.D}, power={self.power}, intra={self.intra}, mass={self.mass}, "
+                f"l2={self.l2}{pca}")
+
+
+class VLAD(_VLADBase):
+    """Hard-assignment VLAD as an ``nn.Module``.
+
+    Args:
+        codebook: the :class:`~ssavlad_torch.codebook.Codebook` (its centers become a buffer).
+        power, intra, mass, l2: post-processing (see the module docstring; ``power=None``: off).
+        max_elems: distance-matrix entries alive at once (memory bound).
+
+    Shape:
+        x (B, N, D), mask (B, N) bool -> (B, K*D), or (B, d) with PCA.
+
+    Example::
+
+        >>> enc = VLAD(codebook)                      # doctest: +SKIP
+        >>> v = enc(x, mask)                          # doctest: +SKIP
+    """
+
+    def _raw(self, x, mask, centers):  # type: ignore[override]
+        return vlad(x, mask, centers, **self._norm_kwargs())
+
+
+class RNNVLAD(_VLADBase):
+    """RNN-VLAD: each descriptor to its ``r`` nearest centers with weights ``decay**rank`` (sum 1).
+
+    This multiple-assignment reading of the paper's RNN-VLAD is ours (the paper does not define it);
+    ``r=1`` is exactly :class:`VLAD`.
+
+    Shape:
+        x (B, N, D), mask (B, N) bool -> (B, K*D), or (B, d) with PCA.
+    """
+
+    def __init__(self, codebook: Codebook, r: int = 3, *, decay: float = 0.5, **kwargs: Any) -> None:
+        super().__init__(codebook, **kwargs)
+        if not 1 <= r <= self.K:
+            raise ValueError(f"r: expected 1 <= r <= K={self.K}, got {r}")
+        self.r, self.decay = int(r), float(decay)
+
+    def _raw(self, x, mask, centers):  # type: ignore[override]
+        return rnn_vlad(x, mask, centers, r=self.r, decay=self.decay, **self._norm_kwargs())
+
+    def extra_repr(self) -> str:
+        return f"r={self.r}, decay={self.decay}, " + super().extra_repr()
+
+
+class SSAVLAD(_VLADBase):
+    """SSA-VLAD: hypersphere soft assignment with Gaussian weights (Eqs. 2-6).
+
+    Args:
+        codebook: a codebook with radii (:meth:`Codebook.fit_stats`).
+        sigma: the Gaussian width, a float, or ``"auto"``: ``sigma_scale`` times the codebook's
+            median nearest-center distance of its training descriptors (``stats["nn_dist_median"]``).
+            The default scale 0.25 is where SSA-VLAD beat VLAD on Corridor SIFT; from 1x upwards it
+            was worse than VLAD. The sweep scans ``sigma_scale`` to find the best value for a dataset.
+        no_sphere: ``"drop"`` (the paper's rule) or ``"nearest"`` for descriptors inside no hypersphere.
+        radius: ``"max"`` (Eq. 1) or a stored quantile level (e.g. 0.9) of each center's distances.
+        **kwargs: post-processing options as :class:`VLAD`.
+
+    Coverage: :attr:`last` ``.no_sphere`` counts, per image of the last call, the descriptors inside
+    no hypersphere; :attr:`no_sphere_total` / :attr:`descriptors_total` accumulate over calls.
+
+    Shape:
+        x (B, N, D), mask (B, N) bool -> (B, K*D), or (B, d) with PCA.
+    """
+
+    def __init__(
+        self,
+        codebook: Codebook,
+        sigma: float | Literal["auto"] = "auto",
+        *,
+        sigma_scale: float = 0.25,
+        no_sphere: Literal["drop", "nearest"] = "drop",
+        radius: Literal["max"] | float = "max",
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(codebook, **kwargs)
+        check_choice(no_sphere, "no_sphere", ("drop", "nearest"))
+        if sigma == "auto":
+            med = codebook.stats.get("nn_dist_median")
+            if med is None:
+                raise ValueError("sigma='auto' needs codebook.stats['nn_dist_median']: call codebook.fit_stats() first")
+            value, self.sigma_rule = sigma_scale * float(med), f"auto={sigma_scale:g}x median nn distance"
+        else:
+            value, self.sigma_rule = float(sigma), "fixed"
+        if not 0 < value < math.inf:
+            raise ValueError(f"sigma: expected a finite value > 0, got {value}")
+        self.register_buffer("radii", codebook.radius(radius).detach().clone().to(self.centers.dtype))
+        self.register_buffer("sigma", torch.tensor(value, dtype=self.centers.dtype))
+        self.no_sphere, self.radius_source = no_sphere, radius
+        # Running coverage counts, kept as tensors so forward stays free of host syncs (compile).
+        self.no_sphere_total = torch.zeros((), dtype=torch.long)
+        self.descriptors_total = torch.zeros((), dtype=torch.long)
+
+    def _raw(self, x, mask, centers):  # type: ignore[override]
+        return ssa_vlad(x, mask, centers, self.radii.to(centers.dtype), self.sigma.to(centers.dtype),
+                        no_sphere=self.no_sphere, **self._norm_kwargs())
+
+    def encode(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> Encoding:
+        enc = super().encode(x, mask)
+        self.no_sphere_total = self.no_sphere_total.to(enc.no_sphere.device) + enc.no_sphere.sum()
+        self.descriptors_total = self.descriptors_total.to(enc.no_sphere.device) + enc.n_descriptors.sum()
+        return enc
+
+    @property
+    def coverage(self) -> float:
+        """Fraction of descriptors seen so far that fell inside at least one hypersphere."""
+        return 1.0 - int(self.no_sphere_total) / max(int(self.descriptors_total), 1)
+
+    def extra_repr(self) -> str:
+        return (f"sigma={float(self.sigma):.4g} ({self.sigma_rule}), radius={self.radius_source}, "
+                f"no_sphere={self.no_sphere}, " + super().extra_repr())
