@@ -41,7 +41,8 @@ An image with no descriptors gets the zero vector (after every step, PCA include
 from __future__ import annotations
 
 import math
-from typing import Any, Literal, NamedTuple
+from dataclasses import dataclass
+from typing import Any, ClassVar, Literal, NamedTuple, Sequence, Union
 
 import torch
 from torch import nn
@@ -54,6 +55,11 @@ __all__ = [
     "squared_distances",
     "aggregate",
     "normalize_vlad",
+    "Hard",
+    "Ranked",
+    "Sphere",
+    "encode_multi",
+    "ssa_weights",
     "vlad",
     "rnn_vlad",
     "ssa_vlad",
@@ -197,23 +203,97 @@ def _finite_rows(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return finite
 
 
-def _encode(
+@dataclass(frozen=True)
+class Hard:
+    """VLAD's assignment: the one-hot of the nearest center (as sparse (index, weight) slots)."""
+
+    needs_d2: ClassVar[bool] = False  # the ordering of |c|^2/2 - x.c is enough
+
+    def __call__(self, s: torch.Tensor, mask: torch.Tensor):
+        idx = s.min(-1, keepdim=True).indices  # min() beats argmin() on CPU
+        return mask.unsqueeze(-1).to(s.dtype), idx, _zeros_per_image(mask)
+
+
+@dataclass(frozen=True)
+class Ranked:
+    """RNN-VLAD's assignment: the ``r`` nearest centers with weights ``decay**rank``, summing to 1."""
+
+    r: int = 3
+    decay: float = 0.5
+    needs_d2: ClassVar[bool] = False
+
+    def __post_init__(self) -> None:
+        if self.r < 1:
+            raise ValueError(f"r: expected >= 1, got {self.r}")
+        if not 0 < self.decay <= 1:
+            raise ValueError(f"decay: expected 0 < decay <= 1, got {self.decay}")
+
+    def __call__(self, s: torch.Tensor, mask: torch.Tensor):
+        if self.r > s.shape[-1]:
+            raise ValueError(f"r: expected 1 <= r <= K={s.shape[-1]}, got {self.r}")
+        idx = s.topk(self.r, dim=-1, largest=False, sorted=True).indices
+        w = self.decay ** torch.arange(self.r, dtype=s.dtype, device=s.device)
+        return (w / w.sum()) * mask.unsqueeze(-1).to(s.dtype), idx, _zeros_per_image(mask)
+
+
+@dataclass(frozen=True)
+class Sphere:
+    """SSA-VLAD's assignment (Eqs. 2-4): hypersphere attribution, Gaussian weights (:func:`ssa_weights`)."""
+
+    radii: torch.Tensor
+    sigma: float | torch.Tensor
+    no_sphere: Literal["drop", "nearest"] = "drop"
+    needs_d2: ClassVar[bool] = True  # attribution compares true distances with the radii
+
+    def __post_init__(self) -> None:
+        check_choice(self.no_sphere, "no_sphere", ("drop", "nearest"))
+        if isinstance(self.sigma, (int, float)) and not (0 < self.sigma < math.inf):
+            raise ValueError(f"sigma: expected a finite value > 0, got {self.sigma}")
+
+    def __call__(self, d2: torch.Tensor, mask: torch.Tensor):
+        if self.radii.shape != d2.shape[-1:]:
+            raise ValueError(f"radii: expected shape (K={d2.shape[-1]},), got {tuple(self.radii.shape)}")
+        W, miss = ssa_weights(d2, mask, self.radii.to(d2.dtype), self.sigma, self.no_sphere)
+        return W, None, miss
+
+
+Assignment = Union[Hard, Ranked, Sphere]
+
+
+def _zeros_per_image(mask: torch.Tensor) -> torch.Tensor:
+    return torch.zeros(mask.shape[0], dtype=torch.long, device=mask.device)
+
+
+def encode_multi(
     x: torch.Tensor,
     mask: torch.Tensor | None,
     centers: torch.Tensor,
-    assign: Any,
+    assignments: Sequence[Assignment],
     *,
-    power: float | None,
-    intra: bool,
-    mass_norm: bool,
-    l2: bool,
-    max_elems: int,
+    power: float | None = 0.5,
+    intra: bool = False,
+    mass: bool = False,
+    l2: bool = True,
+    max_elems: int = DEFAULT_MAX_ELEMS,
     check: bool = True,
-) -> Encoding:
-    """Chunked driver shared by every encoder.
+) -> list[Encoding]:
+    """Encode one batch with several assignments at once, computing the distances ONCE per chunk.
 
-    ``assign(x_chunk, mask_chunk) -> (weights, index_or_None, no_sphere (b,))`` builds the weights of
-    one chunk; the driver accumulates V and mass over descriptor chunks, then normalises.
+    This is the shared driver of every encoder (one assignment) and of sweeps (VLAD, RNN-VLAD and
+    SSA-VLAD at many sigmas from one distance matrix: each sigma only reweights). Work is chunked over
+    images, and over descriptors when one image alone exceeds ``max_elems`` distance entries; V and the
+    mass accumulate over descriptor chunks before the post-processing.
+
+    Args:
+        x: (B, N, D) descriptors; mask: (B, N) bool (True = real) or None (all real).
+        centers: (K, D).
+        assignments: :class:`Hard`, :class:`Ranked` and/or :class:`Sphere` instances.
+        power, intra, mass, l2: post-processing, see :func:`normalize_vlad`.
+        max_elems: distance entries alive at once (memory bound).
+        check: raise on NaN/inf in real descriptors (a host sync; off for ``torch.compile(fullgraph)``).
+
+    Returns:
+        One :class:`Encoding` per assignment, in order.
     """
     mask = _check_inputs(x, mask, centers)
     B, N, D = x.shape
@@ -222,86 +302,53 @@ def _encode(
     # Padding rows get zero weight; they only need zeroing when they hold NaN/inf (0 * inf = NaN).
     if not check or not bool(_finite_rows(x, mask).all()):
         x = x.masked_fill(~mask.unsqueeze(-1), 0)
+    full_d2 = any(a.needs_d2 for a in assignments)
+    in_place = [i for i, a in enumerate(assignments) if isinstance(a, Sphere)]
+    last_in_place = in_place[-1] if in_place else -1
     n_chunk = max(1, min(N, max_elems // K)) if N else 1
     b_chunk = max(1, max_elems // (max(N, 1) * K)) if n_chunk == N else 1
-    out, no_sphere = [], []
+    outs: list[list[torch.Tensor]] = [[] for _ in assignments]
+    misses: list[list[torch.Tensor]] = [[] for _ in assignments]
     for b0 in range(0, B, b_chunk):
-        V = torch.zeros(min(b_chunk, B - b0), K, D, dtype=x.dtype, device=x.device)
-        mass = torch.zeros(V.shape[:2], dtype=x.dtype, device=x.device)
-        ns = torch.zeros(V.shape[0], dtype=torch.long, device=x.device)
+        b = min(b_chunk, B - b0)
+        acc = [(x.new_zeros(b, K, D), x.new_zeros(b, K), _zeros_per_image(mask[b0 : b0 + b])) for _ in assignments]
         for n0 in range(0, N, n_chunk):
-            xc, mc = x[b0 : b0 + b_chunk, n0 : n0 + n_chunk], mask[b0 : b0 + b_chunk, n0 : n0 + n_chunk]
-            w, idx, miss = assign(xc, mc)
-            v, m = aggregate(xc, centers, w, idx)
-            V, mass, ns = V + v, mass + m, ns + miss
-        out.append(normalize_vlad(V, mass, power=power, intra=intra, mass_norm=mass_norm, l2=l2))
-        no_sphere.append(ns)
+            xc, mc = x[b0 : b0 + b, n0 : n0 + n_chunk], mask[b0 : b0 + b, n0 : n0 + n_chunk]
+            s = squared_distances(xc, centers) if full_d2 else _scores(xc, centers)
+            for i, a in enumerate(assignments):
+                # Sphere weights overwrite their input: all but the last such consumer get a copy.
+                w, idx, miss = a(s.clone() if isinstance(a, Sphere) and i != last_in_place else s, mc)
+                v, m = aggregate(xc, centers, w, idx)
+                V, M, ns = acc[i]
+                acc[i] = (V + v, M + m, ns + miss)
+        for i, (V, M, ns) in enumerate(acc):
+            outs[i].append(normalize_vlad(V, M, power=power, intra=intra, mass_norm=mass, l2=l2))
+            misses[i].append(ns)
     n_desc = mask.sum(1)
-    vecs = torch.cat(out) if out else x.new_zeros(0, K * D)
-    ns = torch.cat(no_sphere) if no_sphere else n_desc.new_zeros(0)
-    return Encoding(vecs, n_desc == 0, n_desc, ns)
+    return [
+        Encoding(torch.cat(o) if o else x.new_zeros(0, K * D), n_desc == 0, n_desc,
+                 torch.cat(ms) if ms else n_desc.new_zeros(0))
+        for o, ms in zip(outs, misses)
+    ]
 
 
-def _hard(xc: torch.Tensor, mc: torch.Tensor, centers: torch.Tensor):
-    idx = _scores(xc, centers).min(-1, keepdim=True).indices  # min() beats argmin() on CPU
-    return mc.unsqueeze(-1).to(xc.dtype), idx, torch.zeros(xc.shape[0], dtype=torch.long, device=xc.device)
+def vlad(x: torch.Tensor, mask: torch.Tensor | None, centers: torch.Tensor, **kwargs: Any) -> Encoding:
+    """Hard-assignment VLAD.  x (B, N, D), mask (B, N) bool or None, centers (K, D) -> (B, K*D).
 
-
-def _rank_weights(r: int, decay: float, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    w = decay ** torch.arange(r, dtype=dtype, device=device)
-    return w / w.sum()
-
-
-def vlad(
-    x: torch.Tensor,
-    mask: torch.Tensor | None,
-    centers: torch.Tensor,
-    *,
-    power: float | None = 0.5,
-    intra: bool = False,
-    mass: bool = False,
-    l2: bool = True,
-    max_elems: int = DEFAULT_MAX_ELEMS,
-    check: bool = True,
-) -> Encoding:
-    """Hard-assignment VLAD.  x (B, N, D), mask (B, N) bool or None, centers (K, D) -> (B, K*D)."""
-    return _encode(
-        x, mask, centers, lambda xc, mc: _hard(xc, mc, centers),
-        power=power, intra=intra, mass_norm=mass, l2=l2, max_elems=max_elems, check=check,
-    )
+    ``kwargs``: post-processing and chunking options of :func:`encode_multi`.
+    """
+    return encode_multi(x, mask, centers, [Hard()], **kwargs)[0]
 
 
 def rnn_vlad(
-    x: torch.Tensor,
-    mask: torch.Tensor | None,
-    centers: torch.Tensor,
-    *,
-    r: int = 3,
-    decay: float = 0.5,
-    power: float | None = 0.5,
-    intra: bool = False,
-    mass: bool = False,
-    l2: bool = True,
-    max_elems: int = DEFAULT_MAX_ELEMS,
-    check: bool = True,
+    x: torch.Tensor, mask: torch.Tensor | None, centers: torch.Tensor, *, r: int = 3, decay: float = 0.5,
+    **kwargs: Any,
 ) -> Encoding:
     """RNN-VLAD: each descriptor to its ``r`` nearest centers, weights ``decay**rank`` normalised to 1.
 
     x (B, N, D), mask (B, N) bool or None, centers (K, D) -> (B, K*D).
     """
-    K = centers.shape[0]
-    if not 1 <= r <= K:
-        raise ValueError(f"r: expected 1 <= r <= K={K}, got {r}")
-    if not 0 < decay <= 1:
-        raise ValueError(f"decay: expected 0 < decay <= 1, got {decay}")
-
-    def assign(xc: torch.Tensor, mc: torch.Tensor):
-        idx = _scores(xc, centers).topk(r, dim=-1, largest=False, sorted=True).indices
-        w = _rank_weights(r, decay, xc.dtype, xc.device) * mc.unsqueeze(-1).to(xc.dtype)
-        return w, idx, torch.zeros(xc.shape[0], dtype=torch.long, device=xc.device)
-
-    return _encode(x, mask, centers, assign, power=power, intra=intra, mass_norm=mass, l2=l2,
-                   max_elems=max_elems, check=check)
+    return encode_multi(x, mask, centers, [Ranked(r, decay)], **kwargs)[0]
 
 
 def ssa_weights(
@@ -350,30 +397,14 @@ def ssa_vlad(
     sigma: torch.Tensor | float,
     *,
     no_sphere: Literal["drop", "nearest"] = "drop",
-    power: float | None = 0.5,
-    intra: bool = False,
-    mass: bool = False,
-    l2: bool = True,
-    max_elems: int = DEFAULT_MAX_ELEMS,
-    check: bool = True,
+    **kwargs: Any,
 ) -> Encoding:
     """SSA-VLAD: hypersphere attribution and Gaussian weights (Eqs. 2-6).
 
     x (B, N, D), mask (B, N) bool or None, centers (K, D), radii (K,), sigma > 0 -> (B, K*D).
+    ``kwargs``: post-processing and chunking options of :func:`encode_multi`.
     """
-    check_choice(no_sphere, "no_sphere", ("drop", "nearest"))
-    if radii.shape != centers.shape[:1]:
-        raise ValueError(f"radii: expected shape (K={centers.shape[0]},), got {tuple(radii.shape)}")
-    if isinstance(sigma, (int, float)) and not (0 < sigma < math.inf):
-        raise ValueError(f"sigma: expected a finite value > 0, got {sigma}")
-    radii = radii.to(centers.dtype)
-
-    def assign(xc: torch.Tensor, mc: torch.Tensor):
-        W, miss = ssa_weights(squared_distances(xc, centers), mc, radii, sigma, no_sphere)
-        return W, None, miss
-
-    return _encode(x, mask, centers, assign, power=power, intra=intra, mass_norm=mass, l2=l2,
-                   max_elems=max_elems, check=check)
+    return encode_multi(x, mask, centers, [Sphere(radii, sigma, no_sphere)], **kwargs)[0]
 
 
 def fit_pca(
@@ -451,12 +482,17 @@ class _VLADBase(nn.Module):
     def out_dim(self) -> int:
         return int(self.pca_proj.shape[0]) if self.pca_proj is not None else self.K * self.D
 
-    def _norm_kwargs(self) -> dict[str, Any]:
+    def norm_kwargs(self) -> dict[str, Any]:
+        """The post-processing and chunking options, as :func:`encode_multi` takes them."""
         return {"power": self.power, "intra": self.intra, "mass": self.mass, "l2": self.l2,
                 "max_elems": self.max_elems, "check": self.check_inputs}
 
+    def assignment(self) -> Assignment:
+        """This encoder's assignment rule (:class:`Hard`, :class:`Ranked` or :class:`Sphere`)."""
+        return Hard()
+
     def _raw(self, x: torch.Tensor, mask: torch.Tensor | None, centers: torch.Tensor) -> Encoding:
-        raise NotImplementedError  # each encoder defines its assignment
+        return encode_multi(x, mask, centers, [self.assignment()], **self.norm_kwargs())[0]
 
     def encode(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> Encoding:
         """Like :meth:`forward`, but returns the :class:`Encoding` with per-image stats."""
@@ -530,9 +566,6 @@ class VLAD(_VLADBase):
         >>> v = enc(x, mask)                          # doctest: +SKIP
     """
 
-    def _raw(self, x, mask, centers):  # type: ignore[override]
-        return vlad(x, mask, centers, **self._norm_kwargs())
-
 
 class RNNVLAD(_VLADBase):
     """RNN-VLAD: each descriptor to its ``r`` nearest centers with weights ``decay**rank`` (sum 1).
@@ -550,8 +583,8 @@ class RNNVLAD(_VLADBase):
             raise ValueError(f"r: expected 1 <= r <= K={self.K}, got {r}")
         self.r, self.decay = int(r), float(decay)
 
-    def _raw(self, x, mask, centers):  # type: ignore[override]
-        return rnn_vlad(x, mask, centers, r=self.r, decay=self.decay, **self._norm_kwargs())
+    def assignment(self) -> Assignment:
+        return Ranked(self.r, self.decay)
 
     def extra_repr(self) -> str:
         return f"r={self.r}, decay={self.decay}, " + super().extra_repr()
@@ -605,9 +638,8 @@ class SSAVLAD(_VLADBase):
         self.no_sphere_total = torch.zeros((), dtype=torch.long)
         self.descriptors_total = torch.zeros((), dtype=torch.long)
 
-    def _raw(self, x, mask, centers):  # type: ignore[override]
-        return ssa_vlad(x, mask, centers, self.radii.to(centers.dtype), self.sigma.to(centers.dtype),
-                        no_sphere=self.no_sphere, **self._norm_kwargs())
+    def assignment(self) -> Assignment:
+        return Sphere(self.radii, self.sigma, self.no_sphere)
 
     def encode(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> Encoding:
         enc = super().encode(x, mask)

@@ -314,3 +314,20 @@ def test_peak_memory_is_bounded(cls: str) -> None:
     grew_mb = (r["after_kb"] - r["before_kb"]) / 1024
     assert r["shape"] == [64, 256 * 128]
     assert grew_mb < 200, f"encoding raised peak RSS by {grew_mb:.0f} MB"
+
+
+def test_encode_multi_shares_one_distance_pass(toy, monkeypatch) -> None:
+    import ssavlad_torch.encoders as E
+
+    x, mask, cb = toy
+    sigmas = [0.5, 1.5, 4.0]
+    calls = []
+    real = E.squared_distances
+    monkeypatch.setattr(E, "squared_distances", lambda *a: calls.append(1) or real(*a))
+    outs = E.encode_multi(x, mask, cb.centers, [E.Hard(), E.Ranked(3)] + [E.Sphere(cb.radii, s) for s in sigmas])
+    assert len(calls) == 1  # one chunk here: one distance matrix for all five encodings
+    monkeypatch.setattr(E, "squared_distances", real)
+    torch.testing.assert_close(outs[0].vlad, VLAD(cb)(x, mask), **TOL)
+    torch.testing.assert_close(outs[1].vlad, RNNVLAD(cb)(x, mask), **TOL)
+    for s, o in zip(sigmas, outs[2:]):
+        torch.testing.assert_close(o.vlad, SSAVLAD(cb, sigma=s)(x, mask), **TOL)
