@@ -4,7 +4,7 @@ A filter over many trajectories spends its time on tiny matrices (3x3 covariance
 covariances). Batched LAPACK/BLAS calls pay per matrix, and elementwise passes over a (B, 3, 3)
 array stream the whole array each time. Here a small matrix is a nested list (a "grid") of its
 entries, each a contiguous (B,) tensor, a 0-dim tensor or a Python number (a structural constant
-such as the 0s and 1s of a Jacobian, skipped in products), and products, the Cholesky factor and the
+such as the 0s and 1s of a Jacobian, skipped in products; always ``float``, never ``int``), and products, the Cholesky factor and the
 triangular solves are written out entry by entry. Every operation is one vectorised pass over B
 contiguous numbers; the loops run over matrix entries, never over trajectories. Under
 ``torch.compile`` the whole grid computation fuses into one loop over the batch.
@@ -14,7 +14,6 @@ contiguous numbers; the loops run over matrix entries, never over trajectories. 
 
 from __future__ import annotations
 
-from numbers import Number
 from typing import Sequence, Union
 
 import torch
@@ -40,7 +39,8 @@ __all__ = [
 
 
 def _is_const(e: Entry, value: float) -> bool:
-    return isinstance(e, Number) and float(e) == value
+    # Structural constants are Python floats (a type check, not an ABC isinstance: this is hot).
+    return type(e) is float and e == value
 
 
 def batch_matrix(rows: Sequence[Sequence[Entry]], like: torch.Tensor) -> torch.Tensor:
@@ -49,7 +49,7 @@ def batch_matrix(rows: Sequence[Sequence[Entry]], like: torch.Tensor) -> torch.T
     flat = []
     for r in rows:
         for e in r:
-            if isinstance(e, Number):
+            if not isinstance(e, torch.Tensor):
                 flat.append(torch.full_like(like, float(e)))
             else:
                 flat.append(e.expand_as(like))
@@ -91,7 +91,7 @@ def _dot(p: Sequence[Entry], q: Sequence[Entry]) -> Entry:
     for a, b in zip(p, q):
         if _is_const(a, 0.0) or _is_const(b, 0.0):
             continue
-        if isinstance(acc, torch.Tensor) and isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor):
+        if type(acc) is not float and type(a) is not float and type(b) is not float:
             acc = torch.addcmul(acc, a, b)
         else:
             acc = add(acc, mul(a, b))
@@ -104,7 +104,7 @@ def sub_dot(base: Entry, p: Sequence[Entry], q: Sequence[Entry]) -> Entry:
     for a, b in zip(p, q):
         if _is_const(a, 0.0) or _is_const(b, 0.0):
             continue
-        if isinstance(acc, torch.Tensor) and isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor):
+        if type(acc) is not float and type(a) is not float and type(b) is not float:
             acc = torch.addcmul(acc, a, b, value=-1.0)
         else:
             acc = acc - mul(a, b)

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import torch
 
 from . import _smallmat as sm
-from ._checks import as_tensor, check_shape
+from ._checks import as_tensor, check_choice, check_shape
 from .observation import ObservationModel, landmark_columns, wrap_angle
 
 __all__ = ["BatchedEKF", "UpdateDiagnostics", "chi2_quantile"]
@@ -111,15 +111,17 @@ def _gate_table(gate: float, m: int) -> tuple[float, ...]:
 # torch.compile can fuse each into one loop over the batch --------------------------------------------
 
 
-def _predict_kernel(motion, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor, Q_add: torch.Tensor | None):
-    """x (3, B), P (3, 3, B), u (B, k) -> new x (3, B), P (3, 3, B): ``F P F^T + Q`` (Eq. 12)."""
-    xv = x.T
+def _motion_terms(motion, xv: torch.Tensor, u: torch.Tensor):
+    """Next pose (3 (B,) tensors), F and Q as entry grids, from a motion model."""
     if hasattr(motion, "transition_entries"):
         pose, Fe, _, Qe = motion.transition_entries(xv, u)
-    else:
-        pose = list(motion.f(xv, u).unbind(1))
-        Fe = sm.entries(motion.jacobians(xv, u)[0])
-        Qe = sm.entries(motion.noise(xv, u))
+        return pose, Fe, Qe
+    return list(motion.f(xv, u).unbind(1)), sm.entries(motion.jacobians(xv, u)[0]), sm.entries(motion.noise(xv, u))
+
+
+def _predict_kernel(motion, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor, Q_add: torch.Tensor | None):
+    """x (3, B), P (3, 3, B), u (B, k) -> new x (3, B), P (3, 3, B): ``F P F^T + Q`` (Eq. 12)."""
+    pose, Fe, Qe = _motion_terms(motion, x.T, u)
     if Q_add is not None:
         Qa = sm.entries(Q_add)
         Qe = [[sm.add(Qe[i][j], Qa[i][j]) for j in range(POSE_DIM)] for i in range(POSE_DIM)]
@@ -205,16 +207,23 @@ def _compiled(fn):
     return _COMPILED[fn]
 
 
+# Below this batch size the per-operation overhead of the unrolled kernels outweighs their
+# per-matrix savings, and the batched-matmul path is faster ("auto" layout).
+_BATCH_LAST_MIN_B = 128
+
+
 class BatchedEKF:
     """Extended Kalman filter over B trajectories at once (Eqs. 10-13).
 
-    Two internal layouts, the same maths. A pose-only filter (n = 3) keeps its state batch-last,
+    Two internal layouts, the same maths. A pose-only filter (n = 3) over many trajectories keeps
+    its state batch-last,
     ``(n, B)`` and ``(n, n, B)``, and writes every small product, the Cholesky factor and the
     solves out entry by entry (:mod:`ssavlad_torch._smallmat`): each operation is one vectorised
     pass over the trajectories, several times faster on CPU than batched BLAS/LAPACK on 3x3
     matrices, and with ``compile=True`` each predict/update fuses into one generated loop. A larger
-    state (EKF-SLAM) is kept batch-first and uses batched matmuls and LAPACK Cholesky. ``x`` and
-    ``P`` always read as (B, n) and (B, n, n) (possibly non-contiguous views).
+    state (EKF-SLAM) or a small batch is kept batch-first and uses batched matmuls and LAPACK
+    Cholesky (fewer, larger operations: less per-call overhead). ``x`` and ``P`` always read as
+    (B, n) and (B, n, n) (possibly non-contiguous views).
 
     Args:
         x0: (B, 3) or (B, n) initial state (pose first). In SLAM mode, (B, 3): the landmark columns
@@ -226,6 +235,8 @@ class BatchedEKF:
         compile: fuse the pose-only kernels with ``torch.compile`` (needs a C++ compiler on CPU,
             Triton on CUDA; the first call per shape compiles for seconds). Falls back to eager
             execution, with a warning, where compilation fails.
+        layout: ``"auto"`` (batch-last for a pose-only state with B >= 128, else batch-first),
+            ``"batch_last"`` or ``"batch_first"``.
 
     Attributes:
         x: (B, n) state estimate; ``x[:, 2]`` is kept wrapped to (-pi, pi].
@@ -243,7 +254,9 @@ class BatchedEKF:
         dtype: torch.dtype = torch.float64,
         device: torch.device | str | None = None,
         compile: bool = False,
+        layout: str = "auto",
     ) -> None:
+        check_choice(layout, "layout", ("auto", "batch_last", "batch_first"))
         x0 = as_tensor(x0, "x0")
         device = torch.device(device) if device is not None else x0.device
         x0 = x0.to(device=device, dtype=dtype)
@@ -261,7 +274,9 @@ class BatchedEKF:
         if num_landmarks and n0 != POSE_DIM:
             raise ValueError(f"x0: in SLAM mode expected shape (B, {POSE_DIM}), got {tuple(x0.shape)}")
         n = n0 + 2 * int(num_landmarks)
-        self._batch_last = n == POSE_DIM
+        if layout == "batch_last" and n != POSE_DIM:
+            raise ValueError(f"layout: 'batch_last' needs a pose-only state (n={POSE_DIM}), got n={n}")
+        self._batch_last = n == POSE_DIM and (layout == "batch_last" or (layout == "auto" and B >= _BATCH_LAST_MIN_B))
         self.compile = bool(compile)
         self.num_landmarks = int(num_landmarks)
         x = torch.zeros(B, n, dtype=dtype, device=device)
@@ -338,6 +353,34 @@ class BatchedEKF:
                 P_new = torch.where(keep[:, None, None], P_new, self._P)
         self._x, self._P = x_new, P_new
 
+    def add_pose_noise(self, Q: torch.Tensor, mask: torch.Tensor | None = None) -> None:
+        """Inflate the pose covariance: ``P[:, :3, :3] += Q`` where ``mask`` (B,) is True.
+
+        Used to re-acquire after a heading loss (the gate keeps rejecting true measurements).
+
+        Args:
+            Q: (3, 3) or (B, 3, 3) symmetric positive semi-definite.
+            mask: (B,) bool, default all.
+        """
+        B = self.batch_size
+        Q = as_tensor(Q, "Q", dtype=self.dtype, device=self.device)
+        if Q.ndim == 2:
+            check_shape(Q, "Q", (POSE_DIM, POSE_DIM))
+            Q = Q.expand(B, POSE_DIM, POSE_DIM)
+        else:
+            check_shape(Q, "Q", ("B", POSE_DIM, POSE_DIM), B=B)
+        Q = _sym(Q)
+        if mask is not None:
+            mask = as_tensor(mask, "mask", device=self.device)
+            check_shape(mask, "mask", ("B",), B=B)
+            Q = Q * mask.to(self.dtype)[:, None, None]
+        if self._batch_last:
+            self._P = self._P + Q.permute(1, 2, 0)
+        else:
+            P = self._P.clone()
+            P[:, :POSE_DIM, :POSE_DIM] += Q
+            self._P = P
+
     # -- time update ------------------------------------------------------------------------------------
     def predict(
         self, motion, u: torch.Tensor, mask: torch.Tensor | None = None, *, Q_add: torch.Tensor | None = None
@@ -371,17 +414,21 @@ class BatchedEKF:
             x_new, P_new = self._kernel(_predict_kernel)(motion, self._x, self._P, u, Q_add)
         else:
             x, P = self._x, self._P
-            xp = motion.f(x, u)
-            F, _ = motion.jacobians(x, u)
-            Q = motion.noise(x, u)
+            pose, Fe, Qe = _motion_terms(motion, x, u)
+            like = x[:, 0]
+            F, Q = sm.batch_matrix(Fe, like), sm.batch_matrix(Qe, like)
             if Q_add is not None:
                 Q = Q + Q_add
             Ppp = _sym(F @ P[:, :POSE_DIM, :POSE_DIM] @ F.transpose(1, 2) + Q)
-            cross = F @ P[:, :POSE_DIM, POSE_DIM:]
-            top = torch.cat([Ppp, cross], dim=2)
-            bottom = torch.cat([cross.transpose(1, 2), P[:, POSE_DIM:, POSE_DIM:]], dim=2)
-            P_new = torch.cat([top, bottom], dim=1)
-            x_new = torch.cat([xp, x[:, POSE_DIM:]], dim=1)
+            xp = torch.stack(pose, 1)
+            if self.state_dim == POSE_DIM:
+                x_new, P_new = xp, Ppp
+            else:
+                cross = F @ P[:, :POSE_DIM, POSE_DIM:]
+                top = torch.cat([Ppp, cross], dim=2)
+                bottom = torch.cat([cross.transpose(1, 2), P[:, POSE_DIM:, POSE_DIM:]], dim=2)
+                P_new = torch.cat([top, bottom], dim=1)
+                x_new = torch.cat([xp, x[:, POSE_DIM:]], dim=1)
         self._commit(x_new, P_new, mask)
 
     # -- measurement update ---------------------------------------------------------------------------

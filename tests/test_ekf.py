@@ -88,8 +88,9 @@ def random_inputs(gen: torch.Generator, B: int, T: int) -> torch.Tensor:
 
 
 # -- tests ------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("layout", ["batch_first", "batch_last"])
 @pytest.mark.parametrize("input_noise", [False, True])
-def test_matches_filterpy_500_steps(input_noise: bool) -> None:
+def test_matches_filterpy_500_steps(input_noise: bool, layout: str) -> None:
     gen = torch.Generator().manual_seed(1)
     T = 500
     iv, ivm = (1e-6, 1e-4) if input_noise else (0.0, 0.0)
@@ -102,7 +103,7 @@ def test_matches_filterpy_500_steps(input_noise: bool) -> None:
     z_pos = 0.3 * torch.randn(T, 2, generator=gen, dtype=torch.float64)
     R_pos = np.array([[0.09, 0.01], [0.01, 0.04]])
     R_rb = np.diag([0.01, 0.003])
-    ekf = BatchedEKF(x0, P0)
+    ekf = BatchedEKF(x0, P0, layout=layout)
     ref = FilterPyDiffDrive(x0[0].numpy(), P0.numpy(), iv, ivm)
     pos, rb = PositionFix(), RangeBearing(landmarks)
     worst_x = worst_P = 0.0
@@ -150,15 +151,16 @@ def _sequence_inputs(B: int, T: int, seed: int = 2):
     return u, z, mask, landmarks, lm_idx, x0
 
 
-def test_batched_equals_per_trajectory_loop() -> None:
+@pytest.mark.parametrize("layout", ["batch_first", "batch_last"])
+def test_batched_equals_per_trajectory_loop(layout: str) -> None:
     B, T = 7, 40
     u, z, mask, landmarks, lm_idx, x0 = _sequence_inputs(B, T)
     motion = DiffDrive(B_WHEEL, k_x=K[0], k_y=K[1], k_s_theta=K[2], k_theta_theta=K[3], input_var_per_m=1e-4)
     P0 = 0.05 * torch.eye(3, dtype=torch.float64)
-    batched = BatchedEKF(x0, P0)
+    batched = BatchedEKF(x0, P0, layout=layout)
     xb = _run_sequence(batched, motion, u, z, mask, landmarks, lm_idx)
     for b in range(B):
-        single = BatchedEKF(x0[b:b + 1], P0)
+        single = BatchedEKF(x0[b:b + 1], P0, layout=layout)
         xs = _run_sequence(single, motion, u[b:b + 1], z[b:b + 1], mask[b:b + 1], landmarks, lm_idx[b:b + 1])
         for t in range(T):
             torch.testing.assert_close(xb[t][b], xs[t][0], rtol=0, atol=1e-12)
@@ -166,27 +168,32 @@ def test_batched_equals_per_trajectory_loop() -> None:
 
 
 def test_batch_last_kernel_equals_batched_matmul_path() -> None:
-    """The unrolled pose-only kernels and the general (matmul, LAPACK) path give the same filter:
-    the general path runs when the state carries extra (here: unused landmark) columns."""
+    """The unrolled pose-only kernels and the general (matmul, LAPACK) path give the same filter,
+    also when the state carries extra (here: unused landmark) columns."""
     B, T = 5, 30
     u, z, mask, landmarks, lm_idx, x0 = _sequence_inputs(B, T, seed=3)
     motion = DiffDrive(B_WHEEL, k_x=K[0], k_y=K[1], k_s_theta=K[2], k_theta_theta=K[3], input_var=1e-6)
     P0 = 0.05 * torch.eye(3, dtype=torch.float64)
-    fast = BatchedEKF(x0, P0)
-    general = BatchedEKF(x0, P0, num_landmarks=1)
+    fast = BatchedEKF(x0, P0, layout="batch_last")
+    general = BatchedEKF(x0, P0, layout="batch_first")
+    augmented = BatchedEKF(x0, P0, num_landmarks=1)
     xf = _run_sequence(fast, motion, u, z, mask, landmarks, lm_idx)
     xg = _run_sequence(general, motion, u, z, mask, landmarks, lm_idx)
+    xa = _run_sequence(augmented, motion, u, z, mask, landmarks, lm_idx)
     for t in range(T):
-        torch.testing.assert_close(xf[t], xg[t][:, :3], rtol=0, atol=1e-12)
-    torch.testing.assert_close(fast.P, general.P[:, :3, :3], rtol=0, atol=1e-12)
+        torch.testing.assert_close(xf[t], xg[t], rtol=0, atol=1e-12)
+        torch.testing.assert_close(xf[t], xa[t][:, :3], rtol=0, atol=1e-12)
+    torch.testing.assert_close(fast.P, general.P, rtol=0, atol=1e-12)
+    torch.testing.assert_close(fast.P, augmented.P[:, :3, :3], rtol=0, atol=1e-12)
 
 
-def test_covariance_stays_spd_over_1e5_steps() -> None:
+@pytest.mark.parametrize("layout", ["batch_first", "batch_last"])
+def test_covariance_stays_spd_over_1e5_steps(layout: str) -> None:
     """1e5 steps with intermittent updates: 250 trajectories x 400 steps, all of one batched run."""
     B, T = 250, 400
     gen = torch.Generator().manual_seed(4)
     motion = DiffDrive(B_WHEEL, k_x=1e-3, k_y=1e-3, k_s_theta=1e-3, k_theta_theta=1e-3, input_var=1e-8)
-    ekf = BatchedEKF(torch.zeros(B, 3), torch.diag(torch.tensor([1e-2, 1e-2, 1e-3])))
+    ekf = BatchedEKF(torch.zeros(B, 3), torch.diag(torch.tensor([1e-2, 1e-2, 1e-3])), layout=layout)
     u = random_inputs(gen, B, T)
     landmarks = 4.0 * torch.randn(5, 2, generator=gen, dtype=torch.float64)
     R_pos = torch.diag(torch.tensor([1e-4, 1e-6], dtype=torch.float64))  # anisotropic, very precise
@@ -232,12 +239,13 @@ def test_gate_rejects_10_sigma_outliers_and_keeps_inliers() -> None:
     assert not torch.equal(ekf.x[~outlier & d.accepted], x_before[~outlier & d.accepted])
 
 
-def test_masked_and_nan_leave_state_untouched_and_partial_is_reduced_update() -> None:
+@pytest.mark.parametrize("layout", ["batch_first", "batch_last"])
+def test_masked_and_nan_leave_state_untouched_and_partial_is_reduced_update(layout: str) -> None:
     B = 6
     gen = torch.Generator().manual_seed(6)
     P0 = torch.eye(3, dtype=torch.float64) * 0.1 + 0.02
     x0 = torch.randn(B, 3, generator=gen, dtype=torch.float64)
-    ekf = BatchedEKF(x0, P0)
+    ekf = BatchedEKF(x0, P0, layout=layout)
     z = torch.randn(B, 3, generator=gen, dtype=torch.float64)
     z[1] = float("nan")               # all missing
     z[2, 2] = float("nan")            # heading missing: a position-only update
@@ -267,10 +275,11 @@ def test_masked_and_nan_leave_state_untouched_and_partial_is_reduced_update() ->
         torch.testing.assert_close(ekf.P[b], A @ Pb @ A.T + Kg @ Rr @ Kg.T, rtol=0, atol=1e-12)
 
 
-def test_diagnostics_nis_and_log_likelihood() -> None:
+@pytest.mark.parametrize("layout", ["batch_first", "batch_last"])
+def test_diagnostics_nis_and_log_likelihood(layout: str) -> None:
     gen = torch.Generator().manual_seed(7)
     B = 3
-    ekf = BatchedEKF(torch.zeros(B, 3), 0.1 * torch.eye(3))
+    ekf = BatchedEKF(torch.zeros(B, 3), 0.1 * torch.eye(3), layout=layout)
     z = torch.randn(B, 2, generator=gen, dtype=torch.float64)
     R = torch.tensor([[0.2, 0.05], [0.05, 0.1]], dtype=torch.float64)
     S = ekf.P[:, :2, :2] + R
@@ -368,7 +377,7 @@ def test_compiled_kernels_match_eager() -> None:
     u, z, mask, landmarks, lm_idx, x0 = _sequence_inputs(B, T, seed=9)
     motion = DiffDrive(B_WHEEL, k_x=K[0], k_y=K[1], k_s_theta=K[2], k_theta_theta=K[3])
     P0 = 0.05 * torch.eye(3, dtype=torch.float64)
-    xe = _run_sequence(BatchedEKF(x0, P0), motion, u, z, mask, landmarks, lm_idx)
-    xc = _run_sequence(BatchedEKF(x0, P0, compile=True), motion, u, z, mask, landmarks, lm_idx)
+    xe = _run_sequence(BatchedEKF(x0, P0, layout="batch_last"), motion, u, z, mask, landmarks, lm_idx)
+    xc = _run_sequence(BatchedEKF(x0, P0, layout="batch_last", compile=True), motion, u, z, mask, landmarks, lm_idx)
     for t in range(T):
         torch.testing.assert_close(xe[t], xc[t], rtol=0, atol=1e-10)

@@ -1,0 +1,54 @@
+"""``ssavlad mrclam DATASET_DIR --out OUT.json``: the five localization variants (plus range-gated
+connectivity) on one MRCLAM dataset folder, all robots batched; per-robot and overall errors."""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import time
+from pathlib import Path
+
+from .. import __version__
+from .._io import atomic_write_json
+from ..config import load_yaml
+from ..evaluation.mrclam import VARIANTS, MrclamConfig, evaluate_mrclam
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dataset_dir", help="an MRCLAM dataset folder (Barcodes.dat, RobotN_*.dat, ...)")
+    p.add_argument("--out", required=True, help="output JSON file")
+    p.add_argument("--config", help="YAML overriding the defaults (sections as in configs/mrclam_defaults.yaml)")
+    p.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated subset of {','.join(VARIANTS)}")
+    p.add_argument("--progress", action="store_true", help="progress bar per filter run")
+
+
+def _git_revision() -> str | None:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                             cwd=Path(__file__).resolve().parent)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if out.returncode != 0:
+        return None
+    return out.stdout.strip() or None
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = MrclamConfig.from_mapping(load_yaml(args.config) if args.config else None)
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    bad = sorted(set(variants) - set(VARIANTS))
+    if bad:
+        raise SystemExit(f"--variants: unknown {bad}; choose from {list(VARIANTS)}")
+    t0 = time.perf_counter()
+    result = evaluate_mrclam(args.dataset_dir, cfg, variants=variants, progress=args.progress)
+    result["manifest"] = {"version": __version__, "git_revision": _git_revision(),
+                          "seconds": round(time.perf_counter() - t0, 2), "config_file": args.config}
+    atomic_write_json(args.out, result)
+    width = max(len(v) for v in variants)
+    print(f"{result['dataset']}: position error (m) vs ground truth, robots {', '.join(result['robots'])}")
+    print(f"{'variant':<{width}}  {'rmse':>7} {'mean':>7} {'median':>7} {'std':>7} {'max':>7} {'n':>7}")
+    for v in variants:
+        o = result["variants"][v]["overall"]
+        print(f"{v:<{width}}  {o['rmse']:7.3f} {o['mean']:7.3f} {o['median']:7.3f} {o['std']:7.3f} {o['max']:7.3f} {o['n']:7d}")
+    print(f"wrote {args.out}")
+    return 0

@@ -1,0 +1,164 @@
+"""Loader for the UTIAS MRCLAM datasets (Leung et al., IJRR 2011), any of Datasets 1-9.
+
+A dataset folder holds ``Barcodes.dat``, ``Landmark_Groundtruth.dat`` and, per robot N,
+``RobotN_Odometry.dat`` (t, v, omega), ``RobotN_Measurement.dat`` (t, barcode, range, bearing) and
+``RobotN_Groundtruth.dat`` (t, x, y, theta). Files are whitespace separated with ``#`` header lines
+and CRLF line endings.
+
+The measurement files name what was seen by its *barcode*; ``Barcodes.dat`` maps barcodes to subjects
+(1-5 robots, 6-20 landmarks). Sightings of other robots and of barcodes absent from ``Barcodes.dat``
+are dropped and counted in ``Dataset.stats`` (``dropped_robot_sightings``,
+``dropped_unknown_barcodes``). Landmark indices in :class:`~.types.Sightings` are positions in
+``Dataset.landmarks`` (ordered as in ``Landmark_Groundtruth.dat``); ``Dataset.landmarks.ids`` holds
+the subject numbers. Rows are sorted by time where a file is not (counted as ``resorted_rows``).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+
+from ._csv import DatasetFormatError
+from .types import Dataset, Odometry, PointSet, PoseTrack, RobotLog, Sightings
+
+__all__ = ["load_mrclam", "MRCLAM_WHEEL_BASE"]
+
+# iRobot Create (the MRCLAM robots) axle length, as in the Create drivers. The odometry is given as
+# (v, omega), so the wheel base only enters the wheel-travel noise model.
+MRCLAM_WHEEL_BASE = 0.26
+_ROBOT_FILE = re.compile(r"^Robot(\d+)_Odometry\.dat$")
+
+
+def _read_numeric(path: Path, ncols: int) -> np.ndarray:
+    """Read a whitespace-separated numeric file with ``#`` comment lines -> (N, ncols) float64.
+
+    Raises:
+        DatasetFormatError: naming the file and line of the first malformed row (wrong column
+            count, a non-number, NaN or inf), or a missing file.
+    """
+    if not path.is_file():
+        raise DatasetFormatError(f"{path}: file not found")
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise DatasetFormatError(f"{path}: not a text file ({e})") from None
+    lines = text.splitlines()  # handles CRLF
+    body = [(i + 1, ln) for i, ln in enumerate(lines) if ln.strip() and not ln.lstrip().startswith("#")]
+    tokens = " ".join(ln for _, ln in body).split()
+    data = None
+    if len(tokens) == len(body) * ncols:
+        try:
+            data = np.array(tokens, dtype=np.float64).reshape(len(body), ncols)
+        except ValueError:
+            data = None
+    if data is None or not np.isfinite(data).all():
+        for lineno, ln in body:  # slow path: find the culprit
+            parts = ln.split()
+            if len(parts) != ncols:
+                raise DatasetFormatError(f"{path}: line {lineno}: expected {ncols} columns, got {len(parts)}: {ln.strip()!r}")
+            for c, p in enumerate(parts):
+                try:
+                    v = float(p)
+                except ValueError:
+                    raise DatasetFormatError(f"{path}: line {lineno}, column {c + 1}: not a number: {p!r}") from None
+                if not np.isfinite(v):
+                    raise DatasetFormatError(f"{path}: line {lineno}, column {c + 1}: not finite: {p!r}")
+    return data if data is not None else np.zeros((0, ncols))
+
+
+def _int_column(data: np.ndarray, col: int, path: Path) -> np.ndarray:
+    vals = data[:, col]
+    ints = np.rint(vals)
+    bad = np.flatnonzero(ints != vals)
+    if bad.size:
+        raise DatasetFormatError(f"{path}: data row {bad[0] + 1}, column {col + 1}: expected an integer, got {vals[bad[0]]}")
+    return ints.astype(np.int64)
+
+
+def _time_sorted(data: np.ndarray, stats: dict[str, int]) -> np.ndarray:
+    t = data[:, 0]
+    if len(t) > 1 and bool((np.diff(t) < 0).any()):
+        order = np.argsort(t, kind="stable")
+        stats["resorted_rows"] = stats.get("resorted_rows", 0) + int((order != np.arange(len(t))).sum())
+        return data[order]
+    return data
+
+
+def load_mrclam(dataset_dir: str | os.PathLike) -> Dataset:
+    """Load an MRCLAM dataset folder.
+
+    Args:
+        dataset_dir: the folder (e.g. ``.../MRCLAM_Dataset6``).
+
+    Returns:
+        A :class:`~.types.Dataset` with one :class:`~.types.RobotLog` per robot (``"Robot1"``, ...,
+        in robot order) carrying odometry, ground truth and landmark sightings; ``landmarks`` from
+        ``Landmark_Groundtruth.dat``; ``meta`` with the wheel base, the barcode map and landmark
+        position standard deviations; ``stats`` with the dropped-row counts.
+
+    Raises:
+        DatasetFormatError: missing files (named) or malformed rows (file and line named).
+    """
+    root = Path(dataset_dir)
+    if not root.is_dir():
+        raise DatasetFormatError(f"{root}: not a directory")
+    stats = {"dropped_robot_sightings": 0, "dropped_unknown_barcodes": 0, "resorted_rows": 0}
+
+    bc_path = root / "Barcodes.dat"
+    bc = _read_numeric(bc_path, 2)
+    subjects, barcodes = _int_column(bc, 0, bc_path), _int_column(bc, 1, bc_path)
+    if len(np.unique(barcodes)) != len(barcodes):
+        raise DatasetFormatError(f"{bc_path}: barcodes are not unique")
+    barcode_to_subject = dict(zip(barcodes.tolist(), subjects.tolist()))
+
+    lm_path = root / "Landmark_Groundtruth.dat"
+    lm = _read_numeric(lm_path, 5)
+    lm_ids = _int_column(lm, 0, lm_path)
+    landmarks = PointSet(ids=lm_ids, xy=lm[:, 1:3])
+    subject_to_index = landmarks.index_of()
+
+    robot_ids = sorted(int(m.group(1)) for f in os.listdir(root) if (m := _ROBOT_FILE.match(f)))
+    if not robot_ids:
+        raise DatasetFormatError(f"{root}: no RobotN_Odometry.dat files")
+    robot_subjects = set(subjects.tolist()) - set(lm_ids.tolist())
+
+    robots = []
+    for rid in robot_ids:
+        name = f"Robot{rid}"
+        od = _time_sorted(_read_numeric(root / f"{name}_Odometry.dat", 3), stats)
+        gt = _time_sorted(_read_numeric(root / f"{name}_Groundtruth.dat", 4), stats)
+        ms_path = root / f"{name}_Measurement.dat"
+        ms = _time_sorted(_read_numeric(ms_path, 4), stats)
+        code = _int_column(ms, 1, ms_path)
+        subj = np.array([barcode_to_subject.get(c, -1) for c in code.tolist()], dtype=np.int64)
+        known = subj >= 0
+        is_robot = np.isin(subj, list(robot_subjects)) & known
+        is_landmark = np.isin(subj, lm_ids)
+        stats["dropped_unknown_barcodes"] += int((~known).sum())
+        stats["dropped_robot_sightings"] += int(is_robot.sum())
+        stats["dropped_unmapped_subjects"] = stats.get("dropped_unmapped_subjects", 0) + int(
+            (known & ~is_robot & ~is_landmark).sum())
+        keep = is_landmark
+        sightings = Sightings(
+            t=ms[keep, 0],
+            landmark=np.array([subject_to_index[s] for s in subj[keep].tolist()], dtype=np.int64),
+            range=ms[keep, 2],
+            bearing=ms[keep, 3],
+        )
+        robots.append(RobotLog(
+            name=name,
+            odometry=Odometry(t=od[:, 0], v=od[:, 1], omega=od[:, 2]),
+            ground_truth=PoseTrack(t=gt[:, 0], x=gt[:, 1], y=gt[:, 2], theta=gt[:, 3]),
+            sightings=sightings,
+        ))
+    meta = {
+        "source": "MRCLAM",
+        "units": {"length": "m", "angle": "rad", "time": "s"},
+        "wheel_base": MRCLAM_WHEEL_BASE,
+        "barcodes": {int(k): int(v) for k, v in barcode_to_subject.items()},
+        "landmark_std": lm[:, 3:5].tolist(),
+    }
+    return Dataset(name=root.name, root=root, robots=robots, landmarks=landmarks, meta=meta, stats=stats)

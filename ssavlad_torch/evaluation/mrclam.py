@@ -1,0 +1,348 @@
+"""The real-data experiment on an MRCLAM dataset: dead reckoning, the EKF with range-bearing landmark
+sightings, the landmark-centroid "WSN" fix (landmarks stand in as anchor nodes, "received" means
+"sighted"), the EKF with the centroid, and the EKF with both; plus the same with range-gated
+connectivity (a sighting counts as a received beacon only within ``gated_max_range``, as a radio
+would behave). All robots run in one batched filter call per variant.
+
+Errors are position errors against the Vicon ground truth, evaluated at the grid steps where ground
+truth exists (:meth:`~ssavlad_torch.datasets.types.PoseTrack.interp`); the centroid alone is
+evaluated at its fix times where it gives a fix (its coverage is reported).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from ..config import from_dict
+from ..datasets.mrclam import load_mrclam
+from ..datasets.types import Dataset
+from ..fusion import FilterResult, Reacquire, Stream, TimeGrid, dead_reckoning, make_grid, run_filter
+from ..motion import DiffDrive
+from ..observation import PositionFix, RangeBearing
+from ..wsn import CentroidLocalizer
+from .metrics import error_stats, position_errors
+
+__all__ = [
+    "MrclamConfig",
+    "GridConfig",
+    "MotionConfig",
+    "InitConfig",
+    "RangeBearingConfig",
+    "CentroidConfig",
+    "ReacquireConfig",
+    "VARIANTS",
+    "MrclamSetup",
+    "prepare_mrclam",
+    "run_variant",
+    "evaluate_mrclam",
+]
+
+logger = logging.getLogger(__name__)
+
+VARIANTS = (
+    "dead_reckoning",
+    "ekf_range_bearing",
+    "centroid",
+    "ekf_centroid",
+    "ekf_both",
+    "centroid_range_gated",
+    "ekf_centroid_range_gated",
+    "ekf_both_range_gated",
+)
+
+
+@dataclass
+class GridConfig:
+    dt: float = 0.05          # s per filter step
+    max_hold: float = 1.0     # s an odometry command is held across a gap
+
+
+@dataclass
+class MotionConfig:
+    """Eq. 19 coefficients (variance per metre / per radian) and wheel-travel noise."""
+
+    k_x: float = 3e-4
+    k_y: float = 3e-4
+    k_s_theta: float = 3e-2
+    k_theta_theta: float = 1e-2
+    input_var: float = 0.0
+    input_var_per_m: float = 0.0
+    wheel_base: float | None = None  # None: the dataset's meta (iRobot Create, 0.26 m)
+
+
+@dataclass
+class InitConfig:
+    sigma_xy: float = 0.05     # initial pose std (m), the pose itself from ground truth
+    sigma_theta: float = 0.05  # rad
+
+
+@dataclass
+class RangeBearingConfig:
+    sigma_range: float = 0.1           # m
+    sigma_range_per_m: float = 0.08    # m of range std per m of range
+    sigma_bearing: float = 0.01        # rad
+    gate: float | None = 0.99999       # chi-square gate probability
+    max_range: float | None = None     # ignore sightings beyond (m)
+
+
+@dataclass
+class CentroidConfig:
+    window: float = 5.0            # s: connected = sighted at least `threshold` times in the window
+    threshold: int = 1
+    min_anchors: int = 1
+    weighting: str = "none"
+    rate_hz: float = 1.0           # fixes per second fed to the EKF
+    sigma: float = 6.0             # m, std of a fix in the EKF (R = sigma^2 I): its errors are
+                                   # biased and correlated in time, so far above their spread
+    gate: float | None = None
+    gated_max_range: float = 3.0   # m, the range gate of the "_range_gated" variants
+
+
+@dataclass
+class ReacquireConfig:
+    enabled: bool = True
+    after: int = 5
+    var_xy: float = 0.25
+    var_theta: float = 0.25
+
+
+@dataclass
+class MrclamConfig:
+    """Everything the experiment uses; ``configs/mrclam_defaults.yaml`` holds the Dataset6-tuned values."""
+
+    grid: GridConfig = field(default_factory=GridConfig)
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    init: InitConfig = field(default_factory=InitConfig)
+    range_bearing: RangeBearingConfig = field(default_factory=RangeBearingConfig)
+    centroid: CentroidConfig = field(default_factory=CentroidConfig)
+    reacquire: ReacquireConfig = field(default_factory=ReacquireConfig)
+
+    @classmethod
+    def from_mapping(cls, data: dict[str, Any] | None) -> "MrclamConfig":
+        data = dict(data or {})
+        sections = {f.name: f.type for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - set(sections))
+        if unknown:
+            raise ValueError(f"mrclam config: unknown section(s) {unknown}; allowed: {sorted(sections)}")
+        kinds = {"grid": GridConfig, "motion": MotionConfig, "init": InitConfig, "range_bearing": RangeBearingConfig,
+                 "centroid": CentroidConfig, "reacquire": ReacquireConfig}
+        return cls(**{k: from_dict(kinds[k], data.get(k), k) for k in kinds})
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+@dataclass
+class MrclamSetup:
+    """The batched inputs shared by every variant.
+
+    Attributes:
+        dataset: the loaded dataset.
+        grid: the common time grid (B robots).
+        motion: the motion model.
+        x0, P0: (B, 3) initial poses (ground truth at the grid start) and (3, 3) covariance.
+        truth: (B, T, 3) ground truth at the grid steps; truth_valid (B, T).
+        sightings: (B, E) padded sighting times / landmark indices / ranges / bearings and mask.
+    """
+
+    dataset: Dataset
+    cfg: MrclamConfig
+    grid: TimeGrid
+    motion: DiffDrive
+    x0: torch.Tensor
+    P0: torch.Tensor
+    truth: torch.Tensor
+    truth_valid: torch.Tensor
+    s_t: torch.Tensor
+    s_landmark: torch.Tensor
+    s_range: torch.Tensor
+    s_bearing: torch.Tensor
+    s_valid: torch.Tensor
+
+
+def _pad_rows(rows: Sequence[np.ndarray], fill: float, dtype: torch.dtype) -> torch.Tensor:
+    E = max([len(r) for r in rows] + [1])
+    out = torch.full((len(rows), E), fill, dtype=dtype)
+    for b, r in enumerate(rows):
+        out[b, : len(r)] = torch.as_tensor(r, dtype=dtype)
+    return out
+
+
+def prepare_mrclam(dataset: Dataset, cfg: MrclamConfig) -> MrclamSetup:
+    """Grid, initial poses, ground truth and padded sightings for every robot of ``dataset``."""
+    robots = [r for r in dataset.robots if r.odometry is not None and r.ground_truth is not None]
+    if not robots:
+        raise ValueError(f"{dataset.name}: no robot has both odometry and ground truth")
+    wheel_base = cfg.motion.wheel_base or float(dataset.meta.get("wheel_base", 0.26))
+    t_start = [max(float(r.odometry.t[0]), float(r.ground_truth.t[0])) for r in robots]
+    grid = make_grid([r.odometry for r in robots], dt=cfg.grid.dt, wheel_base=wheel_base, t_start=t_start,
+                     max_hold=cfg.grid.max_hold)
+    B, T = grid.batch_size, grid.num_steps
+    truth = torch.full((B, T, 3), float("nan"), dtype=torch.float64)
+    tv = torch.zeros(B, T, dtype=torch.bool)
+    for b, r in enumerate(robots):
+        n = int(grid.valid[b].sum())
+        pose, ok = r.ground_truth.interp(grid.t[b, :n].numpy())
+        truth[b, :n] = torch.from_numpy(pose)
+        tv[b, :n] = torch.from_numpy(ok)
+    if not bool(tv[:, 0].all()):
+        raise ValueError(f"{dataset.name}: no ground truth at the grid start of some robot")
+    m = cfg.motion
+    motion = DiffDrive(wheel_base, k_x=m.k_x, k_y=m.k_y, k_s_theta=m.k_s_theta, k_theta_theta=m.k_theta_theta,
+                       input_var=m.input_var, input_var_per_m=m.input_var_per_m)
+    P0 = torch.diag(torch.tensor([cfg.init.sigma_xy**2, cfg.init.sigma_xy**2, cfg.init.sigma_theta**2],
+                                 dtype=torch.float64))
+    sights = [r.sightings for r in robots]
+    empty = np.zeros(0)
+    return MrclamSetup(
+        dataset=dataset, cfg=cfg, grid=grid, motion=motion, x0=truth[:, 0].clone(), P0=P0, truth=truth,
+        truth_valid=tv,
+        s_t=_pad_rows([s.t if s is not None else empty for s in sights], float("nan"), torch.float64),
+        s_landmark=_pad_rows([s.landmark if s is not None else empty for s in sights], -1, torch.long),
+        s_range=_pad_rows([s.range if s is not None else empty for s in sights], float("nan"), torch.float64),
+        s_bearing=_pad_rows([s.bearing if s is not None else empty for s in sights], float("nan"), torch.float64),
+        s_valid=_pad_rows([np.ones(len(s.t)) if s is not None else empty for s in sights], 0, torch.bool),
+    )
+
+
+def _range_bearing_stream(setup: MrclamSetup) -> Stream:
+    c = setup.cfg.range_bearing
+    valid = setup.s_valid.clone()
+    if c.max_range is not None:
+        valid &= setup.s_range <= c.max_range
+    sr = c.sigma_range + c.sigma_range_per_m * torch.nan_to_num(setup.s_range)
+    R = torch.zeros(*setup.s_t.shape, 2, 2, dtype=torch.float64)
+    R[..., 0, 0] = sr**2
+    R[..., 1, 1] = c.sigma_bearing**2
+    z = torch.stack([setup.s_range, setup.s_bearing], -1)
+    t = torch.where(valid, setup.s_t, torch.full_like(setup.s_t, float("nan")))
+    model = RangeBearing(torch.as_tensor(setup.dataset.landmarks.xy))
+    return Stream(name="landmarks", t=t, z=z, R=R, valid=valid, model=model, landmark=setup.s_landmark.clamp_min(0),
+                  gate=c.gate)
+
+
+def _centroid_stride(setup: MrclamSetup) -> int:
+    return max(1, int(round(1.0 / (setup.cfg.centroid.rate_hz * setup.grid.dt))))
+
+
+def centroid_fixes(setup: MrclamSetup, max_range: float | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Landmark-centroid fixes at ``rate_hz``: query times (B, Q), fixes (B, Q, 2), valid (B, Q)."""
+    c = setup.cfg.centroid
+    stride = _centroid_stride(setup)
+    q = setup.grid.t[:, ::stride]
+    qv = setup.grid.valid[:, ::stride]
+    loc = CentroidLocalizer(torch.as_tensor(setup.dataset.landmarks.xy), window=c.window, threshold=c.threshold,
+                            min_anchors=c.min_anchors, weighting=c.weighting, max_range=max_range)
+    fix = loc.localize(setup.s_t, setup.s_landmark.clamp_min(0), torch.where(qv, q, torch.full_like(q, float("nan"))),
+                       valid=setup.s_valid, ranges=torch.nan_to_num(setup.s_range, nan=float("inf")))
+    return q, fix.xy, fix.valid & qv
+
+
+def _centroid_stream(setup: MrclamSetup, max_range: float | None) -> Stream:
+    c = setup.cfg.centroid
+    q, xy, ok = centroid_fixes(setup, max_range)
+    R = torch.eye(2, dtype=torch.float64) * c.sigma**2
+    return Stream(name="centroid", t=torch.where(ok, q, torch.full_like(q, float("nan"))), z=xy, R=R, valid=ok,
+                  model=PositionFix(), gate=c.gate)
+
+
+def run_variant(
+    setup: MrclamSetup, variant: str, *, progress: bool = False
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, FilterResult | None, torch.Tensor | None]:
+    """Run one variant for all robots at once.
+
+    Returns:
+        ``(xy, truth_xy, valid, result, coverage)``: estimated and true positions (B, N, 2) at the
+        evaluation times (the grid steps; the fix times for the centroid alone), which of them to
+        score (B, N), the filter result (None for dead reckoning / centroid), and for the centroid
+        alone its coverage per robot (B,) (fraction of query times with a fix).
+    """
+    if variant not in VARIANTS:
+        raise ValueError(f"variant: expected one of {list(VARIANTS)}, got {variant!r}")
+    gated = setup.cfg.centroid.gated_max_range if variant.endswith("_range_gated") else None
+    base = variant.removesuffix("_range_gated")
+    truth = setup.truth[..., :2]
+    if base == "dead_reckoning":
+        x = dead_reckoning(setup.grid, setup.motion, setup.x0)
+        return x[..., :2], truth, setup.truth_valid, None, None
+    if base == "centroid":
+        q, xy, ok = centroid_fixes(setup, gated)
+        stride = _centroid_stride(setup)
+        tv = setup.truth_valid[:, ::stride]
+        coverage = (ok & tv).sum(1).double() / tv.sum(1).clamp_min(1).double()
+        return xy, truth[:, ::stride], ok & tv, None, coverage
+    streams = []
+    if base in ("ekf_range_bearing", "ekf_both"):
+        streams.append(_range_bearing_stream(setup))
+    if base in ("ekf_centroid", "ekf_both"):
+        streams.append(_centroid_stream(setup, gated))
+    rc = setup.cfg.reacquire
+    reacq = Reacquire(after=rc.after, var_xy=rc.var_xy, var_theta=rc.var_theta) if rc.enabled else None
+    res = run_filter(setup.grid, setup.motion, setup.x0, setup.P0, streams, reacquire=reacq, record_cov=False,
+                     progress=progress)
+    return res.x[..., :2], truth, setup.truth_valid, res, None
+
+
+def _stats_dict(st: dict[str, torch.Tensor], b: int | None) -> dict[str, float]:
+    out = {}
+    for k, v in st.items():
+        val = v if b is None else v[b]
+        out[k] = int(val) if k == "n" else float(val)
+    return out
+
+
+def evaluate_mrclam(
+    dataset: Dataset | str | Path,
+    cfg: MrclamConfig | None = None,
+    *,
+    variants: Sequence[str] = VARIANTS,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Run the variants on one MRCLAM dataset; per-robot and overall (pooled) error statistics.
+
+    Returns:
+        A JSON-serialisable dict: ``dataset``, ``robots``, ``config``, ``loader_stats``,
+        ``variants[name] = {"overall": stats, "per_robot": {robot: stats}, ...}`` where stats are
+        ``rmse, mean, median, std, max, n`` (m), plus filter counts and timings.
+    """
+    cfg = cfg or MrclamConfig()
+    if not isinstance(dataset, Dataset):
+        dataset = load_mrclam(dataset)
+    setup = prepare_mrclam(dataset, cfg)
+    names = [r.name for r in dataset.robots if r.odometry is not None and r.ground_truth is not None]
+    out: dict[str, Any] = {
+        "dataset": dataset.name,
+        "robots": names,
+        "config": cfg.to_dict(),
+        "loader_stats": dict(dataset.stats),
+        "grid": {"steps": setup.grid.num_steps, "dt": setup.grid.dt, **setup.grid.stats},
+        "variants": {},
+    }
+    for v in variants:
+        t0 = time.perf_counter()
+        xy, truth, valid, res, coverage = run_variant(setup, v, progress=progress)
+        err, ok = position_errors(xy, truth, valid)
+        per = error_stats(err, ok, dim=-1)
+        entry: dict[str, Any] = {
+            "overall": _stats_dict(error_stats(err, ok, dim=None), None),
+            "per_robot": {n: _stats_dict(per, b) for b, n in enumerate(names)},
+            "seconds": round(time.perf_counter() - t0, 3),
+        }
+        if coverage is not None:
+            entry["coverage"] = {n: float(coverage[b]) for b, n in enumerate(names)}
+        if res is not None:
+            entry["filter"] = {
+                s: {k: [int(c) for c in val] for k, val in cnt.items()} for s, cnt in res.counts.items()
+            }
+            entry["filter"]["reacquisitions"] = [int(c) for c in res.reacquisitions]
+        out["variants"][v] = entry
+        logger.info("%s: %s RMSE %.3f m", dataset.name, v, entry["overall"]["rmse"])
+    return out

@@ -1,0 +1,529 @@
+"""Fusion runner: odometry on a common time grid, measurement streams binned onto it, one batched EKF.
+
+1. :func:`make_grid` integrates each trajectory's odometry into wheel travels per grid step of
+   ``dt`` seconds and pads the trajectories to a common length with a validity mask.
+2. A :class:`Stream` holds time-stamped measurements of one source for every trajectory (position
+   fixes from vision retrieval or the WSN centroid, pose fixes, landmark sightings), each with its
+   own covariance. Events are binned onto the grid: an event at time ``t`` is applied at the end of
+   the step that contains it (the first grid time >= ``t``); several events of a stream in one step
+   become "slots", applied one after the other.
+3. :func:`run_filter` runs the :class:`~ssavlad_torch.ekf.BatchedEKF` over all trajectories at once
+   (seeds are just more trajectories: :meth:`TimeGrid.repeat`, :meth:`Stream.repeat`), and returns
+   the pose estimates, covariances and per-stream diagnostics (NIS, accepted / rejected counts), plus
+   the landmark estimates in EKF-SLAM mode.
+4. Per-source :class:`Perturbation` switches a source off, drops a fraction of its events, or
+   corrupts a fraction with outliers (seeded), to test the robustness claim.
+
+A heading loss (a long stretch without landmarks, after which the gate rejects the true sightings)
+is handled by :class:`Reacquire`: after ``after`` consecutive gate rejections the pose covariance is
+inflated so the next measurements are accepted again.
+
+Shapes: B trajectories, T grid steps, S slots per step, m measurement components, L landmarks.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field, replace
+from typing import Mapping, Sequence
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ._checks import as_tensor, check_choice, check_shape
+from .datasets.types import Odometry
+from .ekf import BatchedEKF
+from .motion import DiffDrive, travels_from_velocity
+from .observation import ObservationModel
+
+__all__ = [
+    "TimeGrid",
+    "make_grid",
+    "Stream",
+    "Perturbation",
+    "Reacquire",
+    "FilterResult",
+    "run_filter",
+    "dead_reckoning",
+    "bin_times",
+]
+
+logger = logging.getLogger(__name__)
+
+
+# -- time grid --------------------------------------------------------------------------------------
+@dataclass
+class TimeGrid:
+    """A common time grid for B trajectories.
+
+    Attributes:
+        t: (B, T) float64 time of each grid step (s); step k covers ``(t[k-1], t[k]]``; NaN padding.
+        u: (B, T, 2) wheel travels (S_L, S_R) over each step (m); step 0 has none (initial state).
+        valid: (B, T) bool, False on padding.
+        dt: step length (s).
+        wheel_base: b (m) used to convert (v, omega) odometry to wheel travels.
+        stats: what integration repaired, e.g. ``capped_gaps`` (odometry gaps longer than
+            ``max_hold`` across which the robot is taken to stand still).
+    """
+
+    t: torch.Tensor
+    u: torch.Tensor
+    valid: torch.Tensor
+    dt: float
+    wheel_base: float
+    stats: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def batch_size(self) -> int:
+        return self.t.shape[0]
+
+    @property
+    def num_steps(self) -> int:
+        return self.t.shape[1]
+
+    def repeat(self, n: int) -> "TimeGrid":
+        """The grid of ``n`` copies of every trajectory (trajectory-major: copy c of trajectory b
+        is row ``b * n + c``), e.g. for seeds."""
+        return replace(self, t=self.t.repeat_interleave(n, 0), u=self.u.repeat_interleave(n, 0),
+                       valid=self.valid.repeat_interleave(n, 0))
+
+
+def make_grid(
+    odometry: Sequence[Odometry],
+    *,
+    dt: float,
+    wheel_base: float,
+    t_start: Sequence[float] | None = None,
+    t_end: Sequence[float] | None = None,
+    max_hold: float = 1.0,
+    device: torch.device | str | None = None,
+) -> TimeGrid:
+    """Integrate velocity odometry onto a grid of ``dt`` seconds, one row per trajectory.
+
+    Commands are piecewise constant: ``v[i], omega[i]`` hold from ``t[i]`` to ``t[i+1]`` (at most
+    ``max_hold`` s, then the robot is taken to stand still). The travel of a step is the integral of
+    the commands over it, converted to wheel travels with :func:`~ssavlad_torch.motion.travels_from_velocity`.
+
+    Args:
+        odometry: one :class:`~ssavlad_torch.datasets.types.Odometry` per trajectory.
+        dt: grid step (s), > 0.
+        wheel_base: b (m).
+        t_start, t_end: per-trajectory grid start / end (default: first / last odometry time).
+        max_hold: the longest time (s) a command is held.
+        device: where the grid tensors live.
+
+    Returns:
+        A :class:`TimeGrid` (float64).
+    """
+    if not dt > 0:
+        raise ValueError(f"dt: expected > 0, got {dt}")
+    B = len(odometry)
+    if B == 0:
+        raise ValueError("odometry: need at least one trajectory")
+    rows_t, rows_u = [], []
+    capped = 0
+    for b, od in enumerate(odometry):
+        if len(od) < 2:
+            raise ValueError(f"odometry[{b}]: need at least 2 samples, got {len(od)}")
+        t = od.t
+        if bool((np.diff(t) < 0).any()):
+            raise ValueError(f"odometry[{b}]: times are not sorted")
+        t0 = float(t[0]) if t_start is None else float(t_start[b])
+        t1 = float(t[-1]) if t_end is None else float(t_end[b])
+        if not t1 > t0:
+            raise ValueError(f"trajectory {b}: grid end {t1} is not after its start {t0}")
+        K = int(math.floor((t1 - t0) / dt + 1e-9)) + 1
+        g = t0 + dt * np.arange(K)
+        hold = np.minimum(np.diff(t), max_hold)
+        capped += int((np.diff(t) > max_hold).sum())
+        cs = np.concatenate([[0.0], np.cumsum(od.v[:-1] * hold)])
+        cw = np.concatenate([[0.0], np.cumsum(od.omega[:-1] * hold)])
+        j = np.clip(np.searchsorted(t, g, side="right") - 1, 0, len(t) - 1)
+        since = np.clip(g - t[j], 0.0, max_hold)
+        before = g < t[0]
+        S = np.where(before, 0.0, cs[j] + od.v[j] * since)
+        W = np.where(before, 0.0, cw[j] + od.omega[j] * since)
+        dS = np.diff(S, prepend=S[0])
+        dW = np.diff(W, prepend=W[0])
+        rows_t.append(g)
+        rows_u.append(travels_from_velocity(torch.from_numpy(dS), torch.from_numpy(dW), 1.0, wheel_base))
+    T = max(len(g) for g in rows_t)
+    tt = torch.full((B, T), float("nan"), dtype=torch.float64)
+    uu = torch.zeros(B, T, 2, dtype=torch.float64)
+    valid = torch.zeros(B, T, dtype=torch.bool)
+    for b, (g, u) in enumerate(zip(rows_t, rows_u)):
+        tt[b, : len(g)] = torch.from_numpy(g)
+        uu[b, : len(g)] = u
+        valid[b, : len(g)] = True
+    return TimeGrid(t=tt.to(device), u=uu.to(device), valid=valid.to(device), dt=float(dt),
+                    wheel_base=float(wheel_base), stats={"capped_gaps": capped})
+
+
+def bin_times(grid: TimeGrid, t: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Grid step of each event: the first step whose time is >= the event time (B, E) long, -1 for
+    invalid events and events outside a trajectory's grid."""
+    g = torch.where(grid.valid, grid.t, torch.full_like(grid.t, float("inf")))
+    t = t.to(device=g.device, dtype=torch.float64)
+    safe = torch.where(valid, t, torch.zeros_like(t))
+    k = torch.searchsorted(g.contiguous(), safe.contiguous(), side="left")
+    n = grid.valid.sum(1, keepdim=True)
+    inside = valid & (safe >= g[:, :1]) & (k < n)
+    return torch.where(inside, k, torch.full_like(k, -1))
+
+
+# -- measurement streams ----------------------------------------------------------------------------
+def _pad(seqs: Sequence, name: str, trailing: tuple[int, ...], dtype: torch.dtype, fill: float) -> torch.Tensor:
+    arrs = [torch.as_tensor(np.asarray(s) if not torch.is_tensor(s) else s).to(dtype) for s in seqs]
+    for b, a in enumerate(arrs):
+        if tuple(a.shape[1:]) != trailing:
+            raise ValueError(f"{name}[{b}]: expected shape (E, {', '.join(map(str, trailing))}), got {tuple(a.shape)}"
+                             if trailing else f"{name}[{b}]: expected shape (E,), got {tuple(a.shape)}")
+    E = max([a.shape[0] for a in arrs] + [0])
+    out = torch.full((len(arrs), E, *trailing), fill, dtype=dtype)
+    for b, a in enumerate(arrs):
+        out[b, : a.shape[0]] = a
+    return out
+
+
+@dataclass
+class Stream:
+    """Time-stamped measurements of one source, for every trajectory (padded).
+
+    Build with :meth:`from_lists` (one array per trajectory). ``model`` is the observation model
+    (:class:`~ssavlad_torch.observation.PositionFix` for vision / WSN fixes, ``PoseFix``,
+    ``RangeBearing`` or ``LandmarkPose`` for sightings, with a known map or in SLAM mode).
+
+    Attributes:
+        name: the source's name (``"wsn"``, ``"vision"``, ``"landmarks"``), keys the diagnostics.
+        t: (B, E) event times (s).
+        z: (B, E, m) measurements (NaN components are missing).
+        R: (m, m) shared or (B, E, m, m) per-event covariance.
+        valid: (B, E) bool.
+        model: the observation model.
+        landmark: (B, E) landmark index for landmark models, else None.
+        gate: chi-square gate probability for this stream, or None.
+    """
+
+    name: str
+    t: torch.Tensor
+    z: torch.Tensor
+    R: torch.Tensor
+    valid: torch.Tensor
+    model: ObservationModel
+    landmark: torch.Tensor | None = None
+    gate: float | None = None
+
+    @classmethod
+    def from_lists(
+        cls,
+        name: str,
+        t: Sequence,
+        z: Sequence,
+        R,
+        model: ObservationModel,
+        *,
+        landmark: Sequence | None = None,
+        gate: float | None = None,
+    ) -> "Stream":
+        """Pad per-trajectory arrays: ``t[b]`` (E_b,), ``z[b]`` (E_b, m), ``landmark[b]`` (E_b,);
+        ``R`` is (m, m) or a list of (E_b, m, m)."""
+        m = model.dim
+        tt = _pad(t, f"{name}.t", (), torch.float64, float("nan"))
+        zz = _pad(z, f"{name}.z", (m,), torch.float64, float("nan"))
+        if zz.shape[:2] != tt.shape:
+            raise ValueError(f"{name}: t and z differ in length per trajectory")
+        valid = ~torch.isnan(tt)
+        lens = valid.sum(1)
+        valid = torch.arange(tt.shape[1])[None, :] < lens[:, None]
+        if torch.is_tensor(R) or np.ndim(R) == 2:
+            RR = as_tensor(np.asarray(R) if not torch.is_tensor(R) else R, f"{name}.R", dtype=torch.float64)
+            check_shape(RR, f"{name}.R", (m, m))
+        else:
+            RR = _pad(R, f"{name}.R", (m, m), torch.float64, 0.0)
+        lm = None
+        if model.uses_landmark:
+            if landmark is None:
+                raise ValueError(f"{name}: {type(model).__name__} needs landmark indices")
+            lm = _pad(landmark, f"{name}.landmark", (), torch.long, -1)
+        return cls(name=name, t=tt, z=zz, R=RR, valid=valid, model=model, landmark=lm, gate=gate)
+
+    @property
+    def per_event_R(self) -> bool:
+        return self.R.ndim == 4
+
+    def repeat(self, n: int) -> "Stream":
+        """``n`` copies of every trajectory, matching :meth:`TimeGrid.repeat`."""
+        rep = lambda a: None if a is None else a.repeat_interleave(n, 0)  # noqa: E731
+        return replace(self, t=rep(self.t), z=rep(self.z), valid=rep(self.valid), landmark=rep(self.landmark),
+                       R=rep(self.R) if self.per_event_R else self.R)
+
+
+@dataclass(frozen=True)
+class Perturbation:
+    """Per-source corruption for robustness tests (seeded by :func:`run_filter`'s ``seed``).
+
+    Attributes:
+        enabled: False switches the source off.
+        drop_rate: fraction of events dropped at random.
+        outlier_rate: fraction of (kept) events corrupted by additive noise.
+        outlier_std: standard deviation of that noise per component (a float or one per component);
+            e.g. 5 m on a position fix.
+    """
+
+    enabled: bool = True
+    drop_rate: float = 0.0
+    outlier_rate: float = 0.0
+    outlier_std: float | tuple[float, ...] = 5.0
+
+    def __post_init__(self) -> None:
+        for name in ("drop_rate", "outlier_rate"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"Perturbation.{name}: expected in [0, 1], got {v}")
+
+
+@dataclass(frozen=True)
+class Reacquire:
+    """Re-acquisition after a heading loss: once a trajectory's gated measurements have been
+    rejected ``after`` times in a row (accepted ones reset the count), its pose covariance is
+    inflated by ``diag(var_xy, var_xy, var_theta)`` so the next measurements pass the gate.
+    """
+
+    after: int = 5
+    var_xy: float = 0.25
+    var_theta: float = 0.25
+
+    def __post_init__(self) -> None:
+        if self.after < 1:
+            raise ValueError(f"Reacquire.after: expected >= 1, got {self.after}")
+
+
+@dataclass
+class FilterResult:
+    """Output of :func:`run_filter`.
+
+    Attributes:
+        t: (B, T) grid times; valid (B, T) its mask.
+        x: (B, T, 3) pose estimates after the updates of each step.
+        P: (B, T, 3, 3) pose covariances (None unless ``record_cov``).
+        nis: per stream, (B, T, S) NIS of each slot (NaN where none).
+        accepted: per stream, (B, T, S) bool.
+        counts: per stream, a dict of (B,) long tensors: ``events`` (given), ``off`` (source
+            switched off), ``dropped`` (perturbation), ``corrupted`` (perturbation), ``outside``
+            (no grid step), ``applied`` (reached the filter), ``accepted``, ``rejected`` (gate or a
+            failed Cholesky), ``missing`` (nothing present, e.g. an uninitialised SLAM landmark's
+            first sighting).
+        reacquisitions: (B,) how often :class:`Reacquire` inflated each trajectory.
+        landmarks, landmark_cov, landmark_initialized: SLAM estimates (B, L, 2), (B, L, 2, 2),
+            (B, L); None without SLAM.
+        filter: the final :class:`~ssavlad_torch.ekf.BatchedEKF`.
+    """
+
+    t: torch.Tensor
+    valid: torch.Tensor
+    x: torch.Tensor
+    P: torch.Tensor | None
+    nis: dict[str, torch.Tensor]
+    accepted: dict[str, torch.Tensor]
+    counts: dict[str, dict[str, torch.Tensor]]
+    reacquisitions: torch.Tensor
+    landmarks: torch.Tensor | None
+    landmark_cov: torch.Tensor | None
+    landmark_initialized: torch.Tensor | None
+    filter: BatchedEKF
+
+
+@dataclass
+class _Binned:
+    stream: Stream
+    z: torch.Tensor           # (B, T, S, m)
+    R: torch.Tensor           # (m, m) or (B, T, S, m, m)
+    landmark: torch.Tensor | None  # (B, T, S)
+    has: torch.Tensor         # (B, T, S)
+    n_slots: np.ndarray       # (T,) slots used at each step (max over trajectories)
+    counts: dict[str, torch.Tensor]
+
+
+def _perturb(stream: Stream, p: Perturbation | None, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, dict]:
+    """Apply a perturbation: returns the (possibly corrupted) z, the kept-event mask and counts."""
+    valid, z = stream.valid, stream.z
+    zeros = torch.zeros(valid.shape[0], dtype=torch.long)
+    counts = {"events": valid.sum(1), "off": zeros.clone(), "dropped": zeros.clone(), "corrupted": zeros.clone()}
+    if p is None:
+        return z, valid, counts
+    if not p.enabled:
+        counts["off"] = valid.sum(1)
+        return z, torch.zeros_like(valid), counts
+    keep = valid
+    if p.drop_rate > 0:
+        drop = (torch.rand(valid.shape, generator=gen, dtype=torch.float64) < p.drop_rate) & valid
+        counts["dropped"] = drop.sum(1)
+        keep = valid & ~drop
+    if p.outlier_rate > 0:
+        bad = (torch.rand(valid.shape, generator=gen, dtype=torch.float64) < p.outlier_rate) & keep
+        std = torch.as_tensor(p.outlier_std, dtype=torch.float64).expand(z.shape[-1])
+        noise = torch.randn(z.shape, generator=gen, dtype=torch.float64) * std
+        z = torch.where(bad[..., None], z + noise, z)
+        for d in stream.model.angle_dims:  # keep corrupted angles in range
+            z[..., d] = torch.atan2(torch.sin(z[..., d]), torch.cos(z[..., d]))
+        counts["corrupted"] = bad.sum(1)
+    return z, keep, counts
+
+
+def _bin(grid: TimeGrid, stream: Stream, p: Perturbation | None, gen: torch.Generator) -> _Binned:
+    B, T = grid.batch_size, grid.num_steps
+    if stream.t.shape[0] != B:
+        raise ValueError(f"stream {stream.name!r}: has {stream.t.shape[0]} trajectories, the grid {B}")
+    z, keep, counts = _perturb(stream, p, gen)
+    step = bin_times(grid, stream.t, keep.to(grid.t.device)).cpu()
+    counts["outside"] = (keep & (step < 0)).sum(1)
+    use = step >= 0
+    m = stream.model.dim
+    # Slot = rank of the event among its trajectory's events in the same step.
+    b_idx = torch.arange(B)[:, None].expand_as(step)
+    key = torch.where(use, b_idx * (T + 1) + step, torch.full_like(step, B * (T + 1)))
+    flat = key.reshape(-1)
+    order = torch.argsort(flat, stable=True)
+    sk = flat[order]
+    first = torch.searchsorted(sk, sk, side="left")
+    rank = torch.empty_like(flat)
+    rank[order] = torch.arange(flat.numel()) - first
+    slot = rank.reshape(step.shape)
+    S = int(slot[use].max()) + 1 if bool(use.any()) else 0
+    bb, ee = use.nonzero(as_tuple=True)
+    kk, ss = step[bb, ee], slot[bb, ee]
+    zb = torch.full((B, T, S, m), float("nan"), dtype=torch.float64)
+    zb[bb, kk, ss] = z[bb, ee]
+    has = torch.zeros(B, T, S, dtype=torch.bool)
+    has[bb, kk, ss] = True
+    if stream.per_event_R:
+        Rb = torch.zeros(B, T, S, m, m, dtype=torch.float64)
+        Rb[..., range(m), range(m)] = 1.0
+        Rb[bb, kk, ss] = stream.R[bb, ee]
+    else:
+        Rb = stream.R
+    lm = None
+    if stream.landmark is not None:
+        lm = torch.zeros(B, T, S, dtype=torch.long)
+        lm[bb, kk, ss] = stream.landmark[bb, ee]
+    n_slots = has.any(0).sum(-1).numpy() if S else np.zeros(T, dtype=np.int64)
+    counts["applied"] = use.sum(1)
+    return _Binned(stream, zb, Rb, lm, has, n_slots, counts)
+
+
+def run_filter(
+    grid: TimeGrid,
+    motion: DiffDrive,
+    x0: torch.Tensor,
+    P0: torch.Tensor,
+    streams: Sequence[Stream] = (),
+    *,
+    perturb: Mapping[str, Perturbation] | None = None,
+    seed: int = 0,
+    num_landmarks: int = 0,
+    reacquire: Reacquire | None = None,
+    record_cov: bool = True,
+    dtype: torch.dtype = torch.float64,
+    device: torch.device | str | None = None,
+    layout: str = "auto",
+    compile: bool = False,
+    progress: bool = False,
+) -> FilterResult:
+    """Run the batched EKF over every trajectory of ``grid`` with the given measurement streams.
+
+    Each step: predict with the step's wheel travels (Eq. 12), then the updates of each stream's
+    slots in the order the streams are given (Eq. 13, gated per stream).
+
+    Args:
+        grid: from :func:`make_grid` (B trajectories, T steps).
+        motion: the motion model.
+        x0: (B, 3) initial poses; P0: (B, 3, 3) or (3, 3).
+        streams: measurement sources (:class:`Stream`), each with B trajectories.
+        perturb: per stream name, a :class:`Perturbation`.
+        seed: seeds the perturbations.
+        num_landmarks: EKF-SLAM state size (streams whose model is in SLAM mode need it).
+        reacquire: heading-loss handling (None: off).
+        record_cov: keep the pose covariance of every step.
+        dtype, device, layout, compile: of the filter (:class:`~ssavlad_torch.ekf.BatchedEKF`).
+        progress: show a tqdm bar over time steps.
+
+    Returns:
+        :class:`FilterResult`.
+    """
+    names = [s.name for s in streams]
+    if len(set(names)) != len(names):
+        raise ValueError(f"streams: names must be unique, got {names}")
+    for k in (perturb or {}):
+        check_choice(k, "perturb", names)
+    if any(s.model.in_state for s in streams) and num_landmarks == 0:
+        raise ValueError("num_landmarks: a stream's model is in SLAM mode; give the number of landmarks")
+    gen = torch.Generator().manual_seed(int(seed))
+    binned = [_bin(grid, s, (perturb or {}).get(s.name), gen) for s in streams]
+    dev = torch.device(device) if device is not None else grid.t.device
+    B, T = grid.batch_size, grid.num_steps
+    ekf = BatchedEKF(as_tensor(x0, "x0"), P0, num_landmarks=num_landmarks, dtype=dtype, device=dev, layout=layout,
+                     compile=compile)
+    u = grid.u.to(device=dev, dtype=dtype)
+    valid = grid.valid.to(dev)
+    all_valid = grid.valid.all(0).cpu().numpy()
+    for bs in binned:
+        bs.z, bs.has = bs.z.to(device=dev, dtype=dtype), bs.has.to(dev)
+        bs.R = bs.R.to(device=dev, dtype=dtype)
+        if bs.landmark is not None:
+            bs.landmark = bs.landmark.to(dev)
+    nis = {bs.stream.name: torch.full(bs.has.shape, float("nan"), dtype=dtype, device=dev) for bs in binned}
+    acc = {bs.stream.name: torch.zeros(bs.has.shape, dtype=torch.bool, device=dev) for bs in binned}
+    rejected_run = torch.zeros(B, dtype=torch.long, device=dev)
+    reacq = torch.zeros(B, dtype=torch.long, device=dev)
+    if reacquire is not None:
+        Q_re = torch.diag(torch.tensor([reacquire.var_xy, reacquire.var_xy, reacquire.var_theta], dtype=dtype))
+    xs, Ps = [], []
+    for k in tqdm(range(T), disable=not progress, desc="filter", unit="step"):
+        if k > 0:
+            ekf.predict(motion, u[:, k], None if all_valid[k] else valid[:, k])
+        for bs in binned:
+            for s in range(int(bs.n_slots[k])):
+                R = bs.R if not bs.stream.per_event_R else bs.R[:, k, s]
+                lm = None if bs.landmark is None else bs.landmark[:, k, s]
+                d = ekf.update(bs.z[:, k, s], bs.stream.model, R, bs.has[:, k, s], gate=bs.stream.gate,
+                               landmark=lm, diagnostics=True)
+                nis[bs.stream.name][:, k, s] = d.nis
+                acc[bs.stream.name][:, k, s] = d.accepted
+                if reacquire is not None and bs.stream.gate is not None:
+                    rej = d.active & ~d.accepted
+                    rejected_run = torch.where(d.accepted, torch.zeros_like(rejected_run), rejected_run + rej.long())
+                    trig = rejected_run >= reacquire.after
+                    if bool(trig.any()):
+                        ekf.add_pose_noise(Q_re, trig)
+                        reacq = reacq + trig.long()
+                        rejected_run = torch.where(trig, torch.zeros_like(rejected_run), rejected_run)
+        xs.append(ekf.x[:, :3].clone())
+        if record_cov:
+            Ps.append(ekf.P[:, :3, :3].clone())
+    counts = {}
+    for bs in binned:
+        c = {k: v.to(dev) for k, v in bs.counts.items()}
+        name = bs.stream.name
+        present = bs.has & ~torch.isnan(bs.z).all(-1)
+        c["accepted"] = acc[name].sum((1, 2))
+        c["rejected"] = (present & ~acc[name] & ~torch.isnan(nis[name])).sum((1, 2))
+        c["missing"] = (bs.has & torch.isnan(nis[name])).sum((1, 2))
+        counts[name] = c
+    lms = lcov = linit = None
+    if num_landmarks:
+        lms, lcov = ekf.landmarks()
+        linit = ekf.initialized.clone()
+    x = torch.stack(xs, 1)
+    return FilterResult(
+        t=grid.t.to(dev), valid=valid, x=x, P=torch.stack(Ps, 1) if record_cov else None, nis=nis, accepted=acc,
+        counts=counts, reacquisitions=reacq, landmarks=lms, landmark_cov=lcov, landmark_initialized=linit, filter=ekf,
+    )
+
+
+def dead_reckoning(grid: TimeGrid, motion: DiffDrive, x0: torch.Tensor) -> torch.Tensor:
+    """Odometry alone from ``x0`` (B, 3): poses (B, T, 3) at the grid steps (closed form)."""
+    x0 = as_tensor(x0, "x0", dtype=torch.float64, device=grid.u.device)
+    check_shape(x0, "x0", ("B", 3), B=grid.batch_size)
+    return motion.pose_trajectory(x0, grid.u[:, 1:])
