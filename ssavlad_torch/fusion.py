@@ -33,7 +33,7 @@ import torch
 from tqdm import tqdm
 
 from ._checks import as_tensor, check_choice, check_shape
-from .datasets.types import Odometry
+from .datasets.types import Odometry, Sightings
 from .ekf import BatchedEKF
 from .motion import DiffDrive, travels_from_velocity
 from .observation import ObservationModel
@@ -248,6 +248,38 @@ class Stream:
                 raise ValueError(f"{name}: {type(model).__name__} needs landmark indices")
             lm = _pad(landmark, f"{name}.landmark", (), torch.long, -1)
         return cls(name=name, t=tt, z=zz, R=RR, valid=valid, model=model, landmark=lm, gate=gate)
+
+    @classmethod
+    def from_sightings(
+        cls,
+        name: str,
+        sightings: Sequence[Sightings | None],
+        model: ObservationModel,
+        R,
+        *,
+        gate: float | None = None,
+    ) -> "Stream":
+        """A landmark stream from per-trajectory :class:`~ssavlad_torch.datasets.types.Sightings`.
+
+        For a 2-component model (:class:`~ssavlad_torch.observation.RangeBearing`) ``z`` is
+        (range, bearing); for a 3-component one (:class:`~ssavlad_torch.observation.LandmarkPose`,
+        Eq. 20) it is the landmark's position in the robot frame ``r (cos b, sin b)`` and
+        ``rel_theta`` (NaN where the sensor gives none: that component is then missing).
+        """
+        if model.dim not in (2, 3) or not model.uses_landmark:
+            raise ValueError(f"model: expected RangeBearing or LandmarkPose, got {model!r}")
+        ts, zs, ls = [], [], []
+        for s in sightings:
+            if s is None:
+                s = Sightings(t=np.zeros(0), landmark=np.zeros(0, np.int64), range=np.zeros(0), bearing=np.zeros(0))
+            if model.dim == 2:
+                z = np.stack([s.range, s.bearing], 1)
+            else:
+                z = np.stack([s.range * np.cos(s.bearing), s.range * np.sin(s.bearing), s.rel_theta], 1)
+            ts.append(s.t)
+            zs.append(z)
+            ls.append(s.landmark)
+        return cls.from_lists(name, ts, zs, R, model, landmark=ls, gate=gate)
 
     @property
     def per_event_R(self) -> bool:

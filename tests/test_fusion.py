@@ -220,3 +220,17 @@ def test_per_event_covariance_and_stream_errors() -> None:
         Stream.from_lists("gps", [np.zeros(3)], [np.zeros((3, 3))], np.eye(2), PositionFix())
     with pytest.raises(ValueError, match="unique"):
         run_filter(grid, MOTION, torch.zeros(1, 3), P0, [s2, s2])
+
+
+def test_stream_from_sightings_both_models() -> None:
+    from ssavlad_torch.datasets.types import Sightings
+    from ssavlad_torch.observation import LandmarkPose
+
+    s = Sightings(t=np.array([1.0, 2.0]), landmark=np.array([0, 1]), range=np.array([2.0, 1.0]),
+                  bearing=np.array([0.0, math.pi / 2]), rel_theta=np.array([0.3, np.nan]))
+    rb = Stream.from_sightings("lm", [s, None], RangeBearing(torch.zeros(2, 2)), np.eye(2))
+    assert rb.z.shape == (2, 2, 2) and rb.valid.tolist() == [[True, True], [False, False]]
+    torch.testing.assert_close(rb.z[0], torch.tensor([[2.0, 0.0], [1.0, math.pi / 2]], dtype=torch.float64))
+    lp = Stream.from_sightings("lm", [s], LandmarkPose(torch.zeros(2, 3)), np.eye(3))
+    torch.testing.assert_close(lp.z[0, :, :2], torch.tensor([[2.0, 0.0], [0.0, 1.0]], dtype=torch.float64))
+    assert math.isnan(float(lp.z[0, 1, 2])) and lp.landmark[0].tolist() == [0, 1]
