@@ -100,7 +100,9 @@ def main() -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--batch-sizes", default="1,1000,100000")
     p.add_argument("--filterpy-steps", type=int, default=3000)
-    p.add_argument("--traj-steps", type=float, default=5e6, help="timed trajectory-steps per batch size (>= 20 steps)")
+    p.add_argument("--traj-steps", type=float, default=5e6,
+                   help="timed trajectory-steps per batch size (20 to --max-steps filter steps)")
+    p.add_argument("--max-steps", type=int, default=2000, help="most timed filter steps per batch size")
     p.add_argument("--no-compile", action="store_true", help="skip the torch.compile runs")
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     p.add_argument("--json", help="also write the figures here")
@@ -113,7 +115,7 @@ def main() -> None:
     rows = []
     for compile in ([False] if args.no_compile else [False, True]):
         for B in sizes:
-            steps = max(20, int(args.traj_steps / B))
+            steps = min(args.max_steps, max(20, int(args.traj_steps / B)))
             rate, warm = torch_steps_per_s(B, steps, device, compile, warmup=3 if not compile else 5)
             rows.append({"B": B, "compile": compile, "steps": steps, "steps_per_s": rate, "ratio": rate / fp,
                          "warmup_s": warm})

@@ -119,8 +119,11 @@ def _motion_terms(motion, xv: torch.Tensor, u: torch.Tensor):
     return list(motion.f(xv, u).unbind(1)), sm.entries(motion.jacobians(xv, u)[0]), sm.entries(motion.noise(xv, u))
 
 
-def _predict_kernel(motion, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor, Q_add: torch.Tensor | None):
-    """x (3, B), P (3, 3, B), u (B, k) -> new x (3, B), P (3, 3, B): ``F P F^T + Q`` (Eq. 12)."""
+def _predict_kernel(motion, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor, Q_add: torch.Tensor | None,
+                    mask: torch.Tensor | None):
+    """x (3, B), P (3, 3, B), u (B, k) -> new x (3, B), P (3, 3, B): ``F P F^T + Q`` (Eq. 12);
+    trajectories where ``mask`` (B,) is False keep their entries (selected entry by entry, so a
+    compiled kernel stays one pass)."""
     pose, Fe, Qe = _motion_terms(motion, x.T, u)
     if Q_add is not None:
         Qa = sm.entries(Q_add)
@@ -129,26 +132,42 @@ def _predict_kernel(motion, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor, Q
     FPFt = sm.mm_sym(sm.mm(Fe, Pe), sm.transpose(Fe))
     # Upper triangle of F P F^T + Q, mirrored: exactly symmetric.
     up = [[sm.add(FPFt[i][j], Qe[i][j]) for j in range(POSE_DIM)] for i in range(POSE_DIM)]
+    if mask is not None:
+        pose = [torch.where(mask, p, x[j]) for j, p in enumerate(pose)]
+        up = [[torch.where(mask, up[i][j], Pe[i][j]) if j >= i else 0.0 for j in range(POSE_DIM)]
+              for i in range(POSE_DIM)]
     P_new = sm.batch_matrix([[up[min(i, j)][max(i, j)] for j in range(POSE_DIM)] for i in range(POSE_DIM)],
                             x[0]).permute(1, 2, 0)
     return torch.stack(pose), P_new
 
 
 def _update_kernel(model, landmark, x: torch.Tensor, P: torch.Tensor, z: torch.Tensor, R: torch.Tensor,
-                   act: torch.Tensor | None, want_factors: bool):
-    """Joseph update on batch-last storage. ``act`` (B, m) float presence, None when all present.
+                   present: torch.Tensor, dense: bool, thr: torch.Tensor | None, select: bool,
+                   want_factors: bool):
+    """Joseph update on batch-last storage.
 
-    Returns new x (n, B), new P (n, n, B), innovation (B, m), nis (B,), Cholesky ok (B,), and when
-    ``want_factors`` the innovation covariance S and its factor L as (B, m, m) (else None).
+    Args:
+        present: (B, m) bool, the components to use; ``dense`` asserts they all are (the masking
+            products are skipped).
+        thr: gate thresholds indexed by the number of present components, or None.
+        select: keep the old entries where the update is not accepted (entry by entry, so a
+            compiled kernel stays one pass); else the caller does.
+
+    Returns:
+        new x (n, B), new P (n, n, B), innovation (B, m), nis (B,), Cholesky ok (B,), accepted
+        (B,), and when ``want_factors`` the innovation covariance S and its factor L as (B, m, m)
+        (else None).
     """
     n, m = x.shape[0], model.dim
     xv = x.T
     zhat = model.h(xv, landmark)
-    if act is None:
+    if dense:
         y = model.residual(z, zhat)
+        a = None
     else:
-        y = model.residual(torch.where(act > 0, z, zhat), zhat) * act
-    a = None if act is None else list(act.T.unbind(0))
+        act = present.to(x.dtype)
+        y = model.residual(torch.where(present, z, zhat), zhat) * act
+        a = list(act.T.unbind(0))
     ye = list(y.T.unbind(0))
     Re = sm.entries(R)
     if a is not None:  # missing components: zero their R rows/columns and put 1 on the diagonal
@@ -172,6 +191,9 @@ def _update_kernel(model, landmark, x: torch.Tensor, P: torch.Tensor, z: torch.T
     nis = w[0][0] * w[0][0]
     for r in range(1, m):
         nis = torch.addcmul(nis, w[r][0], w[r][0])
+    accepted = present.any(-1) & ok
+    if thr is not None:
+        accepted = accepted & (nis <= thr[present.sum(-1)])
     x_new = [sm.sub_dot(x[j], [Kt[r][j] for r in range(m)], [-v for v in ye]) for j in range(n)]
     x_new[2] = wrap_angle(x_new[2])
     # Joseph form (I - KH) P (I - KH)^T + K R K^T, factored without forming I - KH:
@@ -186,24 +208,56 @@ def _update_kernel(model, landmark, x: torch.Tensor, P: torch.Tensor, z: torch.T
          for i in range(n)]
     up = [[sm.sub_dot(AP[i][j], D[i], [Kt[c][j] for c in range(m)]) if j >= i else 0.0 for j in range(n)]
           for i in range(n)]
+    if select:
+        x_new = [torch.where(accepted, v, x[j]) for j, v in enumerate(x_new)]
+        up = [[torch.where(accepted, up[i][j], Pe[i][j]) if j >= i else 0.0 for j in range(n)] for i in range(n)]
     P_new = sm.batch_matrix([[up[min(i, j)][max(i, j)] for j in range(n)] for i in range(n)], x[0])
     S_t = L_t = None
     if want_factors:
         S_t, L_t = sm.batch_matrix(S, x[0]), sm.batch_matrix(L, x[0])
-    return torch.stack(x_new), P_new.permute(1, 2, 0), y, nis, ok, S_t, L_t
+    return torch.stack(x_new), P_new.permute(1, 2, 0), y, nis, ok, accepted, S_t, L_t
+
+
+def _batch_last(a: torch.Tensor) -> torch.Tensor:
+    """The same (B, k) values, stored batch-last (a view of a contiguous (k, B) tensor)."""
+    return a.T.contiguous().T
+
+
+def _fused_update(model, x, P, z, R, mask, thr, nan_count, want_factors: bool):
+    """Presence and NaN counting plus :func:`_update_kernel` in its masked, selecting form: one
+    function for compiled execution, with no host syncs."""
+    finite = ~torch.isnan(z)
+    present = finite if mask is None else finite & mask
+    n_nan = (~finite if mask is None else ~finite & mask).sum(-1)
+    x_new, P_new, y, nis, ok, accepted, S, L = _update_kernel(model, None, x, P, z, R, present, False, thr, True,
+                                                              want_factors)
+    if not want_factors:  # without diagnostics only the state leaves the kernel (less memory traffic)
+        return x_new, P_new, nan_count + n_nan
+    return x_new, P_new, nan_count + n_nan, y, nis, ok, present, accepted, n_nan, S, L
 
 
 _COMPILED: dict = {}
 
 
 def _compiled(fn):
-    """``torch.compile(fn)``, built once per process; None if compilation is unavailable."""
+    """``fn`` under ``torch.compile``, built once per process. If compiling fails (no C++ compiler,
+    no Triton, an unsupported backend) the failure is logged once and ``fn`` runs eagerly from
+    then on; an error that is not about compiling is raised again by the eager call."""
     if fn not in _COMPILED:
-        try:
-            _COMPILED[fn] = torch.compile(fn, dynamic=None)
-        except Exception as e:  # noqa: BLE001 - any backend failure means: run eagerly
-            logger.warning("torch.compile unavailable (%s); the EKF runs eagerly", e)
-            _COMPILED[fn] = None
+        compiled = torch.compile(fn, dynamic=None)
+
+        def run(*args):
+            if _COMPILED.get(fn) is fn:
+                return fn(*args)
+            try:
+                return compiled(*args)
+            except Exception as e:  # noqa: BLE001 - any compile-stack failure means: run eagerly
+                logger.warning("torch.compile failed for %s (%s: %s); running eagerly",
+                               fn.__name__, type(e).__name__, str(e).splitlines()[0] if str(e) else "")
+                _COMPILED[fn] = fn
+                return fn(*args)
+
+        _COMPILED[fn] = run
     return _COMPILED[fn]
 
 
@@ -336,11 +390,7 @@ class BatchedEKF:
         )
 
     def _kernel(self, fn):
-        if self.compile:
-            c = _compiled(fn)
-            if c is not None:
-                return c
-        return fn
+        return _compiled(fn) if self.compile else fn
 
     def _commit(self, x_new: torch.Tensor, P_new: torch.Tensor, keep: torch.Tensor | None) -> None:
         """Store new storage-layout tensors, keeping the old values where ``keep`` (B,) is False."""
@@ -411,24 +461,26 @@ class BatchedEKF:
             else:
                 check_shape(Q_add, "Q_add", ("B", POSE_DIM, POSE_DIM), B=B)
         if self._batch_last:
-            x_new, P_new = self._kernel(_predict_kernel)(motion, self._x, self._P, u, Q_add)
+            # Batch-last inputs keep every load of a compiled loop contiguous (and so vectorised).
+            self._x, self._P = self._kernel(_predict_kernel)(
+                motion, self._x, self._P, _batch_last(u) if self.compile else u, Q_add, mask)
+            return
+        x, P = self._x, self._P
+        pose, Fe, Qe = _motion_terms(motion, x, u)
+        like = x[:, 0]
+        F, Q = sm.batch_matrix(Fe, like), sm.batch_matrix(Qe, like)
+        if Q_add is not None:
+            Q = Q + Q_add
+        Ppp = _sym(F @ P[:, :POSE_DIM, :POSE_DIM] @ F.transpose(1, 2) + Q)
+        xp = torch.stack(pose, 1)
+        if self.state_dim == POSE_DIM:
+            x_new, P_new = xp, Ppp
         else:
-            x, P = self._x, self._P
-            pose, Fe, Qe = _motion_terms(motion, x, u)
-            like = x[:, 0]
-            F, Q = sm.batch_matrix(Fe, like), sm.batch_matrix(Qe, like)
-            if Q_add is not None:
-                Q = Q + Q_add
-            Ppp = _sym(F @ P[:, :POSE_DIM, :POSE_DIM] @ F.transpose(1, 2) + Q)
-            xp = torch.stack(pose, 1)
-            if self.state_dim == POSE_DIM:
-                x_new, P_new = xp, Ppp
-            else:
-                cross = F @ P[:, :POSE_DIM, POSE_DIM:]
-                top = torch.cat([Ppp, cross], dim=2)
-                bottom = torch.cat([cross.transpose(1, 2), P[:, POSE_DIM:, POSE_DIM:]], dim=2)
-                P_new = torch.cat([top, bottom], dim=1)
-                x_new = torch.cat([xp, x[:, POSE_DIM:]], dim=1)
+            cross = F @ P[:, :POSE_DIM, POSE_DIM:]
+            top = torch.cat([Ppp, cross], dim=2)
+            bottom = torch.cat([cross.transpose(1, 2), P[:, POSE_DIM:, POSE_DIM:]], dim=2)
+            P_new = torch.cat([top, bottom], dim=1)
+            x_new = torch.cat([xp, x[:, POSE_DIM:]], dim=1)
         self._commit(x_new, P_new, mask)
 
     # -- measurement update ---------------------------------------------------------------------------
@@ -471,14 +523,22 @@ class BatchedEKF:
             check_shape(R, "R", ("B", m, m), B=B)
         if gate is not None and not 0.0 < float(gate) < 1.0:
             raise ValueError(f"gate: expected a probability in (0, 1), got {gate}")
-        finite = ~torch.isnan(z)
-        act = finite
         if mask is not None:
             mask = as_tensor(mask, "mask", device=dev).bool()
             if mask.shape == (B,):
                 mask = mask[:, None].expand(B, m)
             elif mask.shape != (B, m):
                 raise ValueError(f"mask: expected shape (B={B},) or (B={B}, m={m}), got {tuple(mask.shape)}")
+        thr = None if gate is None else self._gate_thresholds(float(gate), m)
+        if self._batch_last and self.compile and not model.uses_landmark:
+            out = _compiled(_fused_update)(model, self._x, self._P, _batch_last(z), R,
+                                           None if mask is None else _batch_last(mask), thr, self.nan_components,
+                                           diagnostics)
+            self._x, self._P, self.nan_components = out[:3]
+            return self._diagnostics(*out[3:], None) if diagnostics else None
+        finite = ~torch.isnan(z)
+        act = finite
+        if mask is not None:
             act = act & mask
             n_nan = (~finite & mask).sum(-1)
         else:
@@ -509,21 +569,31 @@ class BatchedEKF:
         dense = bool(act.all())  # the common case skips every masking product; one reduction
         a = None if dense else act.to(dt)
         if self._batch_last:
-            x_new, P_new, y, nis, ok, S, L = self._kernel(_update_kernel)(
-                model, landmark, self._x, self._P, z, R, a, diagnostics)
+            x_new, P_new, y, nis, ok, accepted, S, L = self._kernel(_update_kernel)(
+                model, landmark, self._x, self._P, z, R, act, dense, thr, False, diagnostics)
         else:
             x_new, P_new, y, nis, ok, S, L = self._update_batch_first(model, landmark, z, R, a)
-        dof = act.sum(-1)
-        accepted = act_any & ok
-        if gate is not None:
-            thr = torch.tensor(_gate_table(float(gate), m), dtype=dt, device=dev)
-            accepted = accepted & (nis <= thr[dof])
+            accepted = act_any & ok
+            if thr is not None:
+                accepted = accepted & (nis <= thr[act.sum(-1)])
         self._commit(x_new, P_new, accepted)
         if init is not None:
             self._initialize(model, z, R if R.ndim == 3 else R.expand(B, m, m), landmark, init)
-        if not diagnostics:
-            return None
+        return self._diagnostics(y, nis, ok, act, accepted, n_nan, S, L, init) if diagnostics else None
+
+    def _gate_thresholds(self, gate: float, m: int) -> torch.Tensor:
+        """Chi-square gate thresholds (m + 1,) indexed by the number of present components, cached."""
+        key = (gate, m)
+        cache = self.__dict__.setdefault("_thr_cache", {})
+        if key not in cache:
+            cache[key] = torch.tensor(_gate_table(gate, m), dtype=self.dtype, device=self.device)
+        return cache[key]
+
+    def _diagnostics(self, y, nis, ok, act, accepted, n_nan, S, L, init) -> UpdateDiagnostics:
+        dt, dev = self.dtype, self.device
         nan = torch.full((), float("nan"), dtype=dt, device=dev)
+        dof = act.sum(-1)
+        act_any = act.any(-1)
         logdet = 2.0 * torch.log(torch.diagonal(L, dim1=1, dim2=2)).sum(-1)
         ll = -0.5 * (nis + logdet + dof.to(dt) * math.log(2.0 * math.pi))
         good = act_any & ok
@@ -536,7 +606,7 @@ class BatchedEKF:
             accepted=accepted,
             log_likelihood=torch.where(good, ll, nan),
             n_nan=n_nan,
-            initialized=init if init is not None else torch.zeros(B, dtype=torch.bool, device=dev),
+            initialized=init if init is not None else torch.zeros(self.batch_size, dtype=torch.bool, device=dev),
         )
 
     def _update_batch_first(self, model, landmark, z, R, a):

@@ -411,6 +411,10 @@ def _bin(grid: TimeGrid, stream: Stream, p: Perturbation | None, gen: torch.Gene
     z, keep, counts = _perturb(stream, p, gen)
     step = bin_times(grid, stream.t, keep.to(grid.t.device)).cpu()
     counts["outside"] = (keep & (step < 0)).sum(1)
+    n_out = int(counts["outside"].sum())
+    if n_out:
+        logger.info("stream %r: %d of %d events fall outside their trajectory's grid and are not used",
+                    stream.name, n_out, int(keep.sum()))
     use = step >= 0
     m = stream.model.dim
     # Slot = rank of the event among its trajectory's events in the same step.

@@ -377,7 +377,38 @@ def test_compiled_kernels_match_eager() -> None:
     u, z, mask, landmarks, lm_idx, x0 = _sequence_inputs(B, T, seed=9)
     motion = DiffDrive(B_WHEEL, k_x=K[0], k_y=K[1], k_s_theta=K[2], k_theta_theta=K[3])
     P0 = 0.05 * torch.eye(3, dtype=torch.float64)
-    xe = _run_sequence(BatchedEKF(x0, P0, layout="batch_last"), motion, u, z, mask, landmarks, lm_idx)
-    xc = _run_sequence(BatchedEKF(x0, P0, layout="batch_last", compile=True), motion, u, z, mask, landmarks, lm_idx)
+    eager, comp = BatchedEKF(x0, P0, layout="batch_last"), BatchedEKF(x0, P0, layout="batch_last", compile=True)
+    xe = _run_sequence(eager, motion, u, z, mask, landmarks, lm_idx)
+    xc = _run_sequence(comp, motion, u, z, mask, landmarks, lm_idx)
     for t in range(T):
         torch.testing.assert_close(xe[t], xc[t], rtol=0, atol=1e-10)
+    zz = z[:, 0, :2].clone()
+    zz[0, 1] = float("nan")
+    de = eager.update(zz, PositionFix(), 0.04 * torch.eye(2, dtype=torch.float64), gate=0.99, diagnostics=True)
+    dc = comp.update(zz, PositionFix(), 0.04 * torch.eye(2, dtype=torch.float64), gate=0.99, diagnostics=True)
+    for f in ("innovation", "S", "nis", "dof", "active", "accepted", "log_likelihood", "n_nan"):
+        torch.testing.assert_close(getattr(de, f), getattr(dc, f), rtol=0, atol=1e-10, equal_nan=True)
+    torch.testing.assert_close(eager.P, comp.P, rtol=0, atol=1e-10)
+    assert torch.equal(eager.nan_components, comp.nan_components)
+
+
+def test_compile_failure_falls_back_to_eager(monkeypatch, caplog) -> None:
+    import ssavlad_torch.ekf as ekf_mod
+
+    def broken_compile(fn, **kwargs):
+        def call(*args):
+            raise RuntimeError("no C++ compiler")
+        return call
+
+    monkeypatch.setattr(ekf_mod.torch, "compile", broken_compile)
+    monkeypatch.setattr(ekf_mod, "_COMPILED", {})
+    B, T = 4, 10
+    u, z, mask, landmarks, lm_idx, x0 = _sequence_inputs(B, T, seed=10)
+    motion = DiffDrive(B_WHEEL)
+    P0 = 0.05 * torch.eye(3, dtype=torch.float64)
+    with caplog.at_level("WARNING", logger="ssavlad_torch.ekf"):
+        xc = _run_sequence(BatchedEKF(x0, P0, layout="batch_last", compile=True), motion, u, z, mask, landmarks, lm_idx)
+    xe = _run_sequence(BatchedEKF(x0, P0, layout="batch_last"), motion, u, z, mask, landmarks, lm_idx)
+    assert torch.equal(xc[-1], xe[-1])
+    warned = [r.message.split()[3] for r in caplog.records if "running eagerly" in r.message]
+    assert len(warned) >= 2 and len(set(warned)) == len(warned)  # once per kernel, then eager for good
