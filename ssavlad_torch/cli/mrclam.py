@@ -19,6 +19,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output JSON file")
     p.add_argument("--config", help="YAML overriding the defaults (sections as in configs/mrclam_defaults.yaml)")
     p.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated subset of {','.join(VARIANTS)}")
+    p.add_argument("--compile", action="store_true", help="torch.compile the filter kernels (faster runs after a one-off compile)")
     p.add_argument("--progress", action="store_true", help="progress bar per filter run")
 
 
@@ -40,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
     if bad:
         raise SystemExit(f"--variants: unknown {bad}; choose from {list(VARIANTS)}")
     t0 = time.perf_counter()
-    result = evaluate_mrclam(args.dataset_dir, cfg, variants=variants, progress=args.progress)
+    result = evaluate_mrclam(args.dataset_dir, cfg, variants=variants, compile=args.compile, progress=args.progress)
     result["manifest"] = {"version": __version__, "git_revision": _git_revision(),
                           "seconds": round(time.perf_counter() - t0, 2), "config_file": args.config}
     atomic_write_json(args.out, result)

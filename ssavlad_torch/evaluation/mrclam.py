@@ -255,9 +255,10 @@ def _centroid_stream(setup: MrclamSetup, max_range: float | None) -> Stream:
 
 
 def run_variant(
-    setup: MrclamSetup, variant: str, *, progress: bool = False
+    setup: MrclamSetup, variant: str, *, compile: bool = False, progress: bool = False
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, FilterResult | None, torch.Tensor | None]:
-    """Run one variant for all robots at once.
+    """Run one variant for all robots at once (``compile``: the batch-last filter kernels under
+    ``torch.compile``, about 3x faster per run after a one-off compilation).
 
     Returns:
         ``(xy, truth_xy, valid, result, coverage)``: estimated and true positions (B, N, 2) at the
@@ -287,7 +288,7 @@ def run_variant(
     rc = setup.cfg.reacquire
     reacq = Reacquire(after=rc.after, var_xy=rc.var_xy, var_theta=rc.var_theta) if rc.enabled else None
     res = run_filter(setup.grid, setup.motion, setup.x0, setup.P0, streams, reacquire=reacq, record_cov=False,
-                     progress=progress)
+                     layout="batch_last" if compile else "auto", compile=compile, progress=progress)
     return res.x[..., :2], truth, setup.truth_valid, res, None
 
 
@@ -304,6 +305,7 @@ def evaluate_mrclam(
     cfg: MrclamConfig | None = None,
     *,
     variants: Sequence[str] = VARIANTS,
+    compile: bool = False,
     progress: bool = False,
 ) -> dict[str, Any]:
     """Run the variants on one MRCLAM dataset; per-robot and overall (pooled) error statistics.
@@ -328,7 +330,7 @@ def evaluate_mrclam(
     }
     for v in variants:
         t0 = time.perf_counter()
-        xy, truth, valid, res, coverage = run_variant(setup, v, progress=progress)
+        xy, truth, valid, res, coverage = run_variant(setup, v, compile=compile, progress=progress)
         err, ok = position_errors(xy, truth, valid)
         per = error_stats(err, ok, dim=-1)
         entry: dict[str, Any] = {
