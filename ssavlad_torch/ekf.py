@@ -511,8 +511,7 @@ class BatchedEKF:
         Returns:
             The diagnostics if asked, else None.
         """
-        B, n = self.batch_size, self.state_dim
-        m = model.dim
+        B, m = self.batch_size, model.dim
         dev, dt = self.device, self.dtype
         z = as_tensor(z, "z", dtype=dt, device=dev)
         check_shape(z, "z", ("B", m), B=B)
