@@ -296,18 +296,24 @@ class Stream:
 class Perturbation:
     """Per-source corruption for robustness tests (seeded by :func:`run_filter`'s ``seed``).
 
+    :func:`run_filter` takes one per stream (applied to every trajectory) or a sequence of B, one
+    per trajectory, so different scenarios run side by side in one batch.
+
     Attributes:
         enabled: False switches the source off.
         drop_rate: fraction of events dropped at random.
         outlier_rate: fraction of (kept) events corrupted by additive noise.
         outlier_std: standard deviation of that noise per component (a float or one per component);
             e.g. 5 m on a position fix.
+        silent_after: the source goes silent at this time (s, on the stream's clock): later events
+            are dropped (a failing source), ``None``: never.
     """
 
     enabled: bool = True
     drop_rate: float = 0.0
     outlier_rate: float = 0.0
     outlier_std: float | tuple[float, ...] = 5.0
+    silent_after: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("drop_rate", "outlier_rate"):
@@ -343,7 +349,7 @@ class FilterResult:
         nis: per stream, (B, T, S) NIS of each slot (NaN where none).
         accepted: per stream, (B, T, S) bool.
         counts: per stream, a dict of (B,) long tensors: ``events`` (given), ``off`` (source
-            switched off), ``dropped`` (perturbation), ``corrupted`` (perturbation), ``outside``
+            switched off), ``silenced`` (after ``silent_after``), ``dropped`` (perturbation), ``corrupted`` (perturbation), ``outside``
             (no grid step), ``applied`` (reached the filter), ``accepted``, ``rejected`` (gate or a
             failed Cholesky), ``missing`` (nothing present, e.g. an uninitialised SLAM landmark's
             first sighting).
@@ -378,25 +384,41 @@ class _Binned:
     counts: dict[str, torch.Tensor]
 
 
-def _perturb(stream: Stream, p: Perturbation | None, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, dict]:
-    """Apply a perturbation: returns the (possibly corrupted) z, the kept-event mask and counts."""
+def _perturb(
+    stream: Stream, p: Perturbation | Sequence[Perturbation | None] | None, gen: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor, dict]:
+    """Apply a perturbation (one for all trajectories, or one per trajectory): returns the (possibly
+    corrupted) z, the kept-event mask and counts."""
     valid, z = stream.valid, stream.z
-    zeros = torch.zeros(valid.shape[0], dtype=torch.long)
-    counts = {"events": valid.sum(1), "off": zeros.clone(), "dropped": zeros.clone(), "corrupted": zeros.clone()}
+    B, m = valid.shape[0], z.shape[-1]
+    zeros = torch.zeros(B, dtype=torch.long)
+    counts = {"events": valid.sum(1), "off": zeros.clone(), "silenced": zeros.clone(), "dropped": zeros.clone(),
+              "corrupted": zeros.clone()}
     if p is None:
         return z, valid, counts
-    if not p.enabled:
-        counts["off"] = valid.sum(1)
-        return z, torch.zeros_like(valid), counts
-    keep = valid
-    if p.drop_rate > 0:
-        drop = (torch.rand(valid.shape, generator=gen, dtype=torch.float64) < p.drop_rate) & valid
+    rows = [p] * B if isinstance(p, Perturbation) else list(p)
+    if len(rows) != B:
+        raise ValueError(f"perturb[{stream.name!r}]: expected one Perturbation or {B} (one per trajectory), got {len(rows)}")
+    rows = [r if r is not None else Perturbation() for r in rows]
+    col = lambda f: torch.tensor([f(r) for r in rows], dtype=torch.float64)[:, None]  # noqa: E731
+    enabled = col(lambda r: float(r.enabled)) > 0
+    off = valid & ~enabled
+    counts["off"] = off.sum(1)
+    keep = valid & enabled
+    silent = col(lambda r: math.inf if r.silent_after is None else r.silent_after)
+    late = keep & (stream.t >= silent)
+    counts["silenced"] = late.sum(1)
+    keep = keep & ~late
+    drop_rate = col(lambda r: r.drop_rate)
+    if bool((drop_rate > 0).any()):
+        drop = (torch.rand(valid.shape, generator=gen, dtype=torch.float64) < drop_rate) & keep
         counts["dropped"] = drop.sum(1)
-        keep = valid & ~drop
-    if p.outlier_rate > 0:
-        bad = (torch.rand(valid.shape, generator=gen, dtype=torch.float64) < p.outlier_rate) & keep
-        std = torch.as_tensor(p.outlier_std, dtype=torch.float64).expand(z.shape[-1])
-        noise = torch.randn(z.shape, generator=gen, dtype=torch.float64) * std
+        keep = keep & ~drop
+    outlier_rate = col(lambda r: r.outlier_rate)
+    if bool((outlier_rate > 0).any()):
+        bad = (torch.rand(valid.shape, generator=gen, dtype=torch.float64) < outlier_rate) & keep
+        std = torch.stack([torch.as_tensor(r.outlier_std, dtype=torch.float64).expand(m) for r in rows])  # (B, m)
+        noise = torch.randn(z.shape, generator=gen, dtype=torch.float64) * std[:, None, :]
         z = torch.where(bad[..., None], z + noise, z)
         for d in stream.model.angle_dims:  # keep corrupted angles in range
             z[..., d] = torch.atan2(torch.sin(z[..., d]), torch.cos(z[..., d]))
@@ -404,7 +426,8 @@ def _perturb(stream: Stream, p: Perturbation | None, gen: torch.Generator) -> tu
     return z, keep, counts
 
 
-def _bin(grid: TimeGrid, stream: Stream, p: Perturbation | None, gen: torch.Generator) -> _Binned:
+def _bin(grid: TimeGrid, stream: Stream, p: Perturbation | Sequence[Perturbation | None] | None,
+         gen: torch.Generator) -> _Binned:
     B, T = grid.batch_size, grid.num_steps
     if stream.t.shape[0] != B:
         raise ValueError(f"stream {stream.name!r}: has {stream.t.shape[0]} trajectories, the grid {B}")
@@ -456,7 +479,7 @@ def run_filter(
     P0: torch.Tensor,
     streams: Sequence[Stream] = (),
     *,
-    perturb: Mapping[str, Perturbation] | None = None,
+    perturb: Mapping[str, Perturbation | Sequence[Perturbation | None]] | None = None,
     seed: int = 0,
     num_landmarks: int = 0,
     reacquire: Reacquire | None = None,
@@ -477,7 +500,8 @@ def run_filter(
         motion: the motion model.
         x0: (B, 3) initial poses; P0: (B, 3, 3) or (3, 3).
         streams: measurement sources (:class:`Stream`), each with B trajectories.
-        perturb: per stream name, a :class:`Perturbation`.
+        perturb: per stream name, a :class:`Perturbation` for every trajectory, or a sequence of B
+            (one per trajectory, ``None`` for none).
         seed: seeds the perturbations.
         num_landmarks: EKF-SLAM state size (streams whose model is in SLAM mode need it).
         reacquire: heading-loss handling (None: off).

@@ -164,6 +164,28 @@ def test_perturbations_off_drop_outliers_and_seeds() -> None:
         run_filter(grid, MOTION, x0, P0, [stream], perturb={"vision": Perturbation()})
 
 
+def test_per_trajectory_perturbations_and_silence() -> None:
+    """One batch, a different scenario per trajectory: each row behaves as if run alone."""
+    grid, stream, _ = _scenario()
+    B = grid.batch_size
+    x0 = torch.zeros(B, 3, dtype=torch.float64)
+    t_mid = float(torch.nanquantile(stream.t[stream.valid], 0.5))
+    rows = [Perturbation(enabled=False), Perturbation(silent_after=t_mid), None][:B]
+    mixed = run_filter(grid, MOTION, x0, P0, [stream], perturb={"gps": rows + [None] * (B - len(rows))})
+    c = mixed.counts["gps"]
+    assert c["off"][0] == stream.valid[0].sum() and c["off"][1:].sum() == 0
+    late = (stream.t[1] >= t_mid) & stream.valid[1]
+    assert c["silenced"][1] == late.sum() and c["silenced"][0] == 0
+    torch.testing.assert_close(mixed.x[0], dead_reckoning(grid, MOTION, x0)[0], rtol=0, atol=1e-12)
+    alone = run_filter(grid, MOTION, x0, P0, [stream], perturb={"gps": Perturbation(silent_after=t_mid)})
+    torch.testing.assert_close(mixed.x[1], alone.x[1], rtol=0, atol=1e-12)
+    plain = run_filter(grid, MOTION, x0, P0, [stream])
+    if B > 2:
+        torch.testing.assert_close(mixed.x[2], plain.x[2], rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="one per trajectory"):
+        run_filter(grid, MOTION, x0, P0, [stream], perturb={"gps": [None] * (B + 1)})
+
+
 def test_reacquire_after_heading_loss() -> None:
     """A filter started 1.2 rad off in heading with a tight covariance rejects every true fix; with
     re-acquisition it inflates its covariance and recovers."""
