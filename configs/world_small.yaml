@@ -1,5 +1,6 @@
 # A small synthetic building floor (20 m x 15 m): a corridor with four rooms to the south and three
-# to the north. About 480 frames: db ~140, two query traversals ~140 each, 60 train views.
+# to the north. About 600 frames: db ~130, two query traversals and one calibration traversal ~130
+# each, 60 train views.
 # Generate:  ssavlad make-world --config configs/world_small.yaml --out runs/world_small
 # Units: metres, radians, seconds. Every key is optional (defaults in ssavlad_torch/sim/*.py).
 name: world_small
@@ -22,7 +23,7 @@ textures:
   texels_per_m: 100
 
 posters:
-  count: 14                   # the landmarks: framed pictures on the walls
+  count: 8                    # the landmarks: framed pictures on the walls
 
 camera:
   width: 320
@@ -36,7 +37,7 @@ robot:
   speed: 0.5
   odometry_rate_hz: 20.0
   camera_rate_hz: 1.0
-  odometry_noise: {k_s: 2.0e-4, k_s_theta: 5.0e-5, k_theta_theta: 5.0e-4}
+  odometry_noise: {k_s: 5.0e-4, k_s_theta: 2.0e-4, k_theta_theta: 1.0e-3}   # ~1 m dead-reckoning drift
 
 # The database route: east along the corridor, a loop in the middle north room, a loop in the
 # south-east room, then back west along the corridor.
@@ -57,17 +58,20 @@ route:
   - [1.5, 7.5]
 
 queries:                      # query0, query1: the route again under changed conditions
-  - {gain: 0.75, gamma: 1.15, noise_std: 0.015, blur_sigma: 0.8, lateral_offset: 0.25, speed_scale: 0.9}
-  - {gain: 1.25, gamma: 0.85, noise_std: 0.025, blur_sigma: 1.2, lateral_offset: -0.2, speed_scale: 1.1}
+  - {gain: 0.7, gamma: 1.2, noise_std: 0.025, blur_sigma: 1.0, lateral_offset: 0.25, speed_scale: 0.9}
+  - {gain: 1.3, gamma: 0.8, noise_std: 0.03, blur_sigma: 1.5, lateral_offset: -0.2, speed_scale: 1.1}
+
+calibration:                  # cal0: a held-out run with ground truth; the sweep calibrates the fixes' noise on it
+  - {gain: 0.85, gamma: 1.1, noise_std: 0.03, blur_sigma: 1.4, lateral_offset: 0.22, speed_scale: 1.0}
 
 train:
   count: 60                   # random views for codebook training
 
-sightings: {max_range: 6.0, range_std: 0.05, bearing_std: 0.02, rel_theta_std: 0.05}
+sightings: {max_range: 4.0, range_std: 0.15, bearing_std: 0.03, rel_theta_std: 0.05}
 
 wsn:
   layout: grid
-  spacing: 5.0                # 4 x 3 anchors
+  spacing: 4.0                # 5 x 4 anchors
   beacon_rate_hz: 2.0
   wall_loss_db: 3.0
-  path_loss: {p0_dbm: -45.0, exponent: 3.0, shadowing_db: 4.0, sensitivity_dbm: -72.0, packet_loss: 0.05}
+  path_loss: {p0_dbm: -45.0, exponent: 3.0, shadowing_db: 4.0, sensitivity_dbm: -66.0, packet_loss: 0.05}

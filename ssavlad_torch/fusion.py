@@ -44,6 +44,7 @@ __all__ = [
     "Stream",
     "Perturbation",
     "Reacquire",
+    "AdaptiveNoise",
     "FilterResult",
     "run_filter",
     "dead_reckoning",
@@ -83,11 +84,16 @@ class TimeGrid:
     def num_steps(self) -> int:
         return self.t.shape[1]
 
+    def take(self, index: torch.Tensor | Sequence[int]) -> "TimeGrid":
+        """The grid of the trajectories ``index`` (any order, repeats allowed): row i is trajectory
+        ``index[i]``. Builds batches of scenarios x trajectories."""
+        i = torch.as_tensor(index, dtype=torch.long, device=self.t.device)
+        return replace(self, t=self.t[i], u=self.u[i], valid=self.valid[i])
+
     def repeat(self, n: int) -> "TimeGrid":
         """The grid of ``n`` copies of every trajectory (trajectory-major: copy c of trajectory b
         is row ``b * n + c``), e.g. for seeds."""
-        return replace(self, t=self.t.repeat_interleave(n, 0), u=self.u.repeat_interleave(n, 0),
-                       valid=self.valid.repeat_interleave(n, 0))
+        return self.take(torch.arange(self.batch_size).repeat_interleave(n))
 
 
 def make_grid(
@@ -187,6 +193,27 @@ def _pad(seqs: Sequence, name: str, trailing: tuple[int, ...], dtype: torch.dtyp
     return out
 
 
+@dataclass(frozen=True)
+class AdaptiveNoise:
+    """Innovation-based adaptive measurement noise (covariance matching; Mehra 1972, Mohamed &
+    Schwarz 1999) for a source whose nominal R may be too optimistic, e.g. retrieval fixes whose
+    quality changes with lighting, or fixes with time-correlated errors.
+
+    Each applied or gated update gives an unbiased estimate of the noise scale,
+    ``r = (y^T R^-1 y - tr(R^-1 H P H^T)) / m`` (``H P H^T = S - lambda R``). Its exponential moving
+    average over about ``window`` updates, clipped to ``[1, max_scale]``, becomes the factor
+    ``lambda`` by which the next updates of that trajectory multiply R: a source that has been
+    inconsistent recently is trusted less, and regains its nominal weight once it agrees again.
+    """
+
+    window: int = 10
+    max_scale: float = 100.0
+
+    def __post_init__(self) -> None:
+        if self.window < 1 or not self.max_scale >= 1:
+            raise ValueError(f"AdaptiveNoise: expected window >= 1 and max_scale >= 1, got {self.window}, {self.max_scale}")
+
+
 @dataclass
 class Stream:
     """Time-stamped measurements of one source, for every trajectory (padded).
@@ -204,6 +231,7 @@ class Stream:
         model: the observation model.
         landmark: (B, E) landmark index for landmark models, else None.
         gate: chi-square gate probability for this stream, or None.
+        adaptive: innovation-based R scaling (:class:`AdaptiveNoise`), or None.
     """
 
     name: str
@@ -214,6 +242,7 @@ class Stream:
     model: ObservationModel
     landmark: torch.Tensor | None = None
     gate: float | None = None
+    adaptive: AdaptiveNoise | None = None
 
     @classmethod
     def from_lists(
@@ -226,6 +255,7 @@ class Stream:
         *,
         landmark: Sequence | None = None,
         gate: float | None = None,
+        adaptive: AdaptiveNoise | None = None,
     ) -> "Stream":
         """Pad per-trajectory arrays: ``t[b]`` (E_b,), ``z[b]`` (E_b, m), ``landmark[b]`` (E_b,);
         ``R`` is (m, m) or a list of (E_b, m, m)."""
@@ -237,7 +267,7 @@ class Stream:
         valid = ~torch.isnan(tt)
         lens = valid.sum(1)
         valid = torch.arange(tt.shape[1])[None, :] < lens[:, None]
-        if torch.is_tensor(R) or np.ndim(R) == 2:
+        if not isinstance(R, (list, tuple)):  # one (m, m) for every event; a list is per trajectory
             RR = as_tensor(np.asarray(R) if not torch.is_tensor(R) else R, f"{name}.R", dtype=torch.float64)
             check_shape(RR, f"{name}.R", (m, m))
         else:
@@ -247,7 +277,7 @@ class Stream:
             if landmark is None:
                 raise ValueError(f"{name}: {type(model).__name__} needs landmark indices")
             lm = _pad(landmark, f"{name}.landmark", (), torch.long, -1)
-        return cls(name=name, t=tt, z=zz, R=RR, valid=valid, model=model, landmark=lm, gate=gate)
+        return cls(name=name, t=tt, z=zz, R=RR, valid=valid, model=model, landmark=lm, gate=gate, adaptive=adaptive)
 
     @classmethod
     def from_sightings(
@@ -285,11 +315,16 @@ class Stream:
     def per_event_R(self) -> bool:
         return self.R.ndim == 4
 
+    def take(self, index: torch.Tensor | Sequence[int]) -> "Stream":
+        """The stream of the trajectories ``index``, matching :meth:`TimeGrid.take`."""
+        i = torch.as_tensor(index, dtype=torch.long)
+        sel = lambda a: None if a is None else a[i]  # noqa: E731
+        return replace(self, t=sel(self.t), z=sel(self.z), valid=sel(self.valid), landmark=sel(self.landmark),
+                       R=sel(self.R) if self.per_event_R else self.R)
+
     def repeat(self, n: int) -> "Stream":
         """``n`` copies of every trajectory, matching :meth:`TimeGrid.repeat`."""
-        rep = lambda a: None if a is None else a.repeat_interleave(n, 0)  # noqa: E731
-        return replace(self, t=rep(self.t), z=rep(self.z), valid=rep(self.valid), landmark=rep(self.landmark),
-                       R=rep(self.R) if self.per_event_R else self.R)
+        return self.take(torch.arange(self.t.shape[0]).repeat_interleave(n))
 
 
 @dataclass(frozen=True)
@@ -539,6 +574,9 @@ def run_filter(
     reacq = torch.zeros(B, dtype=torch.long, device=dev)
     if reacquire is not None:
         Q_re = torch.diag(torch.tensor([reacquire.var_xy, reacquire.var_xy, reacquire.var_theta], dtype=dtype))
+    # adaptive noise: per stream, the current R factor and the running noise-scale estimate (B,)
+    scale = {bs.stream.name: torch.ones(B, dtype=dtype, device=dev) for bs in binned if bs.stream.adaptive}
+    ema = {name: torch.ones(B, dtype=dtype, device=dev) for name in scale}
     xs, Ps = [], []
     for k in tqdm(range(T), disable=not progress, desc="filter", unit="step"):
         if k > 0:
@@ -547,10 +585,16 @@ def run_filter(
             for s in range(int(bs.n_slots[k])):
                 R = bs.R if not bs.stream.per_event_R else bs.R[:, k, s]
                 lm = None if bs.landmark is None else bs.landmark[:, k, s]
+                ad = bs.stream.adaptive
+                if ad is not None:
+                    R = scale[bs.stream.name].view(-1, 1, 1) * R
                 d = ekf.update(bs.z[:, k, s], bs.stream.model, R, bs.has[:, k, s], gate=bs.stream.gate,
                                landmark=lm, diagnostics=True)
                 nis[bs.stream.name][:, k, s] = d.nis
                 acc[bs.stream.name][:, k, s] = d.accepted
+                if ad is not None:
+                    scale[bs.stream.name], ema[bs.stream.name] = _adapt(
+                        scale[bs.stream.name], ema[bs.stream.name], d, R, ad)
                 if reacquire is not None and bs.stream.gate is not None:
                     rej = d.active & ~d.accepted
                     rejected_run = torch.where(d.accepted, torch.zeros_like(rejected_run), rejected_run + rej.long())
@@ -580,6 +624,27 @@ def run_filter(
         t=grid.t.to(dev), valid=valid, x=x, P=torch.stack(Ps, 1) if record_cov else None, nis=nis, accepted=acc,
         counts=counts, reacquisitions=reacq, landmarks=lms, landmark_cov=lcov, landmark_initialized=linit, filter=ekf,
     )
+
+
+def _adapt(scale: torch.Tensor, ema: torch.Tensor, d, R: torch.Tensor, ad: AdaptiveNoise):
+    """One covariance-matching step (see :class:`AdaptiveNoise`) for the trajectories that had an
+    active update; returns the new (scale, ema)."""
+    y = torch.nan_to_num(d.innovation)
+    Rb = R.expand(y.shape[0], *R.shape[-2:]) if R.ndim == 2 else R
+    present = ~torch.isnan(d.innovation)
+    eye = torch.eye(Rb.shape[-1], dtype=Rb.dtype, device=Rb.device)
+    # Missing components: decoupled unit rows, contributing 0 below.
+    pm = (present.unsqueeze(-1) & present.unsqueeze(-2)).to(Rb.dtype)
+    Rp = Rb * pm + eye * (1 - pm)
+    HPH = (d.S - Rp) * pm
+    # R here is already scale * R_nominal: the estimate relative to it is rescaled to R_nominal.
+    Ry = torch.linalg.solve(Rp, y.unsqueeze(-1)).squeeze(-1)
+    RH = torch.linalg.solve(Rp, HPH)
+    r = ((y * Ry).sum(-1) - RH.diagonal(dim1=-2, dim2=-1).sum(-1)) / d.dof.clamp_min(1).to(y.dtype)
+    r = (scale * r).clamp(0.0, ad.max_scale)
+    a = 1.0 / ad.window
+    ema = torch.where(d.active, (1 - a) * ema + a * r, ema)
+    return ema.clamp(1.0, ad.max_scale), ema
 
 
 def dead_reckoning(grid: TimeGrid, motion: DiffDrive, x0: torch.Tensor) -> torch.Tensor:

@@ -32,6 +32,7 @@ __all__ = [
     "CentroidLocalizer",
     "centroid_localize",
     "fix_covariance",
+    "correlation_time",
 ]
 
 
@@ -450,3 +451,33 @@ def fix_covariance(
     d = e - bias if center else e
     cov = d.T @ d / (n - 1 if center else n)
     return cov, bias, n
+
+
+def correlation_time(errors: torch.Tensor, *, max_lag: int = 60, cutoff: float = 0.05) -> float:
+    """Integrated autocorrelation time of a sequence of fix errors, in samples.
+
+    ``tau = 1 + 2 sum_k rho_k`` over lags k = 1.. until the autocorrelation (averaged over the
+    components) first drops below ``cutoff``. The mean of n correlated fixes carries the information
+    of n / tau independent ones, so an EKF fed every sample should use ``tau * cov`` as R (the centroid
+    of slowly changing connected anchors is strongly correlated in time: tau ~ 10 s at 1 Hz).
+
+    Args:
+        errors: (N, m) consecutive errors of one source (fix minus truth), evenly spaced in time.
+
+    Returns:
+        tau >= 1.
+    """
+    e = as_tensor(errors, "errors").to(torch.float64)
+    if e.ndim != 2 or e.shape[0] < 3:
+        raise ValueError(f"errors: expected shape (N >= 3, m), got {tuple(e.shape)}")
+    e = e - e.mean(0)
+    var = (e * e).mean(0)
+    if bool((var <= 0).all()):
+        return 1.0
+    tau = 1.0
+    for k in range(1, min(max_lag, e.shape[0] - 1) + 1):
+        rho = float(((e[:-k] * e[k:]).mean(0) / var.clamp_min(1e-300)).mean())
+        if rho < cutoff:
+            break
+        tau += 2.0 * rho
+    return tau

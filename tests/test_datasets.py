@@ -175,7 +175,7 @@ def test_angles_are_wrapped(tmp_path):
          r"line 2, column 3 \('v'\): expected a finite number, got 'inf'"),
         ("odometry.csv", "", DatasetFormatError, r"odometry\.csv: empty file"),
         ("frames.csv", "frame,robot,timestamp,image,x,y,theta,traversal\n0,run1,0.0,images/f0.png,0,0,0,database\n",
-         DatasetFormatError, r"frames\.csv: line 2, column 8 \('traversal'\): expected one of \['db', 'query', 'train'\]"),
+         DatasetFormatError, r"frames\.csv: line 2, column 8 \('traversal'\): expected one of \['db', 'query', 'train', 'cal'\]"),
         ("frames.csv", "frame,robot,timestamp,image,x,y,theta,traversal\n0,run1,0.0,images/nope.png,0,0,0,db\n",
          FileNotFoundError, r"frames\.csv: line 2, column 4 \('image'\): image file not found: .*nope\.png"),
         ("frames.csv", "frame,robot,timestamp,image,x,y,theta,traversal\n0,r,0,images/f0.png,0,0,0,db\n0,r,1,images/f1.png,0,0,0,db\n",

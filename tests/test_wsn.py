@@ -161,3 +161,17 @@ def test_bad_inputs() -> None:
     with pytest.raises(ValueError, match="rssi"):
         CentroidLocalizer(ANCHORS, weighting="rssi").localize(torch.zeros(1, 2), torch.zeros(1, 2, dtype=torch.long),
                                                               torch.zeros(1, 1))
+
+
+def test_correlation_time_of_an_ar1_sequence() -> None:
+    from ssavlad_torch.wsn import correlation_time
+
+    g = torch.Generator().manual_seed(0)
+    for rho in (0.0, 0.5, 0.8):
+        n = 40000
+        w = torch.randn(n, 2, generator=g, dtype=torch.float64)
+        e = torch.zeros(n, 2, dtype=torch.float64)
+        for i in range(1, n):  # AR(1): tau = (1 + rho) / (1 - rho)
+            e[i] = rho * e[i - 1] + w[i]
+        expect = (1 + rho) / (1 - rho)
+        assert correlation_time(e, cutoff=0.01, max_lag=200) == pytest.approx(expect, rel=0.1, abs=0.05)

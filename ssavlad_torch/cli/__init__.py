@@ -49,10 +49,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     sub.add_argument("-v", "--verbose", action="count", default=glob.verbose)
     mod.add_arguments(sub)
     args = sub.parse_args(argv[cmd_at + 1 :])
-    logging.basicConfig(
-        level=logging.WARNING - 10 * min(int(args.verbose) + 1, 2),
-        format="%(levelname)s %(name)s: %(message)s",
-    )
+    # Default: this package's INFO messages, other libraries' warnings; -v: everything at INFO;
+    # -vv: DEBUG.
+    v = int(args.verbose)
+    logging.basicConfig(level=logging.WARNING if v == 0 else logging.INFO if v == 1 else logging.DEBUG,
+                        format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("ssavlad_torch").setLevel(logging.INFO if v <= 1 else logging.DEBUG)
     return int(mod.run(args) or 0)
 
 

@@ -44,7 +44,7 @@ __all__ = ["load_dataset", "write_dataset", "DatasetFormatError", "FORMAT", "TRA
 log = logging.getLogger(__name__)
 
 FORMAT = "ssavlad-dataset/1"
-TRAVERSALS = ("db", "query", "train")
+TRAVERSALS = ("db", "query", "train", "cal")
 
 _FRAMES = (
     Col("frame", "int"), Col("robot", "str"), Col("timestamp", "float"), Col("image", "str"),

@@ -8,6 +8,8 @@ Robots (runs) of a generated world:
   the condition's ``lateral_offset``, driven at ``speed_scale`` times the speed, images changed by
   the condition (light, blur, noise); frames (traversal ``"query"``), ground truth, odometry,
   sightings, beacons.
+- ``cal0`` .. : one per entry of ``calibration``, driven like a query (traversal ``"cal"``): a
+  held-out run with ground truth on which the evaluation calibrates the fixes' noise.
 - ``train``: ``train.count`` frames (traversal ``"train"``) at random free poses, for codebook
   training; no other streams.
 
@@ -151,10 +153,13 @@ def generate_world(
 
     runs: dict[str, Run] = {"db": _drive(world, "db", route, 1.0)}
     conditions: dict[str, Condition] = {"db": Condition()}
-    for q, cond in enumerate(cfg.queries):
-        name = f"query{q}"
-        runs[name] = _drive(world, name, offset_route(route, cond.lateral_offset), cond.speed_scale)
-        conditions[name] = cond
+    traversal = {"db": "db"}
+    for prefix, trav, conds in (("query", "query", cfg.queries), ("cal", "cal", cfg.calibration)):
+        for q, cond in enumerate(conds):
+            name = f"{prefix}{q}"
+            runs[name] = _drive(world, name, offset_route(route, cond.lateral_offset), cond.speed_scale)
+            conditions[name] = cond
+            traversal[name] = trav
     train_poses = sample_free_poses(plan, int(cfg.train.count), cfg.train.clearance, seeded_rng(cfg.seed, "train"))
 
     beacons = simulate_beacon_logs(
@@ -171,7 +176,7 @@ def generate_world(
             for k, (name, run) in enumerate(runs.items()):
                 fp = run.pose[run.frames]
                 images = _write_frames(world, name, fp, conditions[name], tmp, cfg.seed, k, bar)
-                trav = "db" if name == "db" else "query"
+                trav = traversal[name]
                 robots.append(RobotLog(
                     name=name,
                     odometry=noisy_odometry(run, rcfg.odometry_noise, seeded_rng(cfg.seed, "odometry", k)),

@@ -49,6 +49,9 @@ class WorldConfig:
         floorplan, textures, posters, camera, shading, robot, sightings, wsn: the sections.
         route: waypoints (m) of the database traversal ``db``; queries follow it with offsets.
         queries: one :class:`Condition` per query traversal ``query0``, ``query1``, ...
+        calibration: one :class:`Condition` per calibration traversal ``cal0``, ... (traversal
+            ``"cal"``): driven like a query, held out from evaluation, used to calibrate the
+            measurement noise of the vision and WSN fixes.
         train: the ``train`` frames.
     """
 
@@ -62,6 +65,7 @@ class WorldConfig:
     robot: RobotConfig = field(default_factory=RobotConfig)
     route: tuple[tuple[float, float], ...] = ()
     queries: tuple[Condition, ...] = ()
+    calibration: tuple[Condition, ...] = ()
     train: TrainConfig = field(default_factory=TrainConfig)
     sightings: SightingConfig = field(default_factory=SightingConfig)
     wsn: WSNConfig = field(default_factory=WSNConfig)

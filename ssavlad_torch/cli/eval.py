@@ -1,0 +1,25 @@
+"""``ssavlad eval --config configs/quick.yaml --out runs/quick``: the evaluation sweep."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", required=True, help="sweep YAML (see configs/quick.yaml)")
+    p.add_argument("--out", required=True, help="run folder: results.csv, table1.md, fig1-4.png, manifest.json")
+    p.add_argument("--force", action="store_true", help="recompute every unit instead of resuming")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..evaluation.config import load_sweep_config
+    from ..evaluation.sweep import run_sweep
+
+    cfg = load_sweep_config(args.config)
+    manifest = run_sweep(cfg, args.out, progress=not args.no_progress, force=args.force)
+    print(f"wrote {args.out}: {', '.join(manifest['outputs'])}")
+    print(f"units: {manifest['units']['done']} computed, {manifest['units']['resumed']} resumed; "
+          f"{manifest['total_s']:.1f} s; timings {json.dumps(manifest['timings_s'])}")
+    return 0

@@ -1,0 +1,312 @@
+"""Tables and figures from the sweep's tidy results: Table 1 (std of position and feature error per
+method, in cm), Figs 1-4 (average / maximum feature and position error vs descriptor dimension),
+sigma curves, error CDFs, the robustness table, and the Corridor and MRCLAM tables."""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .._io import atomic_open, atomic_write_text
+from .results import Row, seed_stats, select
+
+__all__ = ["write_report", "FUSED_LABEL"]
+
+SCENARIO_LABEL = {
+    "fused": "nominal (vision + WSN)",
+    "vision-off": "vision off",
+    "wsn-off": "WSN off",
+    "vision-silent": "vision silent after half the run",
+    "wsn-silent": "WSN silent after half the run",
+    "outliers": "outlier fixes in both sources",
+}
+FUSED_LABEL = {"VLAD": "VLAD-R", "RNN-VLAD": "RNN-VLAD-R", "SSA-VLAD": "SSA-VLAD-R"}
+BASELINES = ("odometry-only", "WSN-only")
+
+
+def _cm(mean: float, sd: float, n: int) -> str:
+    if n == 0 or math.isnan(mean):
+        return "N/A"
+    return f"{100 * mean:.1f} ± {100 * sd:.1f}" if n > 1 else f"{100 * mean:.1f}"
+
+
+def _pick(rows: Sequence[Row], method: str, scenario: str, K: int, sigma: float | None, metric: str) -> tuple[float, float, int]:
+    if method in BASELINES or method == "dead-reckoning":
+        return seed_stats(select(rows, method=method, metric=metric))
+    return seed_stats(select(rows, method=method, scenario=scenario, K=K, sigma=sigma, metric=metric,
+                             dim=K * 128))
+
+
+def _sigma_of(method: str, table_sigma: float) -> float | None:
+    return table_sigma if method == "SSA-VLAD" else None
+
+
+def _table1_world(rows: Sequence[Row], dataset: str, methods: list[str], K: int, sig: float) -> list[str]:
+    r = select(rows, dataset=dataset)
+    seeds = sorted({x.seed for x in r})
+    lines = [
+        f"### {dataset}: K = {K} (dimension {K * 128}), SSA-VLAD sigma = {sig:g} x median nearest-center distance",
+        "",
+        f"Mean ± standard deviation over {len(seeds)} seed(s) {seeds}; errors pooled over the query traversals.",
+        "",
+        "| Method | std of position error (cm) | std of feature error (cm) | mean position error (cm) | max position error (cm) | mean feature error (cm) |",
+        "|---|---|---|---|---|---|",
+    ]
+    entries = [(b, b, "-") for b in BASELINES]
+    entries += [(f"{m} (vision only)", m, "vision-only") for m in methods]
+    entries += [(f"{FUSED_LABEL[m]} (vision + WSN)", m, "fused") for m in methods]
+    for label, m, sc in entries:
+        cells = [_cm(*_pick(r, m, sc, K, _sigma_of(m, sig), met))
+                 for met in ("pos_std", "feat_std", "pos_mean", "pos_max", "feat_mean")]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines += ["", *_verdicts(r, methods, K, sig), ""]
+    return lines
+
+
+def _verdicts(r: Sequence[Row], methods: list[str], K: int, sig: float) -> list[str]:
+    """Plain sentences: fused vs either source alone, and SSA-VLAD vs the other encoders."""
+    out = []
+    wsn = _pick(r, "WSN-only", "-", K, None, "pos_mean")[0]
+    for m in methods:
+        f = _pick(r, m, "fused", K, _sigma_of(m, sig), "pos_mean")[0]
+        v = _pick(r, m, "vision-only", K, _sigma_of(m, sig), "pos_mean")[0]
+        if not any(math.isnan(a) for a in (f, v, wsn)):
+            verdict = "below both" if f < v and f < wsn else "NOT below both"
+            out.append(f"- {FUSED_LABEL[m]}: mean position error {100 * f:.1f} cm, {verdict} vision only "
+                       f"({100 * v:.1f} cm) and WSN only ({100 * wsn:.1f} cm).")
+    if "SSA-VLAD" in methods:
+        for metric, what in (("pos_std", "std of position error"), ("feat_std", "std of feature error")):
+            ssa_vals = _seed_values(r, "SSA-VLAD", K, sig, metric)
+            for other in (m for m in methods if m != "SSA-VLAD"):
+                o_vals = _seed_values(r, other, K, None, metric)
+                if not len(ssa_vals) or not len(o_vals):
+                    continue
+                a, b = float(np.mean(ssa_vals)), float(np.mean(o_vals))
+                paired = [x - y for x, y in zip(ssa_vals, o_vals)]
+                wins = sum(d < 0 for d in paired)
+                rel = (a - b) / b if b else math.nan
+                out.append(
+                    f"- {what}: SSA-VLAD-R {100 * a:.1f} cm vs {FUSED_LABEL[other]} {100 * b:.1f} cm "
+                    f"({100 * rel:+.0f}%); SSA-VLAD-R lower in {wins} of {len(paired)} seeds "
+                    f"(paired difference {100 * float(np.mean(paired)):+.1f} ± {100 * float(np.std(paired, ddof=1)) if len(paired) > 1 else 0:.1f} cm)."
+                )
+    return out
+
+
+def _seed_values(r: Sequence[Row], method: str, K: int, sigma: float | None, metric: str) -> list[float]:
+    sel = select(r, method=method, scenario="fused", K=K, dim=K * 128, sigma=sigma, metric=metric)
+    return [x.value for x in sorted(sel, key=lambda x: x.seed)]
+
+
+def _robustness_world(rows: Sequence[Row], dataset: str, methods: list[str], K: int, sig: float) -> list[str]:
+    r = select(rows, dataset=dataset)
+    scen = [s for s in SCENARIO_LABEL if select(r, scenario=s)]
+    if len(scen) <= 1:
+        return []
+    dr = _pick(r, "dead-reckoning", "-", K, None, "pos_mean")
+    lines = [f"### {dataset}: robustness (K = {K}), mean position error (cm), mean ± sd over seeds",
+             "", "| Scenario | " + " | ".join(FUSED_LABEL[m] for m in methods) + " |",
+             "|---|" + "---|" * len(methods)]
+    nominal = {m: _pick(r, m, "fused", K, _sigma_of(m, sig), "pos_mean")[0] for m in methods}
+    for s in scen:
+        cells = []
+        for m in methods:
+            mean, sd, n = _pick(r, m, s, K, _sigma_of(m, sig), "pos_mean")
+            ratio = mean / nominal[m] if nominal[m] else math.nan
+            cells.append(f"{_cm(mean, sd, n)} ({ratio:.2f}x)" if s != "fused" else _cm(mean, sd, n))
+        lines.append(f"| {SCENARIO_LABEL[s]} | " + " | ".join(cells) + " |")
+    lines += [f"| dead reckoning (odometry alone) | " + " | ".join(_cm(*dr) for _ in methods) + " |", ""]
+    worst = max((_pick(r, m, s, K, _sigma_of(m, sig), "pos_mean")[0] / nominal[m]
+                 for m in methods for s in scen if s != "fused" and nominal[m]), default=math.nan)
+    lines.append(f"Worst ratio to nominal: {worst:.2f}x; dead reckoning: {100 * dr[0]:.1f} cm.")
+    return lines + [""]
+
+
+def _plot_vs_dim(rows: Sequence[Row], dataset: str, methods: list[str], sig: float, metric: str,
+                 ylabel: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    r = select(rows, dataset=dataset)
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    for m in methods:
+        sel = [x for x in select(r, method=m, scenario="fused", metric=metric) if
+               (math.isclose(x.sigma, sig) if m == "SSA-VLAD" else math.isnan(x.sigma))]
+        dims = sorted({x.dim for x in sel})
+        if not dims:
+            continue
+        st = [seed_stats([x for x in sel if x.dim == d]) for d in dims]
+        ax.errorbar(dims, [100 * s[0] for s in st], yerr=[100 * s[1] for s in st], marker="o", capsize=3,
+                    label=FUSED_LABEL[m])
+    for b, style in zip(BASELINES, ("--", ":")):
+        mean = seed_stats(select(r, method=b, metric=metric))[0]
+        if not math.isnan(mean):
+            ax.axhline(100 * mean, ls=style, color="gray", label=b)
+    ax.set_xscale("log", base=2)
+    ax.set_xlabel("descriptor dimension (K x 128, or PCA)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(dataset)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    _savefig(fig, path)
+    plt.close(fig)
+
+
+def _savefig(fig, path: Path) -> None:
+    with atomic_open(path, "wb") as f:
+        fig.savefig(f, format="png", dpi=110)
+
+
+def _plot_sigma(rows: Sequence[Row], dataset: str, metric: str, ylabel: str, path: Path, *, scale: float = 100.0) -> bool:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    r = select(rows, dataset=dataset, metric=metric)
+    ssa = [x for x in r if x.method == "SSA-VLAD" and x.scenario in ("fused", "retrieval")]
+    if len({x.sigma for x in ssa}) < 1:
+        return False
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    for K in sorted({x.K for x in ssa}):
+        sel = [x for x in ssa if x.K == K and x.dim == K * 128]
+        sig = sorted({x.sigma for x in sel})
+        st = [seed_stats([x for x in sel if x.sigma == s]) for s in sig]
+        line = ax.errorbar(sig, [scale * s[0] for s in st], yerr=[scale * s[1] for s in st], marker="o", capsize=3,
+                           label=f"SSA-VLAD K={K}")
+        for m, style in (("VLAD", "--"), ("RNN-VLAD", ":")):
+            ref = seed_stats([x for x in r if x.method == m and x.K == K and x.dim == K * 128
+                              and x.scenario in ("fused", "retrieval")])[0]
+            if not math.isnan(ref):
+                ax.axhline(scale * ref, ls=style, color=line[0].get_color(), alpha=0.6, label=f"{m} K={K}")
+    ax.set_xscale("log")
+    ax.set_xlabel("sigma / median nearest-center distance")
+    ax.set_ylabel(ylabel)
+    ax.set_title(f"{dataset}: SSA-VLAD sigma")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    _savefig(fig, path)
+    plt.close(fig)
+    return True
+
+
+def _plot_cdf(samples: dict[str, np.ndarray], dataset: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    for label, e in samples.items():
+        e = np.sort(e[np.isfinite(e)])
+        if e.size:
+            ax.plot(100 * e, np.arange(1, e.size + 1) / e.size, label=label)
+    ax.set_xlabel("position error (cm)")
+    ax.set_ylabel("fraction of time steps")
+    ax.set_xscale("log")
+    ax.set_title(f"{dataset}: error CDF (all seeds, query traversals)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    _savefig(fig, path)
+    plt.close(fig)
+
+
+def _table_corridor(rows: Sequence[Row], dataset: str, methods: list[str], sig: float) -> list[str]:
+    r = select(rows, dataset=dataset, scenario="retrieval")
+    lines = [f"### {dataset}: retrieval (recall@k against the frame correspondences), mean ± sd over seeds",
+             "", "| Method | K | R@1 | R@5 | mean frame error |", "|---|---|---|---|---|"]
+    for K in sorted({x.K for x in r}):
+        at = lambda m, s, metric: seed_stats(select(r, method=m, K=K, dim=K * 128, sigma=s, metric=metric))  # noqa: E731
+        for m in methods:
+            show: list[float | None] = [None]
+            if m == "SSA-VLAD":
+                sigmas = sorted({x.sigma for x in r if x.method == m and x.K == K})
+                if not sigmas:
+                    continue
+                best = max(sigmas, key=lambda s_: at(m, s_, "recall@1")[0])
+                show = ([sig] if any(math.isclose(sig, s_) for s_ in sigmas) else []) + [best]
+                show = list(dict.fromkeys(show))
+            for s in show:
+                name = m if s is None else f"{m} (sigma {s:g}x{', best' if s == show[-1] and len(sigmas) > 1 else ''})"
+                r1, r5, fe = at(m, s, "recall@1"), at(m, s, "recall@5"), at(m, s, "frame_err_mean")
+                if r1[2]:
+                    lines.append(f"| {name} | {K} | {r1[0]:.3f} ± {r1[1]:.3f} | {r5[0]:.3f} ± {r5[1]:.3f} | {fe[0]:.1f} |")
+    return lines + [""]
+
+
+def _table_mrclam(rows: Sequence[Row], dataset: str) -> list[str]:
+    r = select(rows, dataset=dataset)
+    methods = list(dict.fromkeys(x.method for x in r))
+    lines = [f"### {dataset}: real robot data (all robots pooled, Vicon ground truth)", "",
+             "| Variant | position RMSE (cm) | mean (cm) | std (cm) | max (cm) | std of feature error (cm) |",
+             "|---|---|---|---|---|---|"]
+    for m in methods:
+        cells = [_cm(*seed_stats(select(r, method=m, metric=k))) for k in ("pos_rmse", "pos_mean", "pos_std", "pos_max", "feat_std")]
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    lines += ["| VLAD-R / RNN-VLAD-R / SSA-VLAD-R | N/A (no images) | N/A | N/A | N/A | N/A |", ""]
+    return lines
+
+
+def write_report(
+    rows: Sequence[Row],
+    out_dir: str | os.PathLike,
+    *,
+    kinds: dict[str, str],
+    methods: list[str],
+    table_k: int,
+    table_sigma: float,
+    cdf_samples: dict[str, dict[str, np.ndarray]],
+) -> list[Path]:
+    """Write table1.md, fig1-4.png, sigma curves and CDFs into ``out_dir``; returns the files written.
+
+    ``kinds`` maps dataset name -> kind (world / format / corridor / mrclam); ``cdf_samples`` maps
+    dataset -> curve label -> per-step position errors (m).
+    """
+    out = Path(out_dir)
+    written: list[Path] = []
+    md = ["# Table 1: localization error per method", "",
+          "Std of position error and of feature (landmark) error, in cm, as the paper's Table 1. "
+          "Feature error: the EKF-SLAM estimate of each landmark (poster) at the end of the run against its "
+          "true position. Generated by `ssavlad eval`; every number is computed, none typed in.", ""]
+    world = [d for d, k in kinds.items() if k in ("world", "format")]
+    for i, d in enumerate(world):
+        md += _table1_world(rows, d, methods, table_k, table_sigma)
+        md += _robustness_world(rows, d, methods, table_k, table_sigma)
+        suffix = "" if i == 0 else f"_{d}"
+        for n, (metric, ylabel) in enumerate(
+            [("feat_mean", "average feature error (cm)"), ("pos_mean", "average position error (cm)"),
+             ("feat_max", "maximum feature error (cm)"), ("pos_max", "maximum position error (cm)")], start=1):
+            p = out / f"fig{n}{suffix}.png"
+            _plot_vs_dim(rows, d, methods, table_sigma, metric, ylabel, p)
+            written.append(p)
+        p = out / f"sigma_position{suffix}.png"
+        if _plot_sigma(rows, d, "pos_mean", "mean position error (cm), fused", p):
+            written.append(p)
+        p = out / f"sigma_recall{suffix}.png"
+        if _plot_sigma(rows, d, "recall@1_2m", "recall@1 within 2 m (%)", p):
+            written.append(p)
+        if cdf_samples.get(d):
+            p = out / f"cdf_position{suffix}.png"
+            _plot_cdf(cdf_samples[d], d, p)
+            written.append(p)
+    for d, k in kinds.items():
+        if k == "corridor":
+            md += _table_corridor(rows, d, methods, table_sigma)
+            p = out / f"sigma_recall_{d}.png"
+            if _plot_sigma(rows, d, "recall@1", "recall@1 (%)", p):
+                written.append(p)
+        elif k == "mrclam":
+            md += _table_mrclam(rows, d)
+    p = out / "table1.md"
+    atomic_write_text(p, "\n".join(md) + "\n")
+    written.append(p)
+    return written

@@ -1,0 +1,106 @@
+"""The sweep's tidy results: one row per dataset x method x scenario x K x dimension x sigma x seed x
+metric, read and written as CSV (atomically), and selected with a small query helper."""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from .._io import atomic_write_text
+
+__all__ = ["Row", "COLUMNS", "write_rows", "read_rows", "select", "seed_stats"]
+
+
+@dataclass(frozen=True)
+class Row:
+    """One measured number.
+
+    dataset: the dataset's name. method: an encoder (``VLAD``, ``RNN-VLAD``, ``SSA-VLAD``) or a
+    baseline (``odometry-only``, ``WSN-only``, ``dead-reckoning``, MRCLAM's EKF variants).
+    scenario: ``fused`` (vision + WSN), ``vision-only``, robustness scenarios (``vision-off``,
+    ``wsn-off``, ``vision-silent``, ``wsn-silent``, ``outliers``), ``retrieval`` for recall rows, or
+    ``-`` for baselines. K: codebook size (0 for baselines). dim: descriptor dimension (K*128, or the
+    PCA dimension; 0 for baselines). sigma: SSA-VLAD sigma scale (NaN otherwise). seed: the codebook
+    and perturbation seed. metric: e.g. ``pos_mean`` (m), ``feat_std`` (m), ``recall@1_2m``.
+    """
+
+    dataset: str
+    method: str
+    scenario: str
+    K: int
+    dim: int
+    sigma: float
+    seed: int
+    metric: str
+    value: float
+
+
+COLUMNS = [f.name for f in fields(Row)]
+
+
+def _fmt(v: object) -> str:
+    if isinstance(v, float):
+        return "" if math.isnan(v) else repr(v)
+    return str(v)
+
+
+def write_rows(path: str | os.PathLike, rows: Iterable[Row]) -> None:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(COLUMNS)
+    for r in rows:
+        w.writerow([_fmt(getattr(r, c)) for c in COLUMNS])
+    atomic_write_text(path, buf.getvalue())
+
+
+def read_rows(path: str | os.PathLike) -> list[Row]:
+    p = Path(path)
+    with open(p, newline="", encoding="utf-8") as f:
+        rd = csv.reader(f)
+        header = next(rd, None)
+        if header != COLUMNS:
+            raise ValueError(f"{p}: line 1: expected columns {COLUMNS}, got {header}")
+        out = []
+        for i, rec in enumerate(rd, start=2):
+            if len(rec) != len(COLUMNS):
+                raise ValueError(f"{p}: line {i}: expected {len(COLUMNS)} fields, got {len(rec)}")
+            try:
+                out.append(Row(rec[0], rec[1], rec[2], int(rec[3]), int(rec[4]),
+                               float(rec[5]) if rec[5] else math.nan, int(rec[6]), rec[7],
+                               float(rec[8]) if rec[8] else math.nan))
+            except ValueError as e:
+                raise ValueError(f"{p}: line {i}: {e}") from None
+        return out
+
+
+def select(rows: Sequence[Row], **where: object) -> list[Row]:
+    """Rows whose fields equal the given values (NaN sigma matches ``sigma=None``)."""
+    def ok(r: Row) -> bool:
+        for k, v in where.items():
+            rv = getattr(r, k)
+            if v is None and k == "sigma":
+                if not (isinstance(rv, float) and math.isnan(rv)):
+                    return False
+            elif isinstance(v, float) and isinstance(rv, float):
+                if not math.isclose(rv, v, rel_tol=1e-9, abs_tol=1e-12):
+                    return False
+            elif rv != v:
+                return False
+        return True
+
+    return [r for r in rows if ok(r)]
+
+
+def seed_stats(rows: Sequence[Row]) -> tuple[float, float, int]:
+    """Mean and (sample) standard deviation over the seeds of matching rows, and their count."""
+    v = np.array([r.value for r in rows if not math.isnan(r.value)], dtype=np.float64)
+    if v.size == 0:
+        return math.nan, math.nan, 0
+    return float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else 0.0, int(v.size)
