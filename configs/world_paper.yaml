@@ -1,6 +1,6 @@
 # The larger world for the paper-style sweep: a 30 m x 20 m floor with two corridors, four rooms to
 # the south and five to the north; a ~145 m database route through the corridors and four rooms,
-# four query traversals under changed conditions, 300 training views (about 1900 frames in all).
+# four query traversals under changed conditions, two calibration traversals, 300 training views.
 # Generate:  ssavlad make-world --config configs/world_paper.yaml --out runs/world_paper
 name: world_paper
 seed: 0
@@ -36,7 +36,7 @@ robot:
   speed: 0.5
   odometry_rate_hz: 20.0
   camera_rate_hz: 1.0
-  odometry_noise: {k_s: 2.0e-4, k_s_theta: 5.0e-5, k_theta_theta: 5.0e-4}
+  odometry_noise: {k_s: 5.0e-4, k_s_theta: 2.0e-4, k_theta_theta: 1.0e-3}
 
 route:
   - [1.5, 9.5]
@@ -69,14 +69,18 @@ queries:
   - {gain: 0.6, gamma: 1.3, noise_std: 0.03, blur_sigma: 0.5, lateral_offset: 0.1, speed_scale: 1.0}
   - {gain: 1.1, gamma: 1.0, noise_std: 0.02, blur_sigma: 1.5, lateral_offset: -0.3, speed_scale: 0.8}
 
+calibration:                  # held-out runs with ground truth: the sweep calibrates the fixes' noise on them
+  - {gain: 0.85, gamma: 1.1, noise_std: 0.03, blur_sigma: 1.4, lateral_offset: 0.22, speed_scale: 1.0}
+  - {gain: 1.2, gamma: 0.9, noise_std: 0.02, blur_sigma: 1.0, lateral_offset: -0.15, speed_scale: 1.0}
+
 train:
   count: 300
 
-sightings: {max_range: 6.0, range_std: 0.05, bearing_std: 0.02, rel_theta_std: 0.05}
+sightings: {max_range: 4.0, range_std: 0.15, bearing_std: 0.03, rel_theta_std: 0.05}
 
 wsn:
   layout: grid
-  spacing: 5.0                # 6 x 4 anchors
+  spacing: 4.0                # 8 x 5 anchors
   beacon_rate_hz: 2.0
   wall_loss_db: 3.0
-  path_loss: {p0_dbm: -45.0, exponent: 3.0, shadowing_db: 4.0, sensitivity_dbm: -72.0, packet_loss: 0.05}
+  path_loss: {p0_dbm: -45.0, exponent: 3.0, shadowing_db: 4.0, sensitivity_dbm: -66.0, packet_loss: 0.05}

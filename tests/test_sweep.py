@@ -1,0 +1,158 @@
+"""The evaluation sweep on a tiny config: every output file, the results schema, resume, configs."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from ssavlad_torch.cli import main as cli_main
+from ssavlad_torch.evaluation.config import load_sweep_config, sweep_config_from_dict
+from ssavlad_torch.evaluation.results import COLUMNS, Row, read_rows, write_rows
+from ssavlad_torch.evaluation.sweep import SCENARIOS
+
+REPO = Path(__file__).resolve().parents[1]
+
+TINY_WORLD = {
+    "name": "tiny",
+    "seed": 3,
+    "floorplan": {"size": [8.0, 5.0], "walls": [{"start": [4, 0], "end": [4, 5], "doors": [[2.5, 1.2]]}]},
+    "textures": {"texels_per_m": 60},
+    "posters": {"count": 3},
+    "camera": {"width": 160, "height": 120},
+    "robot": {"camera_rate_hz": 2.0, "odometry_noise": {"k_s": 5e-4, "k_s_theta": 2e-4, "k_theta_theta": 1e-3}},
+    "route": [[1.0, 2.5], [3.0, 2.5], [5.5, 2.5], [6.5, 3.8], [6.5, 1.2], [5.5, 2.5], [1.5, 2.5]],
+    "queries": [{"gain": 0.8, "gamma": 1.1, "noise_std": 0.02, "blur_sigma": 0.8, "lateral_offset": 0.2}],
+    "calibration": [{"gain": 0.9, "noise_std": 0.02, "blur_sigma": 0.8, "lateral_offset": -0.15}],
+    "train": {"count": 10},
+    "wsn": {"spacing": 3.0},
+}
+
+
+@pytest.fixture(scope="module")
+def tiny_sweep(tmp_path_factory) -> tuple[Path, Path, dict]:
+    root = tmp_path_factory.mktemp("sweep")
+    (root / "world.yaml").write_text(yaml.safe_dump(TINY_WORLD))
+    cfg = {
+        "name": "tiny",
+        "datasets": [{"name": "tiny", "kind": "world", "config": str(root / "world.yaml")}],
+        "ks": [8, 16],
+        "pca_dims": [4],
+        "sigmas": [0.25, 1.0],
+        "seeds": [0, 1],
+        "cache_dir": str(root / "cache"),
+        "filter": {"dt": 0.2},
+    }
+    (root / "sweep.yaml").write_text(yaml.safe_dump(cfg))
+    out = root / "run"
+    assert cli_main(["eval", "--config", str(root / "sweep.yaml"), "--out", str(out), "--no-progress"]) == 0
+    return root, out, cfg
+
+
+def test_sweep_writes_every_output(tiny_sweep) -> None:
+    _, out, _ = tiny_sweep
+    for name in ("results.csv", "table1.md", "manifest.json", "fig1.png", "fig2.png", "fig3.png", "fig4.png",
+                 "cdf_position.png", "sigma_position.png", "sigma_recall.png"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    for png in out.glob("*.png"):
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    m = json.loads((out / "manifest.json").read_text())
+    assert {"config", "seeds", "versions", "git_revision", "timings_s", "total_s", "units", "outputs"} <= set(m)
+    assert m["versions"]["torch"] and m["config"]["name"] == "tiny" and m["seeds"] == [0, 1]
+    assert m["units"] == {"done": 5, "resumed": 0}  # baselines + 2 K x 2 seeds
+    t1 = (out / "table1.md").read_text()
+    for label in ("odometry-only", "WSN-only", "VLAD (vision only)", "SSA-VLAD-R (vision + WSN)", "robustness",
+                  "dead reckoning"):
+        assert label in t1, label
+
+
+def test_results_are_tidy_and_complete(tiny_sweep) -> None:
+    _, out, _ = tiny_sweep
+    header = (out / "results.csv").read_text().splitlines()[0]
+    assert header.split(",") == COLUMNS
+    rows = read_rows(out / "results.csv")
+    keys = {(r.dataset, r.method, r.scenario, r.K, r.dim, None if math.isnan(r.sigma) else r.sigma, r.seed, r.metric)
+            for r in rows}
+    assert len(keys) == len(rows), "one row per dataset x method x scenario x K x dim x sigma x seed x metric"
+    methods = {r.method for r in rows}
+    assert methods == {"VLAD", "RNN-VLAD", "SSA-VLAD", "odometry-only", "WSN-only", "dead-reckoning"}
+    scenarios = {r.scenario for r in rows}
+    assert scenarios == set(SCENARIOS) | {"retrieval", "-"}
+    for K in (8, 16):
+        for seed in (0, 1):
+            for dim in (K * 128, 4):
+                for m, s in (("VLAD", None), ("RNN-VLAD", None), ("SSA-VLAD", 0.25), ("SSA-VLAD", 1.0)):
+                    for sc in SCENARIOS:
+                        assert ("tiny", m, sc, K, dim, s, seed, "pos_mean") in keys, (m, sc, K, dim, s, seed)
+                    assert ("tiny", m, "retrieval", K, dim, s, seed, "recall@1_2m") in keys
+    pos = [r.value for r in rows if r.metric == "pos_mean"]
+    assert all(np.isfinite(pos)) and all(v >= 0 for v in pos)
+    rec = [r.value for r in rows if r.metric.startswith("recall@")]
+    assert all(0 <= v <= 1 for v in rec)
+    dr = [r.value for r in rows if r.method == "dead-reckoning" and r.metric == "pos_mean"]
+    fused = [r.value for r in rows if r.scenario == "fused" and r.metric == "pos_mean"]
+    assert min(dr) > 0 and np.mean(fused) < 5.0  # the filter is not lost in a 8 m x 5 m world
+
+
+def test_interrupted_sweep_resumes(tiny_sweep) -> None:
+    root, out, _ = tiny_sweep
+    before = (out / "results.csv").read_bytes()
+    part = sorted((out / "parts" / "tiny").glob("K16_seed1_*.csv"))[0]
+    part.unlink()  # as if the run had been killed before this unit finished
+    assert cli_main(["eval", "--config", str(root / "sweep.yaml"), "--out", str(out), "--no-progress"]) == 0
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["units"] == {"done": 1, "resumed": 4}
+    assert (out / "results.csv").read_bytes() == before  # same numbers: deterministic units
+    assert not list(out.rglob("*.tmp")), "no temporary files left behind"
+
+
+def test_changed_config_does_not_reuse_stale_parts(tiny_sweep, tmp_path: Path) -> None:
+    root, out, cfg = tiny_sweep
+    changed = dict(cfg, retrieval={"k": 3})
+    p = tmp_path / "changed.yaml"
+    p.write_text(yaml.safe_dump(changed))
+    assert cli_main(["eval", "--config", str(p), "--out", str(out), "--no-progress"]) == 0
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["units"]["done"] == 5 and m["units"]["resumed"] == 0
+
+
+def test_corridor_sweep_rows(corridor_dir: Path, tmp_path: Path) -> None:
+    cfg = {"name": "c", "datasets": [{"name": "corridor", "kind": "corridor", "path": str(corridor_dir)}],
+           "ks": [16], "sigmas": [0.25], "seeds": [0], "codebook": {"train_on": ["db", "query"]},
+           "cache_dir": str(tmp_path / "cache")}
+    p = tmp_path / "c.yaml"
+    p.write_text(yaml.safe_dump(cfg))
+    assert cli_main(["eval", "--config", str(p), "--out", str(tmp_path / "run"), "--no-progress"]) == 0
+    rows = read_rows(tmp_path / "run" / "results.csv")
+    r1 = {r.method: r.value for r in rows if r.metric == "recall@1"}
+    assert set(r1) == {"VLAD", "RNN-VLAD", "SSA-VLAD"} and all(0.2 < v < 0.9 for v in r1.values())
+    assert "corridor: retrieval" in (tmp_path / "run" / "table1.md").read_text()
+
+
+def test_config_errors_name_the_key(tmp_path: Path) -> None:
+    base = {"name": "x", "datasets": [{"name": "w", "kind": "world", "config": "w.yaml"}]}
+    with pytest.raises(ValueError, match=r"unknown top-level key\(s\) \['kss'\]"):
+        sweep_config_from_dict({**base, "kss": [1]})
+    with pytest.raises(ValueError, match=r"filter: unknown key\(s\) \['dtt'\]"):
+        sweep_config_from_dict({**base, "filter": {"dtt": 1}})
+    with pytest.raises(ValueError, match="needs 'config'"):
+        sweep_config_from_dict({"name": "x", "datasets": [{"name": "w", "kind": "world"}]})
+    with pytest.raises(ValueError, match="methods: unknown"):
+        sweep_config_from_dict({**base, "methods": ["NetVLAD"]})
+    for name in ("quick", "paper", "corridor", "mrclam"):
+        load_sweep_config(REPO / "configs" / f"{name}.yaml")  # the shipped configs parse
+
+
+def test_results_csv_round_trip_and_errors(tmp_path: Path) -> None:
+    rows = [Row("d", "VLAD", "fused", 8, 1024, math.nan, 0, "pos_mean", 0.25),
+            Row("d", "SSA-VLAD", "fused", 8, 1024, 0.25, 1, "pos_std", 0.125)]
+    write_rows(tmp_path / "r.csv", rows)
+    back = read_rows(tmp_path / "r.csv")
+    assert back[1] == rows[1] and math.isnan(back[0].sigma) and back[0].value == 0.25
+    (tmp_path / "bad.csv").write_text(",".join(COLUMNS) + "\nd,VLAD,fused,eight,1024,,0,pos_mean,0.1\n")
+    with pytest.raises(ValueError, match="bad.csv: line 2"):
+        read_rows(tmp_path / "bad.csv")
