@@ -74,6 +74,8 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=1000, help="descriptors per image")
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--compile", action="store_true",
+                    help="also time torch.compile'd encoders (inductor, check_inputs=False: one graph)")
     args = ap.parse_args()
     dev = torch.device(args.device)
     B, N, D = args.batch, args.n, 128
@@ -106,6 +108,9 @@ def main() -> None:
             "RNN-VLAD (r=3)": RNNVLAD(cb, r=3),
             "SSA-VLAD (sigma auto)": SSAVLAD(cb),
         }
+        if args.compile:
+            for name, cls in (("VLAD", VLAD), ("RNN-VLAD (r=3)", RNNVLAD), ("SSA-VLAD (sigma auto)", SSAVLAD)):
+                encs[name + " compiled"] = torch.compile(cls(cb, check_inputs=False).to(dev), fullgraph=True)
         ref = torch.from_numpy(np.stack([baseline_vlad(xn[b], cn, index) for b in range(B)]))
         for name, enc in encs.items():
             enc = enc.to(dev)
@@ -115,6 +120,9 @@ def main() -> None:
                     err = float((enc(xs, mask).cpu() - ref).abs().max())
             ips = B / t
             extra = f"  (max |diff| vs baseline {err:.1e})" if name == "VLAD" else ""
+            if name.endswith("compiled"):
+                with torch.inference_mode():
+                    extra = f"  (max |diff| vs eager {float((enc(xs, mask) - encs[name[:-9]](xs, mask)).abs().max()):.1e})"
             print(f"  {name:24s} {ips:8.0f} img/s  {ips / base:5.2f}x baseline  {ips / scat:5.2f}x np.add.at  "
                   f"{ips / bound:5.1%} of FLOP bound{extra}")
 

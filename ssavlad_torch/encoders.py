@@ -111,20 +111,24 @@ def _scores(x: torch.Tensor, centers: torch.Tensor) -> torch.Tensor:
 def aggregate(
     x: torch.Tensor,
     centers: torch.Tensor,
-    weights: torch.Tensor,
+    weights: torch.Tensor | tuple[float, ...],
     index: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     r"""The shared core: :math:`V = W^\top X - (W^\top 1) \odot C` and the mass :math:`W^\top 1`.
 
     Args:
-        x: (B, N, D) descriptors (masked rows must carry zero weight).
+        x: (B, N, D) descriptors.
         centers: (K, D).
-        weights: dense (B, N, K) when ``index`` is None, else sparse (B, N, T): the weight of the
-            center ``index[b, n, t]``.
-        index: (B, N, T) int64 center indices, or None for dense ``weights``.
+        weights: dense (B, N, K) (masked rows must be zero) when ``index`` is None; otherwise one
+            weight per slot, ``(w_0, .., w_{T-1})``: slot t of every descriptor carries ``w_t``.
+        index: (B, N, T) int64: the center of each descriptor's slot t, or ``K`` (a discarded bin)
+            for masked descriptors; None for dense ``weights``.
 
     Returns:
         V (B, K, D) residual sums and mass (B, K).
+
+    The sparse form is a gather: one ``index_add_`` of the descriptor rows per slot, scaled by the
+    slot's weight, into B*(K+1) bins; a dense W and any multiply over (B, N, D) are never formed.
     """
     B, N, D = x.shape
     K = centers.shape[0]
@@ -132,15 +136,18 @@ def aggregate(
         V = torch.bmm(weights.transpose(1, 2), x)
         mass = weights.sum(1)
     else:
-        # One index_add per slot t (T = 1 or r): a gather of rows, never a dense W.
-        flat = (index + (torch.arange(B, device=x.device) * K).view(B, 1, 1)).reshape(B * N, -1)
-        w = weights.reshape(B * N, -1)
+        flat = (index + (torch.arange(B, device=x.device) * (K + 1)).view(B, 1, 1)).reshape(B * N, -1)
         xf = x.reshape(B * N, D)
-        Vf = torch.zeros(B * K, D, dtype=x.dtype, device=x.device)
-        for t in range(flat.shape[1]):
-            Vf.index_add_(0, flat[:, t], xf * w[:, t : t + 1])
-        mass = torch.zeros(B * K, dtype=x.dtype, device=x.device).index_add_(0, flat.reshape(-1), w.reshape(-1))
-        V, mass = Vf.view(B, K, D), mass.view(B, K)
+        Vf = torch.zeros(B * (K + 1), D, dtype=x.dtype, device=x.device)
+        mass = torch.zeros(B * (K + 1), dtype=x.dtype, device=x.device)
+        for t, w in enumerate(weights):
+            # index_add_ with alpha != 1 takes a slow path on CPU: add unscaled, then scale the sums.
+            if w == 1.0:
+                Vf.index_add_(0, flat[:, t], xf)
+            else:
+                Vf.add_(torch.zeros_like(Vf).index_add_(0, flat[:, t], xf), alpha=w)
+            mass += w * torch.bincount(flat[:, t], minlength=B * (K + 1)).to(x.dtype)
+        V, mass = Vf.view(B, K + 1, D)[:, :K], mass.view(B, K + 1)[:, :K]
     return V - mass.unsqueeze(-1) * centers, mass
 
 
@@ -208,10 +215,11 @@ class Hard:
     """VLAD's assignment: the one-hot of the nearest center (as sparse (index, weight) slots)."""
 
     needs_d2: ClassVar[bool] = False  # the ordering of |c|^2/2 - x.c is enough
+    in_place: ClassVar[bool] = False  # leaves its input intact
 
     def __call__(self, s: torch.Tensor, mask: torch.Tensor):
         idx = s.min(-1, keepdim=True).indices  # min() beats argmin() on CPU
-        return mask.unsqueeze(-1).to(s.dtype), idx, _zeros_per_image(mask)
+        return (1.0,), _discard_masked(idx, mask, s.shape[-1]), _zeros_per_image(mask)
 
 
 @dataclass(frozen=True)
@@ -221,6 +229,7 @@ class Ranked:
     r: int = 3
     decay: float = 0.5
     needs_d2: ClassVar[bool] = False
+    in_place: ClassVar[bool] = True  # overwrites its input (r passes of min, each masking the winner)
 
     def __post_init__(self) -> None:
         if self.r < 1:
@@ -231,9 +240,20 @@ class Ranked:
     def __call__(self, s: torch.Tensor, mask: torch.Tensor):
         if self.r > s.shape[-1]:
             raise ValueError(f"r: expected 1 <= r <= K={s.shape[-1]}, got {self.r}")
-        idx = s.topk(self.r, dim=-1, largest=False, sorted=True).indices
-        w = self.decay ** torch.arange(self.r, dtype=s.dtype, device=s.device)
-        return (w / w.sum()) * mask.unsqueeze(-1).to(s.dtype), idx, _zeros_per_image(mask)
+        # r passes of min() beat topk() on CPU for the small r used here (measured 1.6x at K=64).
+        picks = []
+        for j in range(self.r):
+            i = s.min(-1, keepdim=True).indices
+            picks.append(i)
+            if j + 1 < self.r:
+                s.scatter_(-1, i, math.inf)
+        idx = torch.cat(picks, -1)
+        return self.slot_weights, _discard_masked(idx, mask, s.shape[-1]), _zeros_per_image(mask)
+
+    @property
+    def slot_weights(self) -> tuple[float, ...]:
+        w = [self.decay**j for j in range(self.r)]
+        return tuple(v / sum(w) for v in w)
 
 
 @dataclass(frozen=True)
@@ -244,6 +264,7 @@ class Sphere:
     sigma: float | torch.Tensor
     no_sphere: Literal["drop", "nearest"] = "drop"
     needs_d2: ClassVar[bool] = True  # attribution compares true distances with the radii
+    in_place: ClassVar[bool] = True  # computes its weights in the distance matrix's memory
 
     def __post_init__(self) -> None:
         check_choice(self.no_sphere, "no_sphere", ("drop", "nearest"))
@@ -258,6 +279,11 @@ class Sphere:
 
 
 Assignment = Union[Hard, Ranked, Sphere]
+
+
+def _discard_masked(idx: torch.Tensor, mask: torch.Tensor, K: int) -> torch.Tensor:
+    """Send masked descriptors' slots to the discarded bin K."""
+    return torch.where(mask.unsqueeze(-1), idx, torch.full_like(idx, K))
 
 
 def _zeros_per_image(mask: torch.Tensor) -> torch.Tensor:
@@ -303,8 +329,8 @@ def encode_multi(
     if not check or not bool(_finite_rows(x, mask).all()):
         x = x.masked_fill(~mask.unsqueeze(-1), 0)
     full_d2 = any(a.needs_d2 for a in assignments)
-    in_place = [i for i, a in enumerate(assignments) if isinstance(a, Sphere)]
-    last_in_place = in_place[-1] if in_place else -1
+    # Assignments that overwrite the distance matrix run last; all but the very last get a copy.
+    order = sorted(range(len(assignments)), key=lambda i: assignments[i].in_place)
     n_chunk = max(1, min(N, max_elems // K)) if N else 1
     b_chunk = max(1, max_elems // (max(N, 1) * K)) if n_chunk == N else 1
     outs: list[list[torch.Tensor]] = [[] for _ in assignments]
@@ -315,9 +341,10 @@ def encode_multi(
         for n0 in range(0, N, n_chunk):
             xc, mc = x[b0 : b0 + b, n0 : n0 + n_chunk], mask[b0 : b0 + b, n0 : n0 + n_chunk]
             s = squared_distances(xc, centers) if full_d2 else _scores(xc, centers)
-            for i, a in enumerate(assignments):
-                # Sphere weights overwrite their input: all but the last such consumer get a copy.
-                w, idx, miss = a(s.clone() if isinstance(a, Sphere) and i != last_in_place else s, mc)
+            for n_done, i in enumerate(order):
+                a = assignments[i]
+                last = n_done == len(order) - 1
+                w, idx, miss = a(s.clone() if a.in_place and not last else s, mc)
                 v, m = aggregate(xc, centers, w, idx)
                 V, M, ns = acc[i]
                 acc[i] = (V + v, M + m, ns + miss)
@@ -375,12 +402,17 @@ def ssa_weights(
         real descriptors inside no hypersphere.
     """
     nearest = d2.argmin(-1, keepdim=True) if no_sphere == "nearest" else None
-    d2.masked_fill_(d2 > radii * radii, math.inf)  # outside every hypersphere: weight exp(-inf) = 0
-    m = d2.amin(-1, keepdim=True)
+    outside = d2 > radii * radii
+    d2.masked_fill_(outside, math.inf)
+    m = d2.amin(-1, keepdim=True)  # smallest attributed d2
     covered = torch.isfinite(m)
-    m = torch.where(covered, m, torch.zeros_like(m))  # uncovered rows: all inf -> all weights 0
+    m = torch.where(covered, m, torch.zeros_like(m))
     gamma = 0.5 / torch.as_tensor(sigma, dtype=d2.dtype, device=d2.device) ** 2
-    W = d2.sub_(m).mul_(-gamma).exp_()
+    # exp() of very negative arguments (and of -inf) takes a slow path on CPU (~25x); weights below
+    # the smallest normal float are zero for the sum anyway, so clamp first, then zero the entries
+    # outside the hyperspheres exactly.
+    W = d2.sub_(m).mul_(-gamma).clamp_min_(math.log(torch.finfo(d2.dtype).tiny) + 1.0).exp_()
+    W.masked_fill_(outside, 0.0)
     total = W.sum(-1, keepdim=True)
     W.mul_(mask.unsqueeze(-1).to(W.dtype) / total.clamp_min(torch.finfo(W.dtype).tiny))
     uncovered = mask.unsqueeze(-1) & ~covered
