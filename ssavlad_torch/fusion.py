@@ -342,6 +342,8 @@ class Perturbation:
             e.g. 5 m on a position fix.
         silent_after: the source goes silent at this time (s, on the stream's clock): later events
             are dropped (a failing source), ``None``: never.
+        seed: a trajectory's own random seed for its drops and outliers (so its draws do not depend
+            on which other trajectories share the batch); ``None``: the run's generator.
     """
 
     enabled: bool = True
@@ -349,6 +351,7 @@ class Perturbation:
     outlier_rate: float = 0.0
     outlier_std: float | tuple[float, ...] = 5.0
     silent_after: float | None = None
+    seed: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("drop_rate", "outlier_rate"):
@@ -444,16 +447,25 @@ def _perturb(
     late = keep & (stream.t >= silent)
     counts["silenced"] = late.sum(1)
     keep = keep & ~late
+    seeded = [i for i, r in enumerate(rows) if r.seed is not None]
+    row_gens = {i: torch.Generator().manual_seed(int(rows[i].seed)) for i in seeded}
+
+    def draw(fn, shape):  # (B, ...) random numbers; seeded rows from their own generator
+        out = fn(shape, generator=gen, dtype=torch.float64)
+        for i, g in row_gens.items():  # once per run, not per step
+            out[i] = fn(shape[1:], generator=g, dtype=torch.float64)
+        return out
+
     drop_rate = col(lambda r: r.drop_rate)
     if bool((drop_rate > 0).any()):
-        drop = (torch.rand(valid.shape, generator=gen, dtype=torch.float64) < drop_rate) & keep
+        drop = (draw(torch.rand, valid.shape) < drop_rate) & keep
         counts["dropped"] = drop.sum(1)
         keep = keep & ~drop
     outlier_rate = col(lambda r: r.outlier_rate)
     if bool((outlier_rate > 0).any()):
-        bad = (torch.rand(valid.shape, generator=gen, dtype=torch.float64) < outlier_rate) & keep
+        bad = (draw(torch.rand, valid.shape) < outlier_rate) & keep
         std = torch.stack([torch.as_tensor(r.outlier_std, dtype=torch.float64).expand(m) for r in rows])  # (B, m)
-        noise = torch.randn(z.shape, generator=gen, dtype=torch.float64) * std[:, None, :]
+        noise = draw(torch.randn, z.shape) * std[:, None, :]
         z = torch.where(bad[..., None], z + noise, z)
         for d in stream.model.angle_dims:  # keep corrupted angles in range
             z[..., d] = torch.atan2(torch.sin(z[..., d]), torch.cos(z[..., d]))

@@ -256,3 +256,14 @@ def test_stream_from_sightings_both_models() -> None:
     lp = Stream.from_sightings("lm", [s], LandmarkPose(torch.zeros(2, 3)), np.eye(3))
     torch.testing.assert_close(lp.z[0, :, :2], torch.tensor([[2.0, 0.0], [0.0, 1.0]], dtype=torch.float64))
     assert math.isnan(float(lp.z[0, 1, 2])) and lp.landmark[0].tolist() == [0, 1]
+
+
+def test_seeded_perturbations_do_not_depend_on_the_batch() -> None:
+    grid, stream, _ = _scenario()
+    B = grid.batch_size
+    x0 = torch.zeros(B, 3, dtype=torch.float64)
+    p = Perturbation(outlier_rate=0.3, drop_rate=0.2, seed=11)
+    alone = run_filter(grid.take([0]), MOTION, x0[:1], P0, [stream.take([0])], perturb={"gps": [p]}, seed=1)
+    both = run_filter(grid.take([1, 0]), MOTION, x0[:2], P0, [stream.take([1, 0])], perturb={"gps": [None, p]}, seed=5)
+    torch.testing.assert_close(both.x[1], alone.x[0], rtol=0, atol=0)
+    assert both.counts["gps"]["corrupted"][1] == alone.counts["gps"]["corrupted"][0] > 0

@@ -100,13 +100,17 @@ def test_results_are_tidy_and_complete(tiny_sweep) -> None:
 
 def test_interrupted_sweep_resumes(tiny_sweep) -> None:
     root, out, _ = tiny_sweep
-    before = (out / "results.csv").read_bytes()
+    before = read_rows(out / "results.csv")
     part = sorted((out / "parts" / "tiny").glob("K16_seed1_*.csv"))[0]
     part.unlink()  # as if the run had been killed before this unit finished
     assert cli_main(["eval", "--config", str(root / "sweep.yaml"), "--out", str(out), "--no-progress"]) == 0
     m = json.loads((out / "manifest.json").read_text())
     assert m["units"] == {"done": 1, "resumed": 4}
-    assert (out / "results.csv").read_bytes() == before  # same numbers: deterministic units
+    after = read_rows(out / "results.csv")
+    # the recomputed unit ran alone in its filter batch: the same numbers up to float rounding
+    key = lambda r: (r.dataset, r.method, r.scenario, r.K, r.dim, str(r.sigma), r.seed, r.metric)  # noqa: E731
+    assert [key(r) for r in after] == [key(r) for r in before]
+    np.testing.assert_allclose([r.value for r in after], [r.value for r in before], rtol=1e-12, atol=1e-14)
     assert not list(out.rglob("*.tmp")), "no temporary files left behind"
 
 

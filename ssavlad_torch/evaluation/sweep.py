@@ -128,9 +128,11 @@ def _robots_with(ds: Dataset, traversal: str) -> list[RobotLog]:
     return [r for r in ds.robots if r.frames is not None and len(r.frames) and traversal in set(r.frames.traversal)]
 
 
-def _prepare_world(ds: Dataset, cfg: SweepConfig, cache: Path, progress: bool) -> _WorldContext:
+def _prepare_world(ds: Dataset, cfg: SweepConfig, cache: Path, progress: bool, timer: _Timer) -> _WorldContext:
     f = cfg.filter
+    t0 = time.perf_counter()
     sets = load_features(ds, cfg.sift, cache_dir=cache, workers=cfg.workers, progress=progress)
+    timer.add("features (SIFT)", t0)
     dbs = _robots_with(ds, "db")
     if len(dbs) != 1:
         raise ValueError(f"{ds.name}: expected one robot with 'db' frames, got {[r.name for r in dbs]}")
@@ -300,8 +302,13 @@ def _variants(cfg: SweepConfig) -> list[Variant]:
     return out
 
 
-def _world_unit(ctx: _WorldContext, cfg: SweepConfig, name: str, K: int, seed: int, cache: Path,
-                timer: _Timer) -> tuple[list[Row], dict[str, np.ndarray]]:
+def _vision_unit(ctx: _WorldContext, cfg: SweepConfig, name: str, K: int, seed: int, cache: Path,
+                 timer: _Timer) -> tuple[list[Row], dict[tuple, list[tuple[np.ndarray, np.ndarray, np.ndarray]]]]:
+    """Codebook, encodings, retrieval rows and vision fixes of one (K, seed) unit.
+
+    Returns the retrieval rows and, per (variant, dimension), each query traversal's fixes
+    (times (E,), xy (E, 2), R (E, 2, 2)).
+    """
     t0 = time.perf_counter()
     cb = cached_codebook(ctx.train_descriptors, K, seed, cfg.codebook, cache_dir=cache,
                          key={"dataset": ctx.fingerprint, "train_on": cfg.codebook.train_on, "sift": cfg.sift.as_dict()},
@@ -312,23 +319,21 @@ def _world_unit(ctx: _WorldContext, cfg: SweepConfig, name: str, K: int, seed: i
     vecs = encode_variants(cb, ctx.sets, variants, cfg.encoder)
     timer.add("encode", t0)
     t0 = time.perf_counter()
-    db_set = ctx.sets[ctx.db]
-    db_pose = torch.from_numpy(db_set.frames.pose)
+    db_pose = torch.from_numpy(ctx.sets[ctx.db].frames.pose)
     train_names = [n for n, s in ctx.sets.items() if set(s.frames.traversal) & set(cfg.codebook.train_on)]
+    n_train = sum(len(ctx.sets[n].frames) for n in train_names)
     rows: list[Row] = []
     fixes: dict[tuple, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
-    dims = [(K * 128, None)] + [(d, d) for d in cfg.pca_dims]
-    n_train = sum(len(ctx.sets[n].frames) for n in train_names)
     for v in variants:
-        for dim, pca in dims:
+        sig = math.nan if v.sigma is None else v.sigma
+        for dim, pca in [(K * 128, None)] + [(d, d) for d in cfg.pca_dims]:
             if pca is not None and pca >= n_train:
                 log.warning("%s: PCA dimension %d needs more than %d training images; skipped", name, pca, n_train)
                 continue
             vv = vecs[v] if pca is None else project_pca(vecs[v], train_names, pca, whiten=cfg.encoder.pca_whiten)
             db = KeyframeDatabase(vv[ctx.db], db_pose, backend=cfg.retrieval.backend)
             factor = _vision_factor(db, vv, ctx.sets, ctx.cal, cfg)
-            idx_all, true_all, fix_err = [], [], []
-            per_robot = []
+            idx_all, true_all, fix_err, per_robot = [], [], [], []
             for q in ctx.queries:
                 fr = ctx.sets[q].frames
                 fix = db.localize(vv[q], k=cfg.retrieval.k, temperature=cfg.retrieval.temperature,
@@ -340,7 +345,6 @@ def _world_unit(ctx: _WorldContext, cfg: SweepConfig, name: str, K: int, seed: i
                 fix_err.append(np.where(ok, np.linalg.norm(fix.xy.numpy() - fr.pose[:, :2], axis=1), np.nan))
             fixes[(v, dim)] = per_robot
             idx, true = torch.cat(idx_all), torch.cat(true_all)
-            sig = math.nan if v.sigma is None else v.sigma
             for th in cfg.retrieval.thresholds:
                 rec = recall_at_k(correct_by_distance(idx, db_pose, true, th), (1, min(5, cfg.retrieval.k)))
                 for kk, val in rec.items():
@@ -349,29 +353,39 @@ def _world_unit(ctx: _WorldContext, cfg: SweepConfig, name: str, K: int, seed: i
                 rows.append(Row(name, v.method, "retrieval", K, dim, sig, seed, kk, val))
             rows.append(Row(name, v.method, "retrieval", K, dim, sig, seed, "vision_r_factor", factor))
     timer.add("retrieval", t0)
+    return rows, fixes
 
-    # One batched EKF run: every (variant, dim) x scenario x query traversal.
+
+def _filter_units(ctx: _WorldContext, cfg: SweepConfig, name: str, units: dict[tuple[int, int], dict],
+                  timer: _Timer) -> dict[tuple[int, int], tuple[list[Row], dict[str, np.ndarray]]]:
+    """ONE batched EKF run for every pending unit: (K, seed) x (variant, dimension) x scenario x query
+    traversal. Each trajectory's perturbations carry their own seed, so a unit's numbers do not depend
+    on which other units share the batch (a resumed sweep reproduces them)."""
     t0 = time.perf_counter()
     scen = list(SCENARIOS) if cfg.robustness.enabled else ["vision-only", "fused"]
-    jobs, robots, vt, vz, vR = [], [], [], [], []
-    pv: list = []
-    pw: list = []
     rb = cfg.robustness
-    for (v, dim), per_robot in fixes.items():
-        for sc in scen:
-            for r, (t, z, Rm) in enumerate(per_robot):
-                jobs.append((v, dim, sc))
-                robots.append(r)
-                vt.append(t)
-                vz.append(z)
-                vR.append(Rm)
-                out_p = Perturbation(outlier_rate=rb.outlier_rate, outlier_std=rb.outlier_std)
-                pv.append({"vision-silent": Perturbation(silent_after=ctx.t_mid[r]), "outliers": out_p}.get(sc))
-                pw.append({"vision-only": Perturbation(enabled=False), "wsn-silent": Perturbation(silent_after=ctx.t_mid[r]),
-                           "outliers": out_p}.get(sc))
+    jobs, robots, vt, vz, vR, pv, pw = [], [], [], [], [], [], []
+    for (K, seed), fixes in units.items():
+        for (v, dim), per_robot in fixes.items():
+            for sc in scen:
+                for r, (t, z, Rm) in enumerate(per_robot):
+                    job_seed = int(stable_hash(seed, K, v.label, dim, sc, r, n=8), 16)
+                    jobs.append((K, seed, v, dim, sc))
+                    robots.append(r)
+                    vt.append(t)
+                    vz.append(z)
+                    vR.append(Rm)
+                    out_v = Perturbation(outlier_rate=rb.outlier_rate, outlier_std=rb.outlier_std, seed=job_seed)
+                    out_w = dataclasses.replace(out_v, seed=job_seed + 1)
+                    silent = Perturbation(silent_after=ctx.t_mid[r])
+                    pv.append({"vision-silent": silent, "outliers": out_v}.get(sc))
+                    pw.append({"vision-only": Perturbation(enabled=False), "wsn-silent": silent, "outliers": out_w}.get(sc))
+    out: dict[tuple[int, int], tuple[list[Row], dict[str, np.ndarray]]] = {u: ([], {}) for u in units}
+    if not jobs:
+        return out
     vision = Stream.from_lists("vision", vt, vz, vR, PositionFix(), gate=cfg.filter.vision_gate,
                                adaptive=_adaptive(cfg))
-    res = _run_jobs(ctx, cfg, jobs, robots, vision, {"vision": pv, "wsn": pw}, seed)
+    res = _run_jobs(ctx, cfg, jobs, robots, vision, {"vision": pv, "wsn": pw}, 0)
     pos, feat = _filter_rows(ctx, res, jobs, robots)
     acc = res.counts["vision"]
     frac: dict[tuple, list[float]] = {}
@@ -379,18 +393,18 @@ def _world_unit(ctx: _WorldContext, cfg: SweepConfig, name: str, K: int, seed: i
         applied = int(acc["applied"][j])
         if applied:
             frac.setdefault(key, []).append(int(acc["accepted"][j]) / applied)
-    samples = {}
     for key, e in pos.items():
-        v, dim, sc = key
+        K, seed, v, dim, sc = key
         sig = math.nan if v.sigma is None else v.sigma
         vals = {**_stats(e, "pos"), **_stats(feat.get(key, np.zeros(0)), "feat"),
                 "vision_accepted": float(np.mean(frac[key])) if key in frac else math.nan}
+        rows, samples = out[(K, seed)]
         for kk, val in vals.items():
             rows.append(Row(name, v.method, sc, K, dim, sig, seed, kk, val))
         if sc == "fused" and dim == K * 128:
             samples[f"{v.label}|K{K}|seed{seed}"] = e
     timer.add("filter", t0)
-    return rows, samples
+    return out
 
 
 def _corridor_unit(ds: Dataset, sets: dict[str, ImageSet], cfg: SweepConfig, name: str, K: int, seed: int,
@@ -457,11 +471,11 @@ def run_sweep(cfg: SweepConfig, out_dir: str | os.PathLike, *, progress: bool = 
             timer.add("mrclam", t0)
             continue
         ds = _load_dataset(spec, cfg, cache, progress)
-        timer.add("dataset", t0)
+        timer.add("dataset (render / load)", t0)
         if spec.kind == "corridor":
             t0 = time.perf_counter()
             sets = load_features(ds, cfg.sift, cache_dir=cache, workers=cfg.workers, progress=progress)
-            timer.add("features", t0)
+            timer.add("features (SIFT)", t0)
             train = np.concatenate([d for s in sets.values() for d, tr in zip(s.features.descriptors, s.frames.traversal)
                                     if tr in cfg.codebook.train_on])
             fp = stable_hash(ds.name, [(n, s.features.files_hash()) for n, s in sets.items()])
@@ -473,23 +487,46 @@ def run_sweep(cfg: SweepConfig, out_dir: str | os.PathLike, *, progress: bool = 
                                              lambda: _corridor_unit(ds, sets, cfg, spec.name, K, seed, cache, train, fp))
                     timer.add("corridor", t0)
             continue
-        t0 = time.perf_counter()
-        ctx = _prepare_world(ds, cfg, cache, progress)
-        timer.add("features+setup", t0)
+        t0, sift_before = time.perf_counter(), timer.seconds.get("features (SIFT)", 0.0)
+        ctx = _prepare_world(ds, cfg, cache, progress, timer)
+        timer.add("setup", t0 + timer.seconds["features (SIFT)"] - sift_before)  # exclusive of SIFT
         t0 = time.perf_counter()
         bkey = stable_hash(ctx.fingerprint, _unit_config(cfg), "baselines")
-        base_rows, base_samples = _load_or_run_with_samples(parts / spec.name / f"baselines_{bkey}", force, units,
-                                                            lambda: _baselines(ctx, cfg, spec.name))
+        stem = parts / spec.name / f"baselines_{bkey}"
+        loaded = _load_part(stem, force)
+        if loaded is None:
+            loaded = _baselines(ctx, cfg, spec.name)
+            _save_part(stem, *loaded)
+            units["done"] += 1
+        else:
+            units["resumed"] += 1
+        base_rows, base_samples = loaded
         timer.add("filter", t0)
         all_rows += base_rows
         cdf[spec.name] = dict(base_samples)
-        combos = [(K, s) for K in cfg.ks for s in cfg.seeds]
-        for K, seed in tqdm(combos, desc=f"sweep {spec.name}", unit="unit", disable=not progress, leave=False):
-            key = stable_hash(ctx.fingerprint, _unit_config(cfg), K, seed)
-            rows, samples = _load_or_run_with_samples(parts / spec.name / f"K{K}_seed{seed}_{key}", force, units,
-                                                      lambda: _world_unit(ctx, cfg, spec.name, K, seed, cache, timer))
+        # Units already on disk are reused; the pending ones get their vision stage each, then share
+        # one batched filter run, and are written one by one.
+        stems = {(K, sd): parts / spec.name / f"K{K}_seed{sd}_{stable_hash(ctx.fingerprint, _unit_config(cfg), K, sd)}"
+                 for K in cfg.ks for sd in cfg.seeds}
+        done: dict[tuple[int, int], tuple[list[Row], dict[str, np.ndarray]]] = {}
+        pending: dict[tuple[int, int], tuple[list[Row], dict]] = {}
+        for u, stem in tqdm(stems.items(), desc=f"vision {spec.name}", unit="unit", disable=not progress, leave=False):
+            loaded = _load_part(stem, force)
+            if loaded is not None:
+                done[u] = loaded
+                units["resumed"] += 1
+            else:
+                pending[u] = _vision_unit(ctx, cfg, spec.name, u[0], u[1], cache, timer)
+        filtered = _filter_units(ctx, cfg, spec.name, {u: fx for u, (_, fx) in pending.items()}, timer)
+        for u, (vision_rows, _) in pending.items():
+            rows, samples = filtered[u]
+            done[u] = (vision_rows + rows, samples)
+            _save_part(stems[u], *done[u])
+            units["done"] += 1
+        ck = cfg.report.cdf_k or max(cfg.ks)
+        for u in stems:
+            rows, samples = done[u]
             all_rows += rows
-            ck = cfg.report.cdf_k or max(cfg.ks)
             for label, e in samples.items():
                 if f"|K{ck}|" in label:
                     lab = label.split("|")[0]
@@ -548,26 +585,27 @@ def _load_or_run(path: Path, force: bool, units: dict, fn) -> list[Row]:
     return rows
 
 
-def _load_or_run_with_samples(stem: Path, force: bool, units: dict, fn) -> tuple[list[Row], dict[str, np.ndarray]]:
-    """Like :func:`_load_or_run`, plus per-step error samples (for the CDFs) in ``<stem>.samples/``."""
+def _load_part(stem: Path, force: bool) -> tuple[list[Row], dict[str, np.ndarray]] | None:
+    """A finished unit's rows and per-step error samples (for the CDFs), or None if absent."""
     csv_path, sdir = stem.with_suffix(".csv"), Path(str(stem) + ".samples")
-    if csv_path.exists() and sdir.is_dir() and not force:
-        try:
-            rows = read_rows(csv_path)
-            index = json.loads((sdir / "index.json").read_text())
-            samples = {label: np.load(sdir / f"{i}.npy") for i, label in enumerate(index)}
-            units["resumed"] += 1
-            return rows, samples
-        except (ValueError, OSError) as e:
-            log.warning("part %s unreadable (%s); recomputing", stem, e)
-    rows, samples = fn()
+    if force or not csv_path.exists() or not sdir.is_dir():
+        return None
+    try:
+        rows = read_rows(csv_path)
+        index = json.loads((sdir / "index.json").read_text())
+        return rows, {label: np.load(sdir / f"{i}.npy") for i, label in enumerate(index)}
+    except (ValueError, OSError) as e:
+        log.warning("part %s unreadable (%s); recomputing", stem, e)
+        return None
+
+
+def _save_part(stem: Path, rows: list[Row], samples: dict[str, np.ndarray]) -> None:
+    sdir = Path(str(stem) + ".samples")
     labels = list(samples)
     for i, label in enumerate(labels):
         atomic_save_npy(sdir / f"{i}.npy", np.asarray(samples[label], dtype=np.float32))
     atomic_write_json(sdir / "index.json", labels)
-    write_rows(csv_path, rows)  # written last: its presence marks the unit complete
-    units["done"] += 1
-    return rows, samples
+    write_rows(stem.with_suffix(".csv"), rows)  # written last: its presence marks the unit complete
 
 
 def main_config(path: str | os.PathLike, out_dir: str | os.PathLike, **kwargs: Any) -> dict[str, Any]:

@@ -95,7 +95,7 @@ def cached_codebook(
 
 
 def encode_variants(
-    codebook: Codebook, sets: dict[str, ImageSet], variants: list[Variant], spec: EncoderSpec
+    codebook: Codebook, sets: dict[str, ImageSet], variants: list[Variant], spec: EncoderSpec, *, bucket: int = 32
 ) -> dict[Variant, dict[str, torch.Tensor]]:
     """Encode every image set with every variant; the distances to the K centers are computed once
     per chunk for all variants (each SSA-VLAD sigma only reweights).
@@ -114,11 +114,21 @@ def encode_variants(
         else:
             rules.append(Sphere(radii, float(v.sigma) * med, spec.no_sphere))
     out: dict[Variant, dict[str, torch.Tensor]] = {v: {} for v in variants}
+    centers = codebook.centers.float()
     for name, s in sets.items():
-        encs = encode_multi(s.x, s.mask, codebook.centers.float(), rules, power=spec.power, intra=spec.intra,
-                            mass=spec.mass, l2=True)
-        for v, e in zip(variants, encs):
-            out[v][name] = e.vlad
+        # Images differ a lot in keypoint count: encode them in groups of similar counts, each
+        # padded to its own longest, instead of padding all to the global longest.
+        descs = s.features.descriptors
+        order = np.argsort([len(d) for d in descs], kind="stable")
+        res = {v: torch.zeros(len(descs), codebook.K * codebook.D) for v in variants}
+        for g0 in range(0, len(order), bucket):
+            idx = order[g0 : g0 + bucket]
+            x, mask = pad_descriptors([descs[i] for i in idx], dim=codebook.D)
+            encs = encode_multi(x, mask, centers, rules, power=spec.power, intra=spec.intra, mass=spec.mass, l2=True)
+            for v, e in zip(variants, encs):
+                res[v][torch.from_numpy(idx)] = e.vlad
+        for v in variants:
+            out[v][name] = res[v]
     return out
 
 
