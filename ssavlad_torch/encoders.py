@@ -402,7 +402,9 @@ def ssa_weights(
         real descriptors inside no hypersphere.
     """
     nearest = d2.argmin(-1, keepdim=True) if no_sphere == "nearest" else None
-    outside = d2 > radii * radii
+    # The training point that set a radius (Eq. 1) lies exactly on its sphere; the GEMM expansion of
+    # d2 rounds (~1e-6 relative in float32), so without a little slack such points would fall out.
+    outside = d2 > radii * radii * (1.0 + 32.0 * torch.finfo(d2.dtype).eps)
     d2.masked_fill_(outside, math.inf)
     m = d2.amin(-1, keepdim=True)  # smallest attributed d2
     covered = torch.isfinite(m)
