@@ -107,6 +107,7 @@ class FilterSpec:
     covariance calibrated on the calibration traversals (or the database traversal): their error
     covariance times their integrated autocorrelation time. ``adaptive_window`` switches on
     innovation-based R scaling (:class:`~ssavlad_torch.fusion.AdaptiveNoise`) for both.
+    ``max_batch``: the most trajectories one batched filter run holds (the sweep groups its units).
     """
 
     dt: float = 0.1
@@ -130,6 +131,7 @@ class FilterSpec:
     sigma_bearing: float = 0.03
     landmark_gate: float | None = 0.999
     reacquire_after: int | None = 5
+    max_batch: int = 2048
 
 
 @dataclass

@@ -517,12 +517,24 @@ def run_sweep(cfg: SweepConfig, out_dir: str | os.PathLike, *, progress: bool = 
                 units["resumed"] += 1
             else:
                 pending[u] = _vision_unit(ctx, cfg, spec.name, u[0], u[1], cache, timer)
-        filtered = _filter_units(ctx, cfg, spec.name, {u: fx for u, (_, fx) in pending.items()}, timer)
-        for u, (vision_rows, _) in pending.items():
-            rows, samples = filtered[u]
-            done[u] = (vision_rows + rows, samples)
-            _save_part(stems[u], *done[u])
-            units["done"] += 1
+        # Pending units share filter runs of at most filter.max_batch trajectories (memory bound).
+        n_scen = len(SCENARIOS) if cfg.robustness.enabled else 2
+        groups: list[list[tuple[int, int]]] = [[]]
+        size = 0
+        for u, (_, fx) in pending.items():
+            n = n_scen * sum(len(per_robot) for per_robot in fx.values())
+            if groups[-1] and size + n > cfg.filter.max_batch:
+                groups.append([])
+                size = 0
+            groups[-1].append(u)
+            size += n
+        for group in groups:
+            filtered = _filter_units(ctx, cfg, spec.name, {u: pending[u][1] for u in group}, timer)
+            for u in group:
+                rows, samples = filtered[u]
+                done[u] = (pending[u][0] + rows, samples)
+                _save_part(stems[u], *done[u])
+                units["done"] += 1
         ck = cfg.report.cdf_k or max(cfg.ks)
         for u in stems:
             rows, samples = done[u]
