@@ -15,6 +15,8 @@ trajectory (B,) and work in one of two modes:
 
 from __future__ import annotations
 
+import abc
+
 import math
 
 import torch
@@ -45,7 +47,7 @@ def landmark_columns(index: torch.Tensor) -> torch.Tensor:
     return torch.stack([base, base + 1], dim=-1)
 
 
-class ObservationModel:
+class ObservationModel(abc.ABC):
     """Base class: ``h``, ``jacobian``, ``residual``.
 
     Attributes:
@@ -63,13 +65,13 @@ class ObservationModel:
     uses_landmark: bool = False
     in_state: bool = False
 
+    @abc.abstractmethod
     def h(self, x: torch.Tensor, landmark: torch.Tensor | None = None) -> torch.Tensor:
         """Predicted measurement (B, m) of states ``x`` (B, n)."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def jacobian(self, x: torch.Tensor, landmark: torch.Tensor | None = None) -> torch.Tensor:
         """``dh/dx`` (B, m, n)."""
-        raise NotImplementedError
 
     def residual(self, z: torch.Tensor, zhat: torch.Tensor) -> torch.Tensor:
         """``z - zhat`` (B, m) with angle components wrapped to (-pi, pi]."""
@@ -154,13 +156,13 @@ class _LandmarkModel(ObservationModel):
             H.scatter_(2, cols[:, None, :].expand(B, self.dim, 2), H_lm)
         return H
 
+    @abc.abstractmethod
     def inverse(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """Landmark position (B, 2) seen as ``z`` (B, m) from pose ``x[:, :3]``."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def inverse_jacobians(self, x: torch.Tensor, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Jacobians of :meth:`inverse`: ``G_x`` (B, 2, 3) w.r.t. the pose, ``G_z`` (B, 2, m)."""
-        raise NotImplementedError
 
 
 class RangeBearing(_LandmarkModel):

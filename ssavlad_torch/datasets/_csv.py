@@ -160,12 +160,8 @@ def _parse_column(cells: list[str], c: Col, loc: Any) -> Any:
         try:
             return np.array([int(s) for s in cells], dtype=np.int64)
         except ValueError:
-            pass
-        for i, s in enumerate(cells):
-            try:
-                int(s)
-            except ValueError:
-                raise DatasetFormatError(f"{loc(i)}: expected an integer, got {s!r}") from None
+            i = next(i for i, s in enumerate(cells) if not _is_int(s))  # name the offending cell
+            raise DatasetFormatError(f"{loc(i)}: expected an integer, got {cells[i]!r}") from None
     if c.kind not in ("float", "float?"):
         raise ValueError(f"Col {c.name}: unknown kind {c.kind!r}")
     optional = c.kind == "float?"
@@ -213,3 +209,11 @@ def write_table(path: str | Path, header: Sequence[str], columns: Sequence[Seque
     w.writerow(header)
     w.writerows(zip(*conv))
     atomic_write_text(path, buf.getvalue())
+
+
+def _is_int(s: str) -> bool:
+    try:
+        int(s)
+    except ValueError:
+        return False
+    return True
