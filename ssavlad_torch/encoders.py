@@ -67,6 +67,10 @@ __all__ = [
     "VLAD",
     "RNNVLAD",
     "SSAVLAD",
+    "ENCODERS",
+    "build_encoder",
+    "save_encoder",
+    "load_encoder",
 ]
 
 # Distance-matrix entries alive at once: 2M (8 MB in float32) keeps a chunk's several passes over
@@ -501,6 +505,7 @@ class _VLADBase(nn.Module):
         self.max_elems, self.check_inputs = int(max_elems), bool(check_inputs)
         self.register_buffer("pca_mean", None)
         self.register_buffer("pca_proj", None)
+        self.pca_explained: float | None = None  # variance fraction kept by the fitted PCA
         self.last: Encoding | None = None  # stats of the last forward (empty rows, coverage)
         self.feature_type = codebook.meta.get("feature_type")
 
@@ -559,12 +564,15 @@ class _VLADBase(nn.Module):
             dim: output dimension; whiten: PCA-whitening (then L2, Jegou & Chum 2012).
 
         Returns:
-            The eigenvalues (dim,) of the kept components.
+            The eigenvalues (dim,) of the kept components; :attr:`pca_explained` holds the fraction
+            of the training vectors' variance they keep.
         """
         self.pca_mean, self.pca_proj = None, None
         enc = self._raw(x, mask, self.centers.to(torch.float64 if self.centers.dtype == torch.float64 else torch.float32))
         v = enc.vlad[~enc.empty]
         mean, proj, evals = fit_pca(v, dim, whiten=whiten)
+        total = float(((v.double() - v.double().mean(0)) ** 2).sum()) / max(v.shape[0] - 1, 1)
+        self.pca_explained = float(evals.sum()) / total if total > 0 else float("nan")
         self.pca_mean = mean.to(self.centers.dtype)
         self.pca_proj = proj.to(self.centers.dtype)
         return evals
@@ -689,3 +697,46 @@ class SSAVLAD(_VLADBase):
     def extra_repr(self) -> str:
         return (f"sigma={float(self.sigma):.4g} ({self.sigma_rule}), radius={self.radius_source}, "
                 f"no_sphere={self.no_sphere}, " + super().extra_repr())
+
+
+ENCODERS: dict[str, type[_VLADBase]] = {"VLAD": VLAD, "RNN-VLAD": RNNVLAD, "SSA-VLAD": SSAVLAD}
+_ENCODER_FORMAT = "ssavlad_torch.encoder"
+
+
+def build_encoder(method: str, codebook: Codebook, **options: Any) -> _VLADBase:
+    """An encoder by name (``"VLAD"``, ``"RNN-VLAD"``, ``"SSA-VLAD"``) with its keyword options."""
+    check_choice(method, "method", list(ENCODERS))
+    return ENCODERS[method](codebook, **options)
+
+
+def save_encoder(path: Any, encoder: _VLADBase, method: str, options: dict[str, Any]) -> None:
+    """Write an encoder (its buffers, PCA included, plus how to rebuild it) atomically."""
+    from ._io import atomic_open
+
+    obj = {"format": _ENCODER_FORMAT, "method": method, "options": dict(options),
+           "state_dict": {k: v.detach().cpu() for k, v in encoder.state_dict().items()}}
+    with atomic_open(path, "wb") as f:
+        torch.save(obj, f)
+
+
+def load_encoder(path: Any, codebook: Codebook) -> _VLADBase:
+    """Rebuild an encoder written by :func:`save_encoder` (``weights_only`` loading: no code runs).
+
+    Raises:
+        ValueError: not an encoder file, or its centers do not match ``codebook``.
+    """
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # a damaged file raises many types
+        raise ValueError(f"encoder file {str(path)!r} is unreadable: {type(e).__name__}: {e}") from None
+    if not isinstance(obj, dict) or obj.get("format") != _ENCODER_FORMAT:
+        raise ValueError(f"{str(path)!r} is not an ssavlad_torch encoder file")
+    enc = build_encoder(obj["method"], codebook, **obj["options"])
+    sd = obj["state_dict"]
+    if tuple(sd["centers"].shape) != tuple(enc.centers.shape) or not torch.equal(
+        sd["centers"].to(enc.centers.dtype), enc.centers.cpu()
+    ):
+        raise ValueError(f"{str(path)!r}: its centers {tuple(sd['centers'].shape)} are not this codebook's "
+                         f"{tuple(enc.centers.shape)}")
+    enc.load_state_dict(sd)
+    return enc

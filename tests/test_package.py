@@ -1,0 +1,57 @@
+"""The package surface: every public name imports, every CLI subcommand answers --help."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import ssavlad_torch
+from ssavlad_torch.cli import COMMANDS, main
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_every_public_name_imports() -> None:
+    for name in ssavlad_torch.__all__:
+        assert getattr(ssavlad_torch, name) is not None, name
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        ssavlad_torch.nope  # noqa: B018
+
+
+@pytest.mark.parametrize("command", sorted(COMMANDS))
+def test_cli_help(command: str, capsys) -> None:
+    with pytest.raises(SystemExit) as e:
+        main([command, "--help"])
+    assert e.value.code == 0
+    assert f"ssavlad {command}" in capsys.readouterr().out
+
+
+def test_script_shims_run_from_the_repo_root() -> None:
+    for args in (["training/train_codebook.py", "--help"], ["-m", "eval.mrclam", "--help"], ["-m", "eval.sweep", "--help"]):
+        out = subprocess.run([sys.executable, *args], cwd=REPO, capture_output=True, text=True, check=True).stdout
+        assert "usage:" in out
+
+
+def test_fit_pca_cli_and_encoder_file(corridor_dir: Path, tmp_path: Path, capsys) -> None:
+    import torch
+
+    from ssavlad_torch.codebook import Codebook
+    from ssavlad_torch.encoders import load_encoder
+    from ssavlad_torch.features import extract_folder
+
+    assert main(["train-codebook", str(corridor_dir / "ref"), "-k", "16", "-o", str(tmp_path / "cb.pt"),
+                 "--no-progress"]) == 0
+    assert main(["fit-pca", str(corridor_dir / "ref"), "--codebook", str(tmp_path / "cb.pt"), "--dim", "32",
+                 "-o", str(tmp_path / "enc.pt"), "--no-progress"]) == 0
+    assert "variance" in capsys.readouterr().out
+    cb = Codebook.load(tmp_path / "cb.pt")
+    enc = load_encoder(tmp_path / "enc.pt", cb)
+    x, m = extract_folder(sorted((corridor_dir / "query").glob("*.jpg"))[:5], progress=False).padded()
+    v = enc(x, m)
+    assert v.shape == (5, 32)
+    torch.testing.assert_close(v.norm(dim=1), torch.ones(5))
+    with pytest.raises(ValueError, match="not this codebook"):
+        load_encoder(tmp_path / "enc.pt", Codebook(torch.randn(16, 128)).fit_stats(torch.randn(500, 128)))
