@@ -40,7 +40,8 @@ class DatasetSpec:
     kind: ``world`` (generated from the world ``config`` into the run folder, or reused when already
     there), ``format`` (a dataset folder in the project's format at ``path``), ``corridor`` (retrieval
     only: recall@k against frame correspondences) or ``mrclam`` (no images: odometry, landmark
-    sightings and the WSN centroid from sightings; vision rows are N/A).
+    sightings and the WSN centroid from sightings; vision rows are N/A). ``train_on`` overrides
+    ``codebook.train_on`` for this dataset (Corridor has no ``train`` traversal).
     """
 
     name: str
@@ -48,6 +49,7 @@ class DatasetSpec:
     config: str | None = None
     path: str | None = None
     seed: int | None = None
+    train_on: list[str] | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in ("world", "format", "corridor", "mrclam"):

@@ -122,13 +122,15 @@ class _WorldContext:
     fingerprint: str
     calibration: dict
     cal: list[str]               # calibration traversals (ground truth, held out from evaluation)
+    train_on: list[str]          # traversals whose descriptors train the codebooks
 
 
 def _robots_with(ds: Dataset, traversal: str) -> list[RobotLog]:
     return [r for r in ds.robots if r.frames is not None and len(r.frames) and traversal in set(r.frames.traversal)]
 
 
-def _prepare_world(ds: Dataset, cfg: SweepConfig, cache: Path, progress: bool, timer: _Timer) -> _WorldContext:
+def _prepare_world(ds: Dataset, cfg: SweepConfig, cache: Path, progress: bool, timer: _Timer,
+                   train_on: list[str]) -> _WorldContext:
     f = cfg.filter
     t0 = time.perf_counter()
     sets = load_features(ds, cfg.sift, cache_dir=cache, workers=cfg.workers, progress=progress)
@@ -140,9 +142,10 @@ def _prepare_world(ds: Dataset, cfg: SweepConfig, cache: Path, progress: bool, t
     if not queries:
         raise ValueError(f"{ds.name}: no query traversal with odometry and ground truth")
     train = [d for r in ds.robots if r.name in sets
-             for d, trav in zip(sets[r.name].features.descriptors, r.frames.traversal) if trav in cfg.codebook.train_on]
+             for d, trav in zip(sets[r.name].features.descriptors, r.frames.traversal) if trav in train_on]
     if not train:
-        raise ValueError(f"{ds.name}: no frames of traversal(s) {cfg.codebook.train_on} to train the codebook on")
+        raise ValueError(f"{ds.name}: no frames of traversal(s) {train_on} to train the codebook on "
+                         f"(set train_on in the dataset entry)")
     wheel_base = float(ds.meta.get("wheel_base", 0.0)) or None
     if wheel_base is None:
         raise ValueError(f"{ds.name}: meta.json has no wheel_base")
@@ -175,7 +178,7 @@ def _prepare_world(ds: Dataset, cfg: SweepConfig, cache: Path, progress: bool, t
     fp = stable_hash(ds.name, ds.meta, [(r.name, len(r.frames) if r.frames is not None else 0) for r in ds.robots])
     return _WorldContext(ds, sets, dbs[0].name, [q.name for q in queries], np.concatenate(train), grid, truth_t,
                          tvalid_t, x0, P0, motion, wsn, lm_stream, torch.as_tensor(ds.landmarks.xy), t_mid, fp,
-                         {"wsn": wsn_cal}, [r.name for r in cal])
+                         {"wsn": wsn_cal}, [r.name for r in cal], list(train_on))
 
 
 def _adaptive(cfg: SweepConfig) -> AdaptiveNoise | None:
@@ -311,7 +314,7 @@ def _vision_unit(ctx: _WorldContext, cfg: SweepConfig, name: str, K: int, seed: 
     """
     t0 = time.perf_counter()
     cb = cached_codebook(ctx.train_descriptors, K, seed, cfg.codebook, cache_dir=cache,
-                         key={"dataset": ctx.fingerprint, "train_on": cfg.codebook.train_on, "sift": cfg.sift.as_dict()},
+                         key={"dataset": ctx.fingerprint, "train_on": ctx.train_on, "sift": cfg.sift.as_dict()},
                          feature_type=cfg.sift.feature_type)
     timer.add("codebook", t0)
     t0 = time.perf_counter()
@@ -320,7 +323,7 @@ def _vision_unit(ctx: _WorldContext, cfg: SweepConfig, name: str, K: int, seed: 
     timer.add("encode", t0)
     t0 = time.perf_counter()
     db_pose = torch.from_numpy(ctx.sets[ctx.db].frames.pose)
-    train_names = [n for n, s in ctx.sets.items() if set(s.frames.traversal) & set(cfg.codebook.train_on)]
+    train_names = [n for n, s in ctx.sets.items() if set(s.frames.traversal) & set(ctx.train_on)]
     n_train = sum(len(ctx.sets[n].frames) for n in train_names)
     rows: list[Row] = []
     fixes: dict[tuple, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
@@ -408,9 +411,9 @@ def _filter_units(ctx: _WorldContext, cfg: SweepConfig, name: str, units: dict[t
 
 
 def _corridor_unit(ds: Dataset, sets: dict[str, ImageSet], cfg: SweepConfig, name: str, K: int, seed: int,
-                   cache: Path, train: np.ndarray, fingerprint: str) -> list[Row]:
+                   cache: Path, train: np.ndarray, fingerprint: str, train_on: list[str]) -> list[Row]:
     cb = cached_codebook(train, K, seed, cfg.codebook, cache_dir=cache,
-                         key={"dataset": fingerprint, "train_on": cfg.codebook.train_on, "sift": cfg.sift.as_dict()},
+                         key={"dataset": fingerprint, "train_on": train_on, "sift": cfg.sift.as_dict()},
                          feature_type=cfg.sift.feature_type)
     db = next(n for n, s in sets.items() if "db" in set(s.frames.traversal))
     q = next(n for n, s in sets.items() if "query" in set(s.frames.traversal))
@@ -476,22 +479,27 @@ def run_sweep(cfg: SweepConfig, out_dir: str | os.PathLike, *, progress: bool = 
             t0 = time.perf_counter()
             sets = load_features(ds, cfg.sift, cache_dir=cache, workers=cfg.workers, progress=progress)
             timer.add("features (SIFT)", t0)
-            train = np.concatenate([d for s in sets.values() for d, tr in zip(s.features.descriptors, s.frames.traversal)
-                                    if tr in cfg.codebook.train_on])
+            train_on = spec.train_on or cfg.codebook.train_on
+            train = [d for s in sets.values() for d, tr in zip(s.features.descriptors, s.frames.traversal) if tr in train_on]
+            if not train:
+                raise ValueError(f"{spec.name}: no frames of traversal(s) {train_on} to train the codebook on "
+                                 f"(set train_on in the dataset entry)")
+            train = np.concatenate(train)
             fp = stable_hash(ds.name, [(n, s.features.files_hash()) for n, s in sets.items()])
             for K in cfg.ks:
                 for seed in cfg.seeds:
                     t0 = time.perf_counter()
-                    key = stable_hash(fp, _unit_config(cfg), K, seed)
+                    key = stable_hash(fp, _unit_config(cfg), K, seed, train_on)
                     all_rows += _load_or_run(parts / spec.name / f"K{K}_seed{seed}_{key}.csv", force, units,
-                                             lambda: _corridor_unit(ds, sets, cfg, spec.name, K, seed, cache, train, fp))
+                                             lambda: _corridor_unit(ds, sets, cfg, spec.name, K, seed, cache, train, fp,
+                                                                    train_on))
                     timer.add("corridor", t0)
             continue
         t0, sift_before = time.perf_counter(), timer.seconds.get("features (SIFT)", 0.0)
-        ctx = _prepare_world(ds, cfg, cache, progress, timer)
+        ctx = _prepare_world(ds, cfg, cache, progress, timer, spec.train_on or cfg.codebook.train_on)
         timer.add("setup", t0 + timer.seconds["features (SIFT)"] - sift_before)  # exclusive of SIFT
         t0 = time.perf_counter()
-        bkey = stable_hash(ctx.fingerprint, _unit_config(cfg), "baselines")
+        bkey = stable_hash(ctx.fingerprint, _unit_config(cfg), "baselines", *([spec.train_on] if spec.train_on else []))
         stem = parts / spec.name / f"baselines_{bkey}"
         loaded = _load_part(stem, force)
         if loaded is None:
@@ -506,7 +514,8 @@ def run_sweep(cfg: SweepConfig, out_dir: str | os.PathLike, *, progress: bool = 
         cdf[spec.name] = dict(base_samples)
         # Units already on disk are reused; the pending ones get their vision stage each, then share
         # one batched filter run, and are written one by one.
-        stems = {(K, sd): parts / spec.name / f"K{K}_seed{sd}_{stable_hash(ctx.fingerprint, _unit_config(cfg), K, sd)}"
+        override = [spec.train_on] if spec.train_on else []  # the global train_on is in _unit_config
+        stems = {(K, sd): parts / spec.name / f"K{K}_seed{sd}_{stable_hash(ctx.fingerprint, _unit_config(cfg), K, sd, *override)}"
                  for K in cfg.ks for sd in cfg.seeds}
         done: dict[tuple[int, int], tuple[list[Row], dict[str, np.ndarray]]] = {}
         pending: dict[tuple[int, int], tuple[list[Row], dict]] = {}
