@@ -31,7 +31,7 @@ import math
 import os
 import time
 import warnings
-from typing import Any, Iterable, Literal, Sequence
+from typing import Any, Literal, Sequence
 
 import numpy as np
 import torch

@@ -119,7 +119,7 @@ def _robustness_world(rows: Sequence[Row], dataset: str, methods: list[str], K: 
             ratio = mean / nominal[m] if nominal[m] else math.nan
             cells.append(f"{_cm(mean, sd, n)} ({ratio:.2f}x)" if s != "fused" else _cm(mean, sd, n))
         lines.append(f"| {SCENARIO_LABEL[s]} | " + " | ".join(cells) + " |")
-    lines += [f"| dead reckoning (odometry alone) | " + " | ".join(_cm(*dr) for _ in methods) + " |", ""]
+    lines += ["| dead reckoning (odometry alone) | " + " | ".join(_cm(*dr) for _ in methods) + " |", ""]
     worst = max((_pick(r, m, s, K, _sigma_of(m, sig), "pos_mean")[0] / nominal[m]
                  for m in methods for s in scen if s != "fused" and nominal[m]), default=math.nan)
     lines.append(f"Worst ratio to nominal: {worst:.2f}x; dead reckoning: {100 * dr[0]:.1f} cm.")

@@ -34,7 +34,7 @@ import platform
 import subprocess
 import time
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
