@@ -48,7 +48,7 @@ from ..motion import DiffDrive
 from ..observation import PositionFix, RangeBearing
 from ..retrieval import KeyframeDatabase, correct_by_distance, correct_by_frames, recall_at_k
 from ..wsn import CentroidLocalizer, correlation_time, fix_covariance
-from .config import SweepConfig, load_sweep_config
+from .config import SweepConfig
 from .report import write_report
 from .results import Row, read_rows, write_rows
 from .vision import ImageSet, Variant, cached_codebook, encode_variants, load_features, project_pca
@@ -627,8 +627,3 @@ def _save_part(stem: Path, rows: list[Row], samples: dict[str, np.ndarray]) -> N
         atomic_save_npy(sdir / f"{i}.npy", np.asarray(samples[label], dtype=np.float32))
     atomic_write_json(sdir / "index.json", labels)
     write_rows(stem.with_suffix(".csv"), rows)  # written last: its presence marks the unit complete
-
-
-def main_config(path: str | os.PathLike, out_dir: str | os.PathLike, **kwargs: Any) -> dict[str, Any]:
-    """Load a sweep YAML and run it (the CLI's entry point)."""
-    return run_sweep(load_sweep_config(path), out_dir, **kwargs)

@@ -39,13 +39,11 @@ class Variant:
 
 @dataclass
 class ImageSet:
-    """The descriptors of one traversal's frames, padded: x (B, N, 128), mask (B, N)."""
+    """One run's frames and their descriptors (padded per bucket only when encoded)."""
 
     name: str
     frames: Frames
     features: FeatureSet
-    x: torch.Tensor
-    mask: torch.Tensor
 
 
 def load_features(
@@ -65,8 +63,7 @@ def load_features(
             continue
         fs = extract_folder(r.frames.image, sift, cache=cache, num_workers=workers, progress=progress,
                             desc=f"SIFT {dataset.name}/{r.name}")
-        x, mask = pad_descriptors(fs.descriptors, dim=128)
-        out[r.name] = ImageSet(r.name, r.frames, fs, x, mask)
+        out[r.name] = ImageSet(r.name, r.frames, fs)
     return out
 
 
