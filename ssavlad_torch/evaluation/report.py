@@ -128,19 +128,16 @@ def _robustness_world(rows: Sequence[Row], dataset: str, methods: list[str], K: 
 
 def _plot_vs_dim(rows: Sequence[Row], dataset: str, methods: list[str], sig: float, metric: str,
                  ylabel: str, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     r = select(rows, dataset=dataset)
-    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    fig, ax = _figure()
+    all_dims: set[int] = set()
     for m in methods:
         sel = [x for x in select(r, method=m, scenario="fused", metric=metric) if
                (math.isclose(x.sigma, sig) if m == "SSA-VLAD" else math.isnan(x.sigma))]
         dims = sorted({x.dim for x in sel})
         if not dims:
             continue
+        all_dims.update(dims)
         st = [seed_stats([x for x in sel if x.dim == d]) for d in dims]
         ax.errorbar(dims, [100 * s[0] for s in st], yerr=[100 * s[1] for s in st], marker="o", capsize=3,
                     label=FUSED_LABEL[m])
@@ -148,33 +145,54 @@ def _plot_vs_dim(rows: Sequence[Row], dataset: str, methods: list[str], sig: flo
         mean = seed_stats(select(r, method=b, metric=metric))[0]
         if not math.isnan(mean):
             ax.axhline(100 * mean, ls=style, color="gray", label=b)
-    ax.set_xscale("log", base=2)
+    _log_axis(ax, all_dims or [1], base=2)
     ax.set_xlabel("descriptor dimension (K x 128, or PCA)")
     ax.set_ylabel(ylabel)
     ax.set_title(dataset)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
     _savefig(fig, path)
-    plt.close(fig)
 
 
-def _savefig(fig, path: Path) -> None:
-    with atomic_open(path, "wb") as f:
-        fig.savefig(f, format="png", dpi=110)
-
-
-def _plot_sigma(rows: Sequence[Row], dataset: str, metric: str, ylabel: str, path: Path, *, scale: float = 100.0) -> bool:
+def _figure():
+    """A (fig, ax) pair on the Agg backend with fixed margins: ``tight_layout`` measured 0.12 s a
+    figure, most of the report's time."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    fig.subplots_adjust(left=0.12, right=0.97, bottom=0.13, top=0.92)
+    return fig, ax
+
+
+def _log_axis(ax, ticks: Sequence[float], base: float = 10) -> None:
+    """Log x axis labelled with plain numbers at ``ticks`` (the default labels are mathtext, whose
+    parser costs a third of a second to build)."""
+    from matplotlib.ticker import FixedFormatter, FixedLocator, NullFormatter
+
+    ax.set_xscale("log", base=base)
+    ticks = sorted(set(float(t) for t in ticks))
+    ax.xaxis.set_major_locator(FixedLocator(ticks))
+    ax.xaxis.set_major_formatter(FixedFormatter([f"{t:g}" for t in ticks]))
+    ax.xaxis.set_minor_formatter(NullFormatter())
+
+
+def _savefig(fig, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    with atomic_open(path, "wb") as f:
+        fig.savefig(f, format="png", dpi=110)
+    plt.close(fig)
+
+
+def _plot_sigma(rows: Sequence[Row], dataset: str, metric: str, ylabel: str, path: Path, *, scale: float = 100.0) -> bool:
     r = select(rows, dataset=dataset, metric=metric)
     ssa = [x for x in r if x.method == "SSA-VLAD" and x.scenario in ("fused", "retrieval")]
     if len({x.sigma for x in ssa}) < 1:
         return False
-    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    fig, ax = _figure()
     for K in sorted({x.K for x in ssa}):
         sel = [x for x in ssa if x.K == K and x.dim == K * 128]
         sig = sorted({x.sigma for x in sel})
@@ -186,38 +204,32 @@ def _plot_sigma(rows: Sequence[Row], dataset: str, metric: str, ylabel: str, pat
                               and x.scenario in ("fused", "retrieval")])[0]
             if not math.isnan(ref):
                 ax.axhline(scale * ref, ls=style, color=line[0].get_color(), alpha=0.6, label=f"{m} K={K}")
-    ax.set_xscale("log")
+    _log_axis(ax, [x.sigma for x in ssa])
     ax.set_xlabel("sigma / median nearest-center distance")
     ax.set_ylabel(ylabel)
     ax.set_title(f"{dataset}: SSA-VLAD sigma")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
     _savefig(fig, path)
-    plt.close(fig)
     return True
 
 
 def _plot_cdf(samples: dict[str, np.ndarray], dataset: str, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    fig, ax = _figure()
+    lo = math.inf
     for label, e in samples.items():
-        e = np.sort(e[np.isfinite(e)])
+        e = np.sort(e[np.isfinite(e) & (e > 0)])
         if e.size:
             ax.plot(100 * e, np.arange(1, e.size + 1) / e.size, label=label)
+            lo = min(lo, 100 * float(e[0]))
     ax.set_xlabel("position error (cm)")
     ax.set_ylabel("fraction of time steps")
-    ax.set_xscale("log")
+    decades = range(math.floor(math.log10(lo)) if math.isfinite(lo) else 0, 4)
+    _log_axis(ax, [m * 10.0**d for d in decades for m in (1, 2, 5)])
     ax.set_title(f"{dataset}: error CDF (all seeds, query traversals)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    fig.tight_layout()
     _savefig(fig, path)
-    plt.close(fig)
 
 
 def _table_corridor(rows: Sequence[Row], dataset: str, methods: list[str], sig: float) -> list[str]:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import operator
 import os
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -81,21 +82,21 @@ def read_rows(path: str | os.PathLike) -> list[Row]:
 
 
 def select(rows: Sequence[Row], **where: object) -> list[Row]:
-    """Rows whose fields equal the given values (NaN sigma matches ``sigma=None``)."""
-    def ok(r: Row) -> bool:
-        for k, v in where.items():
-            rv = getattr(r, k)
-            if v is None and k == "sigma":
-                if not (isinstance(rv, float) and math.isnan(rv)):
-                    return False
-            elif isinstance(v, float) and isinstance(rv, float):
-                if not math.isclose(rv, v, rel_tol=1e-9, abs_tol=1e-12):
-                    return False
-            elif rv != v:
-                return False
-        return True
-
-    return [r for r in rows if ok(r)]
+    """Rows whose fields equal the given values (floats compare with a relative tolerance of 1e-9;
+    ``sigma=None`` matches NaN sigma)."""
+    exact = {k: v for k, v in where.items() if not isinstance(v, float) and not (k == "sigma" and v is None)}
+    out = list(rows)
+    if exact:  # one C-level attribute fetch per row: the report calls this ~100 times over every row
+        get, want = operator.attrgetter(*exact), tuple(exact.values())
+        out = [r for r in out if (get(r) if len(exact) > 1 else (get(r),)) == want]
+    for k, v in where.items():
+        if k in exact:
+            continue
+        if v is None:
+            out = [r for r in out if math.isnan(getattr(r, k))]
+        else:
+            out = [r for r in out if math.isclose(getattr(r, k), v, rel_tol=1e-9, abs_tol=1e-12)]
+    return out
 
 
 def seed_stats(rows: Sequence[Row]) -> tuple[float, float, int]:
