@@ -49,7 +49,7 @@ from ..observation import PositionFix, RangeBearing
 from ..retrieval import KeyframeDatabase, correct_by_distance, correct_by_frames, recall_at_k
 from ..wsn import CentroidLocalizer, correlation_time, fix_covariance
 from .config import SweepConfig
-from .report import write_report
+from .report import BASELINES, write_report
 from .results import Row, read_rows, write_rows
 from .vision import ImageSet, Variant, cached_codebook, encode_variants, load_features, project_pca
 
@@ -277,24 +277,22 @@ def _run_jobs(ctx: _WorldContext, cfg: SweepConfig, jobs: list[tuple], robots: l
                       record_cov=False)
 
 
-def _baselines(ctx: _WorldContext, cfg: SweepConfig, name: str) -> tuple[list[Row], dict[str, np.ndarray]]:
+def _baseline_rows(ctx: _WorldContext, cfg: SweepConfig, name: str, pos: dict, feat: dict
+                   ) -> tuple[list[Row], dict[str, np.ndarray]]:
+    """Rows of the baselines (dead reckoning, and the filters without vision: odometry + landmarks,
+    and WSN-only) from their pooled errors."""
     R = len(ctx.queries)
     dr = dead_reckoning(ctx.grid, ctx.motion, ctx.x0)[..., :2]
     e_dr = np.concatenate([(dr[r] - ctx.truth[r, :, :2]).norm(dim=-1)[ctx.truth_valid[r]].numpy() for r in range(R)])
-    jobs = [("odometry-only",)] * R + [("WSN-only",)] * R
-    robots = list(range(R)) * 2
-    perturb = {"wsn": [Perturbation(enabled=False)] * R + [None] * R}
-    res = _run_jobs(ctx, cfg, jobs, robots, None, perturb, cfg.seeds[0])
-    pos, feat = _filter_rows(ctx, res, jobs, robots)
     rows, samples = [], {"dead-reckoning": e_dr}
     for s in cfg.seeds:  # deterministic: the same numbers for every seed, so seed tables line up
         for k, v in _stats(e_dr, "pos").items():
             rows.append(Row(name, "dead-reckoning", "-", 0, 0, math.nan, s, k, v))
-        for (m,), e in pos.items():
-            for k, v in {**_stats(e, "pos"), **_stats(feat.get((m,), np.zeros(0)), "feat")}.items():
+        for m in BASELINES:
+            for k, v in {**_stats(pos[(m,)], "pos"), **_stats(feat.get((m,), np.zeros(0)), "feat")}.items():
                 rows.append(Row(name, m, "-", 0, 0, math.nan, s, k, v))
-    for (m,), e in pos.items():
-        samples[m] = e
+    for m in BASELINES:
+        samples[m] = pos[(m,)]
     return rows, samples
 
 
@@ -360,10 +358,15 @@ def _vision_unit(ctx: _WorldContext, cfg: SweepConfig, name: str, K: int, seed: 
 
 
 def _filter_units(ctx: _WorldContext, cfg: SweepConfig, name: str, units: dict[tuple[int, int], dict],
-                  timer: _Timer) -> dict[tuple[int, int], tuple[list[Row], dict[str, np.ndarray]]]:
+                  timer: _Timer, *, baselines: bool = False
+                  ) -> tuple[dict[tuple[int, int], tuple[list[Row], dict[str, np.ndarray]]],
+                             tuple[list[Row], dict[str, np.ndarray]] | None]:
     """ONE batched EKF run for every pending unit: (K, seed) x (variant, dimension) x scenario x query
-    traversal. Each trajectory's perturbations carry their own seed, so a unit's numbers do not depend
-    on which other units share the batch (a resumed sweep reproduces them)."""
+    traversal, plus, with ``baselines``, the filters without vision (odometry + landmarks, WSN-only).
+    Each trajectory's perturbations carry their own seed, so a unit's numbers do not depend on which
+    other units share the batch (a resumed sweep reproduces them).
+
+    Returns the rows and CDF samples per unit, and those of the baselines (or None)."""
     t0 = time.perf_counter()
     scen = list(SCENARIOS) if cfg.robustness.enabled else ["vision-only", "fused"]
     rb = cfg.robustness
@@ -383,9 +386,19 @@ def _filter_units(ctx: _WorldContext, cfg: SweepConfig, name: str, units: dict[t
                     silent = Perturbation(silent_after=ctx.t_mid[r])
                     pv.append({"vision-silent": silent, "outliers": out_v}.get(sc))
                     pw.append({"vision-only": Perturbation(enabled=False), "wsn-silent": silent, "outliers": out_w}.get(sc))
+    if baselines:  # no vision fixes; odometry-only also without the WSN
+        for m in BASELINES:
+            for r in range(len(ctx.queries)):
+                jobs.append((m,))
+                robots.append(r)
+                vt.append(np.zeros(0))
+                vz.append(np.zeros((0, 2)))
+                vR.append(np.zeros((0, 2, 2)))
+                pv.append(None)
+                pw.append(Perturbation(enabled=False) if m == "odometry-only" else None)
     out: dict[tuple[int, int], tuple[list[Row], dict[str, np.ndarray]]] = {u: ([], {}) for u in units}
     if not jobs:
-        return out
+        return out, None
     vision = Stream.from_lists("vision", vt, vz, vR, PositionFix(), gate=cfg.filter.vision_gate,
                                adaptive=_adaptive(cfg))
     res = _run_jobs(ctx, cfg, jobs, robots, vision, {"vision": pv, "wsn": pw}, 0)
@@ -397,6 +410,8 @@ def _filter_units(ctx: _WorldContext, cfg: SweepConfig, name: str, units: dict[t
         if applied:
             frac.setdefault(key, []).append(int(acc["accepted"][j]) / applied)
     for key, e in pos.items():
+        if len(key) == 1:
+            continue
         K, seed, v, dim, sc = key
         sig = math.nan if v.sigma is None else v.sigma
         vals = {**_stats(e, "pos"), **_stats(feat.get(key, np.zeros(0)), "feat"),
@@ -407,7 +422,7 @@ def _filter_units(ctx: _WorldContext, cfg: SweepConfig, name: str, units: dict[t
         if sc == "fused" and dim == K * 128:
             samples[f"{v.label}|K{K}|seed{seed}"] = e
     timer.add("filter", t0)
-    return out
+    return out, (_baseline_rows(ctx, cfg, name, pos, feat) if baselines else None)
 
 
 def _corridor_unit(ds: Dataset, sets: dict[str, ImageSet], cfg: SweepConfig, name: str, K: int, seed: int,
@@ -498,20 +513,10 @@ def run_sweep(cfg: SweepConfig, out_dir: str | os.PathLike, *, progress: bool = 
         t0, sift_before = time.perf_counter(), timer.seconds.get("features (SIFT)", 0.0)
         ctx = _prepare_world(ds, cfg, cache, progress, timer, spec.train_on or cfg.codebook.train_on)
         timer.add("setup", t0 + timer.seconds["features (SIFT)"] - sift_before)  # exclusive of SIFT
-        t0 = time.perf_counter()
         bkey = stable_hash(ctx.fingerprint, _unit_config(cfg), "baselines", *([spec.train_on] if spec.train_on else []))
-        stem = parts / spec.name / f"baselines_{bkey}"
-        loaded = _load_part(stem, force)
-        if loaded is None:
-            loaded = _baselines(ctx, cfg, spec.name)
-            _save_part(stem, *loaded)
-            units["done"] += 1
-        else:
-            units["resumed"] += 1
-        base_rows, base_samples = loaded
-        timer.add("filter", t0)
-        all_rows += base_rows
-        cdf[spec.name] = dict(base_samples)
+        base_stem = parts / spec.name / f"baselines_{bkey}"
+        base = _load_part(base_stem, force)  # None: pending, it joins the first filter run
+        units["resumed" if base is not None else "done"] += 1
         # Units already on disk are reused; the pending ones get their vision stage each, then share
         # one batched filter run, and are written one by one.
         override = [spec.train_on] if spec.train_on else []  # the global train_on is in _unit_config
@@ -538,12 +543,18 @@ def run_sweep(cfg: SweepConfig, out_dir: str | os.PathLike, *, progress: bool = 
             groups[-1].append(u)
             size += n
         for group in groups:
-            filtered = _filter_units(ctx, cfg, spec.name, {u: pending[u][1] for u in group}, timer)
+            filtered, new_base = _filter_units(ctx, cfg, spec.name, {u: pending[u][1] for u in group}, timer,
+                                               baselines=base is None)
+            if new_base is not None:
+                base = new_base
+                _save_part(base_stem, *base)
             for u in group:
                 rows, samples = filtered[u]
                 done[u] = (pending[u][0] + rows, samples)
                 _save_part(stems[u], *done[u])
                 units["done"] += 1
+        all_rows += base[0]
+        cdf[spec.name] = dict(base[1])
         ck = cfg.report.cdf_k or max(cfg.ks)
         for u in stems:
             rows, samples = done[u]

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import logging
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -39,11 +39,31 @@ class Variant:
 
 @dataclass
 class ImageSet:
-    """One run's frames and their descriptors (padded per bucket only when encoded)."""
+    """One run's frames and their descriptors.
+
+    :meth:`buckets` pads them in groups of similar keypoint counts, once: every codebook of a sweep
+    encodes the same padded groups (about the descriptors' own size again in memory).
+    """
 
     name: str
     frames: Frames
     features: FeatureSet
+    _buckets: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def buckets(self, size: int = 32) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """Images grouped by keypoint count, ``size`` at a time, each group padded to its own
+        longest: a list of (image indices (G,), x (G, N, D), mask (G, N))."""
+        if size not in self._buckets:
+            descs = self.features.descriptors
+            dim = descs[0].shape[1] if len(descs) else 128
+            order = np.argsort([len(d) for d in descs], kind="stable")
+            groups = []
+            for g0 in range(0, len(order), size):
+                idx = order[g0 : g0 + size]
+                x, mask = pad_descriptors([descs[i] for i in idx], dim=dim)
+                groups.append((torch.from_numpy(idx), x, mask))
+            self._buckets[size] = groups
+        return self._buckets[size]
 
 
 def load_features(
@@ -115,15 +135,13 @@ def encode_variants(
     for name, s in sets.items():
         # Images differ a lot in keypoint count: encode them in groups of similar counts, each
         # padded to its own longest, instead of padding all to the global longest.
-        descs = s.features.descriptors
-        order = np.argsort([len(d) for d in descs], kind="stable")
-        res = {v: torch.zeros(len(descs), codebook.K * codebook.D) for v in variants}
-        for g0 in range(0, len(order), bucket):
-            idx = order[g0 : g0 + bucket]
-            x, mask = pad_descriptors([descs[i] for i in idx], dim=codebook.D)
+        res = {v: torch.zeros(len(s.frames), codebook.K * codebook.D) for v in variants}
+        for idx, x, mask in s.buckets(bucket):
+            if x.shape[-1] != codebook.D:
+                raise ValueError(f"{name}: descriptors have D={x.shape[-1]}, the codebook D={codebook.D}")
             encs = encode_multi(x, mask, centers, rules, power=spec.power, intra=spec.intra, mass=spec.mass, l2=True)
             for v, e in zip(variants, encs):
-                res[v][torch.from_numpy(idx)] = e.vlad
+                res[v][idx] = e.vlad
         for v in variants:
             out[v][name] = res[v]
     return out
