@@ -483,6 +483,45 @@ class BatchedEKF:
             x_new = torch.cat([xp, x[:, POSE_DIM:]], dim=1)
         self._commit(x_new, P_new, mask)
 
+    def predict_steps(self, motion, u: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """W time updates at once (no measurements between them), exactly equal to W calls of
+        :meth:`predict` when the motion model has ``propagate`` (see
+        :meth:`~ssavlad_torch.motion.DiffDrive.propagate`), else done one by one.
+
+        Args:
+            u: (B, W, k) inputs of the W steps; mask: (B, W) bool, False steps leave a trajectory
+                untouched.
+
+        Returns:
+            (B, W, 3) the predicted pose after each step (the state holds the last).
+        """
+        B = self.batch_size
+        u = as_tensor(u, "u", dtype=self.dtype, device=self.device)
+        if u.ndim != 3 or u.shape[0] != B:
+            raise ValueError(f"u: expected shape (B={B}, W, k), got {tuple(u.shape)}")
+        if mask is not None:
+            mask = as_tensor(mask, "mask", device=self.device).bool()
+            check_shape(mask, "mask", ("B", "W"), B=B, W=u.shape[1])
+        if not hasattr(motion, "propagate"):
+            out = []
+            for k in range(u.shape[1]):
+                self.predict(motion, u[:, k], None if mask is None else mask[:, k])
+                out.append(self.x[:, :POSE_DIM].clone())
+            return torch.stack(out, 1)
+        x, P = self.x, self.P
+        poses, Phi, Qc = motion.propagate(x, u, mask)
+        Ppp = _sym(Phi @ P[:, :POSE_DIM, :POSE_DIM] @ Phi.transpose(1, 2) + Qc)
+        x_new = x.clone()
+        x_new[:, :POSE_DIM] = poses[:, -1]
+        P_new = P.clone()
+        P_new[:, :POSE_DIM, :POSE_DIM] = Ppp
+        if self.state_dim > POSE_DIM:
+            cross = Phi @ P[:, :POSE_DIM, POSE_DIM:]
+            P_new[:, :POSE_DIM, POSE_DIM:] = cross
+            P_new[:, POSE_DIM:, :POSE_DIM] = cross.transpose(1, 2)
+        self.x, self.P = x_new, P_new
+        return poses
+
     # -- measurement update ---------------------------------------------------------------------------
     def update(
         self,

@@ -589,10 +589,25 @@ def run_filter(
     # adaptive noise: per stream, the current R factor and the running noise-scale estimate (B,)
     scale = {bs.stream.name: torch.ones(B, dtype=dtype, device=dev) for bs in binned if bs.stream.adaptive}
     ema = {name: torch.ones(B, dtype=dtype, device=dev) for name in scale}
+    # Steps without a measurement in any trajectory are predicted together, in one composite step
+    # (exact: DiffDrive.propagate) up to the next step that has one; with record_cov, one by one.
+    busy = np.zeros(T, dtype=bool)
+    for bs in binned:
+        busy |= bs.n_slots > 0
+    busy[0] = busy[-1] = True
+    ends = np.arange(T) if record_cov else np.flatnonzero(busy)
     xs, Ps = [], []
-    for k in tqdm(range(T), disable=not progress, desc="filter", unit="step"):
-        if k > 0:
+    bar = tqdm(total=T, disable=not progress, desc="filter", unit="step")
+    prev = 0
+    for k in ends.tolist():
+        if k == prev + 1:
             ekf.predict(motion, u[:, k], None if all_valid[k] else valid[:, k])
+        elif k > prev:  # steps prev+1 .. k at once; the poses in between are recorded as predicted
+            sl = slice(prev + 1, k + 1)
+            poses = ekf.predict_steps(motion, u[:, sl], None if all_valid[sl].all() else valid[:, sl])
+            xs.extend(poses[:, :-1].unbind(1))
+        bar.update(k - prev + (k == 0))
+        prev = k
         for bs in binned:
             for s in range(int(bs.n_slots[k])):
                 R = bs.R if not bs.stream.per_event_R else bs.R[:, k, s]
@@ -618,6 +633,7 @@ def run_filter(
         xs.append(ekf.x[:, :3].clone())
         if record_cov:
             Ps.append(ekf.P[:, :3, :3].clone())
+    bar.close()
     counts = {}
     for bs in binned:
         c = {k: v.to(dev) for k, v in bs.counts.items()}

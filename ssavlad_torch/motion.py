@@ -223,6 +223,52 @@ class DiffDrive:
         self._check(x, u)
         return sm.batch_matrix(self.transition_entries(x, u)[3], x[:, 0])
 
+    def propagate(
+        self, x0: torch.Tensor, u: torch.Tensor, mask: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """W predict steps (Eq. 12) at once, for stretches without measurements.
+
+        Each step's Jacobian is ``F_k = I + E_k`` with ``E_k`` nonzero only in rows 0-1 of column 2
+        (``-D sin phi``, ``D cos phi``), so ``E_i E_j = 0`` and every product of them is a sum:
+        ``F_W ... F_1 = I + sum_k E_k``. The W sequential covariance steps therefore collapse to
+
+        ``P_W = Phi P_0 Phi^T + sum_k A_k Q_k A_k^T``, ``Phi = I + sum_k E_k``, ``A_k = I + sum_{i>k} E_i``,
+
+        with every ``F_k`` and ``Q_k`` evaluated, as the step-by-step filter does, at the predicted
+        pose before step k (closed-form dead reckoning, :meth:`pose_trajectory`). Extra state
+        (landmarks) is untouched by the motion: its cross-covariance is ``Phi P_pl``.
+
+        Args:
+            x0: (B, n) state, n >= 3 (only the pose is read).
+            u: (B, W, 2) wheel travels of the W steps.
+            mask: (B, W) bool; False steps leave the trajectory untouched (no motion, no noise).
+
+        Returns:
+            ``(poses, Phi, Qc)``: the pose after each step (B, W, 3), the composite Jacobian
+            (B, 3, 3) and the accumulated process noise (B, 3, 3).
+        """
+        check_shape(u, "u", ("B", "W", 2), B=x0.shape[0])
+        B, W = u.shape[:2]
+        if mask is not None:
+            check_shape(mask, "mask", ("B", "W"), B=B, W=W)
+            u = u * mask.unsqueeze(-1).to(u.dtype)
+        poses = self.pose_trajectory(x0[:, :3], u)  # (B, W + 1, 3)
+        # Per-step F and Q from the same formulas as one step, on the (B * W) pre-step poses.
+        _, Fe, _, Qe = self.transition_entries(poses[:, :-1].reshape(B * W, 3), u.reshape(B * W, 2))
+        like = u.new_zeros(B * W)
+        Q = sm.batch_matrix(Qe, like).reshape(B, W, 3, 3)
+        if mask is not None:
+            Q = Q * mask[..., None, None].to(Q.dtype)
+        e = sm.batch_matrix([[Fe[0][2], Fe[1][2]]], like).reshape(B, W, 2)  # rows 0-1 of E_k's column 2
+        total = e.sum(1)
+        after = total.unsqueeze(1) - torch.cumsum(e, dim=1)  # sum over i > k
+        A = torch.eye(3, dtype=u.dtype, device=u.device).expand(B, W, 3, 3).clone()
+        A[..., :2, 2] = after
+        Qc = (A @ Q @ A.transpose(-1, -2)).sum(1)
+        Phi = torch.eye(3, dtype=u.dtype, device=u.device).expand(B, 3, 3).clone()
+        Phi[:, :2, 2] = total
+        return poses[:, 1:], Phi, 0.5 * (Qc + Qc.transpose(-1, -2))
+
     def pose_trajectory(self, x0: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Dead reckoning: integrate ``u`` (B, T, 2) from ``x0`` (B, 3) -> poses (B, T + 1, 3).
 

@@ -267,3 +267,38 @@ def test_seeded_perturbations_do_not_depend_on_the_batch() -> None:
     both = run_filter(grid.take([1, 0]), MOTION, x0[:2], P0, [stream.take([1, 0])], perturb={"gps": [None, p]}, seed=5)
     torch.testing.assert_close(both.x[1], alone.x[0], rtol=0, atol=0)
     assert both.counts["gps"]["corrupted"][1] == alone.counts["gps"]["corrupted"][0] > 0
+
+
+def test_composite_prediction_equals_step_by_step() -> None:
+    """Steps without measurements are predicted together (DiffDrive.propagate); the result equals
+    the step-by-step filter (record_cov=True predicts one step at a time), EKF-SLAM state included,
+    with trajectories of different lengths."""
+    gen = np.random.default_rng(11)
+    landmarks = np.array([[2.0, 0.0], [0.0, 3.0]])
+    ods = [_circle_odometry(0.0, 30.0, 0.2, 0.2), _circle_odometry(0.0, 22.0, 0.25, -0.1)]
+    grid = make_grid(ods, dt=0.1, wheel_base=WB)
+    ts, zs, ls, ft, fz = [], [], [], [], []
+    for b, (v, w) in enumerate([(0.2, 0.2), (0.25, -0.1)]):
+        t = np.sort(gen.uniform(0, 20, 25))
+        pose = _circle_truth(t, v, w)
+        lm = gen.integers(0, 2, len(t))
+        d = landmarks[lm] - pose[:, :2]
+        z = np.stack([np.hypot(d[:, 0], d[:, 1]), np.angle(np.exp(1j * (np.arctan2(d[:, 1], d[:, 0]) - pose[:, 2])))], 1)
+        ts.append(t)
+        zs.append(z + gen.standard_normal(z.shape) * [0.05, 0.02])
+        ls.append(lm)
+        tf = np.arange(0.5, 20.0, 3.0)
+        ft.append(tf)
+        fz.append(_circle_truth(tf, v, w)[:, :2] + gen.standard_normal((len(tf), 2)) * 0.3)
+    streams = [Stream.from_lists("fix", ft, fz, 0.09 * np.eye(2), PositionFix(), gate=0.999),
+               Stream.from_lists("lm", ts, zs, np.diag([0.05**2, 0.02**2]), RangeBearing(), landmark=ls, gate=0.999)]
+    motion = DiffDrive(WB, k_x=1e-3, k_y=1e-3, k_s_theta=1e-3, k_theta_theta=1e-3, input_var_per_m=1e-4)
+    args = (grid, motion, torch.zeros(2, 3), 1e-4 * torch.eye(3), streams)
+    fast = run_filter(*args, num_landmarks=2, record_cov=False)
+    slow = run_filter(*args, num_landmarks=2, record_cov=True)
+    assert fast.x.shape == slow.x.shape == (2, grid.num_steps, 3)
+    assert torch.allclose(fast.x, slow.x, atol=1e-9)
+    assert torch.allclose(fast.filter.P, slow.filter.P, atol=1e-12)
+    assert torch.allclose(fast.landmarks, slow.landmarks, atol=1e-9)
+    for name in ("fix", "lm"):
+        assert torch.equal(fast.accepted[name], slow.accepted[name])

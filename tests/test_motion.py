@@ -134,3 +134,29 @@ def test_bad_arguments() -> None:
         DiffDrive(0.3, k_x=-1.0)
     with pytest.raises(ValueError, match="u: expected shape"):
         DiffDrive(0.3).f(torch.zeros(2, 3), torch.zeros(3, 2))
+
+
+def test_propagate_equals_sequential_steps() -> None:
+    """W steps at once (DiffDrive.propagate) == W one-step predictions, float64, with input noise,
+    turns of both signs and masked steps."""
+    g = torch.Generator().manual_seed(3)
+    m = DiffDrive(0.3, k_x=2e-3, k_y=1e-3, k_s_theta=5e-4, k_theta_theta=2e-3, input_var=1e-6, input_var_per_m=1e-4)
+    B, W = 4, 9
+    x0 = torch.randn(B, 5, generator=g, dtype=torch.float64)  # two extra state columns, ignored
+    u = 0.05 * torch.randn(B, W, 2, generator=g, dtype=torch.float64) + 0.04
+    mask = torch.rand(B, W, generator=g) > 0.3
+    poses, Phi, Qc = m.propagate(x0, u, mask)
+    A = torch.randn(B, 3, 3, generator=g, dtype=torch.float64)
+    P0 = A @ A.transpose(1, 2)
+    x, P, F_all = x0[:, :3].clone(), P0.clone(), torch.eye(3, dtype=torch.float64).repeat(B, 1, 1)
+    for k in range(W):
+        F, _ = m.jacobians(x, u[:, k])
+        Q = m.noise(x, u[:, k])
+        on = mask[:, k]
+        x = torch.where(on[:, None], m.f(x, u[:, k]), x)
+        P = torch.where(on[:, None, None], F @ P @ F.transpose(1, 2) + Q, P)
+        F_all = torch.where(on[:, None, None], F @ F_all, F_all)
+        dth = torch.remainder(poses[:, k, 2] - x[:, 2] + math.pi, 2 * math.pi) - math.pi
+        assert torch.allclose(poses[:, k, :2], x[:, :2], atol=1e-12) and float(dth.abs().max()) < 1e-12
+    assert torch.allclose(Phi, F_all, atol=1e-12)
+    assert torch.allclose(Phi @ P0 @ Phi.transpose(1, 2) + Qc, P, atol=1e-12)
