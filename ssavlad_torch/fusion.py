@@ -36,7 +36,7 @@ from ._checks import as_tensor, check_choice, check_shape
 from .datasets.types import Odometry, Sightings
 from .ekf import BatchedEKF
 from .motion import DiffDrive, travels_from_velocity
-from .observation import ObservationModel
+from .observation import ObservationModel, OffsetPositionFix, PositionFix
 
 __all__ = [
     "TimeGrid",
@@ -49,6 +49,7 @@ __all__ = [
     "run_filter",
     "dead_reckoning",
     "bin_times",
+    "odometry_offsets",
 ]
 
 logger = logging.getLogger(__name__)
@@ -232,6 +233,10 @@ class Stream:
         landmark: (B, E) landmark index for landmark models, else None.
         gate: chi-square gate probability for this stream, or None.
         adaptive: innovation-based R scaling (:class:`AdaptiveNoise`), or None.
+        offset: (B, E, 2) for a :class:`~ssavlad_torch.observation.PositionFix` stream whose fixes
+            measure a point at a body-frame offset from the robot (a windowed WSN centroid: see
+            :func:`odometry_offsets`); each update then uses
+            :class:`~ssavlad_torch.observation.OffsetPositionFix`. None: the fixes are of the robot.
     """
 
     name: str
@@ -243,6 +248,7 @@ class Stream:
     landmark: torch.Tensor | None = None
     gate: float | None = None
     adaptive: AdaptiveNoise | None = None
+    offset: torch.Tensor | None = None
 
     @classmethod
     def from_lists(
@@ -256,9 +262,10 @@ class Stream:
         landmark: Sequence | None = None,
         gate: float | None = None,
         adaptive: AdaptiveNoise | None = None,
+        offset: Sequence | None = None,
     ) -> "Stream":
-        """Pad per-trajectory arrays: ``t[b]`` (E_b,), ``z[b]`` (E_b, m), ``landmark[b]`` (E_b,);
-        ``R`` is (m, m) or a list of (E_b, m, m)."""
+        """Pad per-trajectory arrays: ``t[b]`` (E_b,), ``z[b]`` (E_b, m), ``landmark[b]`` (E_b,),
+        ``offset[b]`` (E_b, 2); ``R`` is (m, m) or a list of (E_b, m, m)."""
         m = model.dim
         tt = _pad(t, f"{name}.t", (), torch.float64, float("nan"))
         zz = _pad(z, f"{name}.z", (m,), torch.float64, float("nan"))
@@ -277,7 +284,15 @@ class Stream:
             if landmark is None:
                 raise ValueError(f"{name}: {type(model).__name__} needs landmark indices")
             lm = _pad(landmark, f"{name}.landmark", (), torch.long, -1)
-        return cls(name=name, t=tt, z=zz, R=RR, valid=valid, model=model, landmark=lm, gate=gate, adaptive=adaptive)
+        off = None
+        if offset is not None:
+            if not isinstance(model, PositionFix):
+                raise ValueError(f"{name}: offsets apply to PositionFix streams, not {type(model).__name__}")
+            off = _pad(offset, f"{name}.offset", (2,), torch.float64, 0.0)
+            if off.shape[:2] != tt.shape:
+                raise ValueError(f"{name}: t and offset differ in length per trajectory")
+        return cls(name=name, t=tt, z=zz, R=RR, valid=valid, model=model, landmark=lm, gate=gate, adaptive=adaptive,
+                   offset=off)
 
     @classmethod
     def from_sightings(
@@ -320,7 +335,7 @@ class Stream:
         i = torch.as_tensor(index, dtype=torch.long)
         sel = lambda a: None if a is None else a[i]  # noqa: E731
         return replace(self, t=sel(self.t), z=sel(self.z), valid=sel(self.valid), landmark=sel(self.landmark),
-                       R=sel(self.R) if self.per_event_R else self.R)
+                       R=sel(self.R) if self.per_event_R else self.R, offset=sel(self.offset))
 
     def repeat(self, n: int) -> "Stream":
         """``n`` copies of every trajectory, matching :meth:`TimeGrid.repeat`."""
@@ -417,6 +432,7 @@ class _Binned:
     z: torch.Tensor           # (B, T, S, m)
     R: torch.Tensor           # (m, m) or (B, T, S, m, m)
     landmark: torch.Tensor | None  # (B, T, S)
+    offset: torch.Tensor | None    # (B, T, S, 2)
     has: torch.Tensor         # (B, T, S)
     n_slots: np.ndarray       # (T,) slots used at each step (max over trajectories)
     counts: dict[str, torch.Tensor]
@@ -514,9 +530,13 @@ def _bin(grid: TimeGrid, stream: Stream, p: Perturbation | Sequence[Perturbation
     if stream.landmark is not None:
         lm = torch.zeros(B, T, S, dtype=torch.long)
         lm[bb, kk, ss] = stream.landmark[bb, ee]
+    off = None
+    if stream.offset is not None:
+        off = torch.zeros(B, T, S, 2, dtype=torch.float64)
+        off[bb, kk, ss] = stream.offset[bb, ee]
     n_slots = has.any(0).sum(-1).numpy() if S else np.zeros(T, dtype=np.int64)
     counts["applied"] = use.sum(1)
-    return _Binned(stream, zb, Rb, lm, has, n_slots, counts)
+    return _Binned(stream, zb, Rb, lm, off, has, n_slots, counts)
 
 
 def run_filter(
@@ -580,6 +600,8 @@ def run_filter(
         bs.R = bs.R.to(device=dev, dtype=dtype)
         if bs.landmark is not None:
             bs.landmark = bs.landmark.to(dev)
+        if bs.offset is not None:
+            bs.offset = bs.offset.to(device=dev, dtype=dtype)
     nis = {bs.stream.name: torch.full(bs.has.shape, float("nan"), dtype=dtype, device=dev) for bs in binned}
     acc = {bs.stream.name: torch.zeros(bs.has.shape, dtype=torch.bool, device=dev) for bs in binned}
     rejected_run = torch.zeros(B, dtype=torch.long, device=dev)
@@ -615,7 +637,8 @@ def run_filter(
                 ad = bs.stream.adaptive
                 if ad is not None:
                     R = scale[bs.stream.name].view(-1, 1, 1) * R
-                d = ekf.update(bs.z[:, k, s], bs.stream.model, R, bs.has[:, k, s], gate=bs.stream.gate,
+                model = bs.stream.model if bs.offset is None else OffsetPositionFix(bs.offset[:, k, s])
+                d = ekf.update(bs.z[:, k, s], model, R, bs.has[:, k, s], gate=bs.stream.gate,
                                landmark=lm, diagnostics=True)
                 nis[bs.stream.name][:, k, s] = d.nis
                 acc[bs.stream.name][:, k, s] = d.accepted
@@ -673,6 +696,46 @@ def _adapt(scale: torch.Tensor, ema: torch.Tensor, d, R: torch.Tensor, ad: Adapt
     a = 1.0 / ad.window
     ema = torch.where(d.active, (1 - a) * ema + a * r, ema)
     return ema.clamp(1.0, ad.max_scale), ema
+
+
+def odometry_offsets(odometry: Odometry, t: np.ndarray, lag: float) -> np.ndarray:
+    """Where the robot was ``lag`` seconds before each time ``t``, in its body frame at ``t``:
+    (E, 2), from the odometry alone (piecewise-constant commands integrated exactly on a chord;
+    before the first command the robot is taken as still).
+
+    A fix that averages over the window ``(t - w, t]`` (the WSN centroid) measures, for steady
+    motion, the point half a window back: ``lag = w / 2``, about ``(-v w / 2, 0)``. Fed as
+    :class:`Stream` ``offset``, the filter compares it with that point, not the current position.
+    """
+    t = np.asarray(t, dtype=np.float64)
+    if not lag >= 0:
+        raise ValueError(f"lag: expected >= 0, got {lag}")
+    if len(odometry) == 0:
+        raise ValueError("odometry: no commands to integrate")
+    tk, v, w = odometry.t, odometry.v, odometry.omega
+    hold = np.diff(tk)
+    # Pose at every command time (relative to the first), then exact arcs inside a command.
+    dth = w[:-1] * hold
+    th = np.concatenate([[0.0], np.cumsum(dth)])
+    chord = v[:-1] * hold * np.sinc(dth / (2 * np.pi))  # 2 v/w sin(w h / 2): np.sinc is normalised
+    mid = th[:-1] + dth / 2
+    xy = np.concatenate([[[0.0, 0.0]], np.cumsum(np.stack([chord * np.cos(mid), chord * np.sin(mid)], 1), 0)])
+
+    def pose_at(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        q = np.clip(q, tk[0], tk[-1])
+        i = np.clip(np.searchsorted(tk, q, side="right") - 1, 0, len(tk) - 1)
+        h = q - tk[i]
+        vi, wi = v[i], w[i]
+        d = wi * h
+        c = vi * h * np.sinc(d / (2 * np.pi))
+        a = th[i] + d / 2
+        return xy[i] + np.stack([c * np.cos(a), c * np.sin(a)], 1), th[i] + d
+
+    p1, th1 = pose_at(t)
+    p0, _ = pose_at(t - lag)
+    d = p0 - p1
+    c, s_ = np.cos(th1), np.sin(th1)
+    return np.stack([c * d[:, 0] + s_ * d[:, 1], -s_ * d[:, 0] + c * d[:, 1]], 1)
 
 
 def dead_reckoning(grid: TimeGrid, motion: DiffDrive, x0: torch.Tensor) -> torch.Tensor:

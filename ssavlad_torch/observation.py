@@ -27,6 +27,7 @@ __all__ = [
     "wrap_angle",
     "ObservationModel",
     "PositionFix",
+    "OffsetPositionFix",
     "PoseFix",
     "LandmarkPose",
     "RangeBearing",
@@ -99,6 +100,44 @@ class PositionFix(ObservationModel):
         H = torch.zeros(x.shape[0], 2, x.shape[1], dtype=x.dtype, device=x.device)
         H[:, 0, 0] = 1.0
         H[:, 1, 1] = 1.0
+        return H
+
+
+class OffsetPositionFix(ObservationModel):
+    """Position fix of a point at a known body-frame offset ``o`` from the robot:
+    ``z = (x, y) + R(theta) o``, one offset per trajectory (B, 2).
+
+    A WSN centroid over a sliding window describes where the robot was during the window, about
+    half a window ago (:func:`~ssavlad_torch.fusion.odometry_offsets` gives that point in the
+    current body frame from odometry alone). Treating it as a fix of the current position biases it
+    backwards along the track. ``H`` has a heading column, ``d(R(theta) o) / d theta``.
+    """
+
+    dim = 2
+
+    def __init__(self, offset: torch.Tensor) -> None:
+        offset = torch.as_tensor(offset)
+        check_shape(offset, "offset", ("B", 2))
+        self.offset = offset
+
+    def _rotated(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        if self.offset.shape[0] != x.shape[0]:
+            raise ValueError(f"offset: {self.offset.shape[0]} trajectories, the state {x.shape[0]}")
+        o = self.offset.to(dtype=x.dtype, device=x.device)
+        c, s = torch.cos(x[:, 2]), torch.sin(x[:, 2])
+        return c * o[:, 0] - s * o[:, 1], s * o[:, 0] + c * o[:, 1], c, s
+
+    def h(self, x: torch.Tensor, landmark: torch.Tensor | None = None) -> torch.Tensor:
+        ox, oy, _, _ = self._rotated(x)
+        return torch.stack([x[:, 0] + ox, x[:, 1] + oy], dim=1)
+
+    def jacobian(self, x: torch.Tensor, landmark: torch.Tensor | None = None) -> torch.Tensor:
+        ox, oy, _, _ = self._rotated(x)
+        H = torch.zeros(x.shape[0], 2, x.shape[1], dtype=x.dtype, device=x.device)
+        H[:, 0, 0] = 1.0
+        H[:, 1, 1] = 1.0
+        H[:, 0, 2] = -oy
+        H[:, 1, 2] = ox
         return H
 
 

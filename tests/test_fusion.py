@@ -17,6 +17,7 @@ from ssavlad_torch.fusion import (
     bin_times,
     dead_reckoning,
     make_grid,
+    odometry_offsets,
     run_filter,
 )
 from ssavlad_torch.motion import DiffDrive
@@ -302,3 +303,39 @@ def test_composite_prediction_equals_step_by_step() -> None:
     assert torch.allclose(fast.landmarks, slow.landmarks, atol=1e-9)
     for name in ("fix", "lm"):
         assert torch.equal(fast.accepted[name], slow.accepted[name])
+
+
+def test_odometry_offsets_on_a_circle_and_a_line() -> None:
+    v, w, lag = 0.5, 0.2, 1.0
+    od = _circle_odometry(0.0, 20.0, v, w, hz=20.0)
+    q = np.array([5.0, 10.0, 12.33])
+    r, a = v / w, -w * lag  # the pose lag s ago, seen from the current body frame: a chord back
+    want = np.tile([r * math.sin(a), r * (1 - math.cos(a))], (3, 1))
+    np.testing.assert_allclose(odometry_offsets(od, q, lag), want, atol=1e-12)
+    line = Odometry(t=np.arange(0.0, 10.0, 0.1), v=np.full(100, 0.4), omega=np.zeros(100))
+    np.testing.assert_allclose(odometry_offsets(line, np.array([5.0, 0.5]), 2.0), [[-0.8, 0.0], [-0.2, 0.0]], atol=1e-12)
+    np.testing.assert_allclose(odometry_offsets(line, np.array([5.0]), 0.0), [[0.0, 0.0]], atol=1e-15)
+    with pytest.raises(ValueError, match="lag"):
+        odometry_offsets(line, np.array([1.0]), -1.0)
+
+
+def test_offset_fixes_of_a_lagged_point_are_unbiased() -> None:
+    """Fixes of where the robot was 1 s ago (a windowed centroid): as fixes of the current position
+    they pull the filter back along the track; with their odometry offsets they do not."""
+    v, w = 0.5, 0.05
+    od = _circle_odometry(0.0, 60.0, v, w, hz=20.0)
+    grid = make_grid([od], dt=0.1, wheel_base=WB)
+    gen = np.random.default_rng(2)
+    tf = np.arange(1.5, 60.0, 1.0)
+    z = _circle_truth(tf - 1.0, v, w)[:, :2] + gen.standard_normal((len(tf), 2)) * 0.05
+    off = odometry_offsets(od, tf, 1.0)
+    motion = DiffDrive(WB, k_x=1e-3, k_y=1e-3, k_s_theta=1e-3, k_theta_theta=1e-3)
+    err = {}
+    for name, o in (("plain", None), ("offset", [off])):
+        s = Stream.from_lists("wsn", [tf], [z], 0.05**2 * np.eye(2), PositionFix(), offset=o)
+        res = run_filter(grid, motion, torch.zeros(1, 3), 1e-4 * torch.eye(3), [s], record_cov=False)
+        truth = torch.as_tensor(_circle_truth(grid.t[0].numpy(), v, w)[:, :2])
+        err[name] = float((res.x[0, 100:, :2] - truth[100:]).norm(dim=-1).mean())
+    assert err["plain"] > 0.3 and err["offset"] < 0.05, err
+    with pytest.raises(ValueError, match="PositionFix"):
+        Stream.from_lists("lm", [tf], [z], np.eye(2), RangeBearing(), landmark=[np.zeros(len(tf), np.int64)], offset=[off])

@@ -8,7 +8,7 @@ import pytest
 import torch
 from torch.autograd.functional import jacobian
 
-from ssavlad_torch.observation import LandmarkPose, PoseFix, PositionFix, RangeBearing, wrap_angle
+from ssavlad_torch.observation import LandmarkPose, OffsetPositionFix, PoseFix, PositionFix, RangeBearing, wrap_angle
 
 
 def _states(n: int = 3, B: int = 8) -> torch.Tensor:
@@ -104,3 +104,23 @@ def test_landmark_pose_slam_needs_orientations() -> None:
 def test_missing_landmark_index_is_an_error() -> None:
     with pytest.raises(ValueError, match="landmark"):
         RangeBearing(torch.zeros(2, 2)).h(torch.zeros(3, 3))
+
+
+def test_offset_position_fix_values_and_jacobian() -> None:
+    x = _states(n=5)
+    gen = torch.Generator().manual_seed(1)
+    off = torch.randn(x.shape[0], 2, generator=gen, dtype=torch.float64)
+    model = OffsetPositionFix(off)
+    z = model.h(x)
+    for b in range(x.shape[0]):  # the point o (body frame) in the world: p + R(theta) o
+        c, s = math.cos(float(x[b, 2])), math.sin(float(x[b, 2]))
+        want = [float(x[b, 0]) + c * float(off[b, 0]) - s * float(off[b, 1]),
+                float(x[b, 1]) + s * float(off[b, 0]) + c * float(off[b, 1])]
+        torch.testing.assert_close(z[b], torch.tensor(want, dtype=torch.float64))
+        Ha = jacobian(lambda xx: OffsetPositionFix(off[b:b + 1]).h(xx[None])[0], x[b])
+        torch.testing.assert_close(model.jacobian(x)[b], Ha, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(OffsetPositionFix(torch.zeros_like(off)).h(x), PositionFix().h(x))
+    with pytest.raises(ValueError, match="offset"):
+        OffsetPositionFix(torch.zeros(3))
+    with pytest.raises(ValueError, match="trajectories"):
+        model.h(x[:2])

@@ -107,7 +107,10 @@ class FilterSpec:
     factor calibrated per encoder on the dataset's calibration traversals (``cal``: held out, with
     ground truth). WSN centroid fixes (fed at ``wsn_rate_hz``) use ``wsn_sigma^2 I`` if set, else a
     covariance calibrated on the calibration traversals (or the database traversal): their error
-    covariance times their integrated autocorrelation time. ``adaptive_window`` switches on
+    covariance times their integrated autocorrelation time. ``wsn_window_offset``: compare each
+    centroid with where the robot was half a window (``wsn_window / 2``) before it, from odometry
+    (the beacons it counts were heard over the window), instead of the current position, which a
+    moving robot has left behind by about ``v wsn_window / 2``. ``adaptive_window`` switches on
     innovation-based R scaling (:class:`~ssavlad_torch.fusion.AdaptiveNoise`) for both.
     ``max_batch``: the most trajectories one batched filter run holds (the sweep groups its units).
     """
@@ -126,6 +129,7 @@ class FilterSpec:
     wsn_min_anchors: int = 1
     wsn_weighting: Literal["none", "count", "rssi"] = "rssi"
     wsn_rate_hz: float = 1.0
+    wsn_window_offset: bool = True
     wsn_sigma: float | None = None
     wsn_gate: float | None = 0.999
     landmarks: bool = True

@@ -70,14 +70,13 @@ def _table1_world(rows: Sequence[Row], dataset: str, methods: list[str], K: int,
 def _verdicts(r: Sequence[Row], methods: list[str], K: int, sig: float) -> list[str]:
     """Plain sentences: fused vs either source alone, and SSA-VLAD vs the other encoders."""
     out = []
-    wsn = _pick(r, "WSN-only", "-", K, None, "pos_mean")[0]
-    for m in methods:
-        f = _pick(r, m, "fused", K, _sigma_of(m, sig), "pos_mean")[0]
-        v = _pick(r, m, "vision-only", K, _sigma_of(m, sig), "pos_mean")[0]
-        if not any(math.isnan(a) for a in (f, v, wsn)):
-            verdict = "below both" if f < v and f < wsn else "NOT below both"
-            out.append(f"- {FUSED_LABEL[m]}: mean position error {100 * f:.1f} cm, {verdict} vision only "
-                       f"({100 * v:.1f} cm) and WSN only ({100 * wsn:.1f} cm).")
+    for metric, what in (("pos_std", "std of position error (Table 1)"), ("pos_mean", "mean position error")):
+        for m in methods:
+            f, v, wsn = _fusion_triple(r, m, K, sig, metric)
+            if not any(math.isnan(a) for a in (f, v, wsn)):
+                verdict = "below both" if f < v and f < wsn else "NOT below both"
+                out.append(f"- {FUSED_LABEL[m]}: {what} {100 * f:.1f} cm, {verdict} vision only "
+                           f"({100 * v:.1f} cm) and WSN only ({100 * wsn:.1f} cm).")
     if "SSA-VLAD" in methods:
         for metric, what in (("pos_std", "std of position error"), ("feat_std", "std of feature error")):
             ssa_vals = _seed_values(r, "SSA-VLAD", K, sig, metric)
@@ -95,6 +94,40 @@ def _verdicts(r: Sequence[Row], methods: list[str], K: int, sig: float) -> list[
                     f"(paired difference {100 * float(np.mean(paired)):+.1f} ± {100 * float(np.std(paired, ddof=1)) if len(paired) > 1 else 0:.1f} cm)."
                 )
     return out
+
+
+def _fusion_triple(r: Sequence[Row], method: str, K: int, sig: float, metric: str) -> tuple[float, float, float]:
+    """Seed means of ``metric`` for the fused filter, vision only, and WSN only."""
+    s = _sigma_of(method, sig)
+    return (_pick(r, method, "fused", K, s, metric)[0], _pick(r, method, "vision-only", K, s, metric)[0],
+            _pick(r, "WSN-only", "-", K, None, metric)[0])
+
+
+def _fusion_summary(rows: Sequence[Row], worlds: list[str], methods: list[str], K: int, sig: float) -> list[str]:
+    """Across several worlds: per world and method, is the fused error below both single-source
+    errors? One table, and the count per metric."""
+    lines = [f"## Fusion across {len(worlds)} worlds (K = {K}; fused / vision only / WSN only, cm; "
+             "seed means)", "",
+             "| World | " + " | ".join(f"{FUSED_LABEL[m]} std" for m in methods) + " | "
+             + " | ".join(f"{FUSED_LABEL[m]} mean" for m in methods) + " |",
+             "|---|" + "---|" * (2 * len(methods))]
+    wins = {"pos_std": 0, "pos_mean": 0}
+    n = 0
+    for w in worlds:
+        r = select(rows, dataset=w)
+        cells = {}
+        for metric in wins:
+            for m in methods:
+                f, v, wsn = _fusion_triple(r, m, K, sig, metric)
+                ok = f < v and f < wsn
+                wins[metric] += ok
+                cells[(metric, m)] = f"{100 * f:.1f} / {100 * v:.1f} / {100 * wsn:.1f} {'(below both)' if ok else ''}"
+        n += len(methods)
+        lines.append(f"| {w} | " + " | ".join(cells[("pos_std", m)] for m in methods) + " | "
+                     + " | ".join(cells[("pos_mean", m)] for m in methods) + " |")
+    lines += ["", f"The fused filter is below both single-source filters in {wins['pos_std']} of {n} (world, method) "
+              f"pairs by the std of position error, and in {wins['pos_mean']} of {n} by the mean position error.", ""]
+    return lines
 
 
 def _seed_values(r: Sequence[Row], method: str, K: int, sigma: float | None, metric: str) -> list[float]:
@@ -310,6 +343,8 @@ def write_report(
             p = out / f"cdf_position{suffix}.png"
             _plot_cdf(cdf_samples[d], d, p)
             written.append(p)
+    if len(world) > 1:
+        md += _fusion_summary(rows, world, methods, table_k, table_sigma)
     for d, k in kinds.items():
         if k == "corridor":
             md += _table_corridor(rows, d, methods, table_sigma)

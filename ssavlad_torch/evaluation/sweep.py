@@ -43,7 +43,8 @@ from tqdm.auto import tqdm
 from .. import __version__
 from .._io import atomic_save_npy, atomic_write_json, stable_hash
 from ..datasets.types import Dataset, RobotLog
-from ..fusion import AdaptiveNoise, Perturbation, Reacquire, Stream, TimeGrid, dead_reckoning, make_grid, run_filter
+from ..fusion import (AdaptiveNoise, Perturbation, Reacquire, Stream, TimeGrid, dead_reckoning, make_grid,
+                      odometry_offsets, run_filter)
 from ..motion import DiffDrive
 from ..observation import PositionFix, RangeBearing
 from ..retrieval import KeyframeDatabase, correct_by_distance, correct_by_frames, recall_at_k
@@ -165,10 +166,11 @@ def _prepare_world(ds: Dataset, cfg: SweepConfig, cache: Path, progress: bool, t
     # WSN centroid fixes (Eq. 7) at wsn_rate_hz, independent of the vision method.
     loc = CentroidLocalizer(torch.as_tensor(ds.anchors.xy), window=f.wsn_window, threshold=f.wsn_threshold,
                             min_anchors=f.wsn_min_anchors, weighting=f.wsn_weighting)
-    wt, wz = zip(*[_centroid_fixes(q, loc, f.wsn_rate_hz) for q in queries])
+    wt, wz, wo = zip(*[_centroid_fixes(q, loc, f.wsn_rate_hz) for q in queries])
     cal = [r for r in _robots_with(ds, "cal") if r.ground_truth is not None]
     wsn_R, wsn_cal = _wsn_covariance(cal or dbs, loc, f)
-    wsn = Stream.from_lists("wsn", list(wt), list(wz), wsn_R, PositionFix(), gate=f.wsn_gate, adaptive=_adaptive(cfg))
+    wsn = Stream.from_lists("wsn", list(wt), list(wz), wsn_R, PositionFix(), gate=f.wsn_gate, adaptive=_adaptive(cfg),
+                            offset=list(wo) if f.wsn_window_offset else None)
     lm_stream = None
     if f.landmarks and len(ds.landmarks):
         lm_stream = Stream.from_sightings("landmarks", [q.sightings for q in queries], RangeBearing(None),
@@ -185,15 +187,19 @@ def _adaptive(cfg: SweepConfig) -> AdaptiveNoise | None:
     return AdaptiveNoise(window=cfg.filter.adaptive_window) if cfg.filter.adaptive_window else None
 
 
-def _centroid_fixes(robot: RobotLog, loc: CentroidLocalizer, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
-    """Centroid fixes of one run at ``rate_hz`` over its odometry span: times (E,), xy (E, 2)."""
+def _centroid_fixes(robot: RobotLog, loc: CentroidLocalizer, rate_hz: float
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centroid fixes of one run at ``rate_hz`` over its odometry span: times (E,), xy (E, 2), and
+    where the robot was half a window before each, in its body frame (E, 2): the point a windowed
+    centroid describes (:func:`~ssavlad_torch.fusion.odometry_offsets`)."""
     b = robot.beacons
     if b is None or len(b) == 0 or robot.odometry is None:
-        return np.zeros(0), np.zeros((0, 2))
+        return np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2))
     qt = torch.arange(float(robot.odometry.t[0]), float(robot.odometry.t[-1]), 1.0 / rate_hz, dtype=torch.float64)[None]
     fix = loc.localize(torch.as_tensor(b.t)[None], torch.as_tensor(b.anchor)[None], qt, rssi=torch.as_tensor(b.rssi)[None])
     ok = fix.valid[0]
-    return qt[0][ok].numpy(), fix.xy[0][ok].numpy()
+    t = qt[0][ok].numpy()
+    return t, fix.xy[0][ok].numpy(), odometry_offsets(robot.odometry, t, loc.window / 2)
 
 
 def _wsn_covariance(runs: list[RobotLog], loc: CentroidLocalizer, f) -> tuple[np.ndarray, dict]:
@@ -206,10 +212,14 @@ def _wsn_covariance(runs: list[RobotLog], loc: CentroidLocalizer, f) -> tuple[np
     for run in runs:
         if run.ground_truth is None:
             raise ValueError(f"{run.name}: WSN calibration needs ground truth (or set filter.wsn_sigma)")
-        t, xy = _centroid_fixes(run, loc, f.wsn_rate_hz)
+        t, xy, off = _centroid_fixes(run, loc, f.wsn_rate_hz)
         pose, ok = run.ground_truth.interp(t)
         if int(ok.sum()) >= 10:
             e = xy[ok] - pose[ok, :2]
+            if f.wsn_window_offset:  # the error against the point the filter compares the fix with
+                c, sn = np.cos(pose[ok, 2]), np.sin(pose[ok, 2])
+                o = off[ok]
+                e = e - np.stack([c * o[:, 0] - sn * o[:, 1], sn * o[:, 0] + c * o[:, 1]], 1)
             errs.append(e)
             taus.append((correlation_time(torch.from_numpy(e)), len(e)))
     if not errs:
