@@ -49,6 +49,7 @@ _LAZY: dict[str, str] = {
     "travels_from_velocity": "motion",
     "ObservationModel": "observation",
     "PositionFix": "observation",
+    "OffsetPositionFix": "observation",
     "PoseFix": "observation",
     "LandmarkPose": "observation",
     "RangeBearing": "observation",
@@ -70,6 +71,7 @@ _LAZY: dict[str, str] = {
     "FilterResult": "fusion",
     "run_filter": "fusion",
     "dead_reckoning": "fusion",
+    "odometry_offsets": "fusion",
     # data
     "Dataset": "datasets",
     "load_dataset": "datasets",

@@ -53,24 +53,29 @@ def _table1_world(rows: Sequence[Row], dataset: str, methods: list[str], K: int,
         "",
         f"Mean ± standard deviation over {len(seeds)} seed(s) {seeds}; errors pooled over the query traversals.",
         "",
-        "| Method | std of position error (cm) | std of feature error (cm) | mean position error (cm) | max position error (cm) | mean feature error (cm) |",
-        "|---|---|---|---|---|---|",
+        "| Method | std of position error (cm) | std of feature error (cm) | mean position error (cm) | position RMSE (cm) | max position error (cm) | mean feature error (cm) |",
+        "|---|---|---|---|---|---|---|",
     ]
     entries = [(b, b, "-") for b in BASELINES]
     entries += [(f"{m} (vision only)", m, "vision-only") for m in methods]
     entries += [(f"{FUSED_LABEL[m]} (vision + WSN)", m, "fused") for m in methods]
     for label, m, sc in entries:
         cells = [_cm(*_pick(r, m, sc, K, _sigma_of(m, sig), met))
-                 for met in ("pos_std", "feat_std", "pos_mean", "pos_max", "feat_mean")]
+                 for met in ("pos_std", "feat_std", "pos_mean", "pos_rmse", "pos_max", "feat_mean")]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
-    lines += ["", *_verdicts(r, methods, K, sig), ""]
+    lines += ["", "Std: of the error's magnitude about its own mean, as Table 1 (it does not reward accuracy by "
+              "itself: a constant error has std 0); RMSE: about zero.", "", *_verdicts(r, methods, K, sig), ""]
     return lines
+
+
+FUSION_METRICS = (("pos_std", "std of position error (Table 1)"), ("pos_mean", "mean position error"),
+                  ("pos_rmse", "position RMSE"), ("feat_std", "std of feature error (Table 1)"))
 
 
 def _verdicts(r: Sequence[Row], methods: list[str], K: int, sig: float) -> list[str]:
     """Plain sentences: fused vs either source alone, and SSA-VLAD vs the other encoders."""
     out = []
-    for metric, what in (("pos_std", "std of position error (Table 1)"), ("pos_mean", "mean position error")):
+    for metric, what in FUSION_METRICS:
         for m in methods:
             f, v, wsn = _fusion_triple(r, m, K, sig, metric)
             if not any(math.isnan(a) for a in (f, v, wsn)):
@@ -105,13 +110,13 @@ def _fusion_triple(r: Sequence[Row], method: str, K: int, sig: float, metric: st
 
 def _fusion_summary(rows: Sequence[Row], worlds: list[str], methods: list[str], K: int, sig: float) -> list[str]:
     """Across several worlds: per world and method, is the fused error below both single-source
-    errors? One table, and the count per metric."""
+    errors? One table (std and mean of position error) and the count per metric."""
     lines = [f"## Fusion across {len(worlds)} worlds (K = {K}; fused / vision only / WSN only, cm; "
              "seed means)", "",
              "| World | " + " | ".join(f"{FUSED_LABEL[m]} std" for m in methods) + " | "
              + " | ".join(f"{FUSED_LABEL[m]} mean" for m in methods) + " |",
              "|---|" + "---|" * (2 * len(methods))]
-    wins = {"pos_std": 0, "pos_mean": 0}
+    wins = {metric: 0 for metric, _ in FUSION_METRICS}
     n = 0
     for w in worlds:
         r = select(rows, dataset=w)
@@ -121,12 +126,13 @@ def _fusion_summary(rows: Sequence[Row], worlds: list[str], methods: list[str], 
                 f, v, wsn = _fusion_triple(r, m, K, sig, metric)
                 ok = f < v and f < wsn
                 wins[metric] += ok
-                cells[(metric, m)] = f"{100 * f:.1f} / {100 * v:.1f} / {100 * wsn:.1f} {'(below both)' if ok else ''}"
+                cells[(metric, m)] = f"{100 * f:.1f} / {100 * v:.1f} / {100 * wsn:.1f}{' (below both)' if ok else ''}"
         n += len(methods)
         lines.append(f"| {w} | " + " | ".join(cells[("pos_std", m)] for m in methods) + " | "
                      + " | ".join(cells[("pos_mean", m)] for m in methods) + " |")
-    lines += ["", f"The fused filter is below both single-source filters in {wins['pos_std']} of {n} (world, method) "
-              f"pairs by the std of position error, and in {wins['pos_mean']} of {n} by the mean position error.", ""]
+    lines += ["", "The fused filter is below both single-source filters in "
+              + "; ".join(f"{wins[metric]} of {n} (world, method) pairs by the {what}" for metric, what in FUSION_METRICS)
+              + ".", ""]
     return lines
 
 
