@@ -618,6 +618,7 @@ def run_filter(
         busy |= bs.n_slots > 0
     busy[0] = busy[-1] = True
     ends = np.arange(T) if record_cov else np.flatnonzero(busy)
+    logger.debug("run_filter: %d trajectories, %d steps, %d with measurements", B, T, int(busy.sum()))
     xs, Ps = [], []
     bar = tqdm(total=T, disable=not progress, desc="filter", unit="step")
     prev = 0
