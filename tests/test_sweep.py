@@ -64,6 +64,8 @@ def test_sweep_writes_every_output(tiny_sweep) -> None:
     assert {"config", "seeds", "versions", "git_revision", "timings_s", "total_s", "units", "outputs"} <= set(m)
     assert m["versions"]["torch"] and m["config"]["name"] == "tiny" and m["seeds"] == [0, 1]
     assert m["units"] == {"done": 5, "resumed": 0}  # baselines + 2 K x 2 seeds
+    wsn = next(iter(m["calibration"].values()))["wsn"]  # the WSN covariance the filter used, and from what
+    assert "calibrated" in wsn["source"] and wsn["tau_samples"] >= 1 and len(wsn["cov"]) == 2
     t1 = (out / "table1.md").read_text()
     for label in ("odometry-only", "WSN-only", "VLAD (vision only)", "SSA-VLAD-R (vision + WSN)", "robustness",
                   "dead reckoning"):

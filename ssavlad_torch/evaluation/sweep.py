@@ -487,6 +487,7 @@ def run_sweep(cfg: SweepConfig, out_dir: str | os.PathLike, *, progress: bool = 
     all_rows: list[Row] = []
     kinds: dict[str, str] = {}
     cdf: dict[str, dict[str, np.ndarray]] = {}
+    calibration: dict[str, dict] = {}
     units = {"done": 0, "resumed": 0}
     for spec in cfg.datasets:
         kinds[spec.name] = spec.kind
@@ -523,6 +524,7 @@ def run_sweep(cfg: SweepConfig, out_dir: str | os.PathLike, *, progress: bool = 
         t0, sift_before = time.perf_counter(), timer.seconds.get("features (SIFT)", 0.0)
         ctx = _prepare_world(ds, cfg, cache, progress, timer, spec.train_on or cfg.codebook.train_on)
         timer.add("setup", t0 + timer.seconds["features (SIFT)"] - sift_before)  # exclusive of SIFT
+        calibration[spec.name] = ctx.calibration
         bkey = stable_hash(ctx.fingerprint, _unit_config(cfg), "baselines", *([spec.train_on] if spec.train_on else []))
         base_stem = parts / spec.name / f"baselines_{bkey}"
         base = _load_part(base_stem, force)  # None: pending, it joins the first filter run
@@ -585,7 +587,7 @@ def run_sweep(cfg: SweepConfig, out_dir: str | os.PathLike, *, progress: bool = 
         "timings_s": {k: round(v, 3) for k, v in timer.seconds.items()},
         "total_s": round(time.perf_counter() - t_start, 3), "units": units,
         "outputs": sorted(str(p.relative_to(out)) for p in files) + ["results.csv"],
-        "rows": len(all_rows), "threads": torch.get_num_threads(),
+        "rows": len(all_rows), "threads": torch.get_num_threads(), "calibration": calibration,
     }
     atomic_write_json(out / "manifest.json", manifest)
     return manifest
