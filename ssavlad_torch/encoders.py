@@ -268,17 +268,20 @@ class Sphere:
     sigma: float | torch.Tensor
     no_sphere: Literal["drop", "nearest"] = "drop"
     needs_d2: ClassVar[bool] = True  # attribution compares true distances with the radii
-    in_place: ClassVar[bool] = True  # computes its weights in the distance matrix's memory
+    in_place: ClassVar[bool] = False  # leaves its input intact
 
     def __post_init__(self) -> None:
         check_choice(self.no_sphere, "no_sphere", ("drop", "nearest"))
         if isinstance(self.sigma, (int, float)) and not (0 < self.sigma < math.inf):
             raise ValueError(f"sigma: expected a finite value > 0, got {self.sigma}")
 
-    def __call__(self, d2: torch.Tensor, mask: torch.Tensor):
+    def prepare(self, d2: torch.Tensor) -> SpherePrep:
         if self.radii.shape != d2.shape[-1:]:
             raise ValueError(f"radii: expected shape (K={d2.shape[-1]},), got {tuple(self.radii.shape)}")
-        W, miss = ssa_weights(d2, mask, self.radii.to(d2.dtype), self.sigma, self.no_sphere)
+        return sphere_prepare(d2, self.radii.to(d2.dtype), self.no_sphere)
+
+    def __call__(self, d2: torch.Tensor, mask: torch.Tensor, prep: SpherePrep | None = None):
+        W, miss = sphere_weights(self.prepare(d2) if prep is None else prep, mask, self.sigma)
         return W, None, miss
 
 
@@ -345,10 +348,17 @@ def encode_multi(
         for n0 in range(0, N, n_chunk):
             xc, mc = x[b0 : b0 + b, n0 : n0 + n_chunk], mask[b0 : b0 + b, n0 : n0 + n_chunk]
             s = squared_distances(xc, centers) if full_d2 else _scores(xc, centers)
+            preps: dict[tuple, SpherePrep] = {}  # SSA-VLAD at several sigmas: attribution once
             for n_done, i in enumerate(order):
                 a = assignments[i]
                 last = n_done == len(order) - 1
-                w, idx, miss = a(s.clone() if a.in_place and not last else s, mc)
+                if isinstance(a, Sphere):
+                    key = (id(a.radii), a.no_sphere)
+                    if key not in preps:
+                        preps[key] = a.prepare(s)
+                    w, idx, miss = a(s, mc, preps[key])
+                else:
+                    w, idx, miss = a(s.clone() if a.in_place and not last else s, mc)
                 v, m = aggregate(xc, centers, w, idx)
                 V, M, ns = acc[i]
                 acc[i] = (V + v, M + m, ns + miss)
@@ -382,6 +392,51 @@ def rnn_vlad(
     return encode_multi(x, mask, centers, [Ranked(r, decay)], **kwargs)[0]
 
 
+class SpherePrep(NamedTuple):
+    """What every sigma of SSA-VLAD shares for one block of squared distances (:func:`sphere_prepare`)."""
+
+    base: torch.Tensor      # (B, N, K) d2 - m inside the spheres, 0 outside
+    inside: torch.Tensor    # (B, N, K) 1.0 inside the descriptor's attributed spheres, 0.0 outside
+    covered: torch.Tensor   # (B, N, 1) bool: the descriptor lies in at least one sphere
+    nearest: torch.Tensor | None  # (B, N, 1) nearest center (for no_sphere="nearest")
+
+
+def sphere_prepare(d2: torch.Tensor, radii: torch.Tensor, no_sphere: Literal["drop", "nearest"] = "drop") -> SpherePrep:
+    """The sigma-independent half of :func:`ssa_weights`: hypersphere attribution (Eq. 2) and the
+    shift ``m`` (the descriptor's smallest attributed ``d2``). ``d2`` (B, N, K) is left intact.
+
+    Masks are float arithmetic, not boolean indexing: on CPU, ``masked_fill_`` and ``where`` with a
+    bool mask measured 10x slower than a multiply by a 0/1 float tensor."""
+    nearest = d2.min(-1, keepdim=True).indices if no_sphere == "nearest" else None
+    # The training point that set a radius (Eq. 1) lies exactly on its sphere; the GEMM expansion of
+    # d2 rounds (~1e-6 relative in float32), so without a little slack such points would fall out.
+    limit = radii * radii * (1.0 + 32.0 * torch.finfo(d2.dtype).eps)
+    outside = (d2 - limit).sign_().clamp_min_(0.0)  # 1 where d2 > limit, else 0
+    big = torch.finfo(d2.dtype).max / 4  # d2 + big stays finite and above every real d2
+    m = torch.addcmul(d2, outside, torch.tensor(big, dtype=d2.dtype, device=d2.device)).amin(-1, keepdim=True)
+    covered = m < big / 2
+    inside = 1.0 - outside
+    m = m * covered.to(d2.dtype)
+    base = (d2 - m).mul_(inside)  # 0 outside the spheres and for descriptors in none
+    return SpherePrep(base, inside, covered, nearest)
+
+
+def sphere_weights(prep: SpherePrep, mask: torch.Tensor, sigma: torch.Tensor | float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The sigma-dependent half of :func:`ssa_weights` (Eqs. 3-4) from :func:`sphere_prepare`; any
+    number of sigmas reuse one preparation."""
+    gamma = 0.5 / torch.as_tensor(sigma, dtype=prep.base.dtype, device=prep.base.device) ** 2
+    # exp() of very negative arguments (and of -inf) takes a slow path on CPU (~25x); weights below
+    # the smallest normal float are zero for the sum anyway, so clamp first, then zero the entries
+    # outside the hyperspheres exactly (the mask multiply; base is 0 there, so exp is 1, never -inf).
+    W = (prep.base * -gamma).clamp_min_(math.log(torch.finfo(prep.base.dtype).tiny) + 1.0).exp_().mul_(prep.inside)
+    total = W.sum(-1, keepdim=True)
+    W.mul_(mask.unsqueeze(-1).to(W.dtype) / total.clamp_min(torch.finfo(W.dtype).tiny))
+    uncovered = mask.unsqueeze(-1) & ~prep.covered
+    if prep.nearest is not None:
+        W.scatter_add_(-1, prep.nearest, uncovered.to(W.dtype))
+    return W, uncovered.squeeze(-1).sum(1)
+
+
 def ssa_weights(
     d2: torch.Tensor,
     mask: torch.Tensor,
@@ -393,10 +448,11 @@ def ssa_weights(
 
     ``w = [d <= r] exp(-(d2 - m) / 2 sigma^2)``, L1-normalised, where ``m`` is the descriptor's smallest
     attributed ``d2``: the shift cancels in the normalisation and keeps the largest weight at exactly 1,
-    so nothing underflows to 0/0. Computed in place in ``d2``'s memory (which it overwrites).
+    so nothing underflows to 0/0. :func:`sphere_prepare` then :func:`sphere_weights`; a sweep over
+    sigmas prepares once.
 
     Args:
-        d2: (B, N, K) squared distances (overwritten); mask: (B, N) bool; radii: (K,);
+        d2: (B, N, K) squared distances (left intact); mask: (B, N) bool; radii: (K,);
             sigma: finite, > 0.
         no_sphere: what a descriptor inside no hypersphere does: ``"drop"`` (zero weights) or
             ``"nearest"`` (one-hot of its nearest center).
@@ -405,26 +461,7 @@ def ssa_weights(
         W (B, N, K), each real row summing to 1 (or 0 when dropped), and the per-image count (B,) of
         real descriptors inside no hypersphere.
     """
-    nearest = d2.argmin(-1, keepdim=True) if no_sphere == "nearest" else None
-    # The training point that set a radius (Eq. 1) lies exactly on its sphere; the GEMM expansion of
-    # d2 rounds (~1e-6 relative in float32), so without a little slack such points would fall out.
-    outside = d2 > radii * radii * (1.0 + 32.0 * torch.finfo(d2.dtype).eps)
-    d2.masked_fill_(outside, math.inf)
-    m = d2.amin(-1, keepdim=True)  # smallest attributed d2
-    covered = torch.isfinite(m)
-    m = torch.where(covered, m, torch.zeros_like(m))
-    gamma = 0.5 / torch.as_tensor(sigma, dtype=d2.dtype, device=d2.device) ** 2
-    # exp() of very negative arguments (and of -inf) takes a slow path on CPU (~25x); weights below
-    # the smallest normal float are zero for the sum anyway, so clamp first, then zero the entries
-    # outside the hyperspheres exactly.
-    W = d2.sub_(m).mul_(-gamma).clamp_min_(math.log(torch.finfo(d2.dtype).tiny) + 1.0).exp_()
-    W.masked_fill_(outside, 0.0)
-    total = W.sum(-1, keepdim=True)
-    W.mul_(mask.unsqueeze(-1).to(W.dtype) / total.clamp_min(torch.finfo(W.dtype).tiny))
-    uncovered = mask.unsqueeze(-1) & ~covered
-    if nearest is not None:
-        W.scatter_add_(-1, nearest, uncovered.to(W.dtype))
-    return W, uncovered.squeeze(-1).sum(1)
+    return sphere_weights(sphere_prepare(d2, radii, no_sphere), mask, sigma)
 
 
 def ssa_vlad(
