@@ -560,7 +560,8 @@ def run_filter(
     """Run the batched EKF over every trajectory of ``grid`` with the given measurement streams.
 
     Each step: predict with the step's wheel travels (Eq. 12), then the updates of each stream's
-    slots in the order the streams are given (Eq. 13, gated per stream).
+    slots in the order the streams are given (Eq. 13, gated per stream). A stream with ``offset``
+    updates through :class:`~ssavlad_torch.observation.OffsetPositionFix`.
 
     Args:
         grid: from :func:`make_grid` (B trajectories, T steps).
@@ -572,7 +573,9 @@ def run_filter(
         seed: seeds the perturbations.
         num_landmarks: EKF-SLAM state size (streams whose model is in SLAM mode need it).
         reacquire: heading-loss handling (None: off).
-        record_cov: keep the pose covariance of every step.
+        record_cov: keep the pose covariance of every step. This predicts one step at a time;
+            False predicts the steps between measurements together (exact, see
+            :meth:`~ssavlad_torch.ekf.BatchedEKF.predict_steps`, and several times faster).
         dtype, device, layout, compile: of the filter (:class:`~ssavlad_torch.ekf.BatchedEKF`).
         progress: show a tqdm bar over time steps.
 
