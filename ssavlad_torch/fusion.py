@@ -291,6 +291,10 @@ class Stream:
             off = _pad(offset, f"{name}.offset", (2,), torch.float64, 0.0)
             if off.shape[:2] != tt.shape:
                 raise ValueError(f"{name}: t and offset differ in length per trajectory")
+            bad = (~torch.isfinite(off).all(-1) & valid).nonzero()
+            if len(bad):
+                b, e = (int(v) for v in bad[0])
+                raise ValueError(f"{name}.offset[{b}][{e}]: not finite ({len(bad)} such events)")
         return cls(name=name, t=tt, z=zz, R=RR, valid=valid, model=model, landmark=lm, gate=gate, adaptive=adaptive,
                    offset=off)
 

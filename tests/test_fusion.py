@@ -339,3 +339,9 @@ def test_offset_fixes_of_a_lagged_point_are_unbiased() -> None:
     assert err["plain"] > 0.3 and err["offset"] < 0.05, err
     with pytest.raises(ValueError, match="PositionFix"):
         Stream.from_lists("lm", [tf], [z], np.eye(2), RangeBearing(), landmark=[np.zeros(len(tf), np.int64)], offset=[off])
+    bad = off.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(ValueError, match=r"wsn.offset\[0\]\[3\]: not finite"):
+        Stream.from_lists("wsn", [tf], [z], np.eye(2), PositionFix(), offset=[bad])
+    with pytest.raises(ValueError, match="differ in length"):
+        Stream.from_lists("wsn", [tf], [z], np.eye(2), PositionFix(), offset=[off[:-1]])
