@@ -395,7 +395,7 @@ def rnn_vlad(
 class SpherePrep(NamedTuple):
     """What every sigma of SSA-VLAD shares for one block of squared distances (:func:`sphere_prepare`)."""
 
-    base: torch.Tensor      # (B, N, K) d2 - m inside the spheres, 0 outside
+    base: torch.Tensor      # (B, N, K) d2 - m inside the spheres, about finfo.max / 4 outside
     inside: torch.Tensor    # (B, N, K) 1.0 inside the descriptor's attributed spheres, 0.0 outside
     covered: torch.Tensor   # (B, N, 1) bool: the descriptor lies in at least one sphere
     nearest: torch.Tensor | None  # (B, N, 1) nearest center (for no_sphere="nearest")
@@ -413,11 +413,13 @@ def sphere_prepare(d2: torch.Tensor, radii: torch.Tensor, no_sphere: Literal["dr
     limit = radii * radii * (1.0 + 32.0 * torch.finfo(d2.dtype).eps)
     outside = (d2 - limit).sign_().clamp_min_(0.0)  # 1 where d2 > limit, else 0
     big = torch.finfo(d2.dtype).max / 4  # d2 + big stays finite and above every real d2
-    m = torch.addcmul(d2, outside, torch.tensor(big, dtype=d2.dtype, device=d2.device)).amin(-1, keepdim=True)
+    base = torch.addcmul(d2, outside, torch.tensor(big, dtype=d2.dtype, device=d2.device))
+    m = base.amin(-1, keepdim=True)  # smallest attributed d2
     covered = m < big / 2
-    inside = 1.0 - outside
-    m = m * covered.to(d2.dtype)
-    base = (d2 - m).mul_(inside)  # 0 outside the spheres and for descriptors in none
+    # Outside the spheres base stays about big: -gamma * base clamps to the floor (or overflows to
+    # -inf, which the clamp also floors), and the inside multiply then zeroes those weights exactly.
+    base.sub_(m * covered.to(d2.dtype))
+    inside = outside.neg_().add_(1.0)
     return SpherePrep(base, inside, covered, nearest)
 
 
@@ -427,7 +429,7 @@ def sphere_weights(prep: SpherePrep, mask: torch.Tensor, sigma: torch.Tensor | f
     gamma = 0.5 / torch.as_tensor(sigma, dtype=prep.base.dtype, device=prep.base.device) ** 2
     # exp() of very negative arguments (and of -inf) takes a slow path on CPU (~25x); weights below
     # the smallest normal float are zero for the sum anyway, so clamp first, then zero the entries
-    # outside the hyperspheres exactly (the mask multiply; base is 0 there, so exp is 1, never -inf).
+    # outside the hyperspheres exactly (the mask multiply).
     W = (prep.base * -gamma).clamp_min_(math.log(torch.finfo(prep.base.dtype).tiny) + 1.0).exp_().mul_(prep.inside)
     total = W.sum(-1, keepdim=True)
     W.mul_(mask.unsqueeze(-1).to(W.dtype) / total.clamp_min(torch.finfo(W.dtype).tiny))
