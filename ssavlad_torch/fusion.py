@@ -54,6 +54,8 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
+_COMPOSITE_ENTRIES = 1 << 20  # trajectories x steps of one composite prediction (its temporaries)
+
 
 # -- time grid --------------------------------------------------------------------------------------
 @dataclass
@@ -625,6 +627,7 @@ def run_filter(
         busy |= bs.n_slots > 0
     busy[0] = busy[-1] = True
     ends = np.arange(T) if record_cov else np.flatnonzero(busy)
+    max_window = max(1, _COMPOSITE_ENTRIES // max(B, 1))  # steps per composite prediction
     logger.debug("run_filter: %d trajectories, %d steps, %d with measurements", B, T, int(busy.sum()))
     xs, Ps = [], []
     bar = tqdm(total=T, disable=not progress, desc="filter", unit="step")
@@ -633,9 +636,11 @@ def run_filter(
         if k == prev + 1:
             ekf.predict(motion, u[:, k], None if all_valid[k] else valid[:, k])
         elif k > prev:  # steps prev+1 .. k at once; the poses in between are recorded as predicted
-            sl = slice(prev + 1, k + 1)
-            poses = ekf.predict_steps(motion, u[:, sl], None if all_valid[sl].all() else valid[:, sl])
-            xs.extend(poses[:, :-1].unbind(1))
+            for a in range(prev + 1, k + 1, max_window):  # (B, W, 3, 3) temporaries: bounded
+                sl = slice(a, min(a + max_window, k + 1))
+                poses = ekf.predict_steps(motion, u[:, sl], None if all_valid[sl].all() else valid[:, sl])
+                xs.extend(poses.unbind(1))
+            xs.pop()  # step k's pose is recorded after its updates
         bar.update(k - prev + (k == 0))
         prev = k
         for bs in binned:

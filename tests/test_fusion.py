@@ -270,7 +270,7 @@ def test_seeded_perturbations_do_not_depend_on_the_batch() -> None:
     assert both.counts["gps"]["corrupted"][1] == alone.counts["gps"]["corrupted"][0] > 0
 
 
-def test_composite_prediction_equals_step_by_step() -> None:
+def test_composite_prediction_equals_step_by_step(monkeypatch) -> None:
     """Steps without measurements are predicted together (DiffDrive.propagate); the result equals
     the step-by-step filter (record_cov=True predicts one step at a time), EKF-SLAM state included,
     with trajectories of different lengths."""
@@ -297,12 +297,16 @@ def test_composite_prediction_equals_step_by_step() -> None:
     args = (grid, motion, torch.zeros(2, 3), 1e-4 * torch.eye(3), streams)
     fast = run_filter(*args, num_landmarks=2, record_cov=False)
     slow = run_filter(*args, num_landmarks=2, record_cov=True)
-    assert fast.x.shape == slow.x.shape == (2, grid.num_steps, 3)
-    assert torch.allclose(fast.x, slow.x, atol=1e-9)
-    assert torch.allclose(fast.filter.P, slow.filter.P, atol=1e-12)
-    assert torch.allclose(fast.landmarks, slow.landmarks, atol=1e-9)
-    for name in ("fix", "lm"):
-        assert torch.equal(fast.accepted[name], slow.accepted[name])
+    import ssavlad_torch.fusion as fusion
+    monkeypatch.setattr(fusion, "_COMPOSITE_ENTRIES", 7)  # long gaps split into windows of 3 steps
+    split = run_filter(*args, num_landmarks=2, record_cov=False)
+    for res in (fast, split):
+        assert res.x.shape == slow.x.shape == (2, grid.num_steps, 3)
+        assert torch.allclose(res.x, slow.x, atol=1e-9)
+        assert torch.allclose(res.filter.P, slow.filter.P, atol=1e-12)
+        assert torch.allclose(res.landmarks, slow.landmarks, atol=1e-9)
+        for name in ("fix", "lm"):
+            assert torch.equal(res.accepted[name], slow.accepted[name])
 
 
 def test_odometry_offsets_on_a_circle_and_a_line() -> None:
