@@ -713,42 +713,35 @@ def _adapt(scale: torch.Tensor, ema: torch.Tensor, d, R: torch.Tensor, ad: Adapt
 
 def odometry_offsets(odometry: Odometry, t: np.ndarray, lag: float) -> np.ndarray:
     """Where the robot was ``lag`` seconds before each time ``t``, in its body frame at ``t``:
-    (E, 2), from the odometry alone (piecewise-constant commands integrated exactly on a chord;
-    before the first command the robot is taken as still).
+    (E, 2), from the odometry alone (piecewise-constant commands integrated exactly by
+    :meth:`DiffDrive.pose_trajectory`; before the first command the robot is taken as still).
 
     A fix that averages over the window ``(t - w, t]`` (the WSN centroid) measures, for steady
     motion, the point half a window back: ``lag = w / 2``, about ``(-v w / 2, 0)``. Fed as
     :class:`Stream` ``offset``, the filter compares it with that point, not the current position.
     """
-    t = np.asarray(t, dtype=np.float64)
     if not lag >= 0:
         raise ValueError(f"lag: expected >= 0, got {lag}")
     if len(odometry) == 0:
         raise ValueError("odometry: no commands to integrate")
-    tk, v, w = odometry.t, odometry.v, odometry.omega
-    hold = np.diff(tk)
-    # Pose at every command time (relative to the first), then exact arcs inside a command.
-    dth = w[:-1] * hold
-    th = np.concatenate([[0.0], np.cumsum(dth)])
-    chord = v[:-1] * hold * np.sinc(dth / (2 * np.pi))  # 2 v/w sin(w h / 2): np.sinc is normalised
-    mid = th[:-1] + dth / 2
-    xy = np.concatenate([[[0.0, 0.0]], np.cumsum(np.stack([chord * np.cos(mid), chord * np.sin(mid)], 1), 0)])
+    f64 = torch.float64
+    tk, v, w = (torch.as_tensor(a, dtype=f64) for a in (odometry.t, odometry.v, odometry.omega))
+    # The arc of a (v, omega) command does not depend on the wheel base: any will do.
+    drive = DiffDrive(1.0)
+    knots = drive.pose_trajectory(torch.zeros(1, 3, dtype=f64),
+                                  travels_from_velocity(v[:-1], w[:-1], torch.diff(tk), 1.0)[None])[0]
 
-    def pose_at(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        q = np.clip(q, tk[0], tk[-1])
-        i = np.clip(np.searchsorted(tk, q, side="right") - 1, 0, len(tk) - 1)
-        h = q - tk[i]
-        vi, wi = v[i], w[i]
-        d = wi * h
-        c = vi * h * np.sinc(d / (2 * np.pi))
-        a = th[i] + d / 2
-        return xy[i] + np.stack([c * np.cos(a), c * np.sin(a)], 1), th[i] + d
+    def pose_at(q: torch.Tensor) -> torch.Tensor:  # (E,) -> (E, 3): the last command time, then a partial arc
+        q = q.clamp(float(tk[0]), float(tk[-1]))
+        i = (torch.searchsorted(tk, q, right=True) - 1).clamp(0, len(tk) - 1)
+        part = travels_from_velocity(v[i], w[i], q - tk[i], 1.0)
+        return drive.pose_trajectory(knots[i], part[:, None])[:, 1]
 
-    p1, th1 = pose_at(t)
-    p0, _ = pose_at(t - lag)
-    d = p0 - p1
-    c, s_ = np.cos(th1), np.sin(th1)
-    return np.stack([c * d[:, 0] + s_ * d[:, 1], -s_ * d[:, 0] + c * d[:, 1]], 1)
+    q = torch.as_tensor(np.asarray(t, dtype=np.float64))
+    p1, p0 = pose_at(q), pose_at(q - lag)
+    d = p0[:, :2] - p1[:, :2]
+    c, s_ = torch.cos(p1[:, 2]), torch.sin(p1[:, 2])
+    return torch.stack([c * d[:, 0] + s_ * d[:, 1], -s_ * d[:, 0] + c * d[:, 1]], 1).numpy()
 
 
 def dead_reckoning(grid: TimeGrid, motion: DiffDrive, x0: torch.Tensor) -> torch.Tensor:

@@ -120,19 +120,20 @@ class OffsetPositionFix(ObservationModel):
         check_shape(offset, "offset", ("B", 2))
         self.offset = offset
 
-    def _rotated(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _rotated(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``R(theta) o`` (B,) x 2."""
         if self.offset.shape[0] != x.shape[0]:
             raise ValueError(f"offset: {self.offset.shape[0]} trajectories, the state {x.shape[0]}")
         o = self.offset.to(dtype=x.dtype, device=x.device)
         c, s = torch.cos(x[:, 2]), torch.sin(x[:, 2])
-        return c * o[:, 0] - s * o[:, 1], s * o[:, 0] + c * o[:, 1], c, s
+        return c * o[:, 0] - s * o[:, 1], s * o[:, 0] + c * o[:, 1]
 
     def h(self, x: torch.Tensor, landmark: torch.Tensor | None = None) -> torch.Tensor:
-        ox, oy, _, _ = self._rotated(x)
+        ox, oy = self._rotated(x)
         return torch.stack([x[:, 0] + ox, x[:, 1] + oy], dim=1)
 
     def jacobian(self, x: torch.Tensor, landmark: torch.Tensor | None = None) -> torch.Tensor:
-        ox, oy, _, _ = self._rotated(x)
+        ox, oy = self._rotated(x)
         H = torch.zeros(x.shape[0], 2, x.shape[1], dtype=x.dtype, device=x.device)
         H[:, 0, 0] = 1.0
         H[:, 1, 1] = 1.0
