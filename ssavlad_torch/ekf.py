@@ -284,6 +284,10 @@ class BatchedEKF:
             are appended.
         P0: (B, n0, n0) or (n0, n0) initial covariance of ``x0``.
         num_landmarks: EKF-SLAM mode with this many landmarks (0: off).
+        bias_cov: (E, E) or (B, E, E): E zero-mean bias states appended after the landmark
+            columns, with this initial covariance (uncorrelated with the rest): e.g. a fix
+            source's time-correlated error, evolved by :meth:`markov_step` and added to a fix by
+            :class:`~ssavlad_torch.observation.Biased`. None: no bias states.
         dtype: state dtype (float64 default).
         device: state device (default: ``x0``'s).
         compile: fuse the pose-only kernels with ``torch.compile`` (needs a C++ compiler on CPU,
@@ -296,6 +300,7 @@ class BatchedEKF:
         x: (B, n) state estimate; ``x[:, 2]`` is kept wrapped to (-pi, pi].
         P: (B, n, n) covariance, symmetric.
         initialized: (B, L) which landmarks each trajectory has initialised (SLAM mode; (B, 0) else).
+        bias_start: the first bias column (``n - E``).
         nan_components: (B,) running count of NaN measurement components met in updates.
     """
 
@@ -305,6 +310,7 @@ class BatchedEKF:
         P0: torch.Tensor,
         *,
         num_landmarks: int = 0,
+        bias_cov: torch.Tensor | None = None,
         dtype: torch.dtype = torch.float64,
         device: torch.device | str | None = None,
         compile: bool = False,
@@ -327,7 +333,16 @@ class BatchedEKF:
             raise ValueError(f"num_landmarks: expected >= 0, got {num_landmarks}")
         if num_landmarks and n0 != POSE_DIM:
             raise ValueError(f"x0: in SLAM mode expected shape (B, {POSE_DIM}), got {tuple(x0.shape)}")
-        n = n0 + 2 * int(num_landmarks)
+        E = 0
+        if bias_cov is not None:
+            bias_cov = as_tensor(bias_cov, "bias_cov", dtype=dtype, device=device)
+            E = bias_cov.shape[-1]
+            if bias_cov.ndim == 2:
+                check_shape(bias_cov, "bias_cov", (E, E))
+                bias_cov = bias_cov.expand(B, E, E)
+            else:
+                check_shape(bias_cov, "bias_cov", (B, E, E))
+        n = n0 + 2 * int(num_landmarks) + E
         if layout == "batch_last" and n != POSE_DIM:
             raise ValueError(f"layout: 'batch_last' needs a pose-only state (n={POSE_DIM}), got n={n}")
         self._batch_last = n == POSE_DIM and (layout == "batch_last" or (layout == "auto" and B >= _BATCH_LAST_MIN_B))
@@ -338,6 +353,9 @@ class BatchedEKF:
         x[:, 2] = wrap_angle(x[:, 2])
         P = torch.zeros(B, n, n, dtype=dtype, device=device)
         P[:, :n0, :n0] = _sym(P0)
+        if E:
+            P[:, n - E:, n - E:] = _sym(bias_cov)
+        self.bias_start = n - E
         self.x, self.P = x, P
         self.initialized = torch.zeros(B, self.num_landmarks, dtype=torch.bool, device=device)
         self.nan_components = torch.zeros(B, dtype=torch.long, device=device)
@@ -386,6 +404,7 @@ class BatchedEKF:
     def __repr__(self) -> str:
         return (
             f"BatchedEKF(B={self.batch_size}, n={self.state_dim}, num_landmarks={self.num_landmarks}, "
+            f"bias_states={self.state_dim - self.bias_start}, "
             f"dtype={self.dtype}, device={self.device}, compile={self.compile})"
         )
 
@@ -521,6 +540,36 @@ class BatchedEKF:
             P_new[:, POSE_DIM:, :POSE_DIM] = cross.transpose(1, 2)
         self.x, self.P = x_new, P_new
         return poses
+
+    def markov_step(self, phi: torch.Tensor, q: torch.Tensor, columns: slice | None = None) -> None:
+        """Time update of bias states as first-order Gauss-Markov processes:
+        ``b <- phi b + w``, ``w ~ N(0, q I)``, i.e. the transition is ``diag(1, .., phi, .., 1)``:
+        ``x_c <- phi x_c``, the rows and columns ``c`` of P scaled by ``phi``, ``P_cc += q``.
+
+        It commutes with the motion's time update (which leaves these columns alone), so after W
+        motion steps one call with ``phi = exp(-W dt / tau)``, ``q = sigma^2 (1 - phi^2)`` is exact.
+
+        Args:
+            phi: (B,) or scalar decay factor per trajectory.
+            q: (B,) or scalar added variance per trajectory.
+            columns: which state columns (default: every bias column, see ``bias_cov``).
+        """
+        n = self.state_dim
+        if self.bias_start == n:
+            raise ValueError("markov_step: the filter has no bias columns (give bias_cov)")
+        c = slice(self.bias_start, n) if columns is None else columns
+        if c.start is None or c.start < self.bias_start or (c.stop or n) > n:
+            raise ValueError(f"columns: expected bias columns within [{self.bias_start}, {n}), got {c}")
+        B = self.batch_size
+        phi = as_tensor(phi, "phi", dtype=self.dtype, device=self.device).expand(B)
+        q = as_tensor(q, "q", dtype=self.dtype, device=self.device).expand(B)
+        x, P = self.x.clone(), self.P.clone()
+        x[:, c] *= phi[:, None]
+        P[:, c, :] *= phi[:, None, None]
+        P[:, :, c] *= phi[:, None, None]
+        idx = torch.arange(n, device=self.device)[c]
+        P[:, idx, idx] += q[:, None]
+        self.x, self.P = x, P
 
     # -- measurement update ---------------------------------------------------------------------------
     def update(
@@ -706,7 +755,7 @@ class BatchedEKF:
         has not initialised the landmark (SLAM mode)."""
         B, L = self.batch_size, self.num_landmarks
         x, P = self.x, self.P
-        xy = x[:, POSE_DIM:].reshape(B, L, 2)
+        xy = x[:, POSE_DIM:POSE_DIM + 2 * L].reshape(B, L, 2)
         cols = landmark_columns(torch.arange(L, device=self.device))  # (L, 2)
         cov = P[:, cols[:, :, None], cols[:, None, :]]  # (B, L, 2, 2)
         nan = torch.full((), float("nan"), dtype=self.dtype, device=self.device)

@@ -36,7 +36,7 @@ from ._checks import as_tensor, check_choice, check_shape
 from .datasets.types import Odometry, Sightings
 from .ekf import BatchedEKF
 from .motion import DiffDrive, travels_from_velocity
-from .observation import ObservationModel, OffsetPositionFix, PositionFix
+from .observation import Biased, ObservationModel, OffsetPositionFix, PositionFix
 
 __all__ = [
     "TimeGrid",
@@ -45,6 +45,7 @@ __all__ = [
     "Perturbation",
     "Reacquire",
     "AdaptiveNoise",
+    "GaussMarkov",
     "FilterResult",
     "run_filter",
     "dead_reckoning",
@@ -217,6 +218,49 @@ class AdaptiveNoise:
             raise ValueError(f"AdaptiveNoise: expected window >= 1 and max_scale >= 1, got {self.window}, {self.max_scale}")
 
 
+@dataclass(frozen=True)
+class GaussMarkov:
+    """A source's time-correlated error as a first-order Gauss-Markov process, one per fix
+    component: ``b(t + d) = exp(-d / tau) b(t) + w``, stationary standard deviation ``sigma`` (so
+    ``Var w = sigma^2 (1 - exp(-2 d / tau))``). :func:`run_filter` keeps it in the state (two
+    columns after the landmarks) and adds it to the stream's fixes
+    (:class:`~ssavlad_torch.observation.Biased`); the stream's R is then the white part only.
+    :func:`~ssavlad_torch.wsn.fit_gauss_markov` fits both from errors with known truth.
+
+    Attributes:
+        sigma: stationary standard deviation per component (m): a float, or (B,) one per trajectory
+            (e.g. candidate models side by side in one batch).
+        tau: correlation time (s): a float or (B,).
+    """
+
+    sigma: float | torch.Tensor
+    tau: float | torch.Tensor
+
+    def __post_init__(self) -> None:
+        for name in ("sigma", "tau"):
+            v = torch.as_tensor(getattr(self, name), dtype=torch.float64)
+            if v.ndim > 1 or not bool(((v > 0) & torch.isfinite(v)).all()):
+                raise ValueError(f"GaussMarkov.{name}: expected finite values > 0 (a float or (B,)), got {v}")
+
+    def transition(self, elapsed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(phi, q)`` of :meth:`~ssavlad_torch.ekf.BatchedEKF.markov_step` over ``elapsed`` (B,)
+        seconds."""
+        tau = torch.as_tensor(self.tau, dtype=elapsed.dtype, device=elapsed.device)
+        sigma = torch.as_tensor(self.sigma, dtype=elapsed.dtype, device=elapsed.device)
+        phi = torch.exp(-elapsed / tau)
+        return phi, sigma * sigma * (1.0 - phi * phi)
+
+    def variance(self, B: int) -> torch.Tensor:
+        """(B,) stationary variance per trajectory."""
+        sigma = torch.as_tensor(self.sigma, dtype=torch.float64)
+        return (sigma * sigma).expand(B)
+
+    def take(self, index: torch.Tensor) -> "GaussMarkov":
+        """The model of the trajectories ``index`` (per-trajectory parameters are indexed)."""
+        pick = lambda v: v[index] if torch.is_tensor(v) and v.ndim == 1 else v  # noqa: E731
+        return GaussMarkov(pick(self.sigma), pick(self.tau))
+
+
 @dataclass
 class Stream:
     """Time-stamped measurements of one source, for every trajectory (padded).
@@ -239,6 +283,8 @@ class Stream:
             measure a point at a body-frame offset from the robot (a windowed WSN centroid: see
             :func:`odometry_offsets`); each update then uses
             :class:`~ssavlad_torch.observation.OffsetPositionFix`. None: the fixes are of the robot.
+        bias: the fixes' time-correlated error as a state (:class:`GaussMarkov`, position fixes
+            only), or None (R covers the whole error).
     """
 
     name: str
@@ -251,6 +297,11 @@ class Stream:
     gate: float | None = None
     adaptive: AdaptiveNoise | None = None
     offset: torch.Tensor | None = None
+    bias: GaussMarkov | None = None
+
+    def __post_init__(self) -> None:
+        if self.bias is not None and not isinstance(self.model, PositionFix):
+            raise ValueError(f"{self.name}: a bias state applies to PositionFix streams, not {type(self.model).__name__}")
 
     @classmethod
     def from_lists(
@@ -265,6 +316,7 @@ class Stream:
         gate: float | None = None,
         adaptive: AdaptiveNoise | None = None,
         offset: Sequence | None = None,
+        bias: GaussMarkov | None = None,
     ) -> "Stream":
         """Pad per-trajectory arrays: ``t[b]`` (E_b,), ``z[b]`` (E_b, m), ``landmark[b]`` (E_b,),
         ``offset[b]`` (E_b, 2); ``R`` is (m, m) or a list of (E_b, m, m)."""
@@ -298,7 +350,7 @@ class Stream:
                 b, e = (int(v) for v in bad[0])
                 raise ValueError(f"{name}.offset[{b}][{e}]: not finite ({len(bad)} such events)")
         return cls(name=name, t=tt, z=zz, R=RR, valid=valid, model=model, landmark=lm, gate=gate, adaptive=adaptive,
-                   offset=off)
+                   offset=off, bias=bias)
 
     @classmethod
     def from_sightings(
@@ -341,7 +393,8 @@ class Stream:
         i = torch.as_tensor(index, dtype=torch.long)
         sel = lambda a: None if a is None else a[i]  # noqa: E731
         return replace(self, t=sel(self.t), z=sel(self.z), valid=sel(self.valid), landmark=sel(self.landmark),
-                       R=sel(self.R) if self.per_event_R else self.R, offset=sel(self.offset))
+                       R=sel(self.R) if self.per_event_R else self.R, offset=sel(self.offset),
+                       bias=None if self.bias is None else self.bias.take(i))
 
     def repeat(self, n: int) -> "Stream":
         """``n`` copies of every trajectory, matching :meth:`TimeGrid.repeat`."""
@@ -567,7 +620,10 @@ def run_filter(
 
     Each step: predict with the step's wheel travels (Eq. 12), then the updates of each stream's
     slots in the order the streams are given (Eq. 13, gated per stream). A stream with ``offset``
-    updates through :class:`~ssavlad_torch.observation.OffsetPositionFix`.
+    updates through :class:`~ssavlad_torch.observation.OffsetPositionFix`. A stream with ``bias``
+    (:class:`GaussMarkov`) gets two bias columns in the state, after the landmarks, decayed over the
+    elapsed time before each step's updates and added to its fixes
+    (:class:`~ssavlad_torch.observation.Biased`).
 
     Args:
         grid: from :func:`make_grid` (B trajectories, T steps).
@@ -599,8 +655,26 @@ def run_filter(
     binned = [_bin(grid, s, (perturb or {}).get(s.name), gen) for s in streams]
     dev = torch.device(device) if device is not None else grid.t.device
     B, T = grid.batch_size, grid.num_steps
-    ekf = BatchedEKF(as_tensor(x0, "x0"), P0, num_landmarks=num_landmarks, dtype=dtype, device=dev, layout=layout,
-                     compile=compile)
+    # Bias states (Stream.bias): two columns per biased stream after the landmarks, stationary prior.
+    biased = [bs for bs in binned if bs.stream.bias is not None]
+    bias_col: dict[str, int] = {}
+    bias_cov = None
+    for bs in biased:
+        for name in ("sigma", "tau"):
+            v = getattr(bs.stream.bias, name)
+            if torch.is_tensor(v) and v.ndim == 1 and v.shape[0] != B:
+                raise ValueError(f"{bs.stream.name}.bias.{name}: {v.shape[0]} values for {B} trajectories")
+    if biased:
+        start = as_tensor(x0, "x0").shape[1] + 2 * int(num_landmarks)
+        bias_col = {bs.stream.name: start + 2 * i for i, bs in enumerate(biased)}
+        var = torch.stack([bs.stream.bias.variance(B) for bs in biased for _ in range(2)], 1)  # (B, 2 E)
+        bias_cov = torch.diag_embed(var)
+    ekf = BatchedEKF(as_tensor(x0, "x0"), P0, num_landmarks=num_landmarks, bias_cov=bias_cov, dtype=dtype, device=dev,
+                     layout=layout, compile=compile)
+    # Grid times with padding holding the last valid time: a window's elapsed time ends at the
+    # trajectory's last valid step.
+    last = torch.where(grid.valid, torch.arange(T, device=grid.valid.device), 0).cummax(1).values
+    t_grid = torch.nan_to_num(grid.t.gather(1, last), nan=0.0).to(device=dev, dtype=dtype)
     u = grid.u.to(device=dev, dtype=dtype)
     valid = grid.valid.to(dev)
     all_valid = grid.valid.all(0).cpu().numpy()
@@ -642,6 +716,11 @@ def run_filter(
                 xs.extend(poses.unbind(1))
             xs.pop()  # step k's pose is recorded after its updates
         bar.update(k - prev + (k == 0))
+        if k > prev:
+            elapsed = t_grid[:, k] - t_grid[:, prev]
+            for bs in biased:  # exact over any number of steps: the motion leaves the bias alone
+                c = bias_col[bs.stream.name]
+                ekf.markov_step(*bs.stream.bias.transition(elapsed), columns=slice(c, c + 2))
         prev = k
         for bs in binned:
             for s in range(int(bs.n_slots[k])):
@@ -651,6 +730,8 @@ def run_filter(
                 if ad is not None:
                     R = scale[bs.stream.name].view(-1, 1, 1) * R
                 model = bs.stream.model if bs.offset is None else OffsetPositionFix(bs.offset[:, k, s])
+                if bs.stream.bias is not None:
+                    model = Biased(model, bias_col[bs.stream.name])
                 d = ekf.update(bs.z[:, k, s], model, R, bs.has[:, k, s], gate=bs.stream.gate,
                                landmark=lm, diagnostics=True)
                 nis[bs.stream.name][:, k, s] = d.nis

@@ -28,6 +28,7 @@ __all__ = [
     "ObservationModel",
     "PositionFix",
     "OffsetPositionFix",
+    "Biased",
     "PoseFix",
     "LandmarkPose",
     "RangeBearing",
@@ -139,6 +140,46 @@ class OffsetPositionFix(ObservationModel):
         H[:, 1, 1] = 1.0
         H[:, 0, 2] = -oy
         H[:, 1, 2] = ox
+        return H
+
+
+class Biased(ObservationModel):
+    """A fix with an additive bias that is part of the state: ``z = h(x) + x[c : c + m]``.
+
+    For a source whose errors are correlated in time (a windowed WSN centroid: the connected
+    anchors change slowly), the correlated part is a first-order Gauss-Markov state
+    (:meth:`~ssavlad_torch.ekf.BatchedEKF.markov_step`) instead of white noise. A white-noise model
+    of such fixes reads a run of errors in one direction as motion, and corrects the heading from
+    it; with the bias in the state, the other sources (odometry, vision, landmarks) estimate it.
+
+    Args:
+        model: the fix's model without bias (e.g. :class:`PositionFix`, :class:`OffsetPositionFix`).
+        column: the first of its ``m`` bias columns in the state.
+    """
+
+    def __init__(self, model: ObservationModel, column: int) -> None:
+        if model.uses_landmark:
+            raise ValueError(f"model: expected a fix model, got the landmark model {model!r}")
+        self.model, self.column = model, int(column)
+        self.dim, self.angle_dims = model.dim, model.angle_dims
+
+    def __repr__(self) -> str:
+        return f"Biased({self.model!r}, column={self.column})"
+
+    def _check(self, x: torch.Tensor) -> None:
+        if not POSE_DIM <= self.column <= x.shape[1] - self.dim:
+            raise ValueError(f"column: bias columns {self.column}..{self.column + self.dim - 1} are outside the "
+                             f"state's {x.shape[1]} columns (bias_cov of the filter?)")
+
+    def h(self, x: torch.Tensor, landmark: torch.Tensor | None = None) -> torch.Tensor:
+        self._check(x)
+        return self.model.h(x) + x[:, self.column:self.column + self.dim]
+
+    def jacobian(self, x: torch.Tensor, landmark: torch.Tensor | None = None) -> torch.Tensor:
+        self._check(x)
+        H = self.model.jacobian(x).clone()
+        i = torch.arange(self.dim, device=x.device)
+        H[:, i, self.column + i] += 1.0
         return H
 
 

@@ -481,3 +481,4 @@ def correlation_time(errors: torch.Tensor, *, max_lag: int = 60, cutoff: float =
             break
         tau += 2.0 * rho
     return tau
+

@@ -412,3 +412,44 @@ def test_compile_failure_falls_back_to_eager(monkeypatch, caplog) -> None:
     assert torch.equal(xc[-1], xe[-1])
     warned = [r.message.split()[3] for r in caplog.records if "running eagerly" in r.message]
     assert len(warned) >= 2 and len(set(warned)) == len(warned)  # once per kernel, then eager for good
+
+
+def test_markov_step_is_the_gauss_markov_transition() -> None:
+    """markov_step == F P F^T + Q with F = diag(1, .., phi, .., 1) written out, on a SLAM state with
+    bias columns; it commutes with the motion's time update."""
+    B, L = 4, 2
+    gen = torch.Generator().manual_seed(7)
+    bias_cov = torch.tensor([[0.2, 0.05], [0.05, 0.3]], dtype=torch.float64)
+    ekf = BatchedEKF(torch.randn(B, 3, generator=gen, dtype=torch.float64), 1e-2 * torch.eye(3), num_landmarks=L,
+                     bias_cov=bias_cov)
+    n = 3 + 2 * L + 2
+    assert ekf.state_dim == n and ekf.bias_start == n - 2
+    A = torch.randn(B, n, n, generator=gen, dtype=torch.float64)
+    ekf.P = A @ A.transpose(1, 2) + torch.eye(n, dtype=torch.float64)
+    ekf.x = torch.randn(B, n, generator=gen, dtype=torch.float64)
+    x0, P0 = ekf.x.clone(), ekf.P.clone()
+    phi = torch.tensor([0.9, 0.5, 1.0, 0.0], dtype=torch.float64)
+    q = torch.tensor([0.01, 0.2, 0.0, 1.0], dtype=torch.float64)
+    ekf.markov_step(phi, q)
+    for b in range(B):
+        F = np.eye(n)
+        F[n - 2, n - 2] = F[n - 1, n - 1] = float(phi[b])
+        Q = np.zeros((n, n))
+        Q[n - 2, n - 2] = Q[n - 1, n - 1] = float(q[b])
+        np.testing.assert_allclose(ekf.P[b].numpy(), F @ P0[b].numpy() @ F.T + Q, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(ekf.x[b].numpy(), F @ x0[b].numpy(), rtol=0, atol=1e-12)
+    motion = DiffDrive(B_WHEEL, k_x=K[0], k_y=K[1], k_s_theta=K[2], k_theta_theta=K[3])
+    u = torch.tensor([[0.1, 0.12]] * B, dtype=torch.float64)
+    one, two = (BatchedEKF(x0[:, :3], P0[0, :3, :3], num_landmarks=L, bias_cov=bias_cov) for _ in range(2))
+    for f in (one, two):
+        f.x, f.P = x0, P0
+    one.predict(motion, u)
+    one.markov_step(phi, q)
+    two.markov_step(phi, q)
+    two.predict(motion, u)
+    torch.testing.assert_close(one.x, two.x, rtol=0, atol=1e-12)
+    torch.testing.assert_close(one.P, two.P, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="no bias columns"):
+        BatchedEKF(x0[:, :3], P0[0, :3, :3]).markov_step(phi, q)
+    with pytest.raises(ValueError, match="bias columns within"):
+        one.markov_step(phi, q, columns=slice(2, 4))

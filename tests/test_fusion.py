@@ -11,6 +11,7 @@ import torch
 from ssavlad_torch.datasets.types import Odometry
 from ssavlad_torch.ekf import BatchedEKF
 from ssavlad_torch.fusion import (
+    GaussMarkov,
     Perturbation,
     Reacquire,
     Stream,
@@ -270,10 +271,12 @@ def test_seeded_perturbations_do_not_depend_on_the_batch() -> None:
     assert both.counts["gps"]["corrupted"][1] == alone.counts["gps"]["corrupted"][0] > 0
 
 
-def test_composite_prediction_equals_step_by_step(monkeypatch) -> None:
+@pytest.mark.parametrize("bias", [None, GaussMarkov(0.3, 5.0)])
+def test_composite_prediction_equals_step_by_step(monkeypatch, bias) -> None:
     """Steps without measurements are predicted together (DiffDrive.propagate); the result equals
     the step-by-step filter (record_cov=True predicts one step at a time), EKF-SLAM state included,
-    with trajectories of different lengths."""
+    with trajectories of different lengths; with a bias state, one Gauss-Markov decay over a window
+    equals one per step."""
     gen = np.random.default_rng(11)
     landmarks = np.array([[2.0, 0.0], [0.0, 3.0]])
     ods = [_circle_odometry(0.0, 30.0, 0.2, 0.2), _circle_odometry(0.0, 22.0, 0.25, -0.1)]
@@ -291,7 +294,7 @@ def test_composite_prediction_equals_step_by_step(monkeypatch) -> None:
         tf = np.arange(0.5, 20.0, 3.0)
         ft.append(tf)
         fz.append(_circle_truth(tf, v, w)[:, :2] + gen.standard_normal((len(tf), 2)) * 0.3)
-    streams = [Stream.from_lists("fix", ft, fz, 0.09 * np.eye(2), PositionFix(), gate=0.999),
+    streams = [Stream.from_lists("fix", ft, fz, 0.09 * np.eye(2), PositionFix(), gate=0.999, bias=bias),
                Stream.from_lists("lm", ts, zs, np.diag([0.05**2, 0.02**2]), RangeBearing(), landmark=ls, gate=0.999)]
     motion = DiffDrive(WB, k_x=1e-3, k_y=1e-3, k_s_theta=1e-3, k_theta_theta=1e-3, input_var_per_m=1e-4)
     args = (grid, motion, torch.zeros(2, 3), 1e-4 * torch.eye(3), streams)
@@ -349,3 +352,55 @@ def test_offset_fixes_of_a_lagged_point_are_unbiased() -> None:
         Stream.from_lists("wsn", [tf], [z], np.eye(2), PositionFix(), offset=[bad])
     with pytest.raises(ValueError, match="differ in length"):
         Stream.from_lists("wsn", [tf], [z], np.eye(2), PositionFix(), offset=[off[:-1]])
+
+
+def _gauss_markov_path(t: np.ndarray, sigma: float, tau: float, gen: np.random.Generator) -> np.ndarray:
+    """A sampled first-order Gauss-Markov process (2 components) at times t."""
+    b = np.zeros((len(t), 2))
+    b[0] = gen.standard_normal(2) * sigma
+    for i in range(1, len(t)):
+        phi = math.exp(-(t[i] - t[i - 1]) / tau)
+        b[i] = phi * b[i - 1] + gen.standard_normal(2) * sigma * math.sqrt(1 - phi * phi)
+    return b
+
+
+def test_bias_state_absorbs_time_correlated_fix_errors() -> None:
+    """Fixes whose error is a slow Gauss-Markov process, next to unbiased noisy fixes: with the bias
+    in the state the filter is more accurate than with the whole error as white R, and per-trajectory
+    bias models in one batch equal separate runs."""
+    v, w, sigma, tau = 0.3, 0.1, 0.6, 20.0
+    ods = [_circle_odometry(0.0, 120.0, v, w, hz=20.0) for _ in range(3)]
+    grid = make_grid(ods, dt=0.1, wheel_base=WB)
+    tf = np.arange(0.5, 120.0, 1.0)
+    truth = _circle_truth(tf, v, w)[:, :2]
+    gen = np.random.default_rng(5)
+    wz = [truth + _gauss_markov_path(tf, sigma, tau, gen) + gen.standard_normal((len(tf), 2)) * 0.05 for _ in range(3)]
+    vz = [truth + gen.standard_normal((len(tf), 2)) * 0.5 for _ in range(3)]
+    vision = Stream.from_lists("vision", [tf] * 3, vz, 0.25 * np.eye(2), PositionFix())
+    motion = DiffDrive(WB, k_x=1e-3, k_y=1e-3, k_s_theta=1e-3, k_theta_theta=1e-3)
+    gt = torch.as_tensor(_circle_truth(grid.t[0].numpy(), v, w)[:, :2])
+    err = {}
+    for name, R, bias in (("white", (sigma**2 + 0.05**2) * np.eye(2), None),
+                          ("bias", 0.05**2 * np.eye(2), GaussMarkov(sigma, tau))):
+        wsn = Stream.from_lists("wsn", [tf] * 3, wz, R, PositionFix(), bias=bias)
+        res = run_filter(grid, motion, torch.zeros(3, 3), 1e-4 * torch.eye(3), [vision, wsn], record_cov=False)
+        err[name] = float((res.x[:, 100:, :2] - gt[100:]).norm(dim=-1).mean())
+    assert err["bias"] < 0.75 * err["white"], err
+    # Per-trajectory models side by side == one run per model.
+    sig, taus = torch.tensor([0.3, 0.6, 1.2], dtype=torch.float64), torch.tensor([5.0, 20.0, 40.0], dtype=torch.float64)
+    wsn = Stream.from_lists("wsn", [tf] * 3, wz, 0.05**2 * np.eye(2), PositionFix(), bias=GaussMarkov(sig, taus))
+    both = run_filter(grid, motion, torch.zeros(3, 3), 1e-4 * torch.eye(3), [vision, wsn], record_cov=False)
+    for b in range(3):
+        one = run_filter(grid.take([b]), motion, torch.zeros(1, 3), 1e-4 * torch.eye(3),
+                         [vision.take([b]), Stream.from_lists("wsn", [tf], [wz[b]], 0.05**2 * np.eye(2), PositionFix(),
+                                                              bias=GaussMarkov(float(sig[b]), float(taus[b])))],
+                         record_cov=False)
+        torch.testing.assert_close(both.x[b], one.x[0], rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="2 values for 3 trajectories"):
+        run_filter(grid, motion, torch.zeros(3, 3), 1e-4 * torch.eye(3),
+                   [Stream.from_lists("wsn", [tf] * 3, wz, np.eye(2), PositionFix(), bias=GaussMarkov(sig[:2], 5.0))])
+    with pytest.raises(ValueError, match="tau"):
+        GaussMarkov(0.3, 0.0)
+    with pytest.raises(ValueError, match="PositionFix"):
+        Stream.from_lists("lm", [tf], [truth], np.eye(2), RangeBearing(), landmark=[np.zeros(len(tf), np.int64)],
+                          bias=GaussMarkov(0.3, 5.0))

@@ -8,7 +8,8 @@ import pytest
 import torch
 from torch.autograd.functional import jacobian
 
-from ssavlad_torch.observation import LandmarkPose, OffsetPositionFix, PoseFix, PositionFix, RangeBearing, wrap_angle
+from ssavlad_torch.observation import (Biased, LandmarkPose, OffsetPositionFix, PoseFix, PositionFix, RangeBearing,
+                                       wrap_angle)
 
 
 def _states(n: int = 3, B: int = 8) -> torch.Tensor:
@@ -124,3 +125,19 @@ def test_offset_position_fix_values_and_jacobian() -> None:
         OffsetPositionFix(torch.zeros(3))
     with pytest.raises(ValueError, match="trajectories"):
         model.h(x[:2])
+
+
+def test_biased_fix_adds_state_columns() -> None:
+    x = torch.cat([_states(n=3, B=5), torch.randn(5, 4, generator=torch.Generator().manual_seed(3), dtype=torch.float64)], 1)
+    off = torch.randn(5, 2, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    for inner in (PositionFix(), OffsetPositionFix(off)):
+        model = Biased(inner, 5)  # the bias is columns 5-6 of the 7
+        torch.testing.assert_close(model.h(x), inner.h(x) + x[:, 5:7])
+        for b in range(x.shape[0]):
+            sub = inner if isinstance(inner, PositionFix) else OffsetPositionFix(off[b:b + 1])
+            Ha = jacobian(lambda xx: Biased(sub, 5).h(xx[None])[0], x[b])
+            torch.testing.assert_close(model.jacobian(x)[b], Ha, rtol=1e-9, atol=1e-9)
+    with pytest.raises(ValueError, match="outside the state"):
+        Biased(PositionFix(), 6).h(x)
+    with pytest.raises(ValueError, match="landmark model"):
+        Biased(RangeBearing(), 3)

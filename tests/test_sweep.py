@@ -45,7 +45,7 @@ def tiny_sweep(tmp_path_factory) -> tuple[Path, Path, dict]:
         "sigmas": [0.25, 1.0],
         "seeds": [0, 1],
         "cache_dir": str(root / "cache"),
-        "filter": {"dt": 0.2},
+        "filter": {"dt": 0.2, "wsn_bias": True},  # the WSN bias state and its calibration
     }
     (root / "sweep.yaml").write_text(yaml.safe_dump(cfg))
     out = root / "run"
@@ -66,6 +66,9 @@ def test_sweep_writes_every_output(tiny_sweep) -> None:
     assert m["units"] == {"done": 5, "resumed": 0}  # baselines + 2 K x 2 seeds
     wsn = next(iter(m["calibration"].values()))["wsn"]  # the WSN covariance the filter used, and from what
     assert "calibrated" in wsn["source"] and wsn["tau_samples"] >= 1 and len(wsn["cov"]) == 2
+    fit = wsn["bias_model"]  # chosen among the candidates on the calibration traversal
+    assert fit["candidates"] == 80 and fit["bias_sigma"] > 0 and fit["bias_tau"] in (2.0, 4.0, 8.0, 16.0, 32.0)
+    assert math.isfinite(fit["rms_ahead"]) and fit["lever"] == 3.0
     t1 = (out / "table1.md").read_text()
     for label in ("odometry-only", "WSN-only", "VLAD (vision only)", "SSA-VLAD-R (vision + WSN)", "robustness",
                   "dead reckoning"):

@@ -130,6 +130,8 @@ class FilterSpec:
     wsn_weighting: Literal["none", "count", "rssi"] = "rssi"
     wsn_rate_hz: float = 1.0
     wsn_window_offset: bool = True
+    wsn_bias: bool = False
+    wsn_bias_lever: float = 3.0
     wsn_sigma: float | None = None
     wsn_gate: float | None = 0.999
     landmarks: bool = True
