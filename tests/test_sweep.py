@@ -45,7 +45,7 @@ def tiny_sweep(tmp_path_factory) -> tuple[Path, Path, dict]:
         "sigmas": [0.25, 1.0],
         "seeds": [0, 1],
         "cache_dir": str(root / "cache"),
-        "filter": {"dt": 0.2, "wsn_bias": True},  # the WSN bias state and its calibration
+        "filter": {"dt": 0.2, "wsn_bias_share": 0.5, "wsn_bias_tau": 8.0},  # with the WSN bias state
     }
     (root / "sweep.yaml").write_text(yaml.safe_dump(cfg))
     out = root / "run"
@@ -66,9 +66,9 @@ def test_sweep_writes_every_output(tiny_sweep) -> None:
     assert m["units"] == {"done": 5, "resumed": 0}  # baselines + 2 K x 2 seeds
     wsn = next(iter(m["calibration"].values()))["wsn"]  # the WSN covariance the filter used, and from what
     assert "calibrated" in wsn["source"] and wsn["tau_samples"] >= 1 and len(wsn["cov"]) == 2
-    fit = wsn["bias_model"]  # chosen among the candidates on the calibration traversal
-    assert fit["candidates"] == 80 and fit["bias_sigma"] > 0 and fit["bias_tau"] in (2.0, 4.0, 8.0, 16.0, 32.0)
-    assert math.isfinite(fit["rms_ahead"]) and fit["lever"] == 3.0
+    bm = wsn["bias_model"]  # a share of the calibrated error variance, in the state
+    c0 = (wsn["cov"][0][0] + wsn["cov"][1][1]) / 2
+    assert bm["tau"] == 8.0 and math.isclose(bm["sigma"] ** 2, 0.5 * c0) and bm["white_share"] == 1.0
     t1 = (out / "table1.md").read_text()
     for label in ("odometry-only", "WSN-only", "VLAD (vision only)", "SSA-VLAD-R (vision + WSN)", "robustness",
                   "dead reckoning"):
@@ -152,7 +152,9 @@ def test_config_errors_name_the_key(tmp_path: Path) -> None:
         sweep_config_from_dict({"name": "x", "datasets": [{"name": "w", "kind": "world"}]})
     with pytest.raises(ValueError, match="methods: unknown"):
         sweep_config_from_dict({**base, "methods": ["NetVLAD"]})
-    for name in ("quick", "paper", "corridor", "mrclam"):
+    with pytest.raises(ValueError, match="filter.wsn_bias_tau: expected a positive number"):
+        sweep_config_from_dict({**base, "filter": {"wsn_bias_share": 0.5, "wsn_bias_tau": 0}})
+    for name in ("quick", "paper", "corridor", "mrclam", "fusion_worlds"):
         load_sweep_config(REPO / "configs" / f"{name}.yaml")  # the shipped configs parse
 
 

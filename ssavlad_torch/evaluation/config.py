@@ -9,6 +9,7 @@ example; every key other than ``datasets`` has a default.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -112,6 +113,11 @@ class FilterSpec:
     (the beacons it counts were heard over the window), instead of the current position, which a
     moving robot has left behind by about ``v wsn_window / 2``. ``adaptive_window`` switches on
     innovation-based R scaling (:class:`~ssavlad_torch.fusion.AdaptiveNoise`) for both.
+    ``wsn_bias_share``: model the centroid's time-correlated error as a Gauss-Markov bias state
+    (:class:`~ssavlad_torch.fusion.GaussMarkov`) with variance ``wsn_bias_share`` times the fixes'
+    error variance and correlation time ``wsn_bias_tau`` seconds; R is then ``wsn_bias_white``
+    times the error covariance (not inflated). None (default): white noise with inflated R. See
+    docs/fusion.md for what each model gives.
     ``max_batch``: the most trajectories one batched filter run holds (the sweep groups its units).
     """
 
@@ -130,8 +136,9 @@ class FilterSpec:
     wsn_weighting: Literal["none", "count", "rssi"] = "rssi"
     wsn_rate_hz: float = 1.0
     wsn_window_offset: bool = True
-    wsn_bias: bool = False
-    wsn_bias_lever: float = 3.0
+    wsn_bias_share: float | None = None
+    wsn_bias_white: float = 1.0
+    wsn_bias_tau: float = 16.0
     wsn_sigma: float | None = None
     wsn_gate: float | None = 0.999
     landmarks: bool = True
@@ -140,6 +147,12 @@ class FilterSpec:
     landmark_gate: float | None = 0.999
     reacquire_after: int | None = 5
     max_batch: int = 2048
+
+    def __post_init__(self) -> None:
+        for key in ("wsn_bias_share", "wsn_bias_white", "wsn_bias_tau"):
+            v = getattr(self, key)
+            if v is not None and not (isinstance(v, (int, float)) and 0 < v < math.inf):
+                raise ValueError(f"filter.{key}: expected a positive number, got {v!r}")
 
 
 @dataclass

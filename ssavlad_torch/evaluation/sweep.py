@@ -170,9 +170,11 @@ def _prepare_world(ds: Dataset, cfg: SweepConfig, cache: Path, progress: bool, t
     cal = [r for r in _robots_with(ds, "cal") if r.ground_truth is not None]
     wsn_R, wsn_cal = _wsn_covariance(cal or dbs, loc, f)
     bias = None
-    if f.wsn_bias:
-        wsn_R, bias, fit = _wsn_bias_model(cal or dbs, loc, f, wsn_cal, motion, P0, wheel_base)
-        wsn_cal["bias_model"] = fit
+    if f.wsn_bias_share is not None:  # time-correlated part of the error as a state; R: the white part
+        c0 = float(np.trace(np.asarray(wsn_cal["cov"]))) / 2
+        bias = GaussMarkov(math.sqrt(f.wsn_bias_share * c0), f.wsn_bias_tau)
+        wsn_R = np.asarray(wsn_cal["cov"]) * f.wsn_bias_white
+        wsn_cal["bias_model"] = {"sigma": bias.sigma, "tau": f.wsn_bias_tau, "white_share": f.wsn_bias_white}
     wsn = Stream.from_lists("wsn", list(wt), list(wz), wsn_R, PositionFix(), gate=f.wsn_gate, adaptive=_adaptive(cfg),
                             offset=list(wo) if f.wsn_window_offset else None, bias=bias)
     lm_stream = None
@@ -234,57 +236,6 @@ def _wsn_covariance(runs: list[RobotLog], loc: CentroidLocalizer, f) -> tuple[np
     tau = sum(t * m for t, m in taus) / sum(m for _, m in taus)
     return (cov * tau).numpy(), {"source": f"calibrated on {[r.name for r in runs]}", "cov": cov.tolist(),
                                  "bias": bias.tolist(), "tau_samples": tau, "n": n}
-
-
-# Candidate WSN error models: bias variance and white R as multiples of the fixes' error
-# covariance, and the bias's correlation time (s). 80 candidates, one batched filter run.
-_BIAS_SHARES = (0.25, 0.5, 1.0, 2.0)
-_WHITE_SHARES = (0.25, 0.5, 1.0, 2.0)
-_BIAS_TAUS = (2.0, 4.0, 8.0, 16.0, 32.0)
-
-
-def _wsn_bias_model(runs: list[RobotLog], loc: CentroidLocalizer, f, cal: dict, motion: DiffDrive, P0: torch.Tensor,
-                    wheel_base: float) -> tuple[np.ndarray, GaussMarkov, dict]:
-    """The WSN error model with a Gauss-Markov bias state (:class:`~ssavlad_torch.fusion.GaussMarkov`),
-    chosen on the runs with known poses (the calibration traversals): every candidate of
-    ``_BIAS_SHARES x _WHITE_SHARES x _BIAS_TAUS`` runs as its own trajectories of ONE batched
-    odometry + WSN filter, and the one with the lowest RMS error of the point ``wsn_bias_lever``
-    metres ahead of the robot wins (position and heading together: a landmark sighted at that range
-    is placed with that error). Returns R (2, 2), the bias model and what was chosen."""
-    runs = [r for r in runs if r.odometry is not None and r.ground_truth is not None]
-    if not runs:
-        raise ValueError("filter.wsn_bias: no calibration run with odometry and ground truth")
-    cov = np.asarray(cal["cov"])
-    c0 = float(np.trace(cov)) / 2
-    cands = [(a, w, tau) for a in _BIAS_SHARES for w in _WHITE_SHARES for tau in _BIAS_TAUS]
-    grid = make_grid([r.odometry for r in runs], dt=f.dt, wheel_base=wheel_base,
-                     t_start=[float(r.ground_truth.t[0]) for r in runs])
-    truth = torch.stack([torch.from_numpy(r.ground_truth.interp(np.nan_to_num(grid.t[b].numpy(), nan=-1e18))[0])
-                         for b, r in enumerate(runs)])
-    ok = torch.stack([torch.from_numpy(r.ground_truth.interp(np.nan_to_num(grid.t[b].numpy(), nan=-1e18))[1])
-                      for b, r in enumerate(runs)]) & grid.valid
-    fixes = [_centroid_fixes(r, loc, f.wsn_rate_hz) for r in runs]
-    C, N = len(cands), len(runs)
-    idx = torch.arange(N).repeat(C)  # candidate-major: row c * N + b
-    cand = torch.tensor(cands, dtype=torch.float64).repeat_interleave(N, 0)  # (C N, 3)
-    stream = Stream.from_lists(
-        "wsn", [fixes[b][0] for b in idx.tolist()], [fixes[b][1] for b in idx.tolist()],
-        [np.tile(cov * float(w), (len(fixes[b][0]), 1, 1)) for b, w in zip(idx.tolist(), cand[:, 1].tolist())],
-        PositionFix(), gate=f.wsn_gate,
-        offset=[fixes[b][2] for b in idx.tolist()] if f.wsn_window_offset else None,
-        bias=GaussMarkov(torch.sqrt(cand[:, 0] * c0), cand[:, 2]))
-    res = run_filter(grid.take(idx), motion, truth[idx, 0], P0, [stream], record_cov=False)
-
-    def ahead(x: torch.Tensor) -> torch.Tensor:
-        return x[..., :2] + f.wsn_bias_lever * torch.stack([torch.cos(x[..., 2]), torch.sin(x[..., 2])], -1)
-
-    se = ((ahead(res.x) - ahead(truth[idx])) ** 2).sum(-1) * ok[idx]
-    score = (se.reshape(C, N, -1).sum((1, 2)) / ok.sum()).sqrt()  # (C,)
-    best = int(score.argmin())
-    a, w, tau = cands[best]
-    fit = {"bias_sigma": math.sqrt(a * c0), "bias_tau": tau, "white_share": w, "lever": f.wsn_bias_lever,
-           "rms_ahead": float(score[best]), "candidates": C}
-    return cov * w, GaussMarkov(math.sqrt(a * c0), tau), fit
 
 
 def _vision_factor(db: KeyframeDatabase, vecs: dict[str, torch.Tensor], sets: dict[str, ImageSet], cal: list[str],
