@@ -11,7 +11,7 @@ import pytest
 import yaml
 
 from ssavlad_torch.cli import main as cli_main
-from ssavlad_torch.evaluation.config import load_sweep_config, sweep_config_from_dict
+from ssavlad_torch.evaluation.config import apply_overrides, load_sweep_config, sweep_config_from_dict
 from ssavlad_torch.evaluation.results import COLUMNS, Row, read_rows, write_rows
 from ssavlad_torch.evaluation.sweep import SCENARIOS
 
@@ -156,6 +156,23 @@ def test_config_errors_name_the_key(tmp_path: Path) -> None:
         sweep_config_from_dict({**base, "filter": {"wsn_bias_share": 0.5, "wsn_bias_tau": 0}})
     for name in ("quick", "paper", "corridor", "mrclam", "fusion_worlds"):
         load_sweep_config(REPO / "configs" / f"{name}.yaml")  # the shipped configs parse
+
+
+def test_config_overrides() -> None:
+    base = {"name": "x", "filter": {"dt": 0.1}, "ks": [16]}
+    out = apply_overrides(base, ["filter.wsn_bias_share=1.0", "ks=[8, 16]", "report.table_k=8", "name=y",
+                                 "filter.wsn_sigma=null"])
+    assert out == {"name": "y", "filter": {"dt": 0.1, "wsn_bias_share": 1.0, "wsn_sigma": None}, "ks": [8, 16],
+                   "report": {"table_k": 8}}
+    assert base == {"name": "x", "filter": {"dt": 0.1}, "ks": [16]}  # the input is not changed
+    with pytest.raises(ValueError, match="expected KEY=VALUE"):
+        apply_overrides(base, ["filter.dt"])
+    with pytest.raises(ValueError, match="'ks' is not a section"):
+        apply_overrides(base, ["ks.a=1"])
+    cfg = load_sweep_config(REPO / "configs" / "quick.yaml", overrides=["filter.wsn_window=3", "seeds=[0]"])
+    assert cfg.filter.wsn_window == 3 and cfg.seeds == [0]
+    with pytest.raises(ValueError, match=r"filter: unknown key\(s\) \['wsn_windw'\]"):
+        load_sweep_config(REPO / "configs" / "quick.yaml", overrides=["filter.wsn_windw=3"])
 
 
 def test_results_csv_round_trip_and_errors(tmp_path: Path) -> None:

@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import yaml
+
 from ..config import from_dict, load_yaml
 from ..features import SIFTConfig
 
@@ -247,7 +249,30 @@ def sweep_config_from_dict(data: dict[str, Any], *, base_dir: str | os.PathLike 
     return SweepConfig(**kw, **data, base_dir=str(base_dir))
 
 
-def load_sweep_config(path: str | os.PathLike, *, base_dir: str | os.PathLike | None = None) -> SweepConfig:
-    """Read a sweep YAML. Relative paths inside it resolve against ``base_dir`` (default: the current
-    folder, i.e. the project root the README's commands run from)."""
-    return sweep_config_from_dict(load_yaml(path), base_dir=base_dir if base_dir is not None else os.getcwd())
+def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """``KEY=VALUE`` overrides of a config mapping, e.g. ``filter.wsn_window=3`` or
+    ``name=quick_w3``. The value is parsed as YAML (``null``, numbers, ``[16, 32]``); dotted keys
+    go into sections, which are created if absent. Returns a new mapping."""
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in data.items()}
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"override {item!r}: expected KEY=VALUE, e.g. filter.wsn_window=3")
+        *path, leaf = key.split(".")
+        node = out
+        for part in path:
+            nxt = node.setdefault(part, {})
+            if not isinstance(nxt, dict):
+                raise ValueError(f"override {item!r}: {part!r} is not a section")
+            node = nxt
+        node[leaf] = yaml.safe_load(raw)
+    return out
+
+
+def load_sweep_config(path: str | os.PathLike, *, base_dir: str | os.PathLike | None = None,
+                      overrides: list[str] | None = None) -> SweepConfig:
+    """Read a sweep YAML, with optional ``KEY=VALUE`` overrides (:func:`apply_overrides`). Relative
+    paths inside it resolve against ``base_dir`` (default: the current folder, i.e. the project root
+    the README's commands run from)."""
+    data = apply_overrides(load_yaml(path), list(overrides or []))
+    return sweep_config_from_dict(data, base_dir=base_dir if base_dir is not None else os.getcwd())
