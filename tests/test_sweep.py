@@ -92,7 +92,8 @@ def test_results_are_tidy_and_complete(tiny_sweep) -> None:
             for dim in (K * 128, 4):
                 for m, s in (("VLAD", None), ("RNN-VLAD", None), ("SSA-VLAD", 0.25), ("SSA-VLAD", 1.0)):
                     for sc in SCENARIOS:
-                        assert ("tiny", m, sc, K, dim, s, seed, "pos_mean") in keys, (m, sc, K, dim, s, seed)
+                        for metric in ("pos_mean", "head_rmse"):
+                            assert ("tiny", m, sc, K, dim, s, seed, metric) in keys, (m, sc, K, dim, s, seed, metric)
                     assert ("tiny", m, "retrieval", K, dim, s, seed, "recall@1_2m") in keys
     pos = [r.value for r in rows if r.metric == "pos_mean"]
     assert all(np.isfinite(pos)) and all(v >= 0 for v in pos)
@@ -101,6 +102,8 @@ def test_results_are_tidy_and_complete(tiny_sweep) -> None:
     dr = [r.value for r in rows if r.method == "dead-reckoning" and r.metric == "pos_mean"]
     fused = [r.value for r in rows if r.scenario == "fused" and r.metric == "pos_mean"]
     assert min(dr) > 0 and np.mean(fused) < 5.0  # the filter is not lost in a 8 m x 5 m world
+    head = [r.value for r in rows if r.metric == "head_rmse"]  # radians, |wrapped difference|
+    assert all(0 <= v <= math.pi for v in head) and {r.method for r in rows if r.metric == "head_rmse"} == methods
 
 
 def test_interrupted_sweep_resumes(tiny_sweep) -> None:

@@ -34,6 +34,13 @@ def _cm(mean: float, sd: float, n: int) -> str:
     return f"{100 * mean:.1f} ± {100 * sd:.1f}" if n > 1 else f"{100 * mean:.1f}"
 
 
+def _deg(mean: float, sd: float, n: int) -> str:
+    if n == 0 or math.isnan(mean):
+        return "N/A"
+    d = math.degrees
+    return f"{d(mean):.2f} ± {d(sd):.2f}" if n > 1 else f"{d(mean):.2f}"
+
+
 def _pick(rows: Sequence[Row], method: str, scenario: str, K: int, sigma: float | None, metric: str) -> tuple[float, float, int]:
     if method in BASELINES or method == "dead-reckoning":
         return seed_stats(select(rows, method=method, metric=metric))
@@ -53,8 +60,8 @@ def _table1_world(rows: Sequence[Row], dataset: str, methods: list[str], K: int,
         "",
         f"Mean ± standard deviation over {len(seeds)} seed(s) {seeds}; errors pooled over the query traversals.",
         "",
-        "| Method | std of position error (cm) | std of feature error (cm) | mean position error (cm) | position RMSE (cm) | max position error (cm) | mean feature error (cm) |",
-        "|---|---|---|---|---|---|---|",
+        "| Method | std of position error (cm) | std of feature error (cm) | mean position error (cm) | position RMSE (cm) | max position error (cm) | mean feature error (cm) | heading RMSE (deg) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     entries = [(b, b, "-") for b in BASELINES]
     entries += [(f"{m} (vision only)", m, "vision-only") for m in methods]
@@ -62,6 +69,7 @@ def _table1_world(rows: Sequence[Row], dataset: str, methods: list[str], K: int,
     for label, m, sc in entries:
         cells = [_cm(*_pick(r, m, sc, K, _sigma_of(m, sig), met))
                  for met in ("pos_std", "feat_std", "pos_mean", "pos_rmse", "pos_max", "feat_mean")]
+        cells.append(_deg(*_pick(r, m, sc, K, _sigma_of(m, sig), "head_rmse")))
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     lines += ["", "Std: of the error's magnitude about its own mean, as Table 1 (it does not reward accuracy by "
               "itself: a constant error has std 0); RMSE: about zero.", "", *_verdicts(r, methods, K, sig), ""]

@@ -46,7 +46,7 @@ from ..datasets.types import Dataset, RobotLog
 from ..fusion import (AdaptiveNoise, GaussMarkov, Perturbation, Reacquire, Stream, TimeGrid, dead_reckoning, make_grid,
                       odometry_offsets, run_filter)
 from ..motion import DiffDrive
-from ..observation import PositionFix, RangeBearing
+from ..observation import PositionFix, RangeBearing, wrap_angle
 from ..retrieval import KeyframeDatabase, correct_by_distance, correct_by_frames, recall_at_k
 from ..wsn import CentroidLocalizer, correlation_time, fix_covariance
 from .config import SweepConfig
@@ -262,21 +262,25 @@ def _vision_factor(db: KeyframeDatabase, vecs: dict[str, torch.Tensor], sets: di
     return max(med, 1e-3) * tau
 
 
-def _filter_rows(ctx: _WorldContext, res, jobs: list[tuple], robots: list[int]) -> tuple[dict, dict]:
+def _filter_rows(ctx: _WorldContext, res, jobs: list[tuple], robots: list[int]) -> tuple[dict, dict, dict]:
     """Pool errors over query traversals per job key: position error per grid step, feature error
-    per landmark. Returns {key: pos errors}, {key: feature errors}."""
+    per landmark, absolute heading error per grid step (rad: it is what places the landmarks).
+    Returns {key: pos errors}, {key: feature errors}, {key: heading errors}."""
     pos: dict[tuple, list[np.ndarray]] = {}
     feat: dict[tuple, list[np.ndarray]] = {}
-    est = res.x[..., :2].cpu()
+    head: dict[tuple, list[np.ndarray]] = {}
+    est = res.x[..., :3].cpu()
     for j, (key, r) in enumerate(zip(jobs, robots)):
         ok = ctx.truth_valid[r]
-        e = (est[j] - ctx.truth[r, :, :2]).norm(dim=-1)[ok].numpy()
+        e = (est[j, :, :2] - ctx.truth[r, :, :2]).norm(dim=-1)[ok].numpy()
         pos.setdefault(key, []).append(e)
+        head.setdefault(key, []).append(wrap_angle(est[j, :, 2] - ctx.truth[r, :, 2]).abs()[ok].numpy())
         if res.landmarks is not None:
             init = res.landmark_initialized[j].cpu()
             fe = (res.landmarks[j].cpu() - ctx.landmark_xy).norm(dim=-1)[init].numpy()
             feat.setdefault(key, []).append(fe)
-    return ({k: np.concatenate(v) for k, v in pos.items()}, {k: np.concatenate(v) for k, v in feat.items()})
+    cat = lambda d: {k: np.concatenate(v) for k, v in d.items()}  # noqa: E731
+    return cat(pos), cat(feat), cat(head)
 
 
 def _run_jobs(ctx: _WorldContext, cfg: SweepConfig, jobs: list[tuple], robots: list[int],
@@ -293,19 +297,22 @@ def _run_jobs(ctx: _WorldContext, cfg: SweepConfig, jobs: list[tuple], robots: l
                       record_cov=False)
 
 
-def _baseline_rows(ctx: _WorldContext, cfg: SweepConfig, name: str, pos: dict, feat: dict
+def _baseline_rows(ctx: _WorldContext, cfg: SweepConfig, name: str, pos: dict, feat: dict, head: dict
                    ) -> tuple[list[Row], dict[str, np.ndarray]]:
     """Rows of the baselines (dead reckoning, and the filters without vision: odometry + landmarks,
     and WSN-only) from their pooled errors."""
     R = len(ctx.queries)
-    dr = dead_reckoning(ctx.grid, ctx.motion, ctx.x0)[..., :2]
-    e_dr = np.concatenate([(dr[r] - ctx.truth[r, :, :2]).norm(dim=-1)[ctx.truth_valid[r]].numpy() for r in range(R)])
+    dr = dead_reckoning(ctx.grid, ctx.motion, ctx.x0)
+    ok = ctx.truth_valid
+    e_dr = np.concatenate([(dr[r, :, :2] - ctx.truth[r, :, :2]).norm(dim=-1)[ok[r]].numpy() for r in range(R)])
+    h_dr = np.concatenate([wrap_angle(dr[r, :, 2] - ctx.truth[r, :, 2]).abs()[ok[r]].numpy() for r in range(R)])
     rows, samples = [], {"dead-reckoning": e_dr}
     for s in cfg.seeds:  # deterministic: the same numbers for every seed, so seed tables line up
-        for k, v in _stats(e_dr, "pos").items():
+        for k, v in {**_stats(e_dr, "pos"), **_stats(h_dr, "head")}.items():
             rows.append(Row(name, "dead-reckoning", "-", 0, 0, math.nan, s, k, v))
         for m in BASELINES:
-            for k, v in {**_stats(pos[(m,)], "pos"), **_stats(feat.get((m,), np.zeros(0)), "feat")}.items():
+            for k, v in {**_stats(pos[(m,)], "pos"), **_stats(feat.get((m,), np.zeros(0)), "feat"),
+                         **_stats(head[(m,)], "head")}.items():
                 rows.append(Row(name, m, "-", 0, 0, math.nan, s, k, v))
     for m in BASELINES:
         samples[m] = pos[(m,)]
@@ -418,7 +425,7 @@ def _filter_units(ctx: _WorldContext, cfg: SweepConfig, name: str, units: dict[t
     vision = Stream.from_lists("vision", vt, vz, vR, PositionFix(), gate=cfg.filter.vision_gate,
                                adaptive=_adaptive(cfg))
     res = _run_jobs(ctx, cfg, jobs, robots, vision, {"vision": pv, "wsn": pw}, 0)
-    pos, feat = _filter_rows(ctx, res, jobs, robots)
+    pos, feat, head = _filter_rows(ctx, res, jobs, robots)
     acc = res.counts["vision"]
     frac: dict[tuple, list[float]] = {}
     for j, key in enumerate(jobs):
@@ -430,7 +437,7 @@ def _filter_units(ctx: _WorldContext, cfg: SweepConfig, name: str, units: dict[t
             continue
         K, seed, v, dim, sc = key
         sig = math.nan if v.sigma is None else v.sigma
-        vals = {**_stats(e, "pos"), **_stats(feat.get(key, np.zeros(0)), "feat"),
+        vals = {**_stats(e, "pos"), **_stats(feat.get(key, np.zeros(0)), "feat"), **_stats(head[key], "head"),
                 "vision_accepted": float(np.mean(frac[key])) if key in frac else math.nan}
         rows, samples = out[(K, seed)]
         for kk, val in vals.items():
@@ -438,7 +445,7 @@ def _filter_units(ctx: _WorldContext, cfg: SweepConfig, name: str, units: dict[t
         if sc == "fused" and dim == K * 128:
             samples[f"{v.label}|K{K}|seed{seed}"] = e
     timer.add("filter", t0)
-    return out, (_baseline_rows(ctx, cfg, name, pos, feat) if baselines else None)
+    return out, (_baseline_rows(ctx, cfg, name, pos, feat, head) if baselines else None)
 
 
 def _corridor_unit(ds: Dataset, sets: dict[str, ImageSet], cfg: SweepConfig, name: str, K: int, seed: int,
