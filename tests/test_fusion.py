@@ -386,6 +386,10 @@ def test_bias_state_absorbs_time_correlated_fix_errors() -> None:
         res = run_filter(grid, motion, torch.zeros(3, 3), 1e-4 * torch.eye(3), [vision, wsn], record_cov=False)
         err[name] = float((res.x[:, 100:, :2] - gt[100:]).norm(dim=-1).mean())
     assert err["bias"] < 0.75 * err["white"], err
+    f32 = run_filter(grid, motion, torch.zeros(3, 3), 1e-4 * torch.eye(3), [vision, wsn], record_cov=False,
+                     dtype=torch.float32)  # dtype-agnostic: the bias columns follow the filter's dtype
+    assert f32.x.dtype == torch.float32 and f32.filter.P.dtype == torch.float32
+    torch.testing.assert_close(f32.x.double(), res.x, rtol=0, atol=1e-3)
     # Per-trajectory models side by side == one run per model.
     sig, taus = torch.tensor([0.3, 0.6, 1.2], dtype=torch.float64), torch.tensor([5.0, 20.0, 40.0], dtype=torch.float64)
     wsn = Stream.from_lists("wsn", [tf] * 3, wz, 0.05**2 * np.eye(2), PositionFix(), bias=GaussMarkov(sig, taus))
