@@ -37,6 +37,12 @@ def _circle_truth(t: np.ndarray, v: float, w: float, x0=(0.0, 0.0, 0.0)) -> np.n
     return np.stack([x0[0] + v / w * (np.sin(th) - math.sin(x0[2])), x0[1] - v / w * (np.cos(th) - math.cos(x0[2])), th], 1)
 
 
+def _range_bearing(xy: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """Exact (range, bearing) of points ``xy`` (E, 2) from poses (E, 3)."""
+    d = xy - pose[:, :2]
+    return np.stack([np.hypot(d[:, 0], d[:, 1]), np.angle(np.exp(1j * (np.arctan2(d[:, 1], d[:, 0]) - pose[:, 2])))], 1)
+
+
 def test_grid_integrates_odometry_and_dead_reckoning_is_exact_on_a_circle() -> None:
     od = [_circle_odometry(10.0, 20.0, 0.3, 0.2), _circle_odometry(5.0, 12.0, 0.2, -0.4)]
     grid = make_grid(od, dt=0.05, wheel_base=WB)
@@ -216,8 +222,7 @@ def test_slam_through_the_runner() -> None:
         t = np.sort(gen.uniform(0, 40, 120))
         pose = _circle_truth(t, 0.2, 0.2)
         lm = gen.integers(0, 3, len(t))
-        d = landmarks[lm] - pose[:, :2]
-        z = np.stack([np.hypot(d[:, 0], d[:, 1]), np.angle(np.exp(1j * (np.arctan2(d[:, 1], d[:, 0]) - pose[:, 2])))], 1)
+        z = _range_bearing(landmarks[lm], pose)
         ts.append(t)
         zs.append(z + gen.standard_normal(z.shape) * [0.02, 0.005])
         ls.append(lm)
@@ -286,8 +291,7 @@ def test_composite_prediction_equals_step_by_step(monkeypatch, bias) -> None:
         t = np.sort(gen.uniform(0, 20, 25))
         pose = _circle_truth(t, v, w)
         lm = gen.integers(0, 2, len(t))
-        d = landmarks[lm] - pose[:, :2]
-        z = np.stack([np.hypot(d[:, 0], d[:, 1]), np.angle(np.exp(1j * (np.arctan2(d[:, 1], d[:, 0]) - pose[:, 2])))], 1)
+        z = _range_bearing(landmarks[lm], pose)
         ts.append(t)
         zs.append(z + gen.standard_normal(z.shape) * [0.05, 0.02])
         ls.append(lm)
