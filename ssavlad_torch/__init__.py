@@ -54,7 +54,7 @@ _LAZY: dict[str, str] = {
     "PoseFix": "observation",
     "LandmarkPose": "observation",
     "RangeBearing": "observation",
-    "wrap_angle": "observation",
+    "wrap_angle": "geometry",
     "BatchedEKF": "ekf",
     "UpdateDiagnostics": "ekf",
     "chi2_quantile": "ekf",

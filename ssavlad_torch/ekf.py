@@ -27,13 +27,14 @@ import torch
 
 from . import _smallmat as sm
 from ._checks import as_tensor, check_choice, check_shape
-from .observation import ObservationModel, landmark_columns, wrap_angle
+from .geometry import POSE_DIM, landmark_columns, wrap_angle
+from .observation import ObservationModel
 
 __all__ = ["BatchedEKF", "UpdateDiagnostics", "chi2_quantile"]
 
 logger = logging.getLogger(__name__)
 
-POSE_DIM = 3
+
 
 
 @functools.lru_cache(maxsize=256)

@@ -31,7 +31,7 @@ import torch
 
 from . import _smallmat as sm
 from ._checks import as_tensor, check_shape
-from .observation import wrap_angle
+from .geometry import wrap_angle
 
 __all__ = ["DiffDrive", "travels_from_velocity", "sinc", "sinc_derivative"]
 

@@ -17,14 +17,12 @@ from __future__ import annotations
 
 import abc
 
-import math
-
 import torch
 
 from ._checks import as_tensor, check_shape
+from .geometry import POSE_DIM, landmark_columns, wrap_angle
 
 __all__ = [
-    "wrap_angle",
     "ObservationModel",
     "PositionFix",
     "OffsetPositionFix",
@@ -32,22 +30,7 @@ __all__ = [
     "PoseFix",
     "LandmarkPose",
     "RangeBearing",
-    "landmark_columns",
 ]
-
-POSE_DIM = 3
-
-
-def wrap_angle(a: torch.Tensor) -> torch.Tensor:
-    """Wrap angles to (-pi, pi], any shape (pi stays pi, -pi becomes pi)."""
-    return math.pi - torch.remainder(math.pi - a, 2.0 * math.pi)
-
-
-def landmark_columns(index: torch.Tensor) -> torch.Tensor:
-    """State columns (B, 2) of landmark ``index`` (B,) in the EKF-SLAM state: ``3 + 2 i + (0, 1)``."""
-    base = POSE_DIM + 2 * index.long()
-    return torch.stack([base, base + 1], dim=-1)
-
 
 class ObservationModel(abc.ABC):
     """Base class: ``h``, ``jacobian``, ``residual``.

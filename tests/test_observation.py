@@ -8,8 +8,8 @@ import pytest
 import torch
 from torch.autograd.functional import jacobian
 
-from ssavlad_torch.observation import (Biased, LandmarkPose, OffsetPositionFix, PoseFix, PositionFix, RangeBearing,
-                                       wrap_angle)
+from ssavlad_torch.geometry import wrap_angle
+from ssavlad_torch.observation import Biased, LandmarkPose, OffsetPositionFix, PoseFix, PositionFix, RangeBearing
 
 
 def _states(n: int = 3, B: int = 8) -> torch.Tensor:

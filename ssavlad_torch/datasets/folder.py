@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from ._csv import Col, DatasetFormatError, read_table
-from .format import TRAVERSALS, wrap_angle
+from ..geometry import wrap_angle_np
+from .format import TRAVERSALS
 from .types import Dataset, Frames, RobotLog
 
 __all__ = ["load_image_folder"]
@@ -87,7 +88,7 @@ def load_image_folder(
         else:
             t = np.arange(len(idx), dtype=np.float64)
         frames = Frames(
-            t=t, image=[images[i] for i in idx], x=c["x"][idx], y=c["y"][idx], theta=wrap_angle(c["theta"][idx]),
+            t=t, image=[images[i] for i in idx], x=c["x"][idx], y=c["y"][idx], theta=wrap_angle_np(c["theta"][idx]),
             traversal=[c["traversal"][i] for i in idx], frame=np.arange(len(idx)),
         )
         robots.append(RobotLog(rname, frames=frames))

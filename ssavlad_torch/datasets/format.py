@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from .._io import atomic_write_bytes, atomic_write_json
+from ..geometry import wrap_angle_np
 from ._csv import Col, DatasetFormatError, Table, read_table, where, write_table
 from .types import Beacons, Dataset, Frames, Odometry, PointSet, PoseTrack, RobotLog, Sightings
 
@@ -62,14 +63,6 @@ _SIGHTINGS = (
     Col("bearing", "float"), Col("rel_theta", "float?", required=False),
 )
 _CORRESPONDENCES = (Col("query", "int"), Col("db", "int"))
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Wrap to (-pi, pi]; values already inside are returned bit-for-bit unchanged (NaN stays NaN)."""
-    a = np.asarray(a, dtype=np.float64)
-    inside = (a > -math.pi) & (a <= math.pi)
-    wrapped = math.pi - np.mod(math.pi - a, 2 * math.pi)
-    return np.where(inside | np.isnan(a), a, wrapped)
 
 
 def _read_optional(root: Path, name: str, cols: tuple[Col, ...]) -> Table | None:
@@ -114,7 +107,7 @@ def _points(table: Table | None, with_theta: bool) -> PointSet:
             raise DatasetFormatError(f"{table.where(i, 'id')}: duplicate id {v} (first on line {table.lines[seen[v]]})")
         seen[v] = i
     xy = np.stack([table.columns["x"], table.columns["y"]], axis=1)
-    theta = wrap_angle(table.columns["theta"]) if with_theta else None
+    theta = wrap_angle_np(table.columns["theta"]) if with_theta else None
     return PointSet(ids, xy, theta)
 
 
@@ -205,7 +198,7 @@ def load_dataset(root: str | os.PathLike, *, check_images: bool = True) -> Datas
             c = frames.columns
             log_.frames = Frames(
                 t=c["timestamp"][i], image=[c["image"][k] for k in i], x=c["x"][i], y=c["y"][i],
-                theta=wrap_angle(c["theta"][i]), traversal=[c["traversal"][k] for k in i], frame=c["frame"][i],
+                theta=wrap_angle_np(c["theta"][i]), traversal=[c["traversal"][k] for k in i], frame=c["frame"][i],
             )
         if n in ro:
             i = ro[n]
@@ -216,14 +209,14 @@ def load_dataset(root: str | os.PathLike, *, check_images: bool = True) -> Datas
             i = rg[n]
             _check_time_order(gt, i, n)
             c = gt.columns
-            log_.ground_truth = PoseTrack(t=c["t"][i], x=c["x"][i], y=c["y"][i], theta=wrap_angle(c["theta"][i]))
+            log_.ground_truth = PoseTrack(t=c["t"][i], x=c["x"][i], y=c["y"][i], theta=wrap_angle_np(c["theta"][i]))
         if n in rs:
             i = rs[n]
             _check_time_order(sightings, i, n)
             c = sightings.columns
             log_.sightings = Sightings(
-                t=c["t"][i], landmark=s_idx[i], range=c["range"][i], bearing=wrap_angle(c["bearing"][i]),
-                rel_theta=wrap_angle(c["rel_theta"][i]),
+                t=c["t"][i], landmark=s_idx[i], range=c["range"][i], bearing=wrap_angle_np(c["bearing"][i]),
+                rel_theta=wrap_angle_np(c["rel_theta"][i]),
             )
         if n in rb:
             i = rb[n]

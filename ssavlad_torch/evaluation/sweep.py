@@ -46,7 +46,8 @@ from ..datasets.types import Dataset, RobotLog
 from ..fusion import (AdaptiveNoise, GaussMarkov, Perturbation, Reacquire, Stream, TimeGrid, dead_reckoning, make_grid,
                       odometry_offsets, run_filter)
 from ..motion import DiffDrive
-from ..observation import PositionFix, RangeBearing, wrap_angle
+from ..geometry import wrap_angle
+from ..observation import PositionFix, RangeBearing
 from ..retrieval import KeyframeDatabase, correct_by_distance, correct_by_frames, recall_at_k
 from ..wsn import CentroidLocalizer, correlation_time, fix_covariance
 from .config import SweepConfig
