@@ -4,10 +4,10 @@
 # The visual vocabulary is unsupervised (no labels), trained on the descriptors of both traversals.
 name: corridor
 datasets:
-  - {name: corridor, kind: corridor, path: ../shared/data/corridor}
+  - {name: corridor, kind: corridor, path: ../../shared/data/corridor}
 methods: [VLAD, RNN-VLAD, SSA-VLAD]
 ks: [16, 32, 64, 128]
-sigmas: [0.1, 0.15, 0.25, 0.5, 1.0]
+sigma_scales: [0.1, 0.15, 0.25, 0.5, 1.0]
 seeds: [0, 1, 2]
 sift: {}                      # OpenCV SIFT defaults, native 160x120 images
 codebook: {train_on: [db, query]}

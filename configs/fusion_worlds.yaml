@@ -5,15 +5,15 @@
 #   ssavlad eval --config configs/fusion_worlds.yaml --out runs/fusion_worlds
 name: fusion_worlds
 datasets:
-  - {name: world_small, kind: world, config: configs/world_small.yaml}
-  - {name: world_small_s1, kind: world, config: configs/world_small.yaml, seed: 1}
-  - {name: world_small_s2, kind: world, config: configs/world_small.yaml, seed: 2}
-  - {name: world_small_s3, kind: world, config: configs/world_small.yaml, seed: 3}
-  - {name: world_small_s4, kind: world, config: configs/world_small.yaml, seed: 4}
-  - {name: world_small_s5, kind: world, config: configs/world_small.yaml, seed: 5}
+  - {name: world_small, kind: world, config: world_small.yaml}
+  - {name: world_small_s1, kind: world, config: world_small.yaml, seed: 1}
+  - {name: world_small_s2, kind: world, config: world_small.yaml, seed: 2}
+  - {name: world_small_s3, kind: world, config: world_small.yaml, seed: 3}
+  - {name: world_small_s4, kind: world, config: world_small.yaml, seed: 4}
+  - {name: world_small_s5, kind: world, config: world_small.yaml, seed: 5}
 methods: [VLAD, RNN-VLAD, SSA-VLAD]
 ks: [64]
-sigmas: [0.25]
+sigma_scales: [0.25]
 seeds: [0, 1, 2]
 codebook: {train_on: [train]}
 retrieval: {k: 5, temperature: 0.02, sigma0: 0.5}

@@ -5,5 +5,5 @@
 #   ssavlad eval --config configs/mrclam.yaml --out runs/mrclam
 name: mrclam
 datasets:
-  - {name: Dataset6, kind: mrclam, path: ../shared/data/mrclam/Dataset6}
+  - {name: Dataset6, kind: mrclam, path: ../../shared/data/mrclam/Dataset6}
 seeds: [0]

@@ -5,13 +5,13 @@
 #   ssavlad eval --config configs/paper.yaml --out runs/paper
 name: paper
 datasets:
-  - {name: world_paper, kind: world, config: configs/world_paper.yaml}
-  - {name: corridor, kind: corridor, path: ../shared/data/corridor, train_on: [db, query]}
-  - {name: Dataset6, kind: mrclam, path: ../shared/data/mrclam/Dataset6}
+  - {name: world_paper, kind: world, config: world_paper.yaml}
+  - {name: corridor, kind: corridor, path: ../../shared/data/corridor, train_on: [db, query]}
+  - {name: Dataset6, kind: mrclam, path: ../../shared/data/mrclam/Dataset6}
 methods: [VLAD, RNN-VLAD, SSA-VLAD]
 ks: [16, 32, 64, 128, 256]
 pca_dims: [64, 128]
-sigmas: [0.1, 0.25, 0.5, 1.0]
+sigma_scales: [0.1, 0.25, 0.5, 1.0]
 seeds: [0, 1, 2, 3, 4]
 codebook: {train_on: [train]}
 report: {table_sigma: 0.25, table_k: 128}

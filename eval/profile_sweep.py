@@ -13,7 +13,7 @@ import shutil
 import time
 from pathlib import Path
 
-from ssavlad_torch.evaluation.config import load_sweep_config
+from ssavlad_torch.evaluation.sweep_config import load_sweep_config
 from ssavlad_torch.evaluation.sweep import run_sweep
 
 

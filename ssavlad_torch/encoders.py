@@ -59,6 +59,7 @@ __all__ = [
     "Ranked",
     "Sphere",
     "encode_multi",
+    "encoder_options",
     "ssa_weights",
     "vlad",
     "rnn_vlad",
@@ -578,14 +579,24 @@ class _VLADBase(nn.Module):
         if compute in (torch.float16, torch.bfloat16):
             compute = torch.float32  # SIFT d2 reaches ~2.6e5: beyond float16's range
         enc = self._raw(x, mask, self.centers.to(compute))
-        v = enc.vlad
-        if self.pca_proj is not None:
-            v = (v - self.pca_mean.to(compute)) @ self.pca_proj.to(compute).T
-            v = v / v.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-            v = v * (~enc.empty).unsqueeze(-1).to(v.dtype)  # an empty image stays the zero vector
-        enc = enc._replace(vlad=v.to(self.centers.dtype))
+        enc = enc._replace(vlad=self.project(enc.vlad, enc.empty).to(self.centers.dtype))
         self.last = enc
         return enc
+
+    def project(self, v: torch.Tensor, empty: torch.Tensor | None = None) -> torch.Tensor:
+        """The fitted PCA (if any) of raw encodings ``v`` (B, K*D) -> (B, d), then L2; rows of
+        ``empty`` (B,) images (default: all-zero rows) stay zero. Without PCA ``v`` is returned.
+
+        :meth:`encode` ends with it, and the sweep projects its multi-variant encodings through it,
+        so both give the same vectors."""
+        if self.pca_proj is None:
+            return v
+        if empty is None:
+            empty = v.abs().sum(-1) == 0
+        compute = v.dtype if v.dtype in (torch.float32, torch.float64) else torch.float32
+        p = (v.to(compute) - self.pca_mean.to(compute)) @ self.pca_proj.to(compute).T
+        p = p / p.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        return p * (~empty).unsqueeze(-1).to(p.dtype)  # an empty image stays the zero vector
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """x (B, N, D) local descriptors, mask (B, N) bool (True = real) -> (B, K*D) or (B, d).
@@ -608,7 +619,13 @@ class _VLADBase(nn.Module):
         """
         self.pca_mean, self.pca_proj = None, None
         enc = self._raw(x, mask, self.centers.to(torch.float64 if self.centers.dtype == torch.float64 else torch.float32))
-        v = enc.vlad[~enc.empty]
+        return self.fit_pca_vectors(enc.vlad[~enc.empty], dim, whiten=whiten)
+
+    @torch.no_grad()
+    def fit_pca_vectors(self, v: torch.Tensor, dim: int, *, whiten: bool = True) -> torch.Tensor:
+        """:meth:`fit_pca` from raw encodings ``v`` (n, K*D) of training images (zero rows, images
+        without features, are left out). Returns the eigenvalues (dim,)."""
+        v = v[v.abs().sum(-1) > 0]
         mean, proj, evals = fit_pca(v, dim, whiten=whiten)
         total = float(((v.double() - v.double().mean(0)) ** 2).sum()) / max(v.shape[0] - 1, 1)
         self.pca_explained = float(evals.sum()) / total if total > 0 else float("nan")
@@ -746,6 +763,29 @@ def build_encoder(method: str, codebook: Codebook, **options: Any) -> _VLADBase:
     """An encoder by name (``"VLAD"``, ``"RNN-VLAD"``, ``"SSA-VLAD"``) with its keyword options."""
     check_choice(method, "method", list(ENCODERS))
     return ENCODERS[method](codebook, **options)
+
+
+def encoder_options(method: str, *, power: float | None = 0.5, intra: bool = False, mass: bool = False,
+                    rnn_r: int = 3, rnn_decay: float = 0.5, sigma_scale: float | None = None,
+                    radius: Literal["max"] | float = "max", no_sphere: Literal["drop", "nearest"] = "drop",
+                    ) -> dict[str, Any]:
+    """The :func:`build_encoder` options of ``method`` from one flat set of settings (a sweep's
+    encoder section): post-processing for all, ``r``/``decay`` for RNN-VLAD, and for SSA-VLAD the
+    ``"auto"`` sigma rule at ``sigma_scale`` times the median nearest-center distance. The one
+    place where a method name becomes its options.
+
+    >>> encoder_options("SSA-VLAD", sigma_scale=0.5)["sigma"]
+    'auto'
+    """
+    check_choice(method, "method", list(ENCODERS))
+    opts: dict[str, Any] = {"power": power, "intra": intra, "mass": mass}
+    if method == "RNN-VLAD":
+        opts |= {"r": rnn_r, "decay": rnn_decay}
+    elif method == "SSA-VLAD":
+        if sigma_scale is None:
+            raise ValueError("sigma_scale: SSA-VLAD needs a sigma scale")
+        opts |= {"sigma": "auto", "sigma_scale": float(sigma_scale), "radius": radius, "no_sphere": no_sphere}
+    return opts
 
 
 def save_encoder(path: Any, encoder: _VLADBase, method: str, options: dict[str, Any]) -> None:

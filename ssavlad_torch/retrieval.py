@@ -29,6 +29,7 @@ tolerance of a ground-truth correspondence (:func:`correct_by_frames`, for Corri
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal, Sequence
 
@@ -43,6 +44,7 @@ __all__ = [
     "correct_by_distance",
     "correct_by_frames",
     "recall_at_k",
+    "calibrate_fix_scale",
 ]
 
 
@@ -216,3 +218,37 @@ def recall_at_k(correct: torch.Tensor, ks: Sequence[int] = (1, 5)) -> dict[int, 
             raise ValueError(f"ks: {k} is outside 1..{correct.shape[1]} retrieved")
         out[int(k)] = float(correct[:, :k].any(1).double().mean()) if correct.shape[0] else float("nan")
     return out
+
+
+def calibrate_fix_scale(db: KeyframeDatabase, runs: Sequence[tuple[torch.Tensor, torch.Tensor]], *, k: int = 5,
+                        temperature: float = 0.02, sigma0: float = 0.5) -> float:
+    """The factor on the retrieval covariance of :meth:`KeyframeDatabase.localize` that makes the
+    fixes consistent, from calibration runs with known positions.
+
+    The median NIS of the fixes over the median of chi-square(2), ``2 ln 2`` (robust: the EKF's gate
+    handles the outliers), times the errors' integrated autocorrelation time
+    (:func:`~ssavlad_torch.wsn.correlation_time`, weighted by run length): correlated fixes carry
+    less information than their number.
+
+    Args:
+        db: the keyframe database (with poses).
+        runs: per calibration run, its query descriptors (Q, F) and true positions (Q, 2).
+        k, temperature, sigma0: as :meth:`KeyframeDatabase.localize`.
+
+    Returns:
+        The factor (>= 1e-3 times the autocorrelation time).
+    """
+    from .wsn import correlation_time
+
+    if not runs:
+        raise ValueError("calibrate_fix_scale: no calibration runs")
+    nis, taus = [], []
+    for vecs, true_xy in runs:
+        fix = db.localize(vecs, k=k, temperature=temperature, sigma0=sigma0)
+        ok = fix.valid
+        e = (fix.xy - torch.as_tensor(true_xy, dtype=fix.xy.dtype)[:, :2])[ok]
+        nis.append(torch.einsum("qi,qi->q", e, torch.linalg.solve(fix.cov[ok], e.unsqueeze(-1)).squeeze(-1)))
+        taus.append((correlation_time(e), len(e)))
+    med = float(torch.cat(nis).median()) / (2 * math.log(2))  # median of chi2(2) = 2 ln 2
+    tau = sum(t * m for t, m in taus) / sum(m for _, m in taus)
+    return max(med, 1e-3) * tau

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple, Sequence
 
 import torch
 
@@ -33,6 +33,7 @@ __all__ = [
     "centroid_localize",
     "fix_covariance",
     "correlation_time",
+    "calibrate_fix_covariance",
 ]
 
 
@@ -482,3 +483,26 @@ def correlation_time(errors: torch.Tensor, *, max_lag: int = 60, cutoff: float =
         tau += 2.0 * rho
     return tau
 
+
+
+def calibrate_fix_covariance(errors: Sequence[torch.Tensor]) -> tuple[torch.Tensor, dict[str, Any]]:
+    """The EKF's R for a fix source from its errors on calibration runs with known poses.
+
+    ``R = tau * cov``: the errors' covariance (pooled over the runs, :func:`fix_covariance`) times
+    their integrated autocorrelation time (:func:`correlation_time`, averaged over the runs
+    weighted by their length): n correlated fixes carry the information of n / tau independent ones.
+
+    Args:
+        errors: one (N_i, 2) tensor per calibration run of consecutive fix errors (fix minus the
+            point the filter compares it with), N_i >= 3.
+
+    Returns:
+        ``(R (2, 2), info)`` with info ``cov`` (2 x 2 list), ``bias`` (2,), ``tau_samples``, ``n``.
+    """
+    if not errors:
+        raise ValueError("calibrate_fix_covariance: no calibration errors")
+    taus = [(correlation_time(e), len(e)) for e in errors]
+    e = torch.cat([as_tensor(x, "errors").to(torch.float64) for x in errors])
+    cov, bias, n = fix_covariance(e, torch.zeros_like(e), torch.ones(len(e), dtype=torch.bool))
+    tau = sum(t * m for t, m in taus) / sum(m for _, m in taus)
+    return cov * tau, {"cov": cov.tolist(), "bias": bias.tolist(), "tau_samples": tau, "n": n}

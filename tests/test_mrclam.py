@@ -117,7 +117,7 @@ def test_defaults_yaml_matches_dataclass_defaults() -> None:
 def _rmse(setup, variant: str) -> tuple[float, float]:
     xy, truth, valid, res, _ = run_variant(setup, variant)
     err, ok = position_errors(xy, truth, valid)
-    return float(error_stats(err, ok, dim=None)["rmse"]), float(ok.double().mean())
+    return float(error_stats(err, ok, dim=None, ddof=1)["rmse"]), float(ok.double().mean())
 
 
 def test_real_data_ekf_range_bearing_all_robots_one_batched_call(setup6) -> None:
@@ -163,14 +163,15 @@ def test_metrics_against_numpy() -> None:
     tru[0, 3] = float("nan")
     err, ok = position_errors(est, tru, valid)
     assert not bool(ok[0, 3])
-    per = error_stats(err, ok, dim=-1)
+    per = error_stats(err, ok, dim=-1, ddof=1)
     for b in range(3):
         e = np.linalg.norm((est[b] - tru[b]).numpy(), axis=1)[ok[b].numpy()]
-        np.testing.assert_allclose([per["rmse"][b], per["mean"][b], per["median"][b], per["std"][b], per["max"][b]],
-                                   [np.sqrt(np.mean(e**2)), e.mean(), np.median(e), e.std(), e.max()])
+        np.testing.assert_allclose(
+            [per["rmse"][b], per["mean"][b], per["median"][b], per["std"][b], per["p95"][b], per["max"][b]],
+            [np.sqrt(np.mean(e**2)), e.mean(), np.median(e), e.std(ddof=1), np.quantile(e, 0.95), e.max()])
         assert int(per["n"][b]) == len(e)
-    pooled = error_stats(err, ok, dim=None)
+    pooled = error_stats(err, ok, dim=None, ddof=1)
     e = err[ok].numpy()
     np.testing.assert_allclose(float(pooled["rmse"]), np.sqrt(np.mean(e**2)))
-    empty = error_stats(torch.zeros(2, 4), torch.zeros(2, 4, dtype=torch.bool))
+    empty = error_stats(torch.zeros(2, 4), torch.zeros(2, 4, dtype=torch.bool), ddof=1)
     assert bool(torch.isnan(empty["rmse"]).all()) and empty["n"].tolist() == [0, 0]

@@ -11,7 +11,7 @@ import pytest
 import yaml
 
 from ssavlad_torch.cli import main as cli_main
-from ssavlad_torch.evaluation.config import apply_overrides, load_sweep_config, sweep_config_from_dict
+from ssavlad_torch.evaluation.sweep_config import apply_overrides, load_sweep_config, sweep_config_from_dict
 from ssavlad_torch.evaluation.results import COLUMNS, Row, read_rows, write_rows
 from ssavlad_torch.evaluation.sweep import SCENARIOS
 

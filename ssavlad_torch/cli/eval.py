@@ -10,13 +10,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, help="sweep YAML (see configs/quick.yaml)")
     p.add_argument("--out", required=True, help="run folder: results.csv, table1.md, fig1-4.png, manifest.json")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config value, e.g. --set filter.wsn_bias_share=1.0 (repeatable; YAML values)")
+                   help="override a config value, e.g. --set filter.wsn.bias.share=1.0 (repeatable; YAML values)")
     p.add_argument("--force", action="store_true", help="recompute every unit instead of resuming")
     p.add_argument("--no-progress", action="store_true")
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..evaluation.config import load_sweep_config
+    from ..evaluation.sweep_config import load_sweep_config
     from ..evaluation.sweep import run_sweep
 
     cfg = load_sweep_config(args.config, overrides=args.overrides)

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from .._checks import as_tensor
 
-__all__ = ["position_errors", "error_stats", "STAT_NAMES"]
+__all__ = ["position_errors", "error_stats", "stat_values", "STAT_NAMES"]
 
-STAT_NAMES = ("rmse", "mean", "median", "std", "max", "n")
+STAT_NAMES = ("rmse", "mean", "median", "std", "p95", "max", "n")
 
 
 def position_errors(est_xy: torch.Tensor, true_xy: torch.Tensor, valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -36,18 +37,29 @@ def position_errors(est_xy: torch.Tensor, true_xy: torch.Tensor, valid: torch.Te
     return torch.where(ok, err, torch.full_like(err, float("nan"))), ok
 
 
-def error_stats(err: torch.Tensor, valid: torch.Tensor, dim: int | None = -1) -> dict[str, torch.Tensor]:
-    """RMSE, mean, median, std (population), max and count of ``err`` over the valid samples.
+def error_stats(err: torch.Tensor, valid: torch.Tensor | None = None, dim: int | None = -1, *,
+                ddof: int) -> dict[str, torch.Tensor]:
+    """RMSE, mean, median, std, 95th percentile, max and count of ``err`` over the valid samples:
+    the one statistics function behind every table.
 
     Args:
-        err: (...) errors; valid: (...) bool.
+        err: (...) errors (NaN / inf samples are left out); valid: (...) bool (None: all).
         dim: the sample dimension reduced (None: all samples pooled).
+        ddof: the std's delta degrees of freedom, explicit: 1 (sample std) in every table of this
+            project; with a single sample the std is 0.
 
     Returns:
-        A dict of tensors with the reduced shape (NaN where there are no samples).
+        A dict of tensors with the reduced shape (NaN where there are no samples; ``n`` counts).
+
+    >>> s = error_stats(torch.tensor([1.0, 2.0, 3.0, float("nan")]), dim=None, ddof=1)
+    >>> [round(float(s[k]), 4) for k in ("mean", "std", "rmse", "median", "max")], int(s["n"])
+    ([2.0, 1.0, 2.1602, 2.0, 3.0], 3)
     """
     err = as_tensor(err, "err")
-    valid = as_tensor(valid, "valid", device=err.device).bool() & torch.isfinite(err)
+    if not err.is_floating_point():
+        err = err.to(torch.float64)
+    finite = torch.isfinite(err)
+    valid = finite if valid is None else as_tensor(valid, "valid", device=err.device).bool() & finite
     if dim is None:
         err, valid, dim = err.reshape(-1), valid.reshape(-1), -1
     d = dim
@@ -57,17 +69,24 @@ def error_stats(err: torch.Tensor, valid: torch.Tensor, dim: int | None = -1) ->
     safe = nf.clamp_min(1)
     mean = e.sum(d) / safe
     rmse = torch.sqrt((e * e).sum(d) / safe)
-    var = (torch.where(valid, (err - mean.unsqueeze(d)) ** 2, torch.zeros_like(err))).sum(d) / safe
-    mx = torch.where(valid, err, torch.full_like(err, -float("inf"))).amax(d)
-    median = torch.nanquantile(torch.where(valid, err, torch.full_like(err, float("nan"))), 0.5, dim=d) \
-        if err.shape[d] > 0 else torch.full_like(mean, float("nan"))
+    ss = (torch.where(valid, (err - mean.unsqueeze(d)) ** 2, torch.zeros_like(err))).sum(d)
+    std = torch.where(nf > ddof, torch.sqrt(ss / (nf - ddof).clamp_min(1)), torch.zeros_like(mean))
+    mx = torch.where(valid, err, torch.full_like(err, -float("inf"))).amax(d) if err.shape[d] > 0 else mean
+    masked = torch.where(valid, err, torch.full_like(err, float("nan")))
+    if err.shape[d] > 0:
+        median = torch.nanquantile(masked, 0.5, dim=d)
+        p95 = torch.nanquantile(masked, 0.95, dim=d)
+    else:
+        median = p95 = torch.full_like(mean, float("nan"))
     nan = torch.full_like(mean, float("nan"))
     empty = n == 0
-    return {
-        "rmse": torch.where(empty, nan, rmse),
-        "mean": torch.where(empty, nan, mean),
-        "median": torch.where(empty, nan, median),
-        "std": torch.where(empty, nan, torch.sqrt(var)),
-        "max": torch.where(empty, nan, mx),
-        "n": n,
-    }
+    pick = lambda v: torch.where(empty, nan, v)  # noqa: E731
+    return {"rmse": pick(rmse), "mean": pick(mean), "median": pick(median), "std": pick(std), "p95": pick(p95),
+            "max": pick(mx), "n": n}
+
+
+def stat_values(err: np.ndarray | torch.Tensor, prefix: str, *, ddof: int = 1) -> dict[str, float]:
+    """:func:`error_stats` of all samples as the tidy rows' metrics: ``{prefix}_mean``, ``_std``,
+    ``_max``, ``_rmse``, ``_median``, ``_p95`` (NaN without samples) and ``_n``."""
+    s = error_stats(torch.as_tensor(np.asarray(err, dtype=np.float64)), dim=None, ddof=ddof)
+    return {f"{prefix}_{k}": float(s[k]) for k in ("mean", "std", "max", "rmse", "median", "p95", "n")}

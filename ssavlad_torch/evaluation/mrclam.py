@@ -332,9 +332,9 @@ def evaluate_mrclam(
         t0 = time.perf_counter()
         xy, truth, valid, res, coverage = run_variant(setup, v, compile=compile, progress=progress)
         err, ok = position_errors(xy, truth, valid)
-        per = error_stats(err, ok, dim=-1)
+        per = error_stats(err, ok, dim=-1, ddof=1)
         entry: dict[str, Any] = {
-            "overall": _stats_dict(error_stats(err, ok, dim=None), None),
+            "overall": _stats_dict(error_stats(err, ok, dim=None, ddof=1), None),
             "per_robot": {n: _stats_dict(per, b) for b, n in enumerate(names)},
             "seconds": round(time.perf_counter() - t0, 3),
         }

@@ -18,8 +18,6 @@ __all__ = ["write_report", "FUSED_LABEL"]
 
 SCENARIO_LABEL = {
     "fused": "nominal (vision + WSN)",
-    "vision-off": "vision off",
-    "wsn-off": "WSN off",
     "vision-silent": "vision silent after half the run",
     "wsn-silent": "WSN silent after half the run",
     "outliers": "outlier fixes in both sources",
@@ -41,11 +39,17 @@ def _deg(mean: float, sd: float, n: int) -> str:
     return f"{d(mean):.2f} ± {d(sd):.2f}" if n > 1 else f"{d(mean):.2f}"
 
 
+def _full(rows: Sequence[Row], K: int) -> int:
+    """The descriptor dimension without PCA at codebook size K (K x D, D from the codebook): the
+    largest dimension among the rows of that K (PCA dimensions are smaller)."""
+    return max((x.dim for x in rows if x.K == K), default=0)
+
+
 def _pick(rows: Sequence[Row], method: str, scenario: str, K: int, sigma: float | None, metric: str) -> tuple[float, float, int]:
     if method in BASELINES or method == "dead-reckoning":
         return seed_stats(select(rows, method=method, metric=metric))
     return seed_stats(select(rows, method=method, scenario=scenario, K=K, sigma=sigma, metric=metric,
-                             dim=K * 128))
+                             dim=_full(rows, K)))
 
 
 def _sigma_of(method: str, table_sigma: float) -> float | None:
@@ -56,7 +60,7 @@ def _table1_world(rows: Sequence[Row], dataset: str, methods: list[str], K: int,
     r = select(rows, dataset=dataset)
     seeds = sorted({x.seed for x in r})
     lines = [
-        f"### {dataset}: K = {K} (dimension {K * 128}), SSA-VLAD sigma = {sig:g} x median nearest-center distance",
+        f"### {dataset}: K = {K} (dimension {_full(r, K)}), SSA-VLAD sigma = {sig:g} x median nearest-center distance",
         "",
         f"Mean ± standard deviation over {len(seeds)} seed(s) {seeds}; errors pooled over the query traversals.",
         "",
@@ -145,7 +149,7 @@ def _fusion_summary(rows: Sequence[Row], worlds: list[str], methods: list[str], 
 
 
 def _seed_values(r: Sequence[Row], method: str, K: int, sigma: float | None, metric: str) -> list[float]:
-    sel = select(r, method=method, scenario="fused", K=K, dim=K * 128, sigma=sigma, metric=metric)
+    sel = select(r, method=method, scenario="fused", K=K, dim=_full(r, K), sigma=sigma, metric=metric)
     return [x.value for x in sorted(sel, key=lambda x: x.seed)]
 
 
@@ -193,7 +197,7 @@ def _plot_vs_dim(rows: Sequence[Row], dataset: str, methods: list[str], sig: flo
         if not math.isnan(mean):
             ax.axhline(100 * mean, ls=style, color="gray", label=b)
     _log_axis(ax, all_dims or [1], base=2)
-    ax.set_xlabel("descriptor dimension (K x 128, or PCA)")
+    ax.set_xlabel("descriptor dimension (K x D, or PCA)")
     ax.set_ylabel(ylabel)
     ax.set_title(dataset)
     ax.grid(alpha=0.3)
@@ -241,13 +245,14 @@ def _plot_sigma(rows: Sequence[Row], dataset: str, metric: str, ylabel: str, pat
         return False
     fig, ax = _figure()
     for K in sorted({x.K for x in ssa}):
-        sel = [x for x in ssa if x.K == K and x.dim == K * 128]
+        full = _full(r, K)
+        sel = [x for x in ssa if x.K == K and x.dim == full]
         sig = sorted({x.sigma for x in sel})
         st = [seed_stats([x for x in sel if x.sigma == s]) for s in sig]
         line = ax.errorbar(sig, [scale * s[0] for s in st], yerr=[scale * s[1] for s in st], marker="o", capsize=3,
                            label=f"SSA-VLAD K={K}")
         for m, style in (("VLAD", "--"), ("RNN-VLAD", ":")):
-            ref = seed_stats([x for x in r if x.method == m and x.K == K and x.dim == K * 128
+            ref = seed_stats([x for x in r if x.method == m and x.K == K and x.dim == full
                               and x.scenario in ("fused", "retrieval")])[0]
             if not math.isnan(ref):
                 ax.axhline(scale * ref, ls=style, color=line[0].get_color(), alpha=0.6, label=f"{m} K={K}")
@@ -284,7 +289,7 @@ def _table_corridor(rows: Sequence[Row], dataset: str, methods: list[str], sig: 
     lines = [f"### {dataset}: retrieval (recall@k against the frame correspondences), mean ± sd over seeds",
              "", "| Method | K | R@1 | R@5 | mean frame error |", "|---|---|---|---|---|"]
     for K in sorted({x.K for x in r}):
-        at = lambda m, s, metric: seed_stats(select(r, method=m, K=K, dim=K * 128, sigma=s, metric=metric))  # noqa: E731
+        at = lambda m, s, metric: seed_stats(select(r, method=m, K=K, dim=_full(r, K), sigma=s, metric=metric))  # noqa: E731
         for m in methods:
             show: list[float | None] = [None]
             if m == "SSA-VLAD":

@@ -16,11 +16,12 @@ import torch
 from .._io import stable_hash
 from ..codebook import Codebook, CodebookFileError, train_codebook
 from ..datasets.types import Dataset, Frames
-from ..encoders import Hard, Ranked, Sphere, encode_multi, fit_pca
+from ..encoders import _VLADBase, build_encoder, encode_multi, encoder_options
 from ..features import FeatureCache, FeatureSet, SIFTConfig, extract_folder, pad_descriptors
-from .config import CodebookSpec, EncoderSpec
+from .sweep_config import CodebookSpec, EncoderSpec
 
-__all__ = ["Variant", "ImageSet", "load_features", "cached_codebook", "encode_variants", "project_pca"]
+__all__ = ["Variant", "ImageSet", "load_features", "cached_codebook", "variant_encoders", "encode_variants",
+           "project_pca"]
 
 log = logging.getLogger(__name__)
 
@@ -111,53 +112,48 @@ def cached_codebook(
     return cb
 
 
+def variant_encoders(codebook: Codebook, variants: list[Variant], spec: EncoderSpec) -> list[_VLADBase]:
+    """The public ``nn.Module`` encoder of every variant (:func:`~ssavlad_torch.encoders.build_encoder`)."""
+    common = {"power": spec.power, "intra": spec.intra, "mass": spec.mass, "rnn_r": spec.rnn_r,
+              "rnn_decay": spec.rnn_decay, "radius": spec.radius, "no_sphere": spec.no_sphere}
+    return [build_encoder(v.method, codebook, **encoder_options(v.method, sigma_scale=v.sigma, **common))
+            for v in variants]
+
+
 def encode_variants(
-    codebook: Codebook, sets: dict[str, ImageSet], variants: list[Variant], spec: EncoderSpec, *, bucket: int = 32
-) -> dict[Variant, dict[str, torch.Tensor]]:
-    """Encode every image set with every variant; the distances to the K centers are computed once
-    per chunk for all variants (each SSA-VLAD sigma only reweights).
+    encoders: list[_VLADBase], sets: dict[str, ImageSet], *, bucket: int = 32
+) -> list[dict[str, torch.Tensor]]:
+    """Encode every image set with every encoder, their assignment rules applied to ONE distance
+    pass per chunk (each SSA-VLAD sigma only reweights): the same vectors as each encoder's
+    ``forward`` (without PCA), at a fraction of the cost.
 
     Returns:
-        variant -> set name -> (B, K*D) float32 descriptors (zero rows for images without features).
+        per encoder, set name -> (B, K*D) descriptors (zero rows for images without features).
     """
-    med = float(codebook.stats["nn_dist_median"])
-    radii = codebook.radius(spec.radius if spec.radius == "max" else float(spec.radius))
-    rules = []
-    for v in variants:
-        if v.method == "VLAD":
-            rules.append(Hard())
-        elif v.method == "RNN-VLAD":
-            rules.append(Ranked(spec.rnn_r, spec.rnn_decay))
-        else:
-            rules.append(Sphere(radii, float(v.sigma) * med, spec.no_sphere))
-    out: dict[Variant, dict[str, torch.Tensor]] = {v: {} for v in variants}
-    centers = codebook.centers.float()
+    first = encoders[0]
+    rules = [e.assignment() for e in encoders]
+    norm = first.norm_kwargs()
+    if any(e.norm_kwargs() != norm or not torch.equal(e.centers, first.centers) for e in encoders):
+        raise ValueError("encode_variants: the encoders must share their codebook and post-processing")
+    out: list[dict[str, torch.Tensor]] = [{} for _ in encoders]
     for name, s in sets.items():
         # Images differ a lot in keypoint count: encode them in groups of similar counts, each
         # padded to its own longest, instead of padding all to the global longest.
-        res = {v: torch.zeros(len(s.frames), codebook.K * codebook.D) for v in variants}
+        res = [first.centers.new_zeros(len(s.frames), first.K * first.D) for _ in encoders]
         for idx, x, mask in s.buckets(bucket):
-            if x.shape[-1] != codebook.D:
-                raise ValueError(f"{name}: descriptors have D={x.shape[-1]}, the codebook D={codebook.D}")
-            encs = encode_multi(x, mask, centers, rules, power=spec.power, intra=spec.intra, mass=spec.mass, l2=True)
-            for v, e in zip(variants, encs):
-                res[v][idx] = e.vlad
-        for v in variants:
-            out[v][name] = res[v]
+            if x.shape[-1] != first.D:
+                raise ValueError(f"{name}: descriptors have D={x.shape[-1]}, the codebook D={first.D}")
+            for r, e in zip(res, encode_multi(x, mask, first.centers, rules, **norm)):
+                r[idx] = e.vlad
+        for o, r in zip(out, res):
+            o[name] = r
     return out
 
 
-def project_pca(
-    vectors: dict[str, torch.Tensor], train_names: list[str], dim: int, *, whiten: bool = True
-) -> dict[str, torch.Tensor]:
-    """Fit PCA (whitened) on the training sets' vectors and project every set to ``dim``, then L2;
-    zero rows (images without features) stay zero."""
-    train = torch.cat([vectors[n] for n in train_names])
-    train = train[train.abs().sum(1) > 0]
-    mean, proj, _ = fit_pca(train.double(), dim, whiten=whiten)
-    out = {}
-    for name, v in vectors.items():
-        p = (v.double() - mean) @ proj.T
-        p = p / p.norm(dim=1, keepdim=True).clamp_min(1e-12)
-        out[name] = (p * (v.abs().sum(1, keepdim=True) > 0)).float()
-    return out
+def project_pca(encoder: _VLADBase, vectors: dict[str, torch.Tensor], train_names: list[str], dim: int, *,
+                whiten: bool = True) -> dict[str, torch.Tensor]:
+    """Fit ``encoder``'s PCA (:meth:`~ssavlad_torch.encoders.VLAD.fit_pca_vectors`) on the training
+    sets' raw vectors and project every set through it (:meth:`~ssavlad_torch.encoders.VLAD.project`);
+    zero rows (images without features) stay zero. The encoder keeps the fitted PCA."""
+    encoder.fit_pca_vectors(torch.cat([vectors[n] for n in train_names]), dim, whiten=whiten)
+    return {name: encoder.project(v) for name, v in vectors.items()}

@@ -9,15 +9,13 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import types
-import typing
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import torch
 
-from ..config import load_yaml
+from ..config import from_dict, load_yaml
 from ..datasets.types import PointSet
 from .conditions import Condition
 from .floorplan import Floorplan, FloorplanConfig, build_floorplan
@@ -83,64 +81,10 @@ def _plain(o: Any) -> Any:
     return o
 
 
-def _convert(tp: Any, value: Any, path: str) -> Any:
-    """Convert a YAML value to the annotated type ``tp``, naming ``path`` in errors."""
-    origin = typing.get_origin(tp)
-    if dataclasses.is_dataclass(tp):
-        return _build(tp, value, path)
-    if origin is tuple:
-        args = typing.get_args(tp)
-        if not isinstance(value, (list, tuple)):
-            raise ValueError(f"{path}: expected a list, got {type(value).__name__} {value!r}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_convert(args[0], v, f"{path}[{i}]") for i, v in enumerate(value))
-        if len(value) != len(args):
-            raise ValueError(f"{path}: expected {len(args)} values, got {len(value)}: {value!r}")
-        return tuple(_convert(a, v, f"{path}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
-    if origin in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
-        return None if value is None else _convert(args[0], value, path)
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ValueError(f"{path}: expected true or false, got {value!r}")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ValueError(f"{path}: expected an integer, got {value!r}")
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ValueError(f"{path}: expected a number, got {value!r}")
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise ValueError(f"{path}: expected a string, got {value!r}")
-        return value
-    raise TypeError(f"{path}: unsupported config type {tp!r}")
-
-
-def _build(cls: type, data: Any, path: str) -> Any:
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise ValueError(f"{path or 'config'}: expected a mapping, got {type(data).__name__} {data!r}")
-    hints = typing.get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls)]
-    unknown = [k for k in data if k not in names]
-    if unknown:
-        where = f"{path}." if path else ""
-        raise ValueError(f"{where}{unknown[0]}: unknown key; allowed in {path or 'the top level'}: {names}")
-    kwargs = {k: _convert(hints[k], v, f"{path}.{k}" if path else k) for k, v in data.items()}
-    try:
-        return cls(**kwargs)
-    except TypeError as e:  # a required key is missing
-        raise ValueError(f"{path or 'config'}: {e}") from None
-
-
 def world_config_from_dict(data: dict[str, Any]) -> WorldConfig:
     """Build a :class:`WorldConfig` from a nested dict (a parsed YAML file); missing keys take the
     defaults, unknown keys raise naming their path."""
-    return _build(WorldConfig, data, "")
+    return from_dict(WorldConfig, data)
 
 
 def load_world_config(path: str | os.PathLike, *, seed: int | None = None) -> WorldConfig:

@@ -1,0 +1,86 @@
+"""Sweep, kind ``corridor``: real images without poses (Corridor, via VPR-Bench). One unit per
+(K, seed): a codebook, every method and sigma encoded through the public encoders, retrieval of
+each query against the database traversal: recall@1/@5 against the frame correspondences, and the
+frame error of the top match. No filter rows.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from .._io import stable_hash
+from ..datasets.types import Dataset
+from ..retrieval import KeyframeDatabase, correct_by_frames, recall_at_k
+from .kind_world_vision import full_dim, variants
+from .parts import Part, Unit
+from .results import Row
+from .sweep_config import DatasetSpec, SweepConfig
+from .vision import cached_codebook, encode_variants, load_features, variant_encoders
+
+__all__ = ["CorridorRunner"]
+
+
+class CorridorRunner:
+    """The units of one Corridor-like dataset (frames with ``db`` / ``query`` traversals and
+    correspondences)."""
+
+    def __init__(self, spec: DatasetSpec, ds: Dataset, cfg: SweepConfig, cache: Path, timer: Any,
+                 progress: bool, unit_config: dict) -> None:
+        self.spec, self.ds, self.cfg, self.cache, self.timer = spec, ds, cfg, cache, timer
+        t0 = time.perf_counter()
+        self.sets = load_features(ds, cfg.sift, cache_dir=cache, workers=cfg.workers, progress=progress)
+        timer.add("features (SIFT)", t0)
+        self.train_on = spec.train_on or cfg.codebook.train_on
+        train = [d for s in self.sets.values() for d, tr in zip(s.features.descriptors, s.frames.traversal)
+                 if tr in self.train_on]
+        if not train:
+            raise ValueError(f"{spec.name}: no frames of traversal(s) {self.train_on} to train the codebook on "
+                             f"(set train_on in the dataset entry)")
+        self.train = np.concatenate(train)
+        self.descriptor_dim = int(self.train.shape[1])
+        self.fingerprint = stable_hash(ds.name, [(n, s.features.files_hash()) for n, s in self.sets.items()])
+        self.calibration: dict = {}
+        self._units = [Unit.make(spec.name, f"K{K}_seed{sd}", self.fingerprint, unit_config, K, sd, self.train_on,
+                                 K=K, seed=sd) for K in cfg.ks for sd in cfg.seeds]
+
+    def units(self) -> list[Unit]:
+        return list(self._units)
+
+    def run(self, pending: list[Unit]) -> Iterator[tuple[Unit, Part]]:
+        for u in pending:
+            t0 = time.perf_counter()
+            rows = self._unit(u.K, u.seed)
+            self.timer.add("corridor", t0)
+            yield u, (rows, {})
+
+    def _unit(self, K: int, seed: int) -> list[Row]:
+        cfg, sets, name = self.cfg, self.sets, self.spec.name
+        cb = cached_codebook(self.train, K, seed, cfg.codebook, cache_dir=self.cache,
+                             key={"dataset": self.fingerprint, "train_on": self.train_on, "sift": cfg.sift.as_dict()},
+                             feature_type=cfg.sift.feature_type)
+        db = next(n for n, s in sets.items() if "db" in set(s.frames.traversal))
+        q = next(n for n, s in sets.items() if "query" in set(s.frames.traversal))
+        vs = variants(cfg)
+        vecs = encode_variants(variant_encoders(cb, vs, cfg.encoder), {db: sets[db], q: sets[q]})
+        rows = []
+        kmax = max(5, cfg.retrieval.k)
+        dim = full_dim(K, cb.D)
+        for v, vv in zip(vs, vecs):
+            _, idx = KeyframeDatabase(vv[db], backend=cfg.retrieval.backend).search(vv[q], kmax)
+            correct = correct_by_frames(idx, self.ds.correspondences, cfg.retrieval.frame_tolerance)
+            sig = math.nan if v.sigma is None else v.sigma
+            for kk, val in recall_at_k(correct, (1, 5)).items():
+                rows.append(Row(name, v.method, "retrieval", K, dim, sig, seed, f"recall@{kk}", val))
+            # frame error of the top match: frames between it and the nearest correct reference frame
+            ferr = [min(abs(int(idx[i, 0]) - r) for r in refs) for i, refs in enumerate(self.ds.correspondences)
+                    if refs]
+            rows.append(Row(name, v.method, "retrieval", K, dim, sig, seed, "frame_err_mean", float(np.mean(ferr))))
+        return rows
+
+    def collect(self, parts: dict[Unit, Part]) -> tuple[list[Row], dict[str, np.ndarray]]:
+        return [r for u in self._units for r in parts[u][0]], {}

@@ -1,0 +1,59 @@
+"""Sweep, kind ``mrclam``: a real robot log without images (UTIAS MRCLAM): one unit running the
+EKF / WSN-centroid variants of :mod:`ssavlad_torch.evaluation.mrclam` with their defaults; the
+vision rows are N/A.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Any, Iterator
+
+import numpy as np
+
+from .. import __version__
+from .mrclam import MrclamConfig, evaluate_mrclam
+from .parts import Part, Unit
+from .results import Row
+from .sweep_config import DatasetSpec, SweepConfig
+
+__all__ = ["MrclamRunner", "VARIANT_LABELS"]
+
+VARIANT_LABELS = {
+    "dead_reckoning": "dead-reckoning", "ekf_range_bearing": "EKF range-bearing (landmarks)",
+    "centroid": "WSN centroid alone", "ekf_centroid": "WSN-only (EKF + centroid)",
+    "ekf_both": "EKF range-bearing + centroid", "centroid_range_gated": "WSN centroid alone, range-gated",
+    "ekf_centroid_range_gated": "WSN-only, range-gated", "ekf_both_range_gated": "EKF both, range-gated",
+}
+
+
+class MrclamRunner:
+    """The one unit of an MRCLAM dataset."""
+
+    def __init__(self, spec: DatasetSpec, ds: Any, cfg: SweepConfig, cache: Any, timer: Any, progress: bool,
+                 unit_config: dict) -> None:
+        self.spec, self.cfg, self.timer, self.progress = spec, cfg, timer, progress
+        self.calibration: dict = {}
+        self.descriptor_dim = 0
+        self.unit = Unit.make(spec.name, "mrclam", dataclasses.asdict(spec), cfg.seeds[0], __version__)
+
+    def units(self) -> list[Unit]:
+        return [self.unit]
+
+    def run(self, pending: list[Unit]) -> Iterator[tuple[Unit, Part]]:
+        if not pending:
+            return
+        t0 = time.perf_counter()
+        res = evaluate_mrclam(self.spec.path, MrclamConfig(), progress=self.progress)
+        rows = []
+        for v, entry in res["variants"].items():
+            for k, val in entry["overall"].items():
+                if k != "n":
+                    rows.append(Row(self.spec.name, VARIANT_LABELS.get(v, v), "-", 0, 0, math.nan, self.cfg.seeds[0],
+                                    f"pos_{k}", float(val)))
+        self.timer.add("mrclam", t0)
+        yield self.unit, (rows, {})
+
+    def collect(self, parts: dict[Unit, Part]) -> tuple[list[Row], dict[str, np.ndarray]]:
+        return list(parts[self.unit][0]), {}

@@ -1,0 +1,291 @@
+"""The evaluation sweep's config: nested dataclasses read by the one loader of :mod:`ssavlad_torch.config`.
+
+A config names datasets, encoder methods, codebook sizes K and/or PCA dimensions (the paper's
+"dimension length" axis), SSA-VLAD sigma scales (multiples of the codebook's median
+nearest-center distance), seeds, and the filter and robustness settings. See
+``configs/quick.yaml`` for a commented example; every key other than ``name`` and ``datasets`` has
+a default. Unknown keys and wrong types are errors naming the key's full path; relative paths
+resolve against the config file's folder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from ..config import ConfigError, ConfigPath, load_config
+from ..features import SIFTConfig
+
+__all__ = [
+    "DatasetSpec",
+    "CodebookSpec",
+    "EncoderSpec",
+    "RetrievalSpec",
+    "FilterSpec",
+    "RobustnessSpec",
+    "ReportSpec",
+    "SweepConfig",
+    "load_sweep_config",
+    "sweep_config_from_dict",
+    "METHODS",
+    "KINDS",
+]
+
+METHODS = ("VLAD", "RNN-VLAD", "SSA-VLAD")
+KINDS = ("world", "format", "corridor", "mrclam")
+
+
+@dataclass
+class DatasetSpec:
+    """One dataset of the sweep.
+
+    kind: ``world`` (generated from the world ``config`` into the run folder, or reused when already
+    there), ``format`` (a dataset folder in the project's format at ``path``), ``corridor`` (retrieval
+    only: recall@k against frame correspondences) or ``mrclam`` (no images: odometry, landmark
+    sightings and the WSN centroid from sightings; vision rows are N/A). ``train_on`` overrides
+    ``codebook.train_on`` for this dataset (Corridor has no ``train`` traversal).
+    """
+
+    name: str
+    kind: Literal["world", "format", "corridor", "mrclam"]
+    config: ConfigPath | None = None
+    path: ConfigPath | None = None
+    seed: int | None = None
+    train_on: list[str] | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind == "world" and not self.config:
+            raise ValueError(f"{self.name}: kind 'world' needs 'config' (a world YAML)")
+        if self.kind != "world" and not self.path:
+            raise ValueError(f"{self.name}: kind {self.kind!r} needs 'path'")
+
+
+@dataclass
+class CodebookSpec:
+    """k-means settings. ``train_on``: the traversals whose descriptors train the vocabulary
+    (unsupervised: no labels are used)."""
+
+    train_on: list[str] = field(default_factory=lambda: ["train"])
+    backend: Literal["torch", "faiss"] = "torch"
+    n_iter: int = 50
+    tol: float = 1e-4
+
+
+@dataclass
+class EncoderSpec:
+    """Encoder options shared by every method (see :mod:`ssavlad_torch.encoders`)."""
+
+    power: float | None = 0.5
+    intra: bool = False
+    mass: bool = False
+    rnn_r: int = 3
+    rnn_decay: float = 0.5
+    radius: Literal["max"] | float = "max"
+    no_sphere: Literal["drop", "nearest"] = "drop"
+    pca_whiten: bool = True
+
+
+@dataclass
+class RetrievalSpec:
+    """Retrieval and the vision fix (:meth:`~ssavlad_torch.retrieval.KeyframeDatabase.localize`)."""
+
+    k: int = 5
+    temperature: float = 0.02
+    sigma0: float = 0.5
+    backend: Literal["exact", "faiss"] = "exact"
+    thresholds: list[float] = field(default_factory=lambda: [0.5, 2.0])
+    frame_tolerance: int = 0
+
+
+@dataclass
+class InitSpec:
+    """Initial pose uncertainty (the pose itself is the ground truth at the grid start)."""
+
+    sigma_xy: float = 0.1      # m
+    sigma_theta: float = 0.05  # rad
+
+
+@dataclass
+class MotionSpec:
+    """Motion noise: the dataset's Eq. 19 constants (``meta.noise.odometry.eq19``) times
+    ``noise_scale`` (a filter is usually tuned a little pessimistic), or explicit ``noise`` values
+    (keyword arguments of :class:`~ssavlad_torch.motion.DiffDrive`)."""
+
+    noise_scale: float = 4.0
+    noise: dict[str, float] | None = None
+
+
+@dataclass
+class VisionFilterSpec:
+    """The vision fix in the filter: its retrieval covariance times ``r_scale``, or, when null,
+    times a factor calibrated per encoder on the dataset's calibration traversals (``cal``: held
+    out, with ground truth; :func:`~ssavlad_torch.retrieval.calibrate_fix_scale`)."""
+
+    r_scale: float | None = None
+    gate: float | None = 0.999
+
+
+@dataclass
+class BiasSpec:
+    """The centroid's time-correlated error as a Gauss-Markov bias state
+    (:class:`~ssavlad_torch.fusion.GaussMarkov`): variance ``share`` times the fixes' error
+    variance, correlation time ``tau`` seconds; R is then ``white`` times the error covariance (not
+    inflated). ``share: null`` (default): off, white noise with an inflated R."""
+
+    share: float | None = None
+    white: float = 1.0
+    tau: float = 16.0
+
+    def __post_init__(self) -> None:
+        for key in ("share", "white", "tau"):
+            v = getattr(self, key)
+            if v is not None and not 0 < v < math.inf:
+                raise ValueError(f"{key}: expected a positive number, got {v!r}")
+
+
+@dataclass
+class WsnFilterSpec:
+    """The WSN centroid fix (Eq. 7) in the filter, fed at ``rate_hz``.
+
+    Connectivity: an anchor is connected when heard at least ``threshold`` times in the last
+    ``window`` seconds. R: ``sigma^2 I`` if set, else calibrated on the calibration traversals (or
+    the database traversal): the fixes' error covariance times their integrated autocorrelation
+    time (:func:`~ssavlad_torch.wsn.calibrate_fix_covariance`). ``window_offset``: compare each
+    centroid with where the robot was half a window before it, from odometry (the beacons it counts
+    were heard over the window), not with the current position, which a moving robot has left
+    behind by about ``v window / 2``.
+    """
+
+    window: float = 2.0
+    threshold: int = 2
+    min_anchors: int = 1
+    weighting: Literal["none", "count", "rssi"] = "rssi"
+    rate_hz: float = 1.0
+    window_offset: bool = True
+    sigma: float | None = None
+    gate: float | None = 0.999
+    bias: BiasSpec = field(default_factory=BiasSpec)
+
+
+@dataclass
+class LandmarkFilterSpec:
+    """Range-bearing landmark sightings in EKF-SLAM (landmarks unknown, initialised on first
+    sighting)."""
+
+    enabled: bool = True
+    sigma_range: float = 0.1     # m
+    sigma_bearing: float = 0.03  # rad
+    gate: float | None = 0.999
+
+
+@dataclass
+class FilterSpec:
+    """EKF settings for the synthetic worlds, one section per source.
+
+    ``adaptive_window`` switches on innovation-based R scaling
+    (:class:`~ssavlad_torch.fusion.AdaptiveNoise`) for the vision and WSN fixes;
+    ``reacquire_after`` the heading-loss re-acquisition (:class:`~ssavlad_torch.fusion.Reacquire`);
+    ``max_batch`` is the most trajectories one batched filter run holds (the sweep groups its units).
+    See docs/fusion.md for what each model gives.
+    """
+
+    dt: float = 0.1
+    init: InitSpec = field(default_factory=InitSpec)
+    motion: MotionSpec = field(default_factory=MotionSpec)
+    vision: VisionFilterSpec = field(default_factory=VisionFilterSpec)
+    wsn: WsnFilterSpec = field(default_factory=WsnFilterSpec)
+    landmarks: LandmarkFilterSpec = field(default_factory=LandmarkFilterSpec)
+    adaptive_window: int | None = None
+    reacquire_after: int | None = 5
+    max_batch: int = 2048
+
+
+@dataclass
+class RobustnessSpec:
+    """Scenarios run for every fused method besides the nominal one: a source switched off for the
+    whole run, a source going silent half way, and a fraction of outlier fixes in both sources."""
+
+    enabled: bool = True
+    outlier_rate: float = 0.2
+    outlier_std: float = 5.0
+    silent_after: float = 0.5
+
+
+@dataclass
+class ReportSpec:
+    """Which point of the sweep Table 1 shows: codebook size ``table_k`` (default: the largest K)
+    and SSA-VLAD sigma scale ``table_sigma`` (default: the first of ``sigma_scales``)."""
+
+    table_k: int | None = None
+    table_sigma: float | None = None
+    cdf_k: int | None = None
+
+
+@dataclass
+class SweepConfig:
+    """The whole sweep. ``sigma_scales``: SSA-VLAD sigma as multiples of the codebook's median
+    nearest-center distance (``sigmas`` is its deprecated old name)."""
+
+    name: str
+    datasets: list[DatasetSpec]
+    methods: list[str] = field(default_factory=lambda: list(METHODS))
+    ks: list[int] = field(default_factory=lambda: [16, 32, 64])
+    pca_dims: list[int] = field(default_factory=list)
+    sigma_scales: list[float] = field(default_factory=lambda: [0.25])
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    sift: SIFTConfig = field(default_factory=SIFTConfig)
+    codebook: CodebookSpec = field(default_factory=CodebookSpec)
+    encoder: EncoderSpec = field(default_factory=EncoderSpec)
+    retrieval: RetrievalSpec = field(default_factory=RetrievalSpec)
+    filter: FilterSpec = field(default_factory=FilterSpec)
+    robustness: RobustnessSpec = field(default_factory=RobustnessSpec)
+    report: ReportSpec = field(default_factory=ReportSpec)
+    cache_dir: ConfigPath | None = None
+    workers: int | None = None
+
+    def __post_init__(self) -> None:
+        bad = [m for m in self.methods if m not in METHODS]
+        if bad:
+            raise ValueError(f"methods: unknown {bad}; allowed: {list(METHODS)}")
+        for key in ("datasets", "methods", "ks", "sigma_scales", "seeds"):
+            if not getattr(self, key):
+                raise ValueError(f"{key}: the list is empty; at least one entry is needed")
+        names = [d.name for d in self.datasets]
+        if len(set(names)) != len(names):
+            raise ValueError(f"datasets: names must be unique, got {names}")
+        if any(k < 1 for k in self.ks):
+            raise ValueError(f"ks: expected positive codebook sizes, got {self.ks}")
+        if any(s <= 0 for s in self.sigma_scales):
+            raise ValueError(f"sigma_scales: expected positive sigma scales, got {self.sigma_scales}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _deprecated_aliases(data: dict[str, Any]) -> dict[str, Any]:
+    """Old key names, accepted with a warning."""
+    data = dict(data)
+    if "sigmas" in data:
+        if "sigma_scales" in data:
+            raise ConfigError("sigmas: deprecated alias of sigma_scales; give only sigma_scales")
+        warnings.warn("config key 'sigmas' is deprecated: it is a scale, use 'sigma_scales'", DeprecationWarning,
+                      stacklevel=3)
+        data["sigma_scales"] = data.pop("sigmas")
+    return data
+
+
+def sweep_config_from_dict(data: dict[str, Any], *, base_dir: str | os.PathLike | None = None) -> SweepConfig:
+    """A :class:`SweepConfig` from a parsed mapping; relative paths resolve against ``base_dir``
+    (default: the current folder)."""
+    return load_config(SweepConfig, data=_deprecated_aliases(data), base_dir=base_dir)
+
+
+def load_sweep_config(path: str | os.PathLike, *, overrides: list[str] | None = None) -> SweepConfig:
+    """Read a sweep YAML with optional ``KEY=VALUE`` overrides
+    (:func:`~ssavlad_torch.config.apply_overrides`). Relative paths inside it resolve against the
+    file's folder."""
+    return load_config(SweepConfig, path, overrides=overrides, transform=_deprecated_aliases)
