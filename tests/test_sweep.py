@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 import yaml
 
 from ssavlad_torch.cli import main as cli_main
-from ssavlad_torch.evaluation.sweep_config import apply_overrides, load_sweep_config, sweep_config_from_dict
+from ssavlad_torch.config import apply_overrides
+from ssavlad_torch.evaluation.sweep_config import load_sweep_config, sweep_config_from_dict
 from ssavlad_torch.evaluation.results import COLUMNS, Row, read_rows, write_rows
 from ssavlad_torch.evaluation.sweep import SCENARIOS
 
@@ -39,13 +42,13 @@ def tiny_sweep(tmp_path_factory) -> tuple[Path, Path, dict]:
     (root / "world.yaml").write_text(yaml.safe_dump(TINY_WORLD))
     cfg = {
         "name": "tiny",
-        "datasets": [{"name": "tiny", "kind": "world", "config": str(root / "world.yaml")}],
+        "datasets": [{"name": "tiny", "kind": "world", "config": "world.yaml"}],
         "ks": [8, 16],
         "pca_dims": [4],
-        "sigmas": [0.25, 1.0],
+        "sigma_scales": [0.25, 1.0],
         "seeds": [0, 1],
-        "cache_dir": str(root / "cache"),
-        "filter": {"dt": 0.2, "wsn_bias_share": 0.5, "wsn_bias_tau": 8.0},  # with the WSN bias state
+        "cache_dir": "cache",  # relative: resolves against the config file's folder
+        "filter": {"dt": 0.2, "wsn": {"bias": {"share": 0.5, "tau": 8.0}}},  # with the WSN bias state
     }
     (root / "sweep.yaml").write_text(yaml.safe_dump(cfg))
     out = root / "run"
@@ -125,16 +128,18 @@ def test_interrupted_sweep_resumes(tiny_sweep) -> None:
 def test_changed_config_does_not_reuse_stale_parts(tiny_sweep, tmp_path: Path) -> None:
     root, out, cfg = tiny_sweep
     changed = dict(cfg, retrieval={"k": 3})
-    p = tmp_path / "changed.yaml"
+    p = root / "changed.yaml"  # beside the world config its relative path names
     p.write_text(yaml.safe_dump(changed))
-    assert cli_main(["eval", "--config", str(p), "--out", str(out), "--no-progress"]) == 0
-    m = json.loads((out / "manifest.json").read_text())
+    copy = tmp_path / "run"  # a copy of the finished run: the other tests read the original
+    shutil.copytree(out, copy)
+    assert cli_main(["eval", "--config", str(p), "--out", str(copy), "--no-progress"]) == 0
+    m = json.loads((copy / "manifest.json").read_text())
     assert m["units"]["done"] == 5 and m["units"]["resumed"] == 0
 
 
 def test_corridor_sweep_rows(corridor_dir: Path, tmp_path: Path) -> None:
     cfg = {"name": "c", "datasets": [{"name": "corridor", "kind": "corridor", "path": str(corridor_dir)}],
-           "ks": [16], "sigmas": [0.25], "seeds": [0], "codebook": {"train_on": ["db", "query"]},
+           "ks": [16], "sigma_scales": [0.25], "seeds": [0], "codebook": {"train_on": ["db", "query"]},
            "cache_dir": str(tmp_path / "cache")}
     p = tmp_path / "c.yaml"
     p.write_text(yaml.safe_dump(cfg))
@@ -147,35 +152,142 @@ def test_corridor_sweep_rows(corridor_dir: Path, tmp_path: Path) -> None:
 
 def test_config_errors_name_the_key(tmp_path: Path) -> None:
     base = {"name": "x", "datasets": [{"name": "w", "kind": "world", "config": "w.yaml"}]}
-    with pytest.raises(ValueError, match=r"unknown top-level key\(s\) \['kss'\]"):
+    with pytest.raises(ValueError, match=r"kss: unknown key; allowed in the top level"):
         sweep_config_from_dict({**base, "kss": [1]})
-    with pytest.raises(ValueError, match=r"filter: unknown key\(s\) \['dtt'\]"):
+    with pytest.raises(ValueError, match=r"filter.dtt: unknown key; allowed in filter"):
         sweep_config_from_dict({**base, "filter": {"dtt": 1}})
+    with pytest.raises(ValueError, match="filter.wsn.window: expected a number, got 'abc'"):
+        sweep_config_from_dict({**base, "filter": {"wsn": {"window": "abc"}}})
+    with pytest.raises(ValueError, match=r"datasets.0.kind: expected one of \['world'"):
+        sweep_config_from_dict({**base, "datasets": [{"name": "w", "kind": "wrld", "config": "w.yaml"}]})
     with pytest.raises(ValueError, match="needs 'config'"):
         sweep_config_from_dict({"name": "x", "datasets": [{"name": "w", "kind": "world"}]})
     with pytest.raises(ValueError, match="methods: unknown"):
         sweep_config_from_dict({**base, "methods": ["NetVLAD"]})
-    with pytest.raises(ValueError, match="filter.wsn_bias_tau: expected a positive number"):
-        sweep_config_from_dict({**base, "filter": {"wsn_bias_share": 0.5, "wsn_bias_tau": 0}})
+    with pytest.raises(ValueError, match="ks: the list is empty"):
+        sweep_config_from_dict({**base, "ks": []})
+    with pytest.raises(ValueError, match="filter.wsn.bias: tau: expected a positive number"):
+        sweep_config_from_dict({**base, "filter": {"wsn": {"bias": {"share": 0.5, "tau": 0}}}})
+    with pytest.warns(DeprecationWarning, match="sigma_scales"):
+        assert sweep_config_from_dict({**base, "sigmas": [0.5]}).sigma_scales == [0.5]
     for name in ("quick", "paper", "corridor", "mrclam", "fusion_worlds"):
         load_sweep_config(REPO / "configs" / f"{name}.yaml")  # the shipped configs parse
 
 
+def test_config_paths_resolve_against_the_config_folder(tmp_path: Path) -> None:
+    cfg = load_sweep_config(REPO / "configs" / "quick.yaml")
+    assert Path(cfg.datasets[0].config) == REPO / "configs" / "world_small.yaml"
+    cfg = load_sweep_config(REPO / "configs" / "corridor.yaml")
+    assert Path(cfg.datasets[0].path).resolve() == (REPO.parent / "shared" / "data" / "corridor").resolve()
+
+
+def test_wrong_typed_value_is_rejected_before_any_work(tmp_path: Path, capsys) -> None:
+    """A wrong-typed value names its key in one line, and nothing (world, features) is computed."""
+    out = tmp_path / "run"
+    rc = cli_main(["eval", "--config", str(REPO / "configs" / "quick.yaml"), "--out", str(out),
+                   "--set", "filter.wsn.window=abc"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1, err
+    assert "quick.yaml: filter.wsn.window: expected a number, got 'abc'" in err[0]
+    assert not out.exists(), "nothing may be written before the config is valid"
+
+
 def test_config_overrides() -> None:
-    base = {"name": "x", "filter": {"dt": 0.1}, "ks": [16]}
-    out = apply_overrides(base, ["filter.wsn_bias_share=1.0", "ks=[8, 16]", "report.table_k=8", "name=y",
-                                 "filter.wsn_sigma=null"])
-    assert out == {"name": "y", "filter": {"dt": 0.1, "wsn_bias_share": 1.0, "wsn_sigma": None}, "ks": [8, 16],
-                   "report": {"table_k": 8}}
-    assert base == {"name": "x", "filter": {"dt": 0.1}, "ks": [16]}  # the input is not changed
+    base = {"name": "x", "filter": {"dt": 0.1}, "ks": [16], "datasets": [{"name": "a", "path": "p"}]}
+    out = apply_overrides(base, ["filter.wsn.bias.share=1.0", "ks=[8, 16]", "report.table_k=8", "name=y",
+                                 "filter.wsn.sigma=null", "datasets.0.path=/data/q"])
+    assert out == {"name": "y", "filter": {"dt": 0.1, "wsn": {"bias": {"share": 1.0}, "sigma": None}}, "ks": [8, 16],
+                   "report": {"table_k": 8}, "datasets": [{"name": "a", "path": "/data/q"}]}
+    assert base["filter"] == {"dt": 0.1} and base["datasets"][0]["path"] == "p"  # the input is not changed
     with pytest.raises(ValueError, match="expected KEY=VALUE"):
         apply_overrides(base, ["filter.dt"])
-    with pytest.raises(ValueError, match="'ks' is not a section"):
+    with pytest.raises(ValueError, match="ks.a: no list item 'a'"):
         apply_overrides(base, ["ks.a=1"])
-    cfg = load_sweep_config(REPO / "configs" / "quick.yaml", overrides=["filter.wsn_window=3", "seeds=[0]"])
-    assert cfg.filter.wsn_window == 3 and cfg.seeds == [0]
-    with pytest.raises(ValueError, match=r"filter: unknown key\(s\) \['wsn_windw'\]"):
-        load_sweep_config(REPO / "configs" / "quick.yaml", overrides=["filter.wsn_windw=3"])
+    with pytest.raises(ValueError, match="datasets.3: no list item"):
+        apply_overrides(base, ["datasets.3.path=x"])
+    cfg = load_sweep_config(REPO / "configs" / "quick.yaml", overrides=["filter.wsn.window=3", "seeds=[0]"])
+    assert cfg.filter.wsn.window == 3 and cfg.seeds == [0]
+    with pytest.raises(ValueError, match=r"filter.wsn.windw: unknown key"):
+        load_sweep_config(REPO / "configs" / "quick.yaml", overrides=["filter.wsn.windw=3"])
+
+
+def test_table1_cells_are_recomputed_from_results_csv(tiny_sweep) -> None:
+    """Every Table 1 cell equals the seed mean ± sd (ddof 1) of its results.csv rows."""
+    _, out, _ = tiny_sweep
+    rows = read_rows(out / "results.csv")
+    lines = [ln for ln in (out / "table1.md").read_text().splitlines() if ln.startswith("| ")][1:]
+    table = {ln.split(" | ")[0][2:]: [c.strip(" |") for c in ln.split(" | ")[1:]] for ln in lines[:8]}
+    metrics = ("pos_std", "feat_std", "pos_mean", "pos_rmse", "pos_max", "feat_mean")
+    K, dim, sig = 16, 16 * 128, 0.25
+    for label, method, scenario in [("odometry-only", "odometry-only", "-"), ("WSN-only", "WSN-only", "-"),
+                                    ("VLAD (vision only)", "VLAD", "vision-only"),
+                                    ("SSA-VLAD-R (vision + WSN)", "SSA-VLAD", "fused")]:
+        for metric, cell in zip(metrics, table[label]):
+            v = [r.value for r in rows if r.method == method and r.scenario == scenario and r.metric == metric
+                 and (scenario == "-" or (r.K == K and r.dim == dim))
+                 and (method != "SSA-VLAD" or r.sigma == sig)]
+            assert len(v) == 2, (label, metric)
+            assert cell == f"{100 * np.mean(v):.1f} ± {100 * np.std(v, ddof=1):.1f}", (label, metric, cell, v)
+
+
+def test_results_csv_stats_match_the_saved_errors(tiny_sweep) -> None:
+    """results.csv's mean / std / max of the position error are those of the saved per-step errors."""
+    _, out, _ = tiny_sweep
+    rows = read_rows(out / "results.csv")
+    value = {(r.method, r.scenario, r.K, r.dim, None if math.isnan(r.sigma) else r.sigma, r.seed, r.metric): r.value
+             for r in rows}
+    checked = 0
+    for sdir in (out / "parts" / "tiny").glob("*.samples"):
+        labels = json.loads((sdir / "index.json").read_text())
+        for i, label in enumerate(labels):
+            e = np.load(sdir / f"{i}.npy").astype(np.float64)
+            if "|" in label:  # "<variant label>|K<K>|seed<seed>": the fused run at full dimension
+                vlabel, k, sd = label.split("|")
+                K, seed = int(k[1:]), int(sd[4:])
+                sigma = float(vlabel.split("sigma ")[1].rstrip("x)")) if "sigma" in vlabel else None
+                key = (vlabel.split(" ")[0], "fused", K, K * 128, sigma, seed)
+            else:  # a baseline: the same numbers for every seed
+                key = (label, "-", 0, 0, None, 0)
+            for metric, ref in (("pos_mean", e.mean()), ("pos_std", e.std(ddof=1)), ("pos_max", e.max()),
+                                ("pos_n", float(e.size))):
+                np.testing.assert_allclose(value[(*key, metric)], ref, rtol=1e-6, err_msg=f"{label} {metric}")
+            checked += 1
+    assert checked >= 4 * 4 + 3  # (K, seed) units x variants, and the baselines
+
+
+def test_sweep_vectors_equal_the_encoder_modules(tmp_path: Path) -> None:
+    """The sweep's multi-variant encoding and PCA give each public nn.Module's vectors, for every
+    method, K, sigma scale and PCA dimension."""
+    from ssavlad_torch.codebook import train_codebook
+    from ssavlad_torch.encoders import build_encoder, encoder_options
+    from ssavlad_torch.evaluation.kind_world_vision import variants
+    from ssavlad_torch.evaluation.sweep_config import EncoderSpec
+    from ssavlad_torch.evaluation.vision import ImageSet, encode_variants, project_pca, variant_encoders
+    from ssavlad_torch.features import FeatureSet, SIFTConfig
+
+    gen = np.random.default_rng(0)
+    descs = [gen.random((n, 128), dtype=np.float32) * 0.2 for n in (40, 7, 0, 25, 60, 33, 12, 50)]
+    fs = FeatureSet(paths=[f"{i}.png" for i in range(len(descs))], descriptors=descs, config=SIFTConfig())
+    frames = type("F", (), {"__len__": lambda self: len(descs), "traversal": ["train"] * len(descs)})()
+    sets = {"a": ImageSet("a", frames, fs)}
+    cfg = sweep_config_from_dict({"name": "v", "datasets": [{"name": "w", "kind": "world", "config": "w.yaml"}],
+                                  "sigma_scales": [0.25, 1.0]})
+    spec = EncoderSpec(intra=True)
+    x_all, m_all = fs.padded()
+    for K in (4, 8):
+        cb = train_codebook(np.concatenate([d for d in descs if len(d)]), K, seed=0)
+        vs = variants(cfg)
+        encs = variant_encoders(cb, vs, spec)
+        got = encode_variants(encs, sets, bucket=3)
+        for v, enc_sweep, vecs in zip(vs, encs, got):
+            opts = encoder_options(v.method, sigma_scale=v.sigma, power=spec.power, intra=spec.intra,
+                                   rnn_r=spec.rnn_r, rnn_decay=spec.rnn_decay)
+            module = build_encoder(v.method, cb, **opts)
+            torch.testing.assert_close(vecs["a"], module(x_all, m_all), rtol=1e-5, atol=1e-6)
+            for dim in (2, 5):
+                pv = project_pca(enc_sweep, vecs, ["a"], dim)
+                module.fit_pca(x_all, m_all, dim)
+                torch.testing.assert_close(pv["a"], module(x_all, m_all), rtol=1e-4, atol=1e-5)
 
 
 def test_results_csv_round_trip_and_errors(tmp_path: Path) -> None:

@@ -11,6 +11,12 @@ import logging
 import sys
 from typing import Sequence
 
+from ..config import ConfigError
+from ..datasets._csv import DatasetFormatError
+
+# Errors in what the user gave (a config, a data file, a path): reported in one line.
+UserError = (ConfigError, DatasetFormatError, FileNotFoundError)
+
 # subcommand -> (module under ssavlad_torch.cli, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "train-codebook": ("train_codebook", "extract SIFT from an image folder and train a k-means codebook"),
@@ -55,7 +61,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING if v == 0 else logging.INFO if v == 1 else logging.DEBUG,
                         format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("ssavlad_torch").setLevel(logging.INFO if v <= 1 else logging.DEBUG)
-    return int(mod.run(args) or 0)
+    try:
+        return int(mod.run(args) or 0)
+    except UserError as e:  # a user's mistake: one line naming the culprit, no traceback
+        print(f"ssavlad {name}: error: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
