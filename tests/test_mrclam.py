@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from ssavlad_torch.cli import main
-from ssavlad_torch.config import load_yaml
+from ssavlad_torch.config import load_config
 from ssavlad_torch.datasets import DatasetFormatError
 from ssavlad_torch.datasets.mrclam import load_mrclam
 from ssavlad_torch.evaluation.metrics import error_stats, position_errors
@@ -107,11 +107,17 @@ def test_loader_sorts_unsorted_rows_and_counts(mrclam_dir: Path, tmp_path: Path)
     assert bool((np.diff(ds.robots[0].odometry.t) >= 0).all())
 
 
-def test_defaults_yaml_matches_dataclass_defaults() -> None:
-    from_yaml = MrclamConfig.from_mapping(load_yaml(REPO / "configs" / "mrclam_defaults.yaml"))
-    assert dataclasses.asdict(from_yaml) == dataclasses.asdict(MrclamConfig())
-    with pytest.raises(ValueError, match="unknown"):
-        MrclamConfig.from_mapping({"motion": {"k_z": 1.0}})
+def test_printed_config_round_trips_and_errors_name_the_key(tmp_path: Path, capsys) -> None:
+    """The defaults exist once (the dataclass); --print-config writes them, and they read back."""
+    assert main(["mrclam", "--print-config", "--set", "centroid.window=3"]) == 0
+    p = tmp_path / "m.yaml"
+    p.write_text(capsys.readouterr().out)
+    back = load_config(MrclamConfig, p)
+    assert back == dataclasses.replace(MrclamConfig(), centroid=dataclasses.replace(MrclamConfig().centroid, window=3.0))
+    with pytest.raises(ValueError, match="motion.k_z: unknown key"):
+        load_config(MrclamConfig, data={"motion": {"k_z": 1.0}})
+    with pytest.raises(ValueError, match="centroid.weighting: expected one of"):
+        load_config(MrclamConfig, data={"centroid": {"weighting": "loud"}})
 
 
 def _rmse(setup, variant: str) -> tuple[float, float]:
@@ -148,11 +154,11 @@ def test_cli_writes_json(mrclam_dir: Path, tmp_path: Path, capsys) -> None:
     res = json.loads(out.read_text())
     assert set(res["variants"]) == {"dead_reckoning", "centroid"}
     st = res["variants"]["centroid"]
-    assert set(st["overall"]) == {"rmse", "mean", "median", "std", "max", "n"}
+    assert set(st["overall"]) == {"rmse", "mean", "median", "std", "p95", "max", "n"}
     assert set(st["per_robot"]) == {f"Robot{i}" for i in range(1, 6)} and set(st["coverage"]) == set(st["per_robot"])
     assert "dead_reckoning" in capsys.readouterr().out
-    with pytest.raises(SystemExit):
-        main(["mrclam", str(mrclam_dir), "--out", str(out), "--variants", "bogus"])
+    assert main(["mrclam", str(mrclam_dir), "--out", str(out), "--variants", "bogus"]) == 2
+    assert "--variants: unknown ['bogus']" in capsys.readouterr().err
 
 
 def test_metrics_against_numpy() -> None:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import logging
 import sys
 from typing import Sequence
@@ -25,6 +26,25 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "mrclam": ("mrclam", "run the EKF / WSN-centroid variants on an MRCLAM dataset folder"),
     "eval": ("eval", "run an evaluation sweep from a YAML config (Table 1, Figs 1-4)"),
 }
+
+
+def add_config_arguments(p: argparse.ArgumentParser, *, what: str, required: bool = False) -> None:
+    """``--config FILE`` and repeatable ``--set KEY=VALUE`` (every subcommand has both)."""
+    p.add_argument("--config", required=required, help=f"{what} YAML; relative paths in it resolve against its folder")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value (repeatable; YAML values; dotted keys into sections, list items "
+                        "by index, e.g. --set datasets.0.path=/data/corridor)")
+
+
+def flag_overrides(args: argparse.Namespace, flags: dict[str, str]) -> list[str]:
+    """``--set`` strings for the command-line flags given (``flags``: attribute -> config key),
+    followed by the user's own ``--set`` (which win)."""
+    out = []
+    for attr, key in flags.items():
+        v = getattr(args, attr, None)
+        if v is not None:
+            out.append(f"{key}={json.dumps(v)}")
+    return out + list(args.overrides)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -5,19 +5,19 @@ from __future__ import annotations
 import argparse
 import json
 
+from . import add_config_arguments
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", required=True, help="sweep YAML (see configs/quick.yaml)")
+    add_config_arguments(p, what="sweep (see configs/quick.yaml)", required=True)
     p.add_argument("--out", required=True, help="run folder: results.csv, table1.md, fig1-4.png, manifest.json")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config value, e.g. --set filter.wsn.bias.share=1.0 (repeatable; YAML values)")
     p.add_argument("--force", action="store_true", help="recompute every unit instead of resuming")
     p.add_argument("--no-progress", action="store_true")
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..evaluation.sweep_config import load_sweep_config
     from ..evaluation.sweep import run_sweep
+    from ..evaluation.sweep_config import load_sweep_config
 
     cfg = load_sweep_config(args.config, overrides=args.overrides)
     manifest = run_sweep(cfg, args.out, progress=not args.no_progress, force=args.force)

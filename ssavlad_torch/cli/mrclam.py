@@ -5,19 +5,25 @@ from __future__ import annotations
 
 import argparse
 import subprocess
+import sys
 import time
 from pathlib import Path
 
+import yaml
+
 from .. import __version__
 from .._io import atomic_write_json
-from ..config import load_yaml
+from ..config import ConfigError, load_config, to_plain
 from ..evaluation.mrclam import VARIANTS, MrclamConfig, evaluate_mrclam
+from . import add_config_arguments
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("dataset_dir", help="an MRCLAM dataset folder (Barcodes.dat, RobotN_*.dat, ...)")
-    p.add_argument("--out", required=True, help="output JSON file")
-    p.add_argument("--config", help="YAML overriding the defaults (sections as in configs/mrclam_defaults.yaml)")
+    p.add_argument("dataset_dir", nargs="?", help="an MRCLAM dataset folder (Barcodes.dat, RobotN_*.dat, ...)")
+    p.add_argument("--out", help="output JSON file")
+    add_config_arguments(p, what="MRCLAM experiment (sections as --print-config writes; every key optional)")
+    p.add_argument("--print-config", action="store_true",
+                   help="print the config in effect (the Dataset6-tuned defaults with --config/--set applied) and exit")
     p.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated subset of {','.join(VARIANTS)}")
     p.add_argument("--compile", action="store_true", help="torch.compile the filter kernels (faster runs after a one-off compile)")
     p.add_argument("--progress", action="store_true", help="progress bar per filter run")
@@ -35,15 +41,21 @@ def _git_revision() -> str | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = MrclamConfig.from_mapping(load_yaml(args.config) if args.config else None)
+    cfg = load_config(MrclamConfig, args.config, overrides=args.overrides)
+    if args.print_config:
+        yaml.safe_dump(to_plain(cfg), sys.stdout, sort_keys=False)
+        return 0
+    if not args.dataset_dir or not args.out:
+        raise ConfigError("give DATASET_DIR and --out (or --print-config)")
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     bad = sorted(set(variants) - set(VARIANTS))
     if bad:
-        raise SystemExit(f"--variants: unknown {bad}; choose from {list(VARIANTS)}")
+        raise ConfigError(f"--variants: unknown {bad}; choose from {list(VARIANTS)}")
     t0 = time.perf_counter()
     result = evaluate_mrclam(args.dataset_dir, cfg, variants=variants, compile=args.compile, progress=args.progress)
     result["manifest"] = {"version": __version__, "git_revision": _git_revision(),
-                          "seconds": round(time.perf_counter() - t0, 2), "config_file": args.config}
+                          "seconds": round(time.perf_counter() - t0, 2), "config_file": args.config,
+                          "overrides": list(args.overrides)}
     atomic_write_json(args.out, result)
     width = max(len(v) for v in variants)
     print(f"{result['dataset']}: position error (m) vs ground truth, robots {', '.join(result['robots'])}")

@@ -1,6 +1,6 @@
 """Sweep, kind ``mrclam``: a real robot log without images (UTIAS MRCLAM): one unit running the
-EKF / WSN-centroid variants of :mod:`ssavlad_torch.evaluation.mrclam` with their defaults; the
-vision rows are N/A.
+EKF / WSN-centroid variants of :mod:`ssavlad_torch.evaluation.mrclam` with their Dataset6-tuned
+defaults, or the MRCLAM config YAML the dataset entry's ``config`` names; the vision rows are N/A.
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from .. import __version__
+from ..config import load_config, to_plain
 from .mrclam import MrclamConfig, evaluate_mrclam
 from .parts import Part, Unit
 from .results import Row
@@ -36,7 +37,10 @@ class MrclamRunner:
         self.spec, self.cfg, self.timer, self.progress = spec, cfg, timer, progress
         self.calibration: dict = {}
         self.descriptor_dim = 0
-        self.unit = Unit.make(spec.name, "mrclam", dataclasses.asdict(spec), cfg.seeds[0], __version__)
+        # The experiment's own config: the Dataset6-tuned defaults, or the YAML the entry's ``config`` names.
+        self.mrclam = load_config(MrclamConfig, spec.config) if spec.config else MrclamConfig()
+        self.unit = Unit.make(spec.name, "mrclam", dataclasses.asdict(spec), to_plain(self.mrclam), cfg.seeds[0],
+                              __version__)
 
     def units(self) -> list[Unit]:
         return [self.unit]
@@ -45,7 +49,7 @@ class MrclamRunner:
         if not pending:
             return
         t0 = time.perf_counter()
-        res = evaluate_mrclam(self.spec.path, MrclamConfig(), progress=self.progress)
+        res = evaluate_mrclam(self.spec.path, self.mrclam, progress=self.progress)
         rows = []
         for v, entry in res["variants"].items():
             for k, val in entry["overall"].items():

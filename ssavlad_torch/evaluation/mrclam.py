@@ -16,12 +16,11 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Literal, Sequence
 
 import numpy as np
 import torch
 
-from ..config import from_dict
 from ..datasets.mrclam import load_mrclam
 from ..datasets.types import Dataset
 from ..fusion import FilterResult, Reacquire, Stream, TimeGrid, dead_reckoning, make_grid, run_filter
@@ -98,7 +97,7 @@ class CentroidConfig:
     window: float = 5.0            # s: connected = sighted at least `threshold` times in the window
     threshold: int = 1
     min_anchors: int = 1
-    weighting: str = "none"
+    weighting: Literal["none", "count", "rssi"] = "none"
     rate_hz: float = 1.0           # fixes per second fed to the EKF
     sigma: float = 6.0             # m, std of a fix in the EKF (R = sigma^2 I): its errors are
                                    # biased and correlated in time, so far above their spread
@@ -116,7 +115,10 @@ class ReacquireConfig:
 
 @dataclass
 class MrclamConfig:
-    """Everything the experiment uses; ``configs/mrclam_defaults.yaml`` holds the Dataset6-tuned values."""
+    """Everything the experiment uses. The defaults are the values tuned on MRCLAM Dataset6 only
+    and used unchanged on every other MRCLAM dataset; they exist only here (``ssavlad mrclam
+    --print-config`` writes them as YAML). Load a YAML that overrides some of them with
+    :func:`~ssavlad_torch.config.load_config` (``load_config(MrclamConfig, path)``)."""
 
     grid: GridConfig = field(default_factory=GridConfig)
     motion: MotionConfig = field(default_factory=MotionConfig)
@@ -124,17 +126,6 @@ class MrclamConfig:
     range_bearing: RangeBearingConfig = field(default_factory=RangeBearingConfig)
     centroid: CentroidConfig = field(default_factory=CentroidConfig)
     reacquire: ReacquireConfig = field(default_factory=ReacquireConfig)
-
-    @classmethod
-    def from_mapping(cls, data: dict[str, Any] | None) -> "MrclamConfig":
-        data = dict(data or {})
-        sections = {f.name: f.type for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - set(sections))
-        if unknown:
-            raise ValueError(f"mrclam config: unknown section(s) {unknown}; allowed: {sorted(sections)}")
-        kinds = {"grid": GridConfig, "motion": MotionConfig, "init": InitConfig, "range_bearing": RangeBearingConfig,
-                 "centroid": CentroidConfig, "reacquire": ReacquireConfig}
-        return cls(**{k: from_dict(kinds[k], data.get(k), k) for k in kinds})
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -38,7 +38,7 @@ from .report import write_report
 from .results import Row, write_rows
 from .sweep_config import DatasetSpec, SweepConfig
 
-__all__ = ["run_sweep", "SCENARIOS", "RUNNERS"]
+__all__ = ["run_sweep", "validate_inputs", "SCENARIOS", "RUNNERS"]
 
 RUNNERS = {"world": WorldRunner, "format": WorldRunner, "corridor": CorridorRunner, "mrclam": MrclamRunner}
 
@@ -75,6 +75,7 @@ def _versions() -> dict[str, str]:
 def run_sweep(cfg: SweepConfig, out_dir: str | os.PathLike, *, progress: bool = True, force: bool = False) -> dict[str, Any]:
     """Run the sweep into ``out_dir``; returns the manifest. Existing parts are reused unless ``force``."""
     t_start = time.perf_counter()
+    validate_inputs(cfg)
     out = Path(out_dir)
     store = PartStore(out / "parts", force=force)
     cache = Path(cfg.cache_dir) if cfg.cache_dir else out / "cache"
@@ -140,3 +141,24 @@ def _load_dataset(spec: DatasetSpec, cache: Path, progress: bool) -> Dataset | N
     from ..datasets import load_dataset
 
     return load_dataset(Path(spec.path))
+
+
+def validate_inputs(cfg: SweepConfig) -> None:
+    """Check what the sweep will read before any work starts: every world config parses, every
+    dataset folder exists (a :class:`~ssavlad_torch.config.ConfigError` naming the dataset)."""
+    from ..config import ConfigError, load_config
+    from ..sim import load_world_config
+
+    for i, spec in enumerate(cfg.datasets):
+        if spec.kind == "world":
+            try:
+                load_world_config(spec.config)
+            except ValueError as e:
+                raise ConfigError(f"datasets.{i} ({spec.name}): world config {e}") from None
+            continue
+        if spec.kind == "mrclam" and spec.config:
+            from .mrclam import MrclamConfig
+
+            load_config(MrclamConfig, spec.config)  # errors name the file and key
+        if not Path(spec.path).is_dir():
+            raise ConfigError(f"datasets.{i}.path ({spec.name}): no such folder: {spec.path}")
