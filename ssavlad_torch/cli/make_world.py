@@ -5,9 +5,11 @@ from __future__ import annotations
 import argparse
 import time
 
+from . import add_config_arguments, flag_overrides
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", required=True, help="world YAML (e.g. configs/world_small.yaml)")
+    add_config_arguments(parser, what="world (e.g. configs/world_small.yaml)", required=True)
     parser.add_argument("--out", required=True, help="dataset folder to write (replaced if it holds a dataset)")
     parser.add_argument("--seed", type=int, default=None, help="override the config's seed")
     parser.add_argument("--device", default="cpu", help="torch device to render on (default: cpu)")
@@ -15,10 +17,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..config import load_config
     from ..sim.generate import generate_world
+    from ..sim.world import WorldConfig
 
+    cfg = load_config(WorldConfig, args.config, overrides=flag_overrides(args, {"seed": "seed"}))
     t0 = time.perf_counter()
-    ds = generate_world(args.config, args.out, seed=args.seed, progress=not args.no_progress, device=args.device)
+    ds = generate_world(cfg, args.out, progress=not args.no_progress, device=args.device)
     dt = time.perf_counter() - t0
     n = sum(len(r.frames) for r in ds.robots if r.frames is not None)
     print(f"{ds.name}: {n} frames, {len(ds.landmarks)} landmarks, {len(ds.anchors)} anchors "

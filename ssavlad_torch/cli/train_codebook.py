@@ -5,29 +5,45 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import time
+from typing import Literal
 
 import torch
 
 from ..codebook import train_codebook
-from ..config import from_dict, load_yaml
+from ..config import load_config
 from ..features import SIFTConfig, extract_folder
+from . import add_config_arguments, flag_overrides
 
 
 @dataclasses.dataclass
 class KMeansSection:
+    """k-means settings (:func:`~ssavlad_torch.codebook.train_codebook`)."""
+
     k: int = 64
     seed: int = 0
-    backend: str = "torch"
+    backend: Literal["torch", "faiss"] = "torch"
     n_iter: int = 50
     tol: float = 1e-4
     init_max_points: int | None = 100_000
     faiss_max_points_per_centroid: int | None = None
 
 
+@dataclasses.dataclass
+class TrainCodebookConfig:
+    """``--config`` of ``ssavlad train-codebook``: the SIFT extraction and the k-means."""
+
+    sift: SIFTConfig = dataclasses.field(default_factory=SIFTConfig)
+    kmeans: KMeansSection = dataclasses.field(default_factory=KMeansSection)
+
+
+FLAGS = {"root_sift": "sift.root_sift", "max_keypoints": "sift.max_keypoints", "resize": "sift.resize",
+         "k": "kmeans.k", "seed": "kmeans.seed", "backend": "kmeans.backend", "n_iter": "kmeans.n_iter"}
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("image_dir", help="folder of training images")
     p.add_argument("-o", "--out", required=True, help="output codebook file (.pt)")
-    p.add_argument("--config", help="YAML with sections 'sift' (SIFTConfig) and 'kmeans'; flags override it")
+    add_config_arguments(p, what="sections 'sift' (SIFTConfig) and 'kmeans'; flags and --set override it")
     p.add_argument("-k", type=int, help="number of centers (default 64)")
     p.add_argument("--seed", type=int)
     p.add_argument("--backend", choices=["torch", "faiss"])
@@ -44,20 +60,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = load_yaml(args.config) if args.config else {}
-    unknown = sorted(set(cfg) - {"sift", "kmeans"})
-    if unknown:
-        raise SystemExit(f"{args.config}: unknown section(s) {unknown}; allowed: ['kmeans', 'sift']")
-    sift_d = dict(cfg.get("sift") or {})
-    for key, val in (("root_sift", args.root_sift), ("max_keypoints", args.max_keypoints), ("resize", args.resize)):
-        if val is not None:
-            sift_d[key] = val
-    km_d = dict(cfg.get("kmeans") or {})
-    for key, val in (("k", args.k), ("seed", args.seed), ("backend", args.backend), ("n_iter", args.n_iter)):
-        if val is not None:
-            km_d[key] = val
-    sift = from_dict(SIFTConfig, sift_d, "sift")
-    km = from_dict(KMeansSection, km_d, "kmeans")
+    cfg = load_config(TrainCodebookConfig, args.config, overrides=flag_overrides(args, FLAGS))
+    sift, km = cfg.sift, cfg.kmeans
 
     t0 = time.perf_counter()
     fs = extract_folder(
