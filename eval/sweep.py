@@ -1,4 +1,4 @@
-"""The evaluation sweep: same as ``ssavlad eval`` (``python -m eval.sweep --config C --out DIR``)."""
+"""Entry point ``python -m eval.sweep``: the evaluation sweep, same as ``ssavlad eval`` (``python -m eval.sweep --config C --out DIR``)."""
 
 import sys
 

@@ -1,4 +1,4 @@
-"""Train a codebook from an image folder: same as ``ssavlad train-codebook`` (see ``--help``)."""
+"""Entry point ``python -m training.train_codebook``: train a codebook from an image folder: same as ``ssavlad train-codebook`` (see ``--help``)."""
 
 import sys
 

@@ -1,4 +1,4 @@
-"""``ssavlad eval --config configs/quick.yaml --out runs/quick``: the evaluation sweep."""
+"""CLI subcommand ``ssavlad eval --config configs/quick.yaml --out runs/quick``: the evaluation sweep."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""``ssavlad fit-pca IMAGE_DIR --codebook cb.pt --method SSA-VLAD --dim 128 -o encoder.pt``: fit the
+"""CLI subcommand ``ssavlad fit-pca IMAGE_DIR --codebook cb.pt --method SSA-VLAD --dim 128 -o encoder.pt``: fit the
 encoder's PCA (the paper's "dimension length") on training images and save the encoder."""
 
 from __future__ import annotations

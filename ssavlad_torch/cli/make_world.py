@@ -1,4 +1,4 @@
-"""``ssavlad make-world``: generate a synthetic indoor world dataset from a YAML config."""
+"""CLI subcommand ``ssavlad make-world``: generate a synthetic indoor world dataset from a YAML config."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""``ssavlad mrclam DATASET_DIR --out OUT.json``: the five localization variants (plus range-gated
+"""CLI subcommand ``ssavlad mrclam DATASET_DIR --out OUT.json``: the five localization variants (plus range-gated
 connectivity) on one MRCLAM dataset folder, all robots batched; per-robot and overall errors."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""``ssavlad train-codebook IMAGE_DIR -k 64 -o codebook.pt``: SIFT from a folder, then k-means."""
+"""CLI subcommand ``ssavlad train-codebook IMAGE_DIR -k 64 -o codebook.pt``: SIFT from a folder, then k-means."""
 
 from __future__ import annotations
 

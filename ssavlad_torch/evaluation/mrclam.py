@@ -1,4 +1,4 @@
-"""The real-data experiment on an MRCLAM dataset: dead reckoning, the EKF with range-bearing landmark
+"""MRCLAM experiment (evaluation): on one MRCLAM dataset, dead reckoning, the EKF with range-bearing landmark
 sightings, the landmark-centroid "WSN" fix (landmarks stand in as anchor nodes, "received" means
 "sighted"), the EKF with the centroid, and the EKF with both; plus the same with range-gated
 connectivity (a sighting counts as a received beacon only within ``gated_max_range``, as a radio

@@ -1,4 +1,4 @@
-"""The evaluation sweep (paper section 3): datasets x methods x codebook size / PCA dimension x
+"""The evaluation sweep, run by ``ssavlad eval`` (paper section 3): datasets x methods x codebook size / PCA dimension x
 sigma scale x seed, through SIFT, encoding, retrieval, the WSN centroid and the batched EKF, into
 tidy results, Table 1, Figs 1-4, sigma curves, CDFs and a manifest.
 

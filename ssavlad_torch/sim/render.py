@@ -133,8 +133,14 @@ class Renderer:
         chunk: poses rendered at once (bounds the (chunk, W, S) intersection tensors).
 
     Example:
-        >>> r = Renderer(plan, atlas, CameraConfig())            # doctest: +SKIP
-        >>> img = r.render(torch.tensor([[2.0, 7.5, 0.0]]))        # (1, 240, 320) float32 in [0, 1]
+        >>> import numpy as np
+        >>> from ssavlad_torch.sim.floorplan import FloorplanConfig, build_floorplan
+        >>> from ssavlad_torch.sim.textures import TextureConfig, build_atlas
+        >>> plan = build_floorplan(FloorplanConfig(size=(10.0, 8.0), wall_height=2.5))
+        >>> atlas = build_atlas(plan, TextureConfig(pool=("noise",), levels=4), np.random.default_rng(0))
+        >>> img = Renderer(plan, atlas, CameraConfig(width=64, height=48)).render(torch.tensor([[2.0, 4.0, 0.0]]))
+        >>> tuple(img.shape), img.dtype, bool(((img >= 0) & (img <= 1)).all())
+        ((1, 48, 64), torch.float32, True)
     """
 
     def __init__(
