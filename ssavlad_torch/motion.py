@@ -26,14 +26,16 @@ set, wheel-travel noise propagated through the input Jacobian, ``G Sigma_u G^T``
 from __future__ import annotations
 
 import math
+from typing import NamedTuple, Union
 
 import torch
 
-from . import _smallmat as sm
 from ._checks import as_tensor, check_shape
 from .geometry import wrap_angle
 
-__all__ = ["DiffDrive", "travels_from_velocity", "sinc", "sinc_derivative"]
+__all__ = ["DiffDrive", "StepTerms", "process_noise", "travels_from_velocity", "sinc", "sinc_derivative"]
+
+Entry = Union[torch.Tensor, float]
 
 
 def sinc(a: torch.Tensor) -> torch.Tensor:
@@ -71,6 +73,62 @@ def travels_from_velocity(
     dth = torch.as_tensor(omega, dtype=s.dtype, device=s.device) * dt
     half = 0.5 * wheel_base * dth
     return torch.stack(torch.broadcast_tensors(s - half, s + half), dim=-1)
+
+
+class StepTerms(NamedTuple):
+    """One :class:`DiffDrive` step as plain tensors, each (B,) unless said otherwise.
+
+    Attributes:
+        pose: the next ``(x, y, theta)`` (Eqs. 14-18), theta wrapped to (-pi, pi].
+        F_theta: the entries of the state Jacobian ``F = I + E`` off its identity, rows 0-1 of
+            column 2: ``(dx'/dtheta, dy'/dtheta) = (-D sin phi, D cos phi)``.
+        q: the Eq. 19 noise diagonal ``(q_x, q_y, q_theta)``.
+        G: the input Jacobian ``d(x', y', theta') / d(S_L, S_R)`` as three rows of two entries; its
+            heading row is the constant ``(-1/b, 1/b)``, given as Python floats. None unless asked
+            for or input noise is set.
+        input_var: ``(var S_L, var S_R)``, the diagonal of ``Sigma_u``; None without input noise.
+    """
+
+    pose: tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+    F_theta: tuple[torch.Tensor, torch.Tensor]
+    q: tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+    G: tuple[tuple[Entry, Entry], ...] | None
+    input_var: tuple[torch.Tensor, torch.Tensor] | None
+
+
+def _dot2(a: tuple[Entry, Entry], b: tuple[Entry, Entry]) -> torch.Tensor:
+    """``a[0] b[0] + a[1] b[1]``, accumulated with ``addcmul`` where every factor is a tensor: the
+    operation order of the EKF's unrolled kernels, so both give the same bits."""
+    acc = a[0] * b[0]
+    if isinstance(a[1], torch.Tensor) and isinstance(b[1], torch.Tensor):
+        return torch.addcmul(acc, a[1], b[1])
+    return acc + a[1] * b[1]
+
+
+def _matrix(rows: list[list[torch.Tensor]]) -> torch.Tensor:
+    """(B, r, c) from an r x c nested list of (B,) tensors, stored batch-last (a view of an
+    (r, c, B) tensor, as the EKF's kernels store them): a reduction's order, and so its rounding,
+    depends on the layout, and :meth:`DiffDrive.propagate` must match the step-by-step filter."""
+    return torch.stack([e for row in rows for e in row], 0).view(len(rows), len(rows[0]), -1).permute(2, 0, 1)
+
+
+def process_noise(t: StepTerms) -> torch.Tensor:
+    """Q (B, 3, 3): the Eq. 19 diagonal plus, with input noise, ``G Sigma_u G^T`` (Eq. 12).
+
+    >>> t = DiffDrive(0.5, k_x=0.1, k_y=0.1, input_var=0.01).step_terms(
+    ...     torch.zeros(1, 3, dtype=torch.float64), torch.tensor([[0.2, 0.2]], dtype=torch.float64))
+    >>> [round(v, 9) for v in process_noise(t)[0].diagonal().tolist()]  # k_x S + 2 var / 4, ...
+    [0.025, 0.0008, 0.0802]
+    """
+    zero = torch.zeros_like(t.q[0])
+    Q: list[list[torch.Tensor]] = [[t.q[i] if i == j else zero for j in range(3)] for i in range(3)]
+    if t.input_var is not None:
+        GS = [tuple(g * v for g, v in zip(row, t.input_var)) for row in t.G]
+        for i in range(3):
+            for j in range(i, 3):  # upper triangle, mirrored: exactly symmetric
+                gsg = _dot2(GS[i], t.G[j])
+                Q[i][j] = Q[j][i] = Q[i][i] + gsg if i == j else gsg
+    return _matrix(Q)
 
 
 class DiffDrive:
@@ -134,21 +192,21 @@ class DiffDrive:
     def has_input_noise(self) -> bool:
         return self.input_var > 0 or self.input_var_per_m > 0
 
-    def transition_entries(
-        self, x: torch.Tensor, u: torch.Tensor, *, need_G: bool = False
-    ) -> tuple[list[torch.Tensor], sm.Grid, sm.Grid | None, sm.Grid]:
-        """Everything one step needs, sharing subexpressions, as entry grids (see
-        :mod:`ssavlad_torch._smallmat`; structural 0s and 1s are Python numbers).
+    def step_terms(self, x: torch.Tensor, u: torch.Tensor, *, need_G: bool = False) -> StepTerms:
+        """Everything one step needs (Eqs. 14-19), sharing subexpressions, as plain (B,) tensors.
 
         Args:
-            x: (B, n) state, n >= 3.
+            x: (B, n) state, n >= 3 (only the pose is read).
             u: (B, 2) wheel travels (S_L, S_R).
             need_G: also return the input Jacobian (it is always computed for input noise).
 
         Returns:
-            ``(pose, F, G, Q)``: the next pose as three (B,) tensors (x, y, theta wrapped), the state
-            Jacobian (3 x 3 grid), the input Jacobian (3 x 2 grid, or None when neither asked for
-            nor needed) and the process noise (3 x 3 grid, Eq. 19 plus ``G Sigma_u G^T``).
+            The :class:`StepTerms` of the step.
+
+        >>> m = DiffDrive(0.5, input_var=1e-4)
+        >>> t = m.step_terms(torch.zeros(1, 3, dtype=torch.float64), torch.tensor([[0.1, 0.1]], dtype=torch.float64))
+        >>> [float(p) for p in t.pose], [float(e) for e in t.F_theta], t.G[2]
+        ([0.1, 0.0, 0.0], [-0.0, 0.1], (-2.0, 2.0))
         """
         s, dth, phi = self._terms(x, u)
         a = 0.5 * dth
@@ -156,15 +214,11 @@ class DiffDrive:
         d = s * sa
         c, sn = torch.cos(phi), torch.sin(phi)
         dc, ds = d * c, d * sn
-        pose = [x[:, 0] + dc, x[:, 1] + ds, wrap_angle(x[:, 2] + dth)]
-        F: sm.Grid = [[1.0, 0.0, -ds], [0.0, 1.0, dc], [0.0, 0.0, 1.0]]
+        pose = (x[:, 0] + dc, x[:, 1] + ds, wrap_angle(x[:, 2] + dth))
         th = x[:, 2]
-        Q: sm.Grid = [
-            [self.k_x * (s * torch.cos(th)).abs(), 0.0, 0.0],
-            [0.0, self.k_y * (s * torch.sin(th)).abs(), 0.0],
-            [0.0, 0.0, self.k_s_theta * s.abs() + self.k_theta_theta * dth.abs()],
-        ]
-        G: sm.Grid | None = None
+        q = (self.k_x * (s * torch.cos(th)).abs(), self.k_y * (s * torch.sin(th)).abs(),
+             self.k_s_theta * s.abs() + self.k_theta_theta * dth.abs())
+        G = None
         if need_G or self.has_input_noise:
             # dD/dS and dD/d(dtheta); then the chain through dS/dS_i = 1/2, d(dtheta)/dS_i = -+1/b.
             dd_dth = 0.5 * s * sinc_derivative(a)
@@ -173,13 +227,11 @@ class DiffDrive:
             for dth_du in (-inv_b, inv_b):
                 dd = 0.5 * sa + dth_du * dd_dth
                 cols.append((dd * c - ds * (0.5 * dth_du), dd * sn + dc * (0.5 * dth_du), dth_du))
-            G = [[cols[0][r], cols[1][r]] for r in range(3)]
+            G = tuple((cols[0][r], cols[1][r]) for r in range(3))
+        var_u = None
         if self.has_input_noise:
-            var_u = [self.input_var + self.input_var_per_m * u[:, k].abs() for k in range(2)]
-            GS = [[sm.mul(g, v) for g, v in zip(row, var_u)] for row in G]
-            GSG = sm.mm_sym(GS, sm.transpose(G))
-            Q = [[sm.add(Q[i][j], GSG[i][j]) for j in range(3)] for i in range(3)]
-        return pose, F, G, Q
+            var_u = tuple(self.input_var + self.input_var_per_m * u[:, k].abs() for k in range(2))
+        return StepTerms(pose, (-ds, dc), q, G, var_u)
 
     def f(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Next pose (Eqs. 14-18).
@@ -206,9 +258,11 @@ class DiffDrive:
             both stored batch-last.
         """
         self._check(x, u)
-        _, F, G, _ = self.transition_entries(x, u, need_G=True)
-        like = x[:, 0]
-        return sm.batch_matrix(F, like), sm.batch_matrix(G, like)
+        t = self.step_terms(x, u, need_G=True)
+        one, zero = torch.ones_like(x[:, 0]), torch.zeros_like(x[:, 0])
+        F = _matrix([[one, zero, t.F_theta[0]], [zero, one, t.F_theta[1]], [zero, zero, one]])
+        G = _matrix([[e if isinstance(e, torch.Tensor) else torch.full_like(one, e) for e in row] for row in t.G])
+        return F, G
 
     def noise(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Process noise covariance (Eq. 19, plus propagated input noise per Eq. 12).
@@ -221,7 +275,7 @@ class DiffDrive:
             Q (B, 3, 3), stored batch-last.
         """
         self._check(x, u)
-        return sm.batch_matrix(self.transition_entries(x, u)[3], x[:, 0])
+        return process_noise(self.step_terms(x, u))
 
     def propagate(
         self, x0: torch.Tensor, u: torch.Tensor, mask: torch.Tensor | None = None
@@ -254,12 +308,11 @@ class DiffDrive:
             u = u * mask.unsqueeze(-1).to(u.dtype)
         poses = self.pose_trajectory(x0[:, :3], u)  # (B, W + 1, 3)
         # Per-step F and Q from the same formulas as one step, on the (B * W) pre-step poses.
-        _, Fe, _, Qe = self.transition_entries(poses[:, :-1].reshape(B * W, 3), u.reshape(B * W, 2))
-        like = u.new_zeros(B * W)
-        Q = sm.batch_matrix(Qe, like).reshape(B, W, 3, 3)
+        t = self.step_terms(poses[:, :-1].reshape(B * W, 3), u.reshape(B * W, 2))
+        Q = process_noise(t).reshape(B, W, 3, 3)
         if mask is not None:
             Q = Q * mask[..., None, None].to(Q.dtype)
-        e = sm.batch_matrix([[Fe[0][2], Fe[1][2]]], like).reshape(B, W, 2)  # rows 0-1 of E_k's column 2
+        e = _matrix([list(t.F_theta)]).reshape(B, W, 2)  # rows 0-1 of E_k's column 2
         total = e.sum(1)
         after = total.unsqueeze(1) - torch.cumsum(e, dim=1)  # sum over i > k
         A = torch.eye(3, dtype=u.dtype, device=u.device).expand(B, W, 3, 3).clone()

@@ -393,7 +393,7 @@ def test_compiled_kernels_match_eager() -> None:
 
 
 def test_compile_failure_falls_back_to_eager(monkeypatch, caplog) -> None:
-    import ssavlad_torch.ekf as ekf_mod
+    import ssavlad_torch.ekf.compiled as ekf_mod
 
     def broken_compile(fn, **kwargs):
         def call(*args):
@@ -406,7 +406,7 @@ def test_compile_failure_falls_back_to_eager(monkeypatch, caplog) -> None:
     u, z, mask, landmarks, lm_idx, x0 = _sequence_inputs(B, T, seed=10)
     motion = DiffDrive(B_WHEEL)
     P0 = 0.05 * torch.eye(3, dtype=torch.float64)
-    with caplog.at_level("WARNING", logger="ssavlad_torch.ekf"):
+    with caplog.at_level("WARNING", logger="ssavlad_torch.ekf.compiled"):
         xc = _run_sequence(BatchedEKF(x0, P0, layout="batch_last", compile=True), motion, u, z, mask, landmarks, lm_idx)
     xe = _run_sequence(BatchedEKF(x0, P0, layout="batch_last"), motion, u, z, mask, landmarks, lm_idx)
     assert torch.equal(xc[-1], xe[-1])

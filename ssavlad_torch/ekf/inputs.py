@@ -1,0 +1,92 @@
+"""Argument checks of :class:`~ssavlad_torch.ekf.BatchedEKF`'s methods: each returns the argument
+as a tensor of the filter's dtype and device, or raises ``ValueError`` naming it."""
+
+from __future__ import annotations
+
+import torch
+
+from .._checks import as_tensor, check_finite, check_shape
+from ..geometry import POSE_DIM
+
+__all__ = ["pose_matrix", "batch_mask", "measurement", "model_input", "landmark_index"]
+
+
+def pose_matrix(Q, name: str, B: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """A (3, 3) or (B, 3, 3) pose covariance."""
+    Q = as_tensor(Q, name, dtype=dtype, device=device)
+    if Q.ndim == 2:
+        check_shape(Q, name, (POSE_DIM, POSE_DIM))
+    else:
+        check_shape(Q, name, ("B", POSE_DIM, POSE_DIM), B=B)
+    return Q
+
+
+def batch_mask(mask, B: int, device: torch.device) -> torch.Tensor:
+    """A (B,) per-trajectory mask."""
+    mask = as_tensor(mask, "mask", device=device)
+    check_shape(mask, "mask", ("B",), B=B)
+    return mask
+
+
+def measurement(z, R, mask, gate: float | None, *, B: int, m: int, dtype: torch.dtype, device: torch.device):
+    """``z`` (B, m), ``R`` (m, m) or (B, m, m), and ``mask`` (B,) or (B, m) expanded to (B, m) bool
+    (or None); ``gate`` must be a probability."""
+    z = as_tensor(z, "z", dtype=dtype, device=device)
+    check_shape(z, "z", ("B", m), B=B)
+    R = as_tensor(R, "R", dtype=dtype, device=device)
+    if R.ndim == 2:
+        check_shape(R, "R", (m, m))
+    else:
+        check_shape(R, "R", ("B", m, m), B=B)
+    if gate is not None and not 0.0 < float(gate) < 1.0:
+        raise ValueError(f"gate: expected a probability in (0, 1), got {gate}")
+    if mask is not None:
+        mask = as_tensor(mask, "mask", device=device).bool()
+        if mask.shape == (B,):
+            mask = mask[:, None].expand(B, m)
+        elif mask.shape != (B, m):
+            raise ValueError(f"mask: expected shape (B={B},) or (B={B}, m={m}), got {tuple(mask.shape)}")
+    return z, R, mask
+
+
+def model_input(model, landmark, event, *, B: int, dtype: torch.dtype, device: torch.device):
+    """The per-event input of a model that is not a landmark model: ``event`` (B, ...) or None;
+    floating-point events must be finite and take the filter's dtype. For a landmark model, None
+    (its input is ``landmark``, see :func:`landmark_index`)."""
+    name = type(model).__name__
+    if model.uses_landmark:
+        if event is not None:
+            raise ValueError(f"event: {name} is a landmark model; its per-event input is landmark=")
+        return None
+    if landmark is not None:
+        raise ValueError(f"landmark: {name} is not a landmark model (a per-event input goes in event=)")
+    if event is None:
+        return None
+    event = as_tensor(event, "event", device=device)
+    if event.ndim == 0 or event.shape[0] != B:
+        raise ValueError(f"event: expected shape (B={B}, ...), got {tuple(event.shape)}")
+    if event.is_floating_point():
+        event = event.to(dtype)
+        check_finite(event, "event")
+    return event
+
+
+def landmark_index(landmark, model, present: torch.Tensor, num_landmarks: int, *, B: int,
+                   device: torch.device) -> torch.Tensor:
+    """The landmark index (B,) of a landmark model, as long and clamped into range; every
+    trajectory with a present component (``present`` (B, m)) must index a landmark of the map, or
+    of the state in SLAM mode (``num_landmarks`` columns)."""
+    if landmark is None:
+        raise ValueError(f"landmark: {type(model).__name__} needs a landmark index per trajectory (B,)")
+    landmark = as_tensor(landmark, "landmark", device=device)
+    check_shape(landmark, "landmark", ("B",), B=B)
+    if landmark.is_floating_point() or landmark.dtype == torch.bool:
+        raise ValueError(f"landmark: expected an integer tensor, got {landmark.dtype}")
+    landmark = landmark.long()
+    if model.in_state and num_landmarks == 0:
+        raise ValueError(f"model: {model!r} is in SLAM mode but the filter has no landmark columns")
+    n_lm = num_landmarks if model.in_state else model.table.shape[0]
+    bad = present.any(-1) & ((landmark < 0) | (landmark >= n_lm))
+    if bool(bad.any()):
+        raise ValueError(f"landmark: {int(bad.sum())} active measurements index outside [0, {n_lm})")
+    return landmark.clamp(0, max(n_lm - 1, 0))
