@@ -162,8 +162,9 @@ class DiffDrive:
     ) -> None:
         if not wheel_base > 0:
             raise ValueError(f"wheel_base: expected > 0, got {wheel_base}")
-        for name, val in (("k_x", k_x), ("k_y", k_y), ("k_s_theta", k_s_theta), ("k_theta_theta", k_theta_theta),
-                          ("input_var", input_var), ("input_var_per_m", input_var_per_m)):
+        for name, val in (("k_x", k_x), ("k_y", k_y), ("k_s_theta", k_s_theta),
+                          ("k_theta_theta", k_theta_theta), ("input_var", input_var),
+                          ("input_var_per_m", input_var_per_m)):
             if not (val >= 0 and math.isfinite(val)):
                 raise ValueError(f"{name}: expected a finite value >= 0, got {val}")
         self.wheel_base = float(wheel_base)
@@ -173,8 +174,9 @@ class DiffDrive:
 
     def __repr__(self) -> str:
         return (
-            f"DiffDrive(wheel_base={self.wheel_base}, k_x={self.k_x}, k_y={self.k_y}, k_s_theta={self.k_s_theta}, "
-            f"k_theta_theta={self.k_theta_theta}, input_var={self.input_var}, input_var_per_m={self.input_var_per_m})"
+            f"DiffDrive(wheel_base={self.wheel_base}, k_x={self.k_x}, k_y={self.k_y}, "
+            f"k_s_theta={self.k_s_theta}, k_theta_theta={self.k_theta_theta}, "
+            f"input_var={self.input_var}, input_var_per_m={self.input_var_per_m})"
         )
 
     def _check(self, x: torch.Tensor, u: torch.Tensor) -> None:
@@ -204,7 +206,8 @@ class DiffDrive:
             The :class:`StepTerms` of the step.
 
         >>> m = DiffDrive(0.5, input_var=1e-4)
-        >>> t = m.step_terms(torch.zeros(1, 3, dtype=torch.float64), torch.tensor([[0.1, 0.1]], dtype=torch.float64))
+        >>> x, u = torch.zeros(1, 3, dtype=torch.float64), torch.tensor([[0.1, 0.1]], dtype=torch.float64)
+        >>> t = m.step_terms(x, u)  # 10 cm straight ahead along x
         >>> [float(p) for p in t.pose], [float(e) for e in t.F_theta], t.G[2]
         ([0.1, 0.0, 0.0], [-0.0, 0.1], (-2.0, 2.0))
         """
@@ -261,7 +264,8 @@ class DiffDrive:
         t = self.step_terms(x, u, need_G=True)
         one, zero = torch.ones_like(x[:, 0]), torch.zeros_like(x[:, 0])
         F = _matrix([[one, zero, t.F_theta[0]], [zero, one, t.F_theta[1]], [zero, zero, one]])
-        G = _matrix([[e if isinstance(e, torch.Tensor) else torch.full_like(one, e) for e in row] for row in t.G])
+        G = _matrix([[e if isinstance(e, torch.Tensor) else torch.full_like(one, e) for e in row]
+                     for row in t.G])
         return F, G
 
     def noise(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:

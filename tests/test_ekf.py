@@ -9,9 +9,18 @@ import pytest
 import torch
 from filterpy.kalman import ExtendedKalmanFilter
 
+import ssavlad_torch.ekf.compiled as compiled_mod
 from ssavlad_torch.ekf import BatchedEKF, chi2_quantile
+from ssavlad_torch.ekf.motion_adapter import transition_grids
 from ssavlad_torch.motion import DiffDrive
-from ssavlad_torch.observation import LandmarkPose, PoseFix, PositionFix, RangeBearing
+from ssavlad_torch.observation import (
+    LandmarkPose,
+    ObservationModel,
+    OffsetPositionFix,
+    PoseFix,
+    PositionFix,
+    RangeBearing,
+)
 
 B_WHEEL = 0.3
 K = (2e-3, 3e-3, 1e-3, 4e-3)
@@ -130,7 +139,8 @@ def _run_sequence(ekf: BatchedEKF, motion, u, z, mask, landmarks, lm_idx) -> lis
     out = []
     for t in range(u.shape[1]):
         ekf.predict(motion, u[:, t])
-        ekf.update(z[:, t, :2], PositionFix(), 0.04 * torch.eye(2, dtype=torch.float64), mask[:, t], gate=0.999)
+        ekf.update(z[:, t, :2], PositionFix(), 0.04 * torch.eye(2, dtype=torch.float64), mask[:, t],
+                   gate=0.999)
         ekf.update(z[:, t, 2:], rb, torch.diag(torch.tensor([0.02, 0.01], dtype=torch.float64)), mask[:, t],
                    landmark=lm_idx[:, t], gate=0.999)
         out.append(ekf.x.clone())
@@ -203,8 +213,8 @@ def test_covariance_stays_spd_over_1e5_steps(layout: str) -> None:
         ekf.predict(motion, u[:, t])
         if t % 5 == 0:
             mask = torch.rand(B, generator=gen) < 0.7
-            ekf.update(ekf.x[:, :2] + 0.01 * torch.randn(B, 2, generator=gen, dtype=torch.float64), PositionFix(),
-                       R_pos, mask)
+            fix = ekf.x[:, :2] + 0.01 * torch.randn(B, 2, generator=gen, dtype=torch.float64)
+            ekf.update(fix, PositionFix(), R_pos, mask)
         if t % 3 == 1:
             idx = torch.randint(0, 5, (B,), generator=gen)
             zhat = rb.h(ekf.x, idx)
@@ -318,7 +328,8 @@ def test_slam_initialises_on_first_sighting_and_estimates_landmarks() -> None:
     for t in range(T):
         ekf.predict(motion, u)
         idx = (torch.arange(B) + t) % L
-        z = known.h(ekf.x[:, :3].contiguous(), idx) + torch.randn(B, 2, generator=gen, dtype=torch.float64) * R.diagonal().sqrt()
+        noise = torch.randn(B, 2, generator=gen, dtype=torch.float64) * R.diagonal().sqrt()
+        z = known.h(ekf.x[:, :3].contiguous(), idx) + noise
         if t == 0:
             Gx, Gz = slam.inverse_jacobians(ekf.x[:, :3], z)
             Pbefore = ekf.P.clone()
@@ -357,7 +368,8 @@ def test_input_errors_name_the_argument() -> None:
     with pytest.raises(ValueError, match="mask"):
         ekf.update(torch.zeros(2, 2), PositionFix(), torch.eye(2), torch.ones(5, dtype=torch.bool))
     with pytest.raises(ValueError, match="landmark"):
-        ekf.update(torch.zeros(2, 2), RangeBearing(torch.zeros(3, 2)), torch.eye(2), landmark=torch.tensor([0, 7]))
+        ekf.update(torch.zeros(2, 2), RangeBearing(torch.zeros(3, 2)), torch.eye(2),
+                   landmark=torch.tensor([0, 7]))
     with pytest.raises(ValueError, match="P0"):
         BatchedEKF(torch.zeros(2, 3), torch.eye(2))
     with pytest.raises(ValueError, match="u: expected"):
@@ -377,15 +389,17 @@ def test_compiled_kernels_match_eager() -> None:
     u, z, mask, landmarks, lm_idx, x0 = _sequence_inputs(B, T, seed=9)
     motion = DiffDrive(B_WHEEL, k_x=K[0], k_y=K[1], k_s_theta=K[2], k_theta_theta=K[3])
     P0 = 0.05 * torch.eye(3, dtype=torch.float64)
-    eager, comp = BatchedEKF(x0, P0, layout="batch_last"), BatchedEKF(x0, P0, layout="batch_last", compile=True)
+    eager = BatchedEKF(x0, P0, layout="batch_last")
+    comp = BatchedEKF(x0, P0, layout="batch_last", compile=True)
     xe = _run_sequence(eager, motion, u, z, mask, landmarks, lm_idx)
     xc = _run_sequence(comp, motion, u, z, mask, landmarks, lm_idx)
     for t in range(T):
         torch.testing.assert_close(xe[t], xc[t], rtol=0, atol=1e-10)
     zz = z[:, 0, :2].clone()
     zz[0, 1] = float("nan")
-    de = eager.update(zz, PositionFix(), 0.04 * torch.eye(2, dtype=torch.float64), gate=0.99, diagnostics=True)
-    dc = comp.update(zz, PositionFix(), 0.04 * torch.eye(2, dtype=torch.float64), gate=0.99, diagnostics=True)
+    R = 0.04 * torch.eye(2, dtype=torch.float64)
+    de = eager.update(zz, PositionFix(), R, gate=0.99, diagnostics=True)
+    dc = comp.update(zz, PositionFix(), R, gate=0.99, diagnostics=True)
     for f in ("innovation", "S", "nis", "dof", "active", "accepted", "log_likelihood", "n_nan"):
         torch.testing.assert_close(getattr(de, f), getattr(dc, f), rtol=0, atol=1e-10, equal_nan=True)
     torch.testing.assert_close(eager.P, comp.P, rtol=0, atol=1e-10)
@@ -393,7 +407,7 @@ def test_compiled_kernels_match_eager() -> None:
 
 
 def test_compile_failure_falls_back_to_eager(monkeypatch, caplog) -> None:
-    import ssavlad_torch.ekf.compiled as ekf_mod
+    ekf_mod = compiled_mod
 
     def broken_compile(fn, **kwargs):
         def call(*args):
@@ -407,7 +421,8 @@ def test_compile_failure_falls_back_to_eager(monkeypatch, caplog) -> None:
     motion = DiffDrive(B_WHEEL)
     P0 = 0.05 * torch.eye(3, dtype=torch.float64)
     with caplog.at_level("WARNING", logger="ssavlad_torch.ekf.compiled"):
-        xc = _run_sequence(BatchedEKF(x0, P0, layout="batch_last", compile=True), motion, u, z, mask, landmarks, lm_idx)
+        comp = BatchedEKF(x0, P0, layout="batch_last", compile=True)
+        xc = _run_sequence(comp, motion, u, z, mask, landmarks, lm_idx)
     xe = _run_sequence(BatchedEKF(x0, P0, layout="batch_last"), motion, u, z, mask, landmarks, lm_idx)
     assert torch.equal(xc[-1], xe[-1])
     warned = [r.message.split()[3] for r in caplog.records if "running eagerly" in r.message]
@@ -420,8 +435,8 @@ def test_markov_step_is_the_gauss_markov_transition() -> None:
     B, L = 4, 2
     gen = torch.Generator().manual_seed(7)
     bias_cov = torch.tensor([[0.2, 0.05], [0.05, 0.3]], dtype=torch.float64)
-    ekf = BatchedEKF(torch.randn(B, 3, generator=gen, dtype=torch.float64), 1e-2 * torch.eye(3), num_landmarks=L,
-                     bias_cov=bias_cov)
+    ekf = BatchedEKF(torch.randn(B, 3, generator=gen, dtype=torch.float64), 1e-2 * torch.eye(3),
+                     num_landmarks=L, bias_cov=bias_cov)
     n = 3 + 2 * L + 2
     assert ekf.state_dim == n and ekf.bias_start == n - 2
     A = torch.randn(B, n, n, generator=gen, dtype=torch.float64)
@@ -453,3 +468,104 @@ def test_markov_step_is_the_gauss_markov_transition() -> None:
         BatchedEKF(x0[:, :3], P0[0, :3, :3]).markov_step(phi, q)
     with pytest.raises(ValueError, match="bias columns within"):
         one.markov_step(phi, q, columns=slice(2, 4))
+
+
+class EventOffsetFix(ObservationModel):
+    """A fix of the point at a body-frame offset ``o`` (B, 2) that comes with each event:
+    ``z = (x, y) + R(theta) o``, the maths of OffsetPositionFix with the offset as ``event``."""
+
+    dim = 2
+
+    def _rotated(self, x: torch.Tensor, o: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        c, s = torch.cos(x[:, 2]), torch.sin(x[:, 2])
+        return c * o[:, 0] - s * o[:, 1], s * o[:, 0] + c * o[:, 1]
+
+    def h(self, x: torch.Tensor, event: torch.Tensor | None = None) -> torch.Tensor:
+        ox, oy = self._rotated(x, event)
+        return torch.stack([x[:, 0] + ox, x[:, 1] + oy], dim=1)
+
+    def jacobian(self, x: torch.Tensor, event: torch.Tensor | None = None) -> torch.Tensor:
+        ox, oy = self._rotated(x, event)
+        H = torch.zeros(x.shape[0], 2, x.shape[1], dtype=x.dtype, device=x.device)
+        H[:, 0, 0] = H[:, 1, 1] = 1.0
+        H[:, 0, 2], H[:, 1, 2] = -oy, ox
+        return H
+
+
+def _run_offset_fixes(ekf: BatchedEKF, motion, u, z, mask, offsets, per_event: bool) -> list[torch.Tensor]:
+    """Predict, then a gated offset fix per step: with the offset as ``event`` of one model
+    (``per_event``), or as a new OffsetPositionFix per step."""
+    model = EventOffsetFix()
+    R = torch.tensor([[0.05, 0.01], [0.01, 0.04]], dtype=torch.float64)
+    out = []
+    for t in range(u.shape[1]):
+        ekf.predict(motion, u[:, t])
+        if per_event:
+            d = ekf.update(z[:, t], model, R, mask[:, t], gate=0.999, event=offsets[:, t], diagnostics=True)
+        else:
+            d = ekf.update(z[:, t], OffsetPositionFix(offsets[:, t]), R, mask[:, t], gate=0.999,
+                           diagnostics=True)
+        out += [ekf.x.clone(), ekf.P.clone(), d.nis, d.accepted, d.innovation]
+    return out
+
+
+@pytest.mark.parametrize("mode", ["batch_first", "batch_last", "fused"])
+def test_event_input_equals_offset_fix_on_every_path(mode: str, monkeypatch) -> None:
+    """``update(event=...)`` hands a per-event input to a model that is not a landmark model: on
+    the batch-first, batch-last and fused (compiled; here eager) paths the result is bit for bit
+    that of today's OffsetPositionFix(offset), and equals per-trajectory filters and the other
+    layouts to rounding."""
+    monkeypatch.setattr(compiled_mod.torch, "compile", lambda fn, **kwargs: fn)  # the fused kernel, eagerly
+    monkeypatch.setattr(compiled_mod, "_COMPILED", {})
+    B, T = 6, 25
+    u, z, mask, _, _, x0 = _sequence_inputs(B, T, seed=11)
+    z = z[..., :2]
+    offsets = torch.randn(B, T, 2, generator=torch.Generator().manual_seed(12), dtype=torch.float64)
+    motion = DiffDrive(B_WHEEL, k_x=K[0], k_y=K[1], k_s_theta=K[2], k_theta_theta=K[3], input_var=1e-6)
+    P0 = 0.05 * torch.eye(3, dtype=torch.float64)
+    kw = dict(layout="batch_first" if mode == "batch_first" else "batch_last", compile=mode == "fused")
+    got = _run_offset_fixes(BatchedEKF(x0, P0, **kw), motion, u, z, mask, offsets, per_event=True)
+    want = _run_offset_fixes(BatchedEKF(x0, P0, **kw), motion, u, z, mask, offsets, per_event=False)
+    for g, w in zip(got, want):
+        assert torch.equal(g.nan_to_num(7.0), w.nan_to_num(7.0))
+    other_layout = "batch_last" if mode == "batch_first" else "batch_first"
+    other = _run_offset_fixes(BatchedEKF(x0, P0, layout=other_layout), motion, u, z, mask, offsets,
+                              per_event=True)
+    for g, o in zip(got, other):
+        torch.testing.assert_close(g, o, rtol=0, atol=1e-12, equal_nan=True)
+    for b in range(B):
+        single = _run_offset_fixes(BatchedEKF(x0[b:b + 1], P0, **kw), motion, u[b:b + 1], z[b:b + 1],
+                                   mask[b:b + 1], offsets[b:b + 1], per_event=True)
+        for g, s1 in zip(got, single):
+            torch.testing.assert_close(g[b:b + 1], s1, rtol=0, atol=1e-12, equal_nan=True)
+
+
+def test_event_and_landmark_arguments_are_checked() -> None:
+    ekf = BatchedEKF(torch.zeros(2, 3), torch.eye(3))
+    z, R = torch.zeros(2, 2), torch.eye(2)
+    with pytest.raises(ValueError, match="event: expected shape"):
+        ekf.update(z, EventOffsetFix(), R, event=torch.zeros(3, 2))
+    with pytest.raises(ValueError, match="event: 1 of 4 values"):
+        ekf.update(z, EventOffsetFix(), R, event=torch.tensor([[0.0, float("nan")], [0.0, 0.0]]))
+    with pytest.raises(ValueError, match="event: RangeBearing is a landmark model"):
+        ekf.update(z, RangeBearing(torch.zeros(3, 2)), R, landmark=torch.tensor([0, 1]),
+                   event=torch.zeros(2, 2))
+    with pytest.raises(ValueError, match="landmark: PositionFix is not a landmark model"):
+        ekf.update(z, PositionFix(), R, landmark=torch.tensor([0, 1]))
+
+
+@pytest.mark.parametrize("input_var", [0.0, 1e-6])
+def test_motion_grids_equal_the_motion_models_matrices(input_var: float) -> None:
+    """The batch-last kernels' F and Q (built from DiffDrive.step_terms with the unrolled algebra)
+    equal DiffDrive.jacobians / noise bit for bit, so both layouts and propagate agree."""
+    gen = torch.Generator().manual_seed(13)
+    m = DiffDrive(B_WHEEL, k_x=K[0], k_y=K[1], k_s_theta=K[2], k_theta_theta=K[3], input_var=input_var,
+                  input_var_per_m=1e-4 if input_var else 0.0)
+    x = torch.randn(40, 3, generator=gen, dtype=torch.float64)
+    u = 0.05 * torch.randn(40, 2, generator=gen, dtype=torch.float64)
+    pose, Fe, Qe = transition_grids(m, x, u)
+    assert torch.equal(torch.stack(pose, 1), m.f(x, u))
+    for grid, mat in ((Fe, m.jacobians(x, u)[0]), (Qe, m.noise(x, u))):
+        for i in range(3):
+            for j in range(3):
+                assert torch.equal(torch.as_tensor(grid[i][j], dtype=torch.float64).expand(40), mat[:, i, j])

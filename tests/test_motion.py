@@ -1,4 +1,5 @@
-"""DiffDrive (Eqs. 14-19): geometry, Jacobians vs autograd, Eq. 19 noise, input-noise propagation."""
+"""DiffDrive (Eqs. 14-19): geometry, Jacobians vs autograd, Eq. 19 noise, input-noise propagation,
+and the per-step terms the EKF reads."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import pytest
 import torch
 from torch.autograd.functional import jacobian
 
-from ssavlad_torch.motion import DiffDrive, sinc_derivative, travels_from_velocity
+from ssavlad_torch.motion import DiffDrive, StepTerms, process_noise, sinc_derivative, travels_from_velocity
 
 B_WHEEL = 0.26
 
@@ -91,7 +92,8 @@ def test_noise_eq19_and_input_noise_propagation() -> None:
     Q = DiffDrive(B_WHEEL, **k).noise(x, u)
     s = 0.5 * (u[:, 0] + u[:, 1])
     dth = (u[:, 1] - u[:, 0]) / B_WHEEL
-    want = torch.diag_embed(torch.stack([0.01 * (s * torch.cos(x[:, 2])).abs(), 0.02 * (s * torch.sin(x[:, 2])).abs(),
+    want = torch.diag_embed(torch.stack([0.01 * (s * torch.cos(x[:, 2])).abs(),
+                                         0.02 * (s * torch.sin(x[:, 2])).abs(),
                                          0.03 * s.abs() + 0.04 * dth.abs()], -1))
     torch.testing.assert_close(Q, want)
     m = DiffDrive(B_WHEEL, **k, input_var=1e-4, input_var_per_m=2e-3)
@@ -140,7 +142,8 @@ def test_propagate_equals_sequential_steps() -> None:
     """W steps at once (DiffDrive.propagate) == W one-step predictions, float64, with input noise,
     turns of both signs and masked steps."""
     g = torch.Generator().manual_seed(3)
-    m = DiffDrive(0.3, k_x=2e-3, k_y=1e-3, k_s_theta=5e-4, k_theta_theta=2e-3, input_var=1e-6, input_var_per_m=1e-4)
+    m = DiffDrive(0.3, k_x=2e-3, k_y=1e-3, k_s_theta=5e-4, k_theta_theta=2e-3, input_var=1e-6,
+                  input_var_per_m=1e-4)
     B, W = 4, 9
     x0 = torch.randn(B, 5, generator=g, dtype=torch.float64)  # two extra state columns, ignored
     u = 0.05 * torch.randn(B, W, 2, generator=g, dtype=torch.float64) + 0.04
@@ -160,3 +163,40 @@ def test_propagate_equals_sequential_steps() -> None:
         assert torch.allclose(poses[:, k, :2], x[:, :2], atol=1e-12) and float(dth.abs().max()) < 1e-12
     assert torch.allclose(Phi, F_all, atol=1e-12)
     assert torch.allclose(Phi @ P0 @ Phi.transpose(1, 2) + Qc, P, atol=1e-12)
+
+
+@pytest.mark.parametrize("input_noise", [False, True])
+def test_step_terms_are_the_step_written_out(input_noise: bool) -> None:
+    """step_terms: the next pose (Eqs. 14-18), F's entries off the identity, the Eq. 19 diagonal and,
+    with input noise, G and var(S_i) = input_var + input_var_per_m |S_i|, against direct formulas."""
+    iv, ivm = (1e-4, 2e-3) if input_noise else (0.0, 0.0)
+    m = DiffDrive(B_WHEEL, k_x=0.01, k_y=0.02, k_s_theta=0.03, k_theta_theta=0.04, input_var=iv,
+                  input_var_per_m=ivm)
+    x, u = _cases()
+    t = m.step_terms(x, u)
+    assert isinstance(t, StepTerms)
+    s = 0.5 * (u[:, 0] + u[:, 1])
+    dth = (u[:, 1] - u[:, 0]) / B_WHEEL
+    phi = x[:, 2] + 0.5 * dth
+    d = s * torch.where(dth == 0, torch.ones_like(dth), torch.sin(0.5 * dth) / (0.5 * dth))
+    torch.testing.assert_close(torch.stack(t.pose, 1), m.f(x, u), rtol=0, atol=0)
+    torch.testing.assert_close(torch.stack(t.F_theta, 1),
+                               torch.stack([-d * torch.sin(phi), d * torch.cos(phi)], 1))
+    q_want = [0.01 * (s * torch.cos(x[:, 2])).abs(), 0.02 * (s * torch.sin(x[:, 2])).abs(),
+              0.03 * s.abs() + 0.04 * dth.abs()]
+    torch.testing.assert_close(torch.stack(t.q, 1), torch.stack(q_want, 1))
+    if not input_noise:
+        assert t.G is None and t.input_var is None
+        t = m.step_terms(x, u, need_G=True)
+        assert t.G is not None and t.input_var is None
+    else:
+        torch.testing.assert_close(torch.stack(t.input_var, 1), iv + ivm * u.abs())
+    G = m.jacobians(x, u)[1]
+    for r in range(3):
+        for c in range(2):
+            torch.testing.assert_close(torch.as_tensor(t.G[r][c], dtype=torch.float64).expand(12), G[:, r, c],
+                                       rtol=0, atol=0)
+    assert t.G[2] == (-1.0 / B_WHEEL, 1.0 / B_WHEEL)
+    Q = process_noise(t)
+    assert torch.equal(Q, Q.transpose(1, 2))
+    assert torch.equal(Q, m.noise(x, u))

@@ -4,10 +4,11 @@ A filter over many trajectories spends its time on tiny matrices (3x3 covariance
 covariances). Batched LAPACK/BLAS calls pay per matrix, and elementwise passes over a (B, 3, 3)
 array stream the whole array each time. Here a small matrix is a nested list (a "grid") of its
 entries, each a contiguous (B,) tensor, a 0-dim tensor or a Python number (a structural constant
-such as the 0s and 1s of a Jacobian, skipped in products; always ``float``, never ``int``), and products, the Cholesky factor and the
-triangular solves are written out entry by entry. Every operation is one vectorised pass over B
-contiguous numbers; the loops run over matrix entries, never over trajectories. Under
-``torch.compile`` the whole grid computation fuses into one loop over the batch.
+such as the 0s and 1s of a Jacobian, skipped in products; always ``float``, never ``int``), and
+products, the Cholesky factor and the triangular solves are written out entry by entry. Every
+operation is one vectorised pass over B contiguous numbers; the loops run over matrix entries,
+never over trajectories. Under ``torch.compile`` the whole grid computation fuses into one loop
+over the batch.
 
 (B, r, c) tensors built here are stored batch-last, ``(r, c, B)``, so their entries are contiguous.
 """
@@ -168,6 +169,7 @@ def solve_upper_t(L: Grid, inv: Grid, w: Grid) -> Grid:
     m = len(L)
     out: list[list[Entry]] = [[] for _ in range(m)]
     for i in reversed(range(m)):
-        out[i] = [mul(sub_dot(w[i][c], [L[j][i] for j in range(i + 1, m)], [out[j][c] for j in range(i + 1, m)]),
-                      inv[i][0]) for c in range(len(w[i]))]
+        below = range(i + 1, m)
+        out[i] = [mul(sub_dot(w[i][c], [L[j][i] for j in below], [out[j][c] for j in below]), inv[i][0])
+                  for c in range(len(w[i]))]
     return out

@@ -23,7 +23,8 @@ def sym(P: torch.Tensor) -> torch.Tensor:
     return 0.5 * (P + P.transpose(-1, -2))
 
 
-def _with_pose_block(x: torch.Tensor, P: torch.Tensor, pose: torch.Tensor, Ppp: torch.Tensor, F: torch.Tensor):
+def _with_pose_block(x: torch.Tensor, P: torch.Tensor, pose: torch.Tensor, Ppp: torch.Tensor,
+                     F: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The state with pose ``pose`` (B, 3), pose covariance ``Ppp`` (B, 3, 3) and pose cross terms
     ``F P_p*``, the rest unchanged."""
     if x.shape[1] == POSE_DIM:
@@ -67,7 +68,8 @@ def compose(x: torch.Tensor, P: torch.Tensor, pose: torch.Tensor, Phi: torch.Ten
     return x_new, P_new
 
 
-def update(model, aux, x: torch.Tensor, P: torch.Tensor, z: torch.Tensor, R: torch.Tensor, a: torch.Tensor | None):
+def update(model, aux, x: torch.Tensor, P: torch.Tensor, z: torch.Tensor, R: torch.Tensor,
+           a: torch.Tensor | None):
     """Measurement update (Eq. 13) in Joseph form.
 
     Args:

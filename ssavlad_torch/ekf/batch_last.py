@@ -69,7 +69,8 @@ def _masked_R(R: torch.Tensor, a: list | None, m: int) -> sm.Grid:
     Re = sm.entries(R)
     if a is None:
         return Re
-    return [[Re[i][j] * (a[i] * a[j]) + ((1.0 - a[i]) if i == j else 0.0) for j in range(m)] for i in range(m)]
+    return [[Re[i][j] * (a[i] * a[j]) + ((1.0 - a[i]) if i == j else 0.0) for j in range(m)]
+            for i in range(m)]
 
 
 def _project(model, aux, xv: torch.Tensor, Pe: sm.Grid, a: list | None):
@@ -98,8 +99,8 @@ def _joseph(model, Pe: sm.Grid, HP: sm.Grid, He: sm.Grid | None, Kt: sm.Grid, Re
         APHt = [[AP[i][c] if a is None else AP[i][c] * a[k] for k, c in enumerate(sel)] for i in range(n)]
     else:
         APHt = sm.mm(AP, sm.transpose(He))
-    D = [[sm.sub_dot(APHt[i][c], [Kt[r][i] for r in range(m)], [Re[r][c] for r in range(m)]) for c in range(m)]
-         for i in range(n)]
+    D = [[sm.sub_dot(APHt[i][c], [Kt[r][i] for r in range(m)], [Re[r][c] for r in range(m)])
+          for c in range(m)] for i in range(n)]
     return [[sm.sub_dot(AP[i][j], D[i], [Kt[c][j] for c in range(m)]) if j >= i else 0.0 for j in range(n)]
             for i in range(n)]
 
@@ -144,7 +145,8 @@ def update(model, aux, x: torch.Tensor, P: torch.Tensor, z: torch.Tensor, R: tor
     up = _joseph(model, Pe, HP, He, Kt, Re, a)
     if select:
         x_new = [torch.where(accepted, v, x[j]) for j, v in enumerate(x_new)]
-        up = [[torch.where(accepted, up[i][j], Pe[i][j]) if j >= i else 0.0 for j in range(n)] for i in range(n)]
+        up = [[torch.where(accepted, up[i][j], Pe[i][j]) if j >= i else 0.0 for j in range(n)]
+              for i in range(n)]
     S_t = L_t = None
     if want_factors:
         S_t, L_t = sm.batch_matrix(S, x[0]), sm.batch_matrix(L, x[0])

@@ -38,7 +38,8 @@ class UpdateDiagnostics:
 
 
 def diagnose(y: torch.Tensor, nis: torch.Tensor, ok: torch.Tensor, act: torch.Tensor, accepted: torch.Tensor,
-             n_nan: torch.Tensor, S: torch.Tensor, L: torch.Tensor, init: torch.Tensor | None) -> UpdateDiagnostics:
+             n_nan: torch.Tensor, S: torch.Tensor, L: torch.Tensor,
+             init: torch.Tensor | None) -> UpdateDiagnostics:
     """Diagnostics from a kernel's outputs: innovation y (B, m), nis, Cholesky ok (B,), presence
     act (B, m), accepted (B,), NaN count (B,), S and its Cholesky factor L (B, m, m), and the
     landmark initialisations (B,) or None."""

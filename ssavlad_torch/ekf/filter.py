@@ -10,7 +10,7 @@ from ..observation import ObservationModel
 from . import batch_first, batch_last, inputs, slam, state
 from .compiled import compiled
 from .diagnostics import UpdateDiagnostics, diagnose
-from .gating import gate_table
+from .gating import gate_thresholds
 from .storage import StateStorage
 
 __all__ = ["BatchedEKF"]
@@ -57,19 +57,20 @@ class BatchedEKF(StateStorage):
 
     def __init__(self, x0: torch.Tensor, P0: torch.Tensor, *, num_landmarks: int = 0,
                  bias_cov: torch.Tensor | None = None, dtype: torch.dtype = torch.float64,
-                 device: torch.device | str | None = None, compile: bool = False, layout: str = "auto") -> None:
+                 device: torch.device | str | None = None, compile: bool = False,
+                 layout: str = "auto") -> None:
         check_choice(layout, "layout", ("auto", "batch_last", "batch_first"))
         x, P, self.bias_start = state.initial_state(x0, P0, num_landmarks, bias_cov, dtype, device)
         B, n = x.shape
         if layout == "batch_last" and n != POSE_DIM:
             raise ValueError(f"layout: 'batch_last' needs a pose-only state (n={POSE_DIM}), got n={n}")
-        self._batch_last = n == POSE_DIM and (layout == "batch_last" or (layout == "auto" and B >= _BATCH_LAST_MIN_B))
+        self._batch_last = n == POSE_DIM and (
+            layout == "batch_last" or (layout == "auto" and B >= _BATCH_LAST_MIN_B))
         self.compile = bool(compile)
         self.num_landmarks = int(num_landmarks)
         self.x, self.P = x, P
         self.initialized = torch.zeros(B, self.num_landmarks, dtype=torch.bool, device=x.device)
         self.nan_components = torch.zeros(B, dtype=torch.long, device=x.device)
-        self._thresholds: dict[tuple[float, int], torch.Tensor] = {}
 
     def __repr__(self) -> str:
         return (f"BatchedEKF(B={self.batch_size}, n={self.state_dim}, num_landmarks={self.num_landmarks}, "
@@ -90,7 +91,8 @@ class BatchedEKF(StateStorage):
             mask: (B,) bool, default all.
         """
         B = self.batch_size
-        Q = batch_first.sym(inputs.pose_matrix(Q, "Q", B, self.dtype, self.device).expand(B, POSE_DIM, POSE_DIM))
+        Q = inputs.pose_matrix(Q, "Q", B, self.dtype, self.device)
+        Q = batch_first.sym(Q.expand(B, POSE_DIM, POSE_DIM))
         if mask is not None:
             Q = Q * inputs.batch_mask(mask, B, self.device).to(self.dtype)[:, None, None]
         if self._batch_last:
@@ -174,9 +176,10 @@ class BatchedEKF(StateStorage):
         self.x, self.P = state.markov_step(self.x, self.P, phi, q, c)
 
     # -- measurement update -------------------------------------------------------------------------
-    def update(self, z: torch.Tensor, model: ObservationModel, R: torch.Tensor, mask: torch.Tensor | None = None,
-               *, gate: float | None = None, landmark: torch.Tensor | None = None,
-               event: torch.Tensor | None = None, diagnostics: bool = False) -> UpdateDiagnostics | None:
+    def update(self, z: torch.Tensor, model: ObservationModel, R: torch.Tensor,
+               mask: torch.Tensor | None = None, *, gate: float | None = None,
+               landmark: torch.Tensor | None = None, event: torch.Tensor | None = None,
+               diagnostics: bool = False) -> UpdateDiagnostics | None:
         """Measurement update (Eq. 13) in Joseph form, with gating, masks and NaN handling.
 
         Args:
@@ -190,10 +193,9 @@ class BatchedEKF(StateStorage):
                 (``model.uses_landmark``) only. In SLAM mode a sighting of a landmark not yet
                 initialised initialises it (no update from it).
             event: (B, ...) per-event input of a model that is not a landmark model (e.g. a
-                body-frame offset per trajectory), passed as the second argument of ``model.h``
-                and ``model.jacobian``, so one model object serves every event of a stream.
-                Floating-point values must be finite; they take the filter's dtype. None: the
-                model gets None.
+                body-frame offset per trajectory): the second argument of ``model.h`` and
+                ``model.jacobian``, so one model object serves a whole stream. Floating-point
+                values must be finite and take the filter's dtype.
             diagnostics: return an :class:`UpdateDiagnostics`.
 
         Returns:
@@ -201,7 +203,7 @@ class BatchedEKF(StateStorage):
         """
         B, m, dt, dev = self.batch_size, model.dim, self.dtype, self.device
         z, R, mask = inputs.measurement(z, R, mask, gate, B=B, m=m, dtype=dt, device=dev)
-        thr = None if gate is None else self._gate_thresholds(float(gate), m)
+        thr = None if gate is None else gate_thresholds(float(gate), m, dt, dev)
         aux = inputs.model_input(model, landmark, event, B=B, dtype=dt, device=dev)
         if self._batch_last and self.compile and not model.uses_landmark:
             return self._fused_update(model, aux, z, R, mask, thr, diagnostics)
@@ -234,18 +236,11 @@ class BatchedEKF(StateStorage):
         to_bl = batch_last.to_batch_last
         if aux is not None and aux.ndim == 2:
             aux = to_bl(aux)  # contiguous per-component loads, as for z
-        out = compiled(batch_last.fused_update)(model, aux, self._x, self._P, to_bl(z), R,
-                                                None if mask is None else to_bl(mask), thr, self.nan_components,
-                                                diagnostics)
+        mask = None if mask is None else to_bl(mask)
+        out = compiled(batch_last.fused_update)(model, aux, self._x, self._P, to_bl(z), R, mask, thr,
+                                                self.nan_components, diagnostics)
         self._x, self._P, self.nan_components = out[:3]
         return diagnose(*out[3:], None) if diagnostics else None
-
-    def _gate_thresholds(self, gate: float, m: int) -> torch.Tensor:
-        """Chi-square gate thresholds (m + 1,) indexed by the number of present components, cached."""
-        key = (gate, m)
-        if key not in self._thresholds:
-            self._thresholds[key] = torch.tensor(gate_table(gate, m), dtype=self.dtype, device=self.device)
-        return self._thresholds[key]
 
     # -- EKF-SLAM -----------------------------------------------------------------------------------
     def _initialize(self, model: ObservationModel, z: torch.Tensor, R: torch.Tensor, landmark: torch.Tensor,

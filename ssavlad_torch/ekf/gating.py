@@ -16,7 +16,7 @@ import functools
 
 import torch
 
-__all__ = ["chi2_quantile", "gate_table"]
+__all__ = ["chi2_quantile", "gate_table", "gate_thresholds"]
 
 
 @functools.lru_cache(maxsize=256)
@@ -58,3 +58,9 @@ def gate_table(gate: float, m: int) -> tuple[float, ...]:
     """Gate thresholds (m + 1,) indexed by the number of present components (index 0: nothing
     present, an infinite threshold: such a trajectory is inactive anyway)."""
     return (float("inf"),) + tuple(chi2_quantile(gate, k) for k in range(1, m + 1))
+
+
+@functools.lru_cache(maxsize=64)
+def gate_thresholds(gate: float, m: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """:func:`gate_table` as a (m + 1,) tensor, for indexing by the present count inside kernels."""
+    return torch.tensor(gate_table(gate, m), dtype=dtype, device=device)

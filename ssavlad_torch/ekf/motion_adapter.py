@@ -25,7 +25,8 @@ def transition_grids(motion, x: torch.Tensor, u: torch.Tensor) -> tuple[list[tor
         Eq. 12 as 3 x 3 grids.
     """
     if not hasattr(motion, "step_terms"):
-        return list(motion.f(x, u).unbind(1)), sm.entries(motion.jacobians(x, u)[0]), sm.entries(motion.noise(x, u))
+        F, Q = motion.jacobians(x, u)[0], motion.noise(x, u)
+        return list(motion.f(x, u).unbind(1)), sm.entries(F), sm.entries(Q)
     t = motion.step_terms(x, u)
     F: sm.Grid = [[1.0, 0.0, t.F_theta[0]], [0.0, 1.0, t.F_theta[1]], [0.0, 0.0, 1.0]]
     Q: sm.Grid = [[t.q[i] if i == j else 0.0 for j in range(POSE_DIM)] for i in range(POSE_DIM)]

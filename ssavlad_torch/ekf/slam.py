@@ -34,9 +34,10 @@ def first_sightings(initialized: torch.Tensor, landmark: torch.Tensor,
         components present (they initialise it), and the presence (B, m) with every sighting of an
         uninitialised landmark removed (it does not update the state).
 
-    >>> init, act = first_sightings(torch.tensor([[True, False]]), torch.tensor([1]), torch.ones(1, 2, dtype=torch.bool))
+    >>> seen = torch.tensor([[True, False], [True, False]])  # landmark 0 known, 1 not yet
+    >>> init, act = first_sightings(seen, torch.tensor([0, 1]), torch.ones(2, 2, dtype=torch.bool))
     >>> init.tolist(), act.tolist()
-    ([True], [[False, False]])
+    ([False, True], [[True, True], [False, False]])
     """
     known = initialized.gather(1, landmark[:, None])[:, 0]
     init = present.any(-1) & ~known & present[:, :2].all(-1)
