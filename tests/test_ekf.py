@@ -569,3 +569,17 @@ def test_motion_grids_equal_the_motion_models_matrices(input_var: float) -> None
         for i in range(3):
             for j in range(3):
                 assert torch.equal(torch.as_tensor(grid[i][j], dtype=torch.float64).expand(40), mat[:, i, j])
+
+
+@pytest.mark.slow
+def test_compiled_event_input_matches_eager() -> None:
+    """The compiled fused update receives ``event`` too (with input noise in the compiled predict)."""
+    B, T = 6, 15
+    u, z, mask, _, _, x0 = _sequence_inputs(B, T, seed=14)
+    offsets = torch.randn(B, T, 2, generator=torch.Generator().manual_seed(15), dtype=torch.float64)
+    motion = DiffDrive(B_WHEEL, k_x=K[0], k_y=K[1], k_s_theta=K[2], k_theta_theta=K[3], input_var=1e-6)
+    P0 = 0.05 * torch.eye(3, dtype=torch.float64)
+    runs = [_run_offset_fixes(BatchedEKF(x0, P0, layout="batch_last", compile=c), motion, u, z[..., :2], mask,
+                              offsets, per_event=True) for c in (False, True)]
+    for e, c in zip(*runs):
+        torch.testing.assert_close(e, c, rtol=0, atol=1e-10, equal_nan=True)

@@ -15,12 +15,19 @@ from ..geometry import POSE_DIM, wrap_angle
 from . import _smallmat as sm
 from .motion_adapter import transition_grids
 
-__all__ = ["sym", "predict", "compose", "update"]
+__all__ = ["sym", "add_pose_noise", "predict", "compose", "update"]
 
 
 def sym(P: torch.Tensor) -> torch.Tensor:
     """``(P + P^T) / 2`` over the last two dimensions."""
     return 0.5 * (P + P.transpose(-1, -2))
+
+
+def add_pose_noise(P: torch.Tensor, Q: torch.Tensor) -> torch.Tensor:
+    """``P`` (B, n, n) with ``Q`` (B, 3, 3) added to its pose block."""
+    P = P.clone()
+    P[:, :POSE_DIM, :POSE_DIM] += Q
+    return P
 
 
 def _with_pose_block(x: torch.Tensor, P: torch.Tensor, pose: torch.Tensor, Ppp: torch.Tensor,

@@ -95,12 +95,7 @@ class BatchedEKF(StateStorage):
         Q = batch_first.sym(Q.expand(B, POSE_DIM, POSE_DIM))
         if mask is not None:
             Q = Q * inputs.batch_mask(mask, B, self.device).to(self.dtype)[:, None, None]
-        if self._batch_last:
-            self._P = self._P + Q.permute(1, 2, 0)
-        else:
-            P = self._P.clone()
-            P[:, :POSE_DIM, :POSE_DIM] += Q
-            self._P = P
+        self._P = self._P + Q.permute(1, 2, 0) if self._batch_last else batch_first.add_pose_noise(self._P, Q)
 
     def predict(self, motion, u: torch.Tensor, mask: torch.Tensor | None = None, *,
                 Q_add: torch.Tensor | None = None) -> None:
@@ -116,9 +111,7 @@ class BatchedEKF(StateStorage):
                 heading loss).
         """
         B = self.batch_size
-        u = as_tensor(u, "u", dtype=self.dtype, device=self.device)
-        if u.ndim != 2 or u.shape[0] != B:
-            raise ValueError(f"u: expected shape (B={B}, k), got {tuple(u.shape)}")
+        u = inputs.motion_input(u, B=B, steps=False, dtype=self.dtype, device=self.device)
         mask = None if mask is None else inputs.batch_mask(mask, B, self.device)
         Q_add = None if Q_add is None else inputs.pose_matrix(Q_add, "Q_add", B, self.dtype, self.device)
         if self._batch_last:
@@ -141,9 +134,7 @@ class BatchedEKF(StateStorage):
             (B, W, 3) the predicted pose after each step (the state holds the last).
         """
         B = self.batch_size
-        u = as_tensor(u, "u", dtype=self.dtype, device=self.device)
-        if u.ndim != 3 or u.shape[0] != B:
-            raise ValueError(f"u: expected shape (B={B}, W, k), got {tuple(u.shape)}")
+        u = inputs.motion_input(u, B=B, steps=True, dtype=self.dtype, device=self.device)
         if mask is not None:
             mask = as_tensor(mask, "mask", device=self.device).bool()
             check_shape(mask, "mask", ("B", "W"), B=B, W=u.shape[1])

@@ -8,7 +8,15 @@ import torch
 from .._checks import as_tensor, check_finite, check_shape
 from ..geometry import POSE_DIM
 
-__all__ = ["pose_matrix", "batch_mask", "measurement", "model_input", "landmark_index"]
+__all__ = ["motion_input", "pose_matrix", "batch_mask", "measurement", "model_input", "landmark_index"]
+
+
+def motion_input(u, *, B: int, steps: bool, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """Motion inputs (B, k), or (B, W, k) for W ``steps``."""
+    u = as_tensor(u, "u", dtype=dtype, device=device)
+    if u.ndim != 2 + steps or u.shape[0] != B:
+        raise ValueError(f"u: expected shape (B={B}, {'W, ' if steps else ''}k), got {tuple(u.shape)}")
+    return u
 
 
 def pose_matrix(Q, name: str, B: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
