@@ -21,6 +21,11 @@ Process noise (Eq. 19) is diagonal,
 ``Q = diag(k_x |S cos theta|, k_y |S sin theta|, k_s_theta |S| + k_theta_theta |dtheta|)``, plus, if
 set, wheel-travel noise propagated through the input Jacobian, ``G Sigma_u G^T`` (Eq. 12), with
 ``var(S_i) = input_var + input_var_per_m |S_i|``.
+
+:meth:`DiffDrive.step_terms` gives everything one step needs as plain (B,) tensors
+(:class:`StepTerms`): the next pose, the nonzero entries of ``F``, the Eq. 19 diagonal, ``G`` and
+``Sigma_u``. The filter builds its own matrices from them (:mod:`ssavlad_torch.ekf`); ``jacobians``,
+``noise`` (:func:`process_noise`) and ``propagate`` build theirs here, in the same operation order.
 """
 
 from __future__ import annotations
