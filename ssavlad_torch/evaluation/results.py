@@ -25,10 +25,11 @@ class Row:
 
     dataset: the dataset's name. method: an encoder (``VLAD``, ``RNN-VLAD``, ``SSA-VLAD``) or a
     baseline (``odometry-only``, ``WSN-only``, ``dead-reckoning``, MRCLAM's EKF variants).
-    scenario: ``fused`` (vision + WSN), ``vision-only``, robustness scenarios (``vision-off``,
-    ``wsn-off``, ``vision-silent``, ``wsn-silent``, ``outliers``), ``retrieval`` for recall rows, or
-    ``-`` for baselines. K: codebook size (0 for baselines). dim: descriptor dimension (K*128, or the
-    PCA dimension; 0 for baselines). sigma: SSA-VLAD sigma scale (NaN otherwise). seed: the codebook
+    scenario: ``fused`` (vision + WSN), ``vision-only`` (also the "WSN off" row), the robustness
+    scenarios ``vision-silent``, ``wsn-silent``, ``outliers``, ``retrieval`` for recall rows, or
+    ``-`` for baselines ("vision off" is the ``WSN-only`` baseline). K: codebook size (0 for
+    baselines). dim: descriptor dimension (K x D, D from the codebook, or the PCA dimension; 0 for
+    baselines). sigma: SSA-VLAD sigma scale (NaN otherwise). seed: the codebook
     and perturbation seed. metric: e.g. ``pos_mean`` (m), ``feat_std`` (m), ``recall@1_2m``.
     """
 
