@@ -17,7 +17,8 @@ from .types import Beacons, Dataset, Frames, Odometry, PointSet, PoseTrack, Robo
 
 __all__ = [
     "Beacons", "Dataset", "Frames", "Odometry", "PointSet", "PoseTrack", "RobotLog", "Sightings",
-    "DatasetFormatError", "load_dataset", "write_dataset", "load_corridor", "load_image_folder", "load_mrclam",
+    "DatasetFormatError", "load_dataset", "write_dataset", "load_corridor", "load_image_folder",
+    "load_mrclam",
 ]
 
 

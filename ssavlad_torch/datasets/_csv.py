@@ -1,4 +1,5 @@
-"""Strict CSV tables for the dataset files: every parse error names the file, the line and the column.
+"""Dataset CSV tables: strict reading and writing for the dataset files; every parse error names
+the file, the line and the column.
 
 A table is a header line of column names followed by one row per line. Blank lines and lines whose
 first character is ``#`` are skipped (comments, for hand-written files). Fields are stripped of
@@ -116,7 +117,8 @@ def read_table(path: str | Path, cols: Sequence[Col]) -> Table:
     except csv.Error as e:
         raise DatasetFormatError(f"{where(path, reader.line_num)}: {e}") from None
     if header is None:
-        raise DatasetFormatError(f"{path}: empty file (expected a header line: {', '.join(c.name for c in cols)})")
+        header = ", ".join(c.name for c in cols)
+        raise DatasetFormatError(f"{path}: empty file (expected a header line: {header})")
     known = {c.name for c in cols}
     for j, name in enumerate(header):
         if name not in known:
@@ -128,7 +130,9 @@ def read_table(path: str | Path, cols: Sequence[Col]) -> Table:
             raise DatasetFormatError(f"{where(path, header_line, j + 1)}: column {name!r} appears twice")
     missing = [c.name for c in cols if c.required and c.name not in header]
     if missing:
-        raise DatasetFormatError(f"{where(path, header_line)}: missing column(s) {', '.join(missing)} in the header")
+        raise DatasetFormatError(
+            f"{where(path, header_line)}: missing column(s) {', '.join(missing)} in the header"
+        )
     out: dict[str, Any] = {}
     n = len(rows)
     for c in cols:

@@ -1,4 +1,5 @@
-"""Loader for the Corridor dataset (Milford, IJRR 2013; as redistributed by VPR-Bench).
+"""Corridor loader: the Corridor image dataset (Milford, IJRR 2013; as redistributed by VPR-Bench),
+read into a :class:`~ssavlad_torch.datasets.types.Dataset`.
 
 Layout: ``ref/*.jpg`` (the database traversal), ``query/*.jpg`` (a second traversal of the same
 corridor), ``ground_truth_new.npy`` (object array (Q, 2): ``[query index, list of ref indices]``).
@@ -65,16 +66,22 @@ def _read_ground_truth(path: Path, n_query: int, n_ref: int) -> list[list[int]]:
     out: list[list[int] | None] = [None] * n_query
     for row, (q, refs) in enumerate(gt.tolist()):
         if not isinstance(q, (int, np.integer)) or isinstance(q, bool) or not 0 <= int(q) < n_query:
-            raise DatasetFormatError(f"{path}: row {row}: query index {q!r} is not an integer in [0, {n_query})")
+            raise DatasetFormatError(
+                f"{path}: row {row}: query index {q!r} is not an integer in [0, {n_query})"
+            )
         if out[int(q)] is not None:
             raise DatasetFormatError(f"{path}: row {row}: query index {q} appears twice")
         if isinstance(refs, np.ndarray):
             refs = refs.tolist()
         if not isinstance(refs, (list, tuple)):
-            raise DatasetFormatError(f"{path}: row {row}: expected a list of ref indices, got {type(refs).__name__}")
+            raise DatasetFormatError(
+                f"{path}: row {row}: expected a list of ref indices, got {type(refs).__name__}"
+            )
         for r in refs:
             if not isinstance(r, (int, np.integer)) or isinstance(r, bool) or not 0 <= int(r) < n_ref:
-                raise DatasetFormatError(f"{path}: row {row}: ref index {r!r} is not an integer in [0, {n_ref})")
+                raise DatasetFormatError(
+                    f"{path}: row {row}: ref index {r!r} is not an integer in [0, {n_ref})"
+                )
         out[int(q)] = [int(r) for r in refs]
     return out  # type: ignore[return-value]  # every slot is filled: Q distinct indices in [0, Q)
 
@@ -105,7 +112,10 @@ def load_corridor(root: str | os.PathLike) -> Dataset:
         robots=[RobotLog("db", frames=_frames(ref, "db")), RobotLog("query", frames=_frames(query, "query"))],
         correspondences=corr,
         meta={
-            "source": "Milford, 'Vision-based place recognition: how low can you go?', IJRR 32(7), 2013; via VPR-Bench",
+            "source": (
+                "Milford, 'Vision-based place recognition: how low can you go?', IJRR 32(7), 2013; "
+                "via VPR-Bench"
+            ),
             "units": {"t": "frame index"},
             "poses": "none (ground truth is frame correspondences)",
         },

@@ -1,4 +1,5 @@
-"""Loader for any image folder with a poses CSV.
+"""Image-folder loader: any image folder with a poses CSV, read into a
+:class:`~ssavlad_torch.datasets.types.Dataset`.
 
 The CSV has a header and one row per image::
 
@@ -73,7 +74,9 @@ def load_image_folder(
         images.append(str(full))
     for i, trav in enumerate(c["traversal"]):
         if trav not in TRAVERSALS:
-            raise DatasetFormatError(f"{table.where(i, 'traversal')}: expected one of {list(TRAVERSALS)}, got {trav!r}")
+            raise DatasetFormatError(
+                f"{table.where(i, 'traversal')}: expected one of {list(TRAVERSALS)}, got {trav!r}"
+            )
     robot = [r or trav for r, trav in zip(c["robot"], c["traversal"])]
     robots = []
     for rname in dict.fromkeys(robot):
@@ -88,7 +91,8 @@ def load_image_folder(
         else:
             t = np.arange(len(idx), dtype=np.float64)
         frames = Frames(
-            t=t, image=[images[i] for i in idx], x=c["x"][idx], y=c["y"][idx], theta=wrap_angle_np(c["theta"][idx]),
+            t=t, image=[images[i] for i in idx], x=c["x"][idx], y=c["y"][idx],
+            theta=wrap_angle_np(c["theta"][idx]),
             traversal=[c["traversal"][i] for i in idx], frame=np.arange(len(idx)),
         )
         robots.append(RobotLog(rname, frames=frames))

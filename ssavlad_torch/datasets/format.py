@@ -1,5 +1,5 @@
-"""The project's on-disk dataset format (see ``docs/datasets.md``): a folder of small CSV tables, an
-``images/`` folder and ``meta.json``.
+"""Dataset format loader and writer: the project's on-disk dataset format (see ``docs/datasets.md``),
+a folder of small CSV tables, an ``images/`` folder and ``meta.json``.
 
 ::
 
@@ -28,10 +28,9 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -66,11 +65,13 @@ _CORRESPONDENCES = (Col("query", "int"), Col("db", "int"))
 
 
 def _read_optional(root: Path, name: str, cols: tuple[Col, ...]) -> Table | None:
+    """The table ``root / name`` with columns ``cols``, or ``None`` when the file does not exist."""
     p = root / name
     return read_table(p, cols) if p.exists() else None
 
 
 def _read_meta(root: Path) -> dict[str, Any]:
+    """``meta.json`` as a dict (empty when absent), checked to be an object of this :data:`FORMAT`."""
     p = root / "meta.json"
     if not p.exists():
         return {}
@@ -87,6 +88,8 @@ def _read_meta(root: Path) -> dict[str, Any]:
 
 
 def _check_time_order(table: Table, rows: np.ndarray, robot: str, col: str = "t") -> None:
+    """Raise at the first of ``rows`` (one robot's row indices, in file order) whose ``col`` is
+    earlier than the row before it."""
     t = table.columns[col][rows]
     back = np.flatnonzero(np.diff(t) < 0)
     if back.size:
@@ -98,13 +101,17 @@ def _check_time_order(table: Table, rows: np.ndarray, robot: str, col: str = "t"
 
 
 def _points(table: Table | None, with_theta: bool) -> PointSet:
+    """The anchors or landmarks of ``table`` (ids unique; theta wrapped, if ``with_theta``); an empty
+    set for no table."""
     if table is None:
         return PointSet(np.zeros(0, np.int64), np.zeros((0, 2)))
     ids = table.columns["id"]
     seen: dict[int, int] = {}
     for i, v in enumerate(ids.tolist()):
         if v in seen:
-            raise DatasetFormatError(f"{table.where(i, 'id')}: duplicate id {v} (first on line {table.lines[seen[v]]})")
+            raise DatasetFormatError(
+                f"{table.where(i, 'id')}: duplicate id {v} (first on line {table.lines[seen[v]]})"
+            )
         seen[v] = i
     xy = np.stack([table.columns["x"], table.columns["y"]], axis=1)
     theta = wrap_angle_np(table.columns["theta"]) if with_theta else None
@@ -112,6 +119,8 @@ def _points(table: Table | None, with_theta: bool) -> PointSet:
 
 
 def _map_ids(table: Table, col: str, points: PointSet, what: str) -> np.ndarray:
+    """The 0-based index into ``points`` of each row's id in ``col``, (len(table),) int64; an id not
+    in ``points`` is an error naming ``what`` (``"anchor"`` or ``"landmark"``)."""
     index = points.index_of()
     out = np.empty(len(table), dtype=np.int64)
     for i, v in enumerate(table.columns[col].tolist()):
@@ -120,6 +129,117 @@ def _map_ids(table: Table, col: str, points: PointSet, what: str) -> np.ndarray:
             raise DatasetFormatError(f"{table.where(i, col)}: unknown {what} id {v} (not in {what}s.csv)")
         out[i] = k
     return out
+
+
+class _Tables(NamedTuple):
+    """The format's CSV tables (:data:`_TABLES`), each ``None`` where its file is absent."""
+
+    frames: Table | None
+    odometry: Table | None
+    ground_truth: Table | None
+    anchors: Table | None
+    beacons: Table | None
+    landmarks: Table | None
+    sightings: Table | None
+    correspondences: Table | None
+
+
+_TABLES = (
+    ("frames.csv", _FRAMES), ("odometry.csv", _ODOMETRY), ("ground_truth.csv", _GROUND_TRUTH),
+    ("anchors.csv", _ANCHORS), ("beacons.csv", _BEACONS), ("landmarks.csv", _LANDMARKS),
+    ("sightings.csv", _SIGHTINGS), ("correspondences.csv", _CORRESPONDENCES),
+)
+
+
+def _read_tables(root: Path) -> _Tables:
+    """Parse every table of the format that exists under ``root``, in :data:`_TABLES` order."""
+    return _Tables(*(_read_optional(root, name, cols) for name, cols in _TABLES))
+
+
+def _check_files(root: Path, meta: dict[str, Any], tables: _Tables) -> None:
+    """Cross-file checks: some data exists, and ids in beacons / sightings have a table to refer to."""
+    data = [t for t in tables[:-1] if t is not None]  # correspondences alone are no dataset
+    if not data and not meta:
+        raise FileNotFoundError(
+            f"{root}: no dataset files "
+            "(expected meta.json, frames.csv, odometry.csv, ... see docs/datasets.md)"
+        )
+    if tables.beacons is not None and len(tables.beacons) and tables.anchors is None:
+        raise FileNotFoundError(f"{root / 'anchors.csv'}: file not found (beacons.csv refers to anchor ids)")
+    if tables.sightings is not None and len(tables.sightings) and tables.landmarks is None:
+        raise FileNotFoundError(
+            f"{root / 'landmarks.csv'}: file not found (sightings.csv refers to landmark ids)"
+        )
+
+
+def _robot_names(root: Path, meta: dict[str, Any], tables: _Tables) -> list[str]:
+    """Robots in the order of ``meta.json``'s ``robots`` list, then of first appearance in frames,
+    odometry, ground truth, sightings and beacons."""
+    names: list[str] = []
+    listed = meta.get("robots", [])
+    if not isinstance(listed, list) or not all(isinstance(r, str) for r in listed):
+        raise DatasetFormatError(f"{root / 'meta.json'}: 'robots' must be a list of names")
+    for n in listed:
+        if n not in names:
+            names.append(n)
+    for t in (tables.frames, tables.odometry, tables.ground_truth, tables.sightings, tables.beacons):
+        if t is not None:
+            for n in t.columns["robot"]:
+                if n not in names:
+                    names.append(n)
+    return names
+
+
+def _rows_by_robot(table: Table | None) -> dict[str, np.ndarray]:
+    """Row indices of each robot named in ``table``'s ``robot`` column (empty for no table)."""
+    if table is None:
+        return {}
+    r = np.asarray(table.columns["robot"], dtype=object)
+    return {n: np.flatnonzero(r == n) for n in dict.fromkeys(table.columns["robot"])}
+
+
+def _robot_log(
+    name: str, tables: _Tables, rows: dict[str, dict[str, np.ndarray]],
+    landmark_idx: np.ndarray | None, anchor_idx: np.ndarray | None,
+) -> RobotLog:
+    """One robot's streams from its rows of each table (``rows[table][robot]``), each checked to be
+    time-ordered; ``landmark_idx`` / ``anchor_idx`` are the 0-based indices of the sightings' and
+    beacons' ids (one per table row)."""
+    log_ = RobotLog(name=name)
+    if name in rows["frames"]:
+        t, i = tables.frames, rows["frames"][name]
+        _check_time_order(t, i, name, "timestamp")
+        c = t.columns
+        log_.frames = Frames(
+            t=c["timestamp"][i], image=[c["image"][k] for k in i], x=c["x"][i], y=c["y"][i],
+            theta=wrap_angle_np(c["theta"][i]), traversal=[c["traversal"][k] for k in i], frame=c["frame"][i],
+        )
+    if name in rows["odometry"]:
+        t, i = tables.odometry, rows["odometry"][name]
+        _check_time_order(t, i, name)
+        c = t.columns
+        log_.odometry = Odometry(t=c["t"][i], v=c["v"][i], omega=c["omega"][i])
+    if name in rows["ground_truth"]:
+        t, i = tables.ground_truth, rows["ground_truth"][name]
+        _check_time_order(t, i, name)
+        c = t.columns
+        log_.ground_truth = PoseTrack(
+            t=c["t"][i], x=c["x"][i], y=c["y"][i], theta=wrap_angle_np(c["theta"][i])
+        )
+    if name in rows["sightings"]:
+        t, i = tables.sightings, rows["sightings"][name]
+        _check_time_order(t, i, name)
+        c = t.columns
+        log_.sightings = Sightings(
+            t=c["t"][i], landmark=landmark_idx[i], range=c["range"][i],
+            bearing=wrap_angle_np(c["bearing"][i]), rel_theta=wrap_angle_np(c["rel_theta"][i]),
+        )
+    if name in rows["beacons"]:
+        t, i = tables.beacons, rows["beacons"][name]
+        _check_time_order(t, i, name)
+        c = t.columns
+        log_.beacons = Beacons(t=c["t"][i], anchor=anchor_idx[i], rssi=c["rssi"][i])
+    return log_
 
 
 def load_dataset(root: str | os.PathLike, *, check_images: bool = True) -> Dataset:
@@ -143,88 +263,20 @@ def load_dataset(root: str | os.PathLike, *, check_images: bool = True) -> Datas
     if not root.is_dir():
         raise FileNotFoundError(f"{root}: dataset folder not found")
     meta = _read_meta(root)
-    frames = _read_optional(root, "frames.csv", _FRAMES)
-    odo = _read_optional(root, "odometry.csv", _ODOMETRY)
-    gt = _read_optional(root, "ground_truth.csv", _GROUND_TRUTH)
-    anchors_t = _read_optional(root, "anchors.csv", _ANCHORS)
-    beacons = _read_optional(root, "beacons.csv", _BEACONS)
-    landmarks_t = _read_optional(root, "landmarks.csv", _LANDMARKS)
-    sightings = _read_optional(root, "sightings.csv", _SIGHTINGS)
-    corr = _read_optional(root, "correspondences.csv", _CORRESPONDENCES)
-    tables = [t for t in (frames, odo, gt, anchors_t, beacons, landmarks_t, sightings) if t is not None]
-    if not tables and not meta:
-        raise FileNotFoundError(
-            f"{root}: no dataset files (expected meta.json, frames.csv, odometry.csv, ... see docs/datasets.md)"
-        )
-    if beacons is not None and len(beacons) and anchors_t is None:
-        raise FileNotFoundError(f"{root / 'anchors.csv'}: file not found (beacons.csv refers to anchor ids)")
-    if sightings is not None and len(sightings) and landmarks_t is None:
-        raise FileNotFoundError(f"{root / 'landmarks.csv'}: file not found (sightings.csv refers to landmark ids)")
-
-    anchors = _points(anchors_t, with_theta=False)
-    landmarks = _points(landmarks_t, with_theta=True)
-
-    names: list[str] = []
-    listed = meta.get("robots", [])
-    if not isinstance(listed, list) or not all(isinstance(r, str) for r in listed):
-        raise DatasetFormatError(f"{root / 'meta.json'}: 'robots' must be a list of names")
-    for n in listed:
-        if n not in names:
-            names.append(n)
-    for t in (frames, odo, gt, sightings, beacons):
-        if t is not None:
-            for n in t.columns["robot"]:
-                if n not in names:
-                    names.append(n)
-
-    def rows_of(t: Table | None) -> dict[str, np.ndarray]:
-        if t is None:
-            return {}
-        r = np.asarray(t.columns["robot"], dtype=object)
-        return {n: np.flatnonzero(r == n) for n in dict.fromkeys(t.columns["robot"])}
-
-    rf, ro, rg, rs, rb = (rows_of(t) for t in (frames, odo, gt, sightings, beacons))
-    if frames is not None:
-        _check_frames(root, frames, check_images)
-    s_idx = _map_ids(sightings, "landmark", landmarks, "landmark") if sightings is not None else None
-    b_idx = _map_ids(beacons, "anchor", anchors, "anchor") if beacons is not None else None
-
-    robots = []
-    for n in names:
-        log_ = RobotLog(name=n)
-        if n in rf:
-            i = rf[n]
-            _check_time_order(frames, i, n, "timestamp")
-            c = frames.columns
-            log_.frames = Frames(
-                t=c["timestamp"][i], image=[c["image"][k] for k in i], x=c["x"][i], y=c["y"][i],
-                theta=wrap_angle_np(c["theta"][i]), traversal=[c["traversal"][k] for k in i], frame=c["frame"][i],
-            )
-        if n in ro:
-            i = ro[n]
-            _check_time_order(odo, i, n)
-            c = odo.columns
-            log_.odometry = Odometry(t=c["t"][i], v=c["v"][i], omega=c["omega"][i])
-        if n in rg:
-            i = rg[n]
-            _check_time_order(gt, i, n)
-            c = gt.columns
-            log_.ground_truth = PoseTrack(t=c["t"][i], x=c["x"][i], y=c["y"][i], theta=wrap_angle_np(c["theta"][i]))
-        if n in rs:
-            i = rs[n]
-            _check_time_order(sightings, i, n)
-            c = sightings.columns
-            log_.sightings = Sightings(
-                t=c["t"][i], landmark=s_idx[i], range=c["range"][i], bearing=wrap_angle_np(c["bearing"][i]),
-                rel_theta=wrap_angle_np(c["rel_theta"][i]),
-            )
-        if n in rb:
-            i = rb[n]
-            _check_time_order(beacons, i, n)
-            c = beacons.columns
-            log_.beacons = Beacons(t=c["t"][i], anchor=b_idx[i], rssi=c["rssi"][i])
-        robots.append(log_)
-
+    tables = _read_tables(root)
+    _check_files(root, meta, tables)
+    anchors = _points(tables.anchors, with_theta=False)
+    landmarks = _points(tables.landmarks, with_theta=True)
+    names = _robot_names(root, meta, tables)
+    streams = ("frames", "odometry", "ground_truth", "sightings", "beacons")
+    rows = {k: _rows_by_robot(getattr(tables, k)) for k in streams}
+    if tables.frames is not None:
+        _check_frames(root, tables.frames, check_images)
+    s, b = tables.sightings, tables.beacons
+    landmark_idx = _map_ids(s, "landmark", landmarks, "landmark") if s is not None else None
+    anchor_idx = _map_ids(b, "anchor", anchors, "anchor") if b is not None else None
+    robots = [_robot_log(n, tables, rows, landmark_idx, anchor_idx) for n in names]
+    corr = tables.correspondences
     correspondences = _correspondences(corr, robots) if corr is not None else None
     return Dataset(
         name=str(meta.get("name", root.name)), root=root, robots=robots, landmarks=landmarks,
@@ -233,11 +285,15 @@ def load_dataset(root: str | os.PathLike, *, check_images: bool = True) -> Datas
 
 
 def _check_frames(root: Path, frames: Table, check_images: bool) -> None:
+    """Check traversal names and that (robot, frame) is unique; make image paths absolute in place
+    (relative ones are relative to ``root``), checking the files exist if ``check_images``."""
     c = frames.columns
     seen: dict[tuple[str, int], int] = {}
     for i, (r, f, trav) in enumerate(zip(c["robot"], c["frame"].tolist(), c["traversal"])):
         if trav not in TRAVERSALS:
-            raise DatasetFormatError(f"{frames.where(i, 'traversal')}: expected one of {list(TRAVERSALS)}, got {trav!r}")
+            raise DatasetFormatError(
+                f"{frames.where(i, 'traversal')}: expected one of {list(TRAVERSALS)}, got {trav!r}"
+            )
         if (r, f) in seen:
             raise DatasetFormatError(
                 f"{frames.where(i, 'frame')}: duplicate frame {f} of robot {r!r} "
@@ -254,14 +310,20 @@ def _check_frames(root: Path, frames: Table, check_images: bool) -> None:
 
 
 def _correspondences(corr: Table, robots: list[RobotLog]) -> list[list[int]]:
+    """For each query frame (all robots' ``query`` frames in order) the list of its ``db`` frames."""
     n_query = sum(r.frames.traversal.count("query") for r in robots if r.frames is not None)
     n_db = sum(r.frames.traversal.count("db") for r in robots if r.frames is not None)
     out: list[list[int]] = [[] for _ in range(n_query)]
     for i, (q, d) in enumerate(zip(corr.columns["query"].tolist(), corr.columns["db"].tolist())):
         if not 0 <= q < n_query:
-            raise DatasetFormatError(f"{corr.where(i, 'query')}: query index {q} outside [0, {n_query}) (query frames in frames.csv)")
+            raise DatasetFormatError(
+                f"{corr.where(i, 'query')}: query index {q} outside [0, {n_query}) "
+                "(query frames in frames.csv)"
+            )
         if not 0 <= d < n_db:
-            raise DatasetFormatError(f"{corr.where(i, 'db')}: db index {d} outside [0, {n_db}) (db frames in frames.csv)")
+            raise DatasetFormatError(
+                f"{corr.where(i, 'db')}: db index {d} outside [0, {n_db}) (db frames in frames.csv)"
+            )
         out[q].append(d)
     return out
 
@@ -322,12 +384,14 @@ def write_dataset(dataset: Dataset, out_dir: str | os.PathLike, *, copy_images: 
                 col += vals
         if r.ground_truth is not None:
             g = r.ground_truth
-            for col, vals in zip(gt, ([r.name] * len(g), g.t.tolist(), g.x.tolist(), g.y.tolist(), g.theta.tolist())):
-                col += vals
+            vals = ([r.name] * len(g), g.t.tolist(), g.x.tolist(), g.y.tolist(), g.theta.tolist())
+            for col, v in zip(gt, vals):
+                col += v
         if r.beacons is not None:
             b = r.beacons
-            for col, vals in zip(be, ([r.name] * len(b), b.t.tolist(), aid[b.anchor].tolist(), b.rssi.tolist())):
-                col += vals
+            vals = ([r.name] * len(b), b.t.tolist(), aid[b.anchor].tolist(), b.rssi.tolist())
+            for col, v in zip(be, vals):
+                col += v
         if r.sightings is not None:
             s = r.sightings
             vals = ([r.name] * len(s), s.t.tolist(), lid[s.landmark].tolist(), s.range.tolist(),
@@ -341,7 +405,9 @@ def write_dataset(dataset: Dataset, out_dir: str | os.PathLike, *, copy_images: 
     write_table(out / "anchors.csv", ["id", "x", "y"], [a.ids, a.xy[:, 0], a.xy[:, 1]])
     write_table(out / "beacons.csv", [c.name for c in _BEACONS], be)
     lm = dataset.landmarks
-    write_table(out / "landmarks.csv", ["id", "x", "y", "theta"], [lm.ids, lm.xy[:, 0], lm.xy[:, 1], lm.theta])
+    write_table(
+        out / "landmarks.csv", ["id", "x", "y", "theta"], [lm.ids, lm.xy[:, 0], lm.xy[:, 1], lm.theta]
+    )
     write_table(out / "sightings.csv", [c.name for c in _SIGHTINGS], si)
     corr_path = out / "correspondences.csv"
     if dataset.correspondences is not None:
@@ -349,7 +415,8 @@ def write_dataset(dataset: Dataset, out_dir: str | os.PathLike, *, copy_images: 
         write_table(corr_path, ["query", "db"], [[p[0] for p in pairs], [p[1] for p in pairs]])
     elif corr_path.exists():
         corr_path.unlink()
-    meta = {**dataset.meta, "format": FORMAT, "name": dataset.name, "robots": [r.name for r in dataset.robots]}
+    robots = [r.name for r in dataset.robots]
+    meta = {**dataset.meta, "format": FORMAT, "name": dataset.name, "robots": robots}
     atomic_write_json(out / "meta.json", meta)
     log.info("wrote dataset %s to %s (%d robots)", dataset.name, out, len(dataset.robots))
     return out

@@ -1,4 +1,5 @@
-"""Loader for the UTIAS MRCLAM datasets (Leung et al., IJRR 2011), any of Datasets 1-9.
+"""MRCLAM loader: the UTIAS MRCLAM datasets (Leung et al., IJRR 2011), any of Datasets 1-9, read
+into a :class:`~ssavlad_torch.datasets.types.Dataset`.
 
 A dataset folder holds ``Barcodes.dat``, ``Landmark_Groundtruth.dat`` and, per robot N,
 ``RobotN_Odometry.dat`` (t, v, omega), ``RobotN_Measurement.dat`` (t, barcode, range, bearing) and
@@ -58,12 +59,16 @@ def _read_numeric(path: Path, ncols: int) -> np.ndarray:
         for lineno, ln in body:  # slow path: find the culprit
             parts = ln.split()
             if len(parts) != ncols:
-                raise DatasetFormatError(f"{path}: line {lineno}: expected {ncols} columns, got {len(parts)}: {ln.strip()!r}")
+                raise DatasetFormatError(
+                    f"{path}: line {lineno}: expected {ncols} columns, got {len(parts)}: {ln.strip()!r}"
+                )
             for c, p in enumerate(parts):
                 try:
                     v = float(p)
                 except ValueError:
-                    raise DatasetFormatError(f"{path}: line {lineno}, column {c + 1}: not a number: {p!r}") from None
+                    raise DatasetFormatError(
+                        f"{path}: line {lineno}, column {c + 1}: not a number: {p!r}"
+                    ) from None
                 if not np.isfinite(v):
                     raise DatasetFormatError(f"{path}: line {lineno}, column {c + 1}: not finite: {p!r}")
     return data if data is not None else np.zeros((0, ncols))
@@ -74,7 +79,9 @@ def _int_column(data: np.ndarray, col: int, path: Path) -> np.ndarray:
     ints = np.rint(vals)
     bad = np.flatnonzero(ints != vals)
     if bad.size:
-        raise DatasetFormatError(f"{path}: data row {bad[0] + 1}, column {col + 1}: expected an integer, got {vals[bad[0]]}")
+        raise DatasetFormatError(
+            f"{path}: data row {bad[0] + 1}, column {col + 1}: expected an integer, got {vals[bad[0]]}"
+        )
     return ints.astype(np.int64)
 
 

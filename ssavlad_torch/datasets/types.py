@@ -1,5 +1,5 @@
-"""In-memory structures shared by every dataset loader (the on-disk format, MRCLAM, Corridor, the
-synthetic world, image folders with poses).
+"""Dataset types: the in-memory structures shared by every dataset loader (the on-disk format,
+MRCLAM, Corridor, the synthetic world, image folders with poses).
 
 Everything is plain NumPy, float64 for times and metric quantities, one object per robot run
 ("traversal"). Units: metres, radians, seconds; angles counter-clockwise, wrapped to (-pi, pi].
