@@ -1,0 +1,282 @@
+r"""The aggregation core every encoder shares: distances, residual sums, post-processing, chunking.
+
+The three encoders differ only in the assignment weights :math:`W \in \mathbb{R}^{B \times N \times K}`
+(:mod:`~ssavlad_torch.encoders.assignment`, Eqs. 2-4 for SSA-VLAD) they build from the squared
+distances :math:`d^2_{nk} = \lVert x_n \rVert^2 - 2 x_n \cdot c_k + \lVert c_k \rVert^2` (one GEMM,
+clamped at 0, :func:`squared_distances`). This module turns any such weights into the descriptor:
+
+.. math::  V_k = \sum_n W_{nk} (x_n - c_k) = (W^\top X)_k - (W^\top 1)_k \, c_k
+
+(:func:`aggregate`). Sparse weights (VLAD: 1 center, RNN-VLAD: r) are aggregated by ``index_add_``
+(a gather, no dense :math:`W`); SSA-VLAD's weights are dense and aggregated by ``bmm``. Nothing of
+shape (B, N, K, D) is ever built, and :func:`encode_multi` chunks the work over images and
+descriptors so at most ``max_elems`` distance entries exist at once.
+
+**Post-processing** (:func:`normalize_vlad`) follows VLFeat's ``vl_vlad`` order, each step switchable:
+
+1. ``mass``: divide each :math:`V_k` by its assigned weight :math:`\sum_n W_{nk}` (if > 0);
+2. ``power``: signed power :math:`\text{sign}(v)|v|^\alpha` (``0.5`` = signed square root; ``None``: off);
+3. ``intra``: L2-normalise each center's block :math:`V_k`;
+4. ``l2``: L2-normalise the whole (K D) vector;
+5. optional PCA (with whitening) to the paper's "dimension length" ``d``, then L2 again
+   (:func:`~ssavlad_torch.encoders.pca.fit_pca`, applied by the modules).
+
+An image with no descriptors gets the zero vector (after every step, PCA included) and is flagged
+in :attr:`Encoding.empty`.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Sequence
+
+import torch
+
+from .assignment import Assignment, Sphere, SpherePrep, _zeros_per_image
+
+__all__ = [
+    "DEFAULT_MAX_ELEMS", "Encoding", "squared_distances", "aggregate", "normalize_vlad", "encode_multi",
+]
+
+# Distance-matrix entries alive at once: 2M (8 MB in float32) keeps a chunk's several passes over
+# its (b, n, K) weights in cache, which measured faster than larger chunks on CPU.
+DEFAULT_MAX_ELEMS = 1 << 21
+
+
+class Encoding(NamedTuple):
+    """What an encoder returns besides the vectors.
+
+    Attributes:
+        vlad: (B, K*D) descriptors (or (B, d) after PCA).
+        empty: (B,) bool, images with no descriptor (their vector is zero).
+        n_descriptors: (B,) int64, real (unmasked) descriptors per image.
+        no_sphere: (B,) int64, SSA-VLAD descriptors that fell inside no hypersphere (0 otherwise).
+    """
+
+    vlad: torch.Tensor
+    empty: torch.Tensor
+    n_descriptors: torch.Tensor
+    no_sphere: torch.Tensor
+
+
+def squared_distances(x: torch.Tensor, centers: torch.Tensor) -> torch.Tensor:
+    """d2[b, n, k] = |x_bn - c_k|^2 via one GEMM, clamped at 0.
+
+    Args:
+        x: (B, N, D) descriptors; centers: (K, D).
+
+    Returns:
+        (B, N, K) squared distances.
+
+    >>> squared_distances(torch.tensor([[[0.0, 0.0], [3.0, 4.0]]]), torch.tensor([[0.0, 0.0], [3.0, 0.0]]))
+    tensor([[[ 0.,  9.],
+             [25., 16.]]])
+    """
+    B, N, D = x.shape
+    c_sq = (centers * centers).sum(1)
+    d2 = torch.addmm(c_sq, x.reshape(B * N, D), centers.T, alpha=-2.0).view(B, N, -1)
+    return d2.add_((x * x).sum(-1, keepdim=True)).clamp_min_(0)
+
+
+def _scores(x: torch.Tensor, centers: torch.Tensor) -> torch.Tensor:
+    """|c_k|^2/2 - x.c_k (B, N, K): orders centers like d2 for each descriptor, without the |x|^2 pass."""
+    B, N, D = x.shape
+    half = 0.5 * (centers * centers).sum(1)
+    return torch.addmm(half, x.reshape(B * N, D), centers.T, alpha=-1.0).view(B, N, -1)
+
+
+def aggregate(
+    x: torch.Tensor,
+    centers: torch.Tensor,
+    weights: torch.Tensor | tuple[float, ...],
+    index: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    r"""The shared core: :math:`V = W^\top X - (W^\top 1) \odot C` and the mass :math:`W^\top 1`.
+
+    Args:
+        x: (B, N, D) descriptors.
+        centers: (K, D).
+        weights: dense (B, N, K) (masked rows must be zero) when ``index`` is None; otherwise one
+            weight per slot, ``(w_0, .., w_{T-1})``: slot t of every descriptor carries ``w_t``.
+        index: (B, N, T) int64: the center of each descriptor's slot t, or ``K`` (a discarded bin)
+            for masked descriptors; None for dense ``weights``.
+
+    Returns:
+        V (B, K, D) residual sums and mass (B, K).
+
+    The sparse form is a gather: one ``index_add_`` of the descriptor rows per slot, scaled by the
+    slot's weight, into B*(K+1) bins; a dense W and any multiply over (B, N, D) are never formed.
+
+    >>> x, c = torch.tensor([[[1.0, 0.0], [3.0, 0.0]]]), torch.zeros(2, 2)
+    >>> V, mass = aggregate(x, c, (1.0,), torch.tensor([[[0], [0]]]))   # both to center 0
+    >>> V, mass
+    (tensor([[[4., 0.],
+             [0., 0.]]]), tensor([[2., 0.]]))
+    >>> torch.equal(aggregate(x, c, torch.tensor([[[1.0, 0.0], [1.0, 0.0]]]))[0], V)  # dense W
+    True
+    """
+    B, N, D = x.shape
+    K = centers.shape[0]
+    if index is None:
+        V = torch.bmm(weights.transpose(1, 2), x)
+        mass = weights.sum(1)
+    else:
+        flat = (index + (torch.arange(B, device=x.device) * (K + 1)).view(B, 1, 1)).reshape(B * N, -1)
+        xf = x.reshape(B * N, D)
+        Vf = torch.zeros(B * (K + 1), D, dtype=x.dtype, device=x.device)
+        mass = torch.zeros(B * (K + 1), dtype=x.dtype, device=x.device)
+        for t, w in enumerate(weights):
+            # index_add_ with alpha != 1 takes a slow path on CPU: add unscaled, then scale the sums.
+            if w == 1.0:
+                Vf.index_add_(0, flat[:, t], xf)
+            else:
+                Vf.add_(torch.zeros_like(Vf).index_add_(0, flat[:, t], xf), alpha=w)
+            mass += w * torch.bincount(flat[:, t], minlength=B * (K + 1)).to(x.dtype)
+        V, mass = Vf.view(B, K + 1, D)[:, :K], mass.view(B, K + 1)[:, :K]
+    return V - mass.unsqueeze(-1) * centers, mass
+
+
+def normalize_vlad(
+    V: torch.Tensor,
+    mass: torch.Tensor,
+    *,
+    power: float | None = 0.5,
+    intra: bool = False,
+    mass_norm: bool = False,
+    l2: bool = True,
+    eps: float = 1e-12,
+) -> torch.Tensor:
+    """Post-processing in VLFeat's order: mass, signed power, intra L2, global L2.
+
+    Args:
+        V: (B, K, D) residual sums; mass: (B, K).
+        power: exponent alpha of the signed power law ``sign(v) |v|^alpha``; None: off.
+        intra: L2-normalise each center's block.
+        mass_norm: divide each block by its mass (where the mass is > 0).
+        l2: L2-normalise the flattened vector.
+
+    Returns:
+        (B, K*D). A zero input row stays zero.
+
+    >>> normalize_vlad(torch.tensor([[[9.0, -16.0]]]), torch.ones(1, 1))   # sqrt: (3, -4), then L2
+    tensor([[ 0.6000, -0.8000]])
+    """
+    if mass_norm:
+        V = V / torch.where(mass > 0, mass, torch.ones_like(mass)).unsqueeze(-1)
+    if power is not None:
+        V = V.sign() * (V.abs().sqrt() if power == 0.5 else V.abs().pow(power))
+    if intra:
+        V = V / V.norm(dim=-1, keepdim=True).clamp_min(eps)
+    V = V.flatten(1)
+    if l2:
+        V = V / V.norm(dim=-1, keepdim=True).clamp_min(eps)
+    return V
+
+
+def _check_inputs(x: torch.Tensor, mask: torch.Tensor | None, centers: torch.Tensor) -> torch.Tensor:
+    """The (B, N) bool mask of ``x`` (B, N, D) (all True when ``mask`` is None), shapes checked."""
+    if x.ndim != 3 or x.shape[-1] != centers.shape[1]:
+        raise ValueError(
+            f"x: expected shape (B, N, D={centers.shape[1]}) (D from the codebook), got {tuple(x.shape)}"
+        )
+    if mask is None:
+        mask = torch.ones(x.shape[:2], dtype=torch.bool, device=x.device)
+    if mask.shape != x.shape[:2]:
+        raise ValueError(f"mask: expected shape (B, N)={tuple(x.shape[:2])}, got {tuple(mask.shape)}")
+    if mask.dtype != torch.bool:
+        raise ValueError(f"mask: expected dtype torch.bool (True = real descriptor), got {mask.dtype}")
+    return mask
+
+
+def _finite_rows(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """(B, N) bool: rows free of NaN/inf (one reduction: a NaN or inf makes the row sum non-finite).
+    Raises naming the images whose real descriptors are not finite."""
+    finite = torch.isfinite(x.sum(-1))
+    bad = mask & ~finite
+    if bool(bad.any()):
+        rows = torch.nonzero(bad.any(-1)).flatten().tolist()
+        more = " ..." if len(rows) > 10 else ""
+        raise ValueError(f"x: descriptors of image(s) {rows[:10]}{more} hold NaN or inf")
+    return finite
+
+
+def encode_multi(
+    x: torch.Tensor,
+    mask: torch.Tensor | None,
+    centers: torch.Tensor,
+    assignments: Sequence[Assignment],
+    *,
+    power: float | None = 0.5,
+    intra: bool = False,
+    mass: bool = False,
+    l2: bool = True,
+    max_elems: int = DEFAULT_MAX_ELEMS,
+    check: bool = True,
+) -> list[Encoding]:
+    """Encode one batch with several assignments at once, computing the distances ONCE per chunk.
+
+    This is the shared driver of every encoder (one assignment) and of sweeps (VLAD, RNN-VLAD and
+    SSA-VLAD at many sigmas from one distance matrix: each sigma only reweights). Work is chunked over
+    images, and over descriptors when one image alone exceeds ``max_elems`` distance entries; V and the
+    mass accumulate over descriptor chunks before the post-processing.
+
+    Args:
+        x: (B, N, D) descriptors; mask: (B, N) bool (True = real) or None (all real).
+        centers: (K, D).
+        assignments: :class:`Hard`, :class:`Ranked` and/or :class:`Sphere` instances.
+        power, intra, mass, l2: post-processing, see :func:`normalize_vlad`.
+        max_elems: distance entries alive at once (memory bound).
+        check: raise on NaN/inf in real descriptors (a host sync; off for ``torch.compile(fullgraph)``).
+
+    Returns:
+        One :class:`Encoding` per assignment, in order; each ``vlad`` is (B, K*D).
+
+    >>> from ssavlad_torch.encoders import Hard, Ranked
+    >>> x, c = torch.tensor([[[1.0, 0.0], [0.0, 3.0]]]), torch.tensor([[0.0, 0.0], [2.0, 2.0]])
+    >>> hard, ranked = encode_multi(x, None, c, [Hard(), Ranked(2)], power=None, l2=False)
+    >>> hard.vlad, hard.n_descriptors        # x_1 -> c_0, x_2 -> c_1: V = (1, 0 | -2, 1)
+    (tensor([[ 1.,  0., -2.,  1.]]), tensor([2]))
+    """
+    mask = _check_inputs(x, mask, centers)
+    B, N, D = x.shape
+    K = centers.shape[0]
+    x = x.to(centers.dtype)
+    # Padding rows get zero weight; they only need zeroing when they hold NaN/inf (0 * inf = NaN).
+    if not check or not bool(_finite_rows(x, mask).all()):
+        x = x.masked_fill(~mask.unsqueeze(-1), 0)
+    full_d2 = any(a.needs_d2 for a in assignments)
+    # Assignments that overwrite the distance matrix run last; all but the very last get a copy.
+    order = sorted(range(len(assignments)), key=lambda i: assignments[i].in_place)
+    n_chunk = max(1, min(N, max_elems // K)) if N else 1
+    b_chunk = max(1, max_elems // (max(N, 1) * K)) if n_chunk == N else 1
+    outs: list[list[torch.Tensor]] = [[] for _ in assignments]
+    misses: list[list[torch.Tensor]] = [[] for _ in assignments]
+    for b0 in range(0, B, b_chunk):
+        b = min(b_chunk, B - b0)
+        acc = [(x.new_zeros(b, K, D), x.new_zeros(b, K), _zeros_per_image(mask[b0 : b0 + b]))
+               for _ in assignments]
+        for n0 in range(0, N, n_chunk):
+            xc, mc = x[b0 : b0 + b, n0 : n0 + n_chunk], mask[b0 : b0 + b, n0 : n0 + n_chunk]
+            s = squared_distances(xc, centers) if full_d2 else _scores(xc, centers)
+            preps: dict[tuple, SpherePrep] = {}  # SSA-VLAD at several sigmas: attribution once
+            for n_done, i in enumerate(order):
+                a = assignments[i]
+                last = n_done == len(order) - 1
+                if isinstance(a, Sphere):
+                    key = (id(a.radii), a.no_sphere)
+                    if key not in preps:
+                        preps[key] = a.prepare(s)
+                    w, idx, miss = a(s, mc, preps[key])
+                else:
+                    w, idx, miss = a(s.clone() if a.in_place and not last else s, mc)
+                v, m = aggregate(xc, centers, w, idx)
+                V, M, ns = acc[i]
+                acc[i] = (V + v, M + m, ns + miss)
+        for i, (V, M, ns) in enumerate(acc):
+            outs[i].append(normalize_vlad(V, M, power=power, intra=intra, mass_norm=mass, l2=l2))
+            misses[i].append(ns)
+    n_desc = mask.sum(1)
+    return [
+        Encoding(torch.cat(o) if o else x.new_zeros(0, K * D), n_desc == 0, n_desc,
+                 torch.cat(ms) if ms else n_desc.new_zeros(0))
+        for o, ms in zip(outs, misses)
+    ]
