@@ -1,17 +1,9 @@
 """The visual vocabulary: k-means centers plus the per-center hypersphere radii of the paper's Eq. 1.
 
-:func:`train_codebook` clusters local descriptors with either backend:
-
-- ``backend="torch"``: batched Lloyd iterations on CPU or GPU, greedy k-means++ seeding, distances
-  computed in chunks so memory stays bounded (``chunk_elems`` floats), empty clusters re-seeded at the
-  points farthest from their centers, deterministic for a seed, stopped when the relative decrease of
-  the objective falls below ``tol``;
-- ``backend="faiss"``: ``faiss.Kmeans``. faiss silently trains on at most
-  ``max_points_per_centroid * k`` points; here that cap is explicit (``faiss_max_points_per_centroid``,
-  default: no cap) and a warning says when it subsamples.
-
-Either way, after convergence ONE FULL PASS over all training descriptors (:meth:`Codebook.fit_stats`)
-assigns each to its nearest center and records per center
+:func:`train_codebook` clusters local descriptors (:mod:`ssavlad_torch.kmeans`: k-means++ seeding,
+then batched torch Lloyd iterations or ``faiss.Kmeans``). After convergence ONE FULL PASS over all
+training descriptors (:meth:`Codebook.fit_stats`) assigns each to its nearest center and records per
+center
 
 .. math::  r_i = \\max_{x \\in X_i} \\lVert x - c_i \\rVert \\qquad \\text{(Eq. 1)}
 
@@ -21,29 +13,30 @@ one outlier can blow up), the global distribution of nearest-center distances (u
 
 Codebooks are saved with ``torch.save`` and loaded with ``weights_only=True`` (no code from the file
 runs), a checksum over every tensor, and shape checks.
+
+>>> x = torch.tensor([[0.0], [0.2], [10.0], [10.4]])
+>>> cb = train_codebook(x, 2, seed=0)
+>>> cb.centers.flatten().sort().values, cb.radius().sort().values       # Eq. 1: max distance
+(tensor([ 0.1000, 10.2000]), tensor([0.1000, 0.2000]))
 """
 
 from __future__ import annotations
 
 import hashlib
-import logging
 import math
 import os
 import time
-import warnings
 from typing import Any, Literal, Sequence
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from . import __version__
 from ._checks import check_choice, check_shape
 from ._io import atomic_open
+from .kmeans import _faiss_kmeans, _nearest, initial_centers, kmeans_plusplus, lloyd
 
 __all__ = ["Codebook", "CodebookFileError", "train_codebook", "kmeans_plusplus", "lloyd"]
-
-log = logging.getLogger(__name__)
 
 _FORMAT = "ssavlad_torch.codebook"
 _FORMAT_VERSION = 1
@@ -54,10 +47,6 @@ class CodebookFileError(ValueError):
     """A codebook file that is missing, truncated, corrupt, or of the wrong shape."""
 
 
-def _chunk_rows(k: int, chunk_elems: int) -> int:
-    return max(256, chunk_elems // max(k, 1))
-
-
 def _as_matrix(descriptors: Any, name: str = "descriptors") -> torch.Tensor:
     """An (N, D) tensor from a tensor, an array, or an iterable of (N_i, D) chunks."""
     if isinstance(descriptors, torch.Tensor):
@@ -65,7 +54,7 @@ def _as_matrix(descriptors: Any, name: str = "descriptors") -> torch.Tensor:
     elif isinstance(descriptors, np.ndarray):
         x = torch.from_numpy(np.ascontiguousarray(descriptors))
     else:
-        chunks = [torch.as_tensor(np.ascontiguousarray(c)) if isinstance(c, np.ndarray) else torch.as_tensor(c)
+        chunks = [torch.as_tensor(np.ascontiguousarray(c) if isinstance(c, np.ndarray) else c)
                   for c in descriptors]
         chunks = [c for c in chunks if c.numel()]
         if not chunks:
@@ -78,138 +67,6 @@ def _as_matrix(descriptors: Any, name: str = "descriptors") -> torch.Tensor:
     if not x.is_floating_point():
         x = x.float()
     return x
-
-
-@torch.no_grad()
-def _nearest(
-    x: torch.Tensor, centers: torch.Tensor, chunk_elems: int
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Nearest center of every row: indices (N,) and exact squared distances (N,).
-
-    The assignment uses the expansion ``|c|^2/2 - x.c`` (one GEMM per chunk); the distance to the
-    chosen center is then recomputed directly, so it carries no cancellation error.
-    """
-    k = centers.shape[0]
-    cT = centers.T.contiguous()
-    half = 0.5 * (centers * centers).sum(1)
-    rows = _chunk_rows(k, chunk_elems)
-    idx = torch.empty(x.shape[0], dtype=torch.long, device=x.device)
-    d2 = torch.empty(x.shape[0], dtype=x.dtype, device=x.device)
-    for s in range(0, x.shape[0], rows):
-        xc = x[s : s + rows]
-        i = torch.addmm(half, xc, cT, alpha=-1).argmin(1)
-        idx[s : s + rows] = i
-        d2[s : s + rows] = ((xc - centers[i]) ** 2).sum(1)
-    return idx, d2
-
-
-@torch.no_grad()
-def kmeans_plusplus(
-    x: torch.Tensor, k: int, *, generator: torch.Generator, n_trials: int | None = None
-) -> torch.Tensor:
-    """Greedy k-means++ seeding (Arthur & Vassilvitskii 2007; greedy variant as in scikit-learn).
-
-    Each new center is the best, by the resulting potential, of ``n_trials`` candidates sampled with
-    probability proportional to the squared distance to the nearest center so far.
-
-    Args:
-        x: (N, D) points.
-        k: number of centers, ``k <= N``.
-        generator: the random source (on x's device), which makes the result deterministic.
-        n_trials: candidates per step; default ``2 + floor(log k)``.
-
-    Returns:
-        (k, D) initial centers (rows of ``x``).
-    """
-    n = x.shape[0]
-    if k > n:
-        raise ValueError(f"kmeans_plusplus: k={k} centers need at least k points, got {n}")
-    n_trials = n_trials or 2 + int(math.log(k))
-    first = int(torch.randint(n, (1,), generator=generator, device=generator.device))
-    idx = [first]
-    x_sq = (x * x).sum(1)
-    closest = (x_sq - 2 * x @ x[first] + x_sq[first]).clamp_min_(0)
-    for _ in range(1, k):
-        total = closest.sum()
-        if total <= 0:  # fewer distinct points than k: any point will do
-            cand = torch.randint(n, (n_trials,), generator=generator, device=generator.device)
-        else:
-            cand = torch.multinomial(closest / total, n_trials, replacement=True, generator=generator)
-        d = (x_sq[:, None] - 2 * x @ x[cand].T + x_sq[cand][None]).clamp_min_(0)  # (N, trials)
-        d = torch.minimum(d, closest[:, None])
-        best = int(d.sum(0).argmin())
-        idx.append(int(cand[best]))
-        closest = d[:, best].contiguous()
-    return x[torch.tensor(idx, device=x.device)].clone()
-
-
-@torch.no_grad()
-def lloyd(
-    x: torch.Tensor,
-    init: torch.Tensor,
-    *,
-    n_iter: int = 50,
-    tol: float = 1e-4,
-    chunk_elems: int = 1 << 22,
-    progress: bool = False,
-) -> tuple[torch.Tensor, dict[str, Any]]:
-    """Batched Lloyd iterations from given initial centers.
-
-    Each iteration assigns every point to its nearest center (one GEMM per chunk of rows, then a
-    row-wise min) and moves each center to the mean of its points (``index_add_``). A center left with
-    no points is re-seeded at the point currently farthest from its center (distinct points for
-    several empty clusters), so K centers always carry data. Iterations stop after ``n_iter`` or when
-    the objective decreased by less than ``tol`` (relative) in one iteration; ``tol=0`` runs all.
-
-    Args:
-        x: (N, D) points, float32 or float64, any device.
-        init: (K, D) initial centers.
-
-    Returns:
-        centers (K, D) and info: ``objective`` (per iteration, at assignment, float64 sums),
-        ``n_iter``, ``converged``, ``n_reseeded`` (total empty-cluster re-seeds).
-    """
-    n, d = x.shape
-    k = init.shape[0]
-    check_shape(init, "init", ("K", "D"), D=d)
-    c = init.to(dtype=x.dtype, device=x.device).clone()
-    rows = _chunk_rows(k, chunk_elems)
-    x_sq = (x * x).sum(1)
-    min_d2 = torch.empty(n, dtype=x.dtype, device=x.device)
-    buf = torch.empty(min(rows, n), k, dtype=x.dtype, device=x.device)
-    assign = torch.empty(n, dtype=torch.long, device=x.device)
-    objective: list[float] = []
-    n_reseeded, converged, it = 0, False, 0
-    bar = tqdm(total=n_iter, desc="k-means", unit="it", disable=not progress, leave=False)
-    for it in range(1, n_iter + 1):
-        cT = c.T.contiguous()
-        half = 0.5 * (c * c).sum(1)
-        sums = torch.zeros(k, d, dtype=x.dtype, device=x.device)
-        for s in range(0, n, rows):
-            xc = x[s : s + rows]
-            out = buf if xc.shape[0] == buf.shape[0] else None
-            mn, i = torch.addmm(half, xc, cT, alpha=-1, out=out).min(1)
-            # |x - c|^2 = |x|^2 + 2 (|c|^2/2 - x.c)
-            min_d2[s : s + rows] = (x_sq[s : s + rows] + 2 * mn).clamp_min_(0)
-            sums.index_add_(0, i, xc)
-            assign[s : s + rows] = i
-        counts = torch.bincount(assign, minlength=k)
-        objective.append(float(min_d2.sum(dtype=torch.float64)))
-        c = sums / counts.clamp_min(1).unsqueeze(1).to(x.dtype)
-        empty = torch.nonzero(counts == 0).flatten()
-        if empty.numel():
-            far = torch.topk(min_d2, min(int(empty.numel()), n)).indices
-            c[empty[: far.numel()]] = x[far]
-            n_reseeded += int(empty.numel())
-        bar.update(1)
-        bar.set_postfix(obj=f"{objective[-1]:.4g}")
-        if len(objective) > 1 and tol > 0 and empty.numel() == 0:
-            prev, cur = objective[-2], objective[-1]
-            if prev - cur <= tol * max(abs(cur), 1e-30):
-                converged = True
-                break
-    bar.close()
-    return c, {"objective": objective, "n_iter": it, "converged": converged, "n_reseeded": n_reseeded}
 
 
 class Codebook:
@@ -263,23 +120,29 @@ class Codebook:
         self.quantile_levels = torch.as_tensor(
             DEFAULT_QUANTILES if quantile_levels is None else quantile_levels, dtype=torch.float64
         ).reshape(-1)
-        self.radius_quantiles = None if radius_quantiles is None else torch.as_tensor(radius_quantiles).to(c.dtype)
+        self.radius_quantiles = (
+            None if radius_quantiles is None else torch.as_tensor(radius_quantiles).to(c.dtype)
+        )
         if self.radius_quantiles is not None:
-            check_shape(self.radius_quantiles, "radius_quantiles", ("Q", "K"), Q=len(self.quantile_levels), K=K)
+            check_shape(self.radius_quantiles, "radius_quantiles", ("Q", "K"),
+                        Q=len(self.quantile_levels), K=K)
         self.stats: dict[str, Any] = dict(stats or {})
         self.meta: dict[str, Any] = {"K": K, "D": sizes["D"], **(meta or {})}
 
     @property
     def K(self) -> int:
+        """Number of centers."""
         return int(self.centers.shape[0])
 
     @property
     def D(self) -> int:
+        """Descriptor dimension."""
         return int(self.centers.shape[1])
 
     def __repr__(self) -> str:
         ft = self.meta.get("feature_type", "?")
-        return f"Codebook(K={self.K}, D={self.D}, feature_type={ft!r}, radii={'yes' if self.radii is not None else 'no'})"
+        radii = "yes" if self.radii is not None else "no"
+        return f"Codebook(K={self.K}, D={self.D}, feature_type={ft!r}, radii={radii})"
 
     # -- statistics ---------------------------------------------------------------------------
     @torch.no_grad()
@@ -356,7 +219,10 @@ class Codebook:
 
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> "Codebook":
         """A copy with its tensors moved (float tensors cast to ``dtype``)."""
-        mv = lambda t: None if t is None else t.to(device=device, dtype=dtype if t.is_floating_point() else None)  # noqa: E731
+
+        def mv(t: torch.Tensor | None) -> torch.Tensor | None:
+            return None if t is None else t.to(device=device, dtype=dtype if t.is_floating_point() else None)
+
         return Codebook(
             mv(self.centers), mv(self.radii), counts=mv(self.counts), quantile_levels=self.quantile_levels,
             radius_quantiles=mv(self.radius_quantiles), stats=dict(self.stats), meta=dict(self.meta),
@@ -408,7 +274,9 @@ class Codebook:
         try:
             obj = torch.load(p, map_location=map_location, weights_only=True)
         except Exception as e:  # torch raises many types for a damaged zip/pickle stream
-            raise CodebookFileError(f"codebook file {p!r} is truncated or corrupt: {type(e).__name__}: {e}") from None
+            raise CodebookFileError(
+                f"codebook file {p!r} is truncated or corrupt: {type(e).__name__}: {e}"
+            ) from None
         if not isinstance(obj, dict) or obj.get("format") != _FORMAT:
             raise CodebookFileError(f"{p!r} is not an ssavlad_torch codebook file")
         if obj.get("format_version") != _FORMAT_VERSION:
@@ -422,7 +290,8 @@ class Codebook:
         try:
             cb = cls(
                 tensors["centers"], tensors.get("radii"), counts=tensors.get("counts"),
-                quantile_levels=tensors.get("quantile_levels"), radius_quantiles=tensors.get("radius_quantiles"),
+                quantile_levels=tensors.get("quantile_levels"),
+                radius_quantiles=tensors.get("radius_quantiles"),
                 stats=obj.get("stats"), meta=obj.get("meta"),
             )
         except ValueError as e:
@@ -489,23 +358,7 @@ def train_codebook(
         raise ValueError("descriptors: hold NaN or inf")
     t0 = time.perf_counter()
     gen = torch.Generator(device=x.device).manual_seed(seed)
-    if isinstance(init, torch.Tensor):
-        c0 = init.to(x)
-        check_shape(c0, "init", ("K", "D"), K=k, D=d)
-        init_name = "given"
-    elif init == "random":
-        c0 = x[torch.randperm(n, generator=gen, device=x.device)[:k]].clone()
-        init_name = "random"
-    elif init == "k-means++":
-        pool = x
-        if init_max_points is not None and n > init_max_points:
-            pool = x[torch.randperm(n, generator=gen, device=x.device)[:init_max_points]]
-            log.info("k-means++ seeds from %d of %d points (init_max_points)", init_max_points, n)
-        c0 = kmeans_plusplus(pool, k, generator=gen)
-        init_name = "k-means++"
-    else:
-        raise ValueError(f"init: expected 'k-means++', 'random' or a (k, D) tensor, got {init!r}")
-
+    c0, init_name = initial_centers(x, k, init, generator=gen, init_max_points=init_max_points)
     if backend == "torch":
         centers, info = lloyd(x, c0, n_iter=n_iter, tol=tol, chunk_elems=chunk_elems, progress=progress)
     else:
@@ -522,28 +375,3 @@ def train_codebook(
     cb.fit_stats(x, quantiles=quantiles, chunk_elems=chunk_elems)
     cb.meta["train_seconds"] = time.perf_counter() - t0
     return cb
-
-
-def _faiss_kmeans(
-    x: torch.Tensor, k: int, init: torch.Tensor, seed: int, n_iter: int, max_ppc: int | None
-) -> tuple[torch.Tensor, dict[str, Any]]:
-    import faiss  # imported here: only this backend needs it
-
-    n, d = x.shape
-    xn = np.ascontiguousarray(x.detach().cpu().numpy(), dtype=np.float32)
-    cap = max_ppc if max_ppc is not None else -(-n // k) + 1  # None: a cap above N, no subsampling
-    if n > cap * k:
-        warnings.warn(
-            f"faiss k-means trains on {cap * k} of {n} points (faiss_max_points_per_centroid={cap}); "
-            "radii and stats still use every point",
-            stacklevel=3,
-        )
-    km = faiss.Kmeans(d, k, niter=n_iter, seed=seed, max_points_per_centroid=cap, min_points_per_centroid=1)
-    km.train(xn, init_centroids=np.ascontiguousarray(init.detach().cpu().numpy(), dtype=np.float32))
-    centers = torch.from_numpy(np.array(km.centroids)).to(device=x.device, dtype=x.dtype)
-    stats = km.iteration_stats
-    return centers, {
-        "objective": [float(v) for v in km.obj], "n_iter": n_iter, "converged": False,
-        "n_reseeded": int(sum(s.get("nsplit", 0) for s in stats)) if stats else 0,
-        "train_points": min(n, cap * k),
-    }

@@ -59,7 +59,7 @@ from .modules import (
     RNNVLAD,
     SSAVLAD,
     VLAD,
-    _VLADBase,
+    _VLADBase,  # noqa: F401  (the base class, for type hints elsewhere)
     build_encoder,
     encoder_options,
     load_encoder,
@@ -89,4 +89,9 @@ __all__ = [
     "build_encoder",
     "save_encoder",
     "load_encoder",
+    "DEFAULT_MAX_ELEMS",
+    "Assignment",
+    "SpherePrep",
+    "sphere_prepare",
+    "sphere_weights",
 ]
