@@ -13,8 +13,8 @@ import shutil
 import time
 from pathlib import Path
 
-from ssavlad_torch.evaluation.sweep_config import load_sweep_config
 from ssavlad_torch.evaluation.sweep import run_sweep
+from ssavlad_torch.evaluation.sweep_config import load_sweep_config
 
 
 def show(title: str, manifest: dict, wall: float) -> None:

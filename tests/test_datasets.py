@@ -13,8 +13,19 @@ import numpy as np
 import pytest
 
 from ssavlad_torch.datasets import (
-    Beacons, Dataset, DatasetFormatError, Frames, Odometry, PointSet, PoseTrack, RobotLog, Sightings,
-    load_corridor, load_dataset, load_image_folder, write_dataset,
+    Beacons,
+    Dataset,
+    DatasetFormatError,
+    Frames,
+    Odometry,
+    PointSet,
+    PoseTrack,
+    RobotLog,
+    Sightings,
+    load_corridor,
+    load_dataset,
+    load_image_folder,
+    write_dataset,
 )
 
 

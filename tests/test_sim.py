@@ -22,8 +22,14 @@ from ssavlad_torch.sim.generate import ensure_world, generate_world
 from ssavlad_torch.sim.landmarks import SightingConfig, simulate_sightings
 from ssavlad_torch.sim.network import WSNConfig, place_anchors, simulate_beacon_logs
 from ssavlad_torch.sim.robot import (
-    OdometryNoise, arc_step, check_clearance, check_route, follow_route, integrate_odometry,
-    noisy_odometry, offset_route,
+    OdometryNoise,
+    arc_step,
+    check_clearance,
+    check_route,
+    follow_route,
+    integrate_odometry,
+    noisy_odometry,
+    offset_route,
 )
 from ssavlad_torch.sim.world import World, load_world_config, world_config_from_dict
 from ssavlad_torch.wsn import PathLoss

@@ -14,9 +14,9 @@ import yaml
 
 from ssavlad_torch.cli import main as cli_main
 from ssavlad_torch.config import apply_overrides
-from ssavlad_torch.evaluation.sweep_config import load_sweep_config, sweep_config_from_dict
 from ssavlad_torch.evaluation.results import COLUMNS, Row, read_rows, write_rows
 from ssavlad_torch.evaluation.sweep import SCENARIOS
+from ssavlad_torch.evaluation.sweep_config import load_sweep_config, sweep_config_from_dict
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ._csv import Col, DatasetFormatError, read_table
 from ..geometry import wrap_angle_np
+from ._csv import Col, DatasetFormatError, read_table
 from .format import TRAVERSALS
 from .types import Dataset, Frames, RobotLog
 

@@ -39,7 +39,15 @@ from ..datasets.types import Dataset, Frames, RobotLog
 from .conditions import Condition, apply_condition, to_uint8
 from .landmarks import simulate_sightings
 from .network import simulate_beacon_logs
-from .robot import Run, check_clearance, check_route, follow_route, noisy_odometry, offset_route, sample_free_poses
+from .robot import (
+    Run,
+    check_clearance,
+    check_route,
+    follow_route,
+    noisy_odometry,
+    offset_route,
+    sample_free_poses,
+)
 from .world import World, WorldConfig, load_world_config, seeded_rng, seeded_torch
 
 __all__ = ["generate_world", "ensure_world", "world_meta"]
