@@ -53,7 +53,8 @@ def _assert_same(a: Dataset, b: Dataset) -> None:
                 if k == "image":
                     assert [Path(p).read_bytes() for p in va] == [Path(p).read_bytes() for p in vb]
                 elif isinstance(va, np.ndarray):
-                    assert va.dtype == vb.dtype and np.array_equal(va, vb, equal_nan=va.dtype.kind == "f"), (stream, k)
+                    assert (va.dtype == vb.dtype
+                            and np.array_equal(va, vb, equal_nan=va.dtype.kind == "f")), (stream, k)
                 else:
                     assert va == vb, (stream, k)
 
@@ -77,8 +78,8 @@ def sample(tmp_path) -> Dataset:
         frames=Frames(t[:3], [str(src / f"a{i}.png") for i in range(3)], [0.0, 1.1, nan], [0.0, 0.2, nan],
                       [0.0, math.pi, nan], ["db"] * 3, frame=[5, 6, 7]),
     )
-    q = RobotLog("query0", frames=Frames(t[3:6], [str(src / f"q{i}.png") for i in range(3)], [0.1] * 3, [0.2] * 3,
-                                         [-0.3] * 3, ["query"] * 3))
+    q = RobotLog("query0", frames=Frames(t[3:6], [str(src / f"q{i}.png") for i in range(3)], [0.1] * 3,
+                                         [0.2] * 3, [-0.3] * 3, ["query"] * 3))
     tr = RobotLog("train", frames=Frames([0.0], [str(src / "a0.png")], [1.0], [2.0], [3.0], ["train"]))
     empty = RobotLog("idle")
     return Dataset(
@@ -118,14 +119,16 @@ def test_write_is_atomic_no_temporaries_left(sample, tmp_path):
 
 
 HAND_WRITTEN = {
-    "meta.json": '{"name": "my_robot", "units": {"length": "m", "angle": "rad", "time": "s"}, "wheel_base": 0.3}\n',
+    "meta.json": ('{"name": "my_robot", "units": {"length": "m", "angle": "rad", "time": "s"}, '
+                  '"wheel_base": 0.3}\n'),
     "frames.csv": (
         "frame,robot,timestamp,image,x,y,theta,traversal\n"
         "0,run1,0.0,images/f0.png,0.0,0.0,0.0,db\n"
         "1,run1,0.5,images/f1.png,0.25,0.0,0.0,db\n"
         "0,run2,0.0,images/g0.png,,,,query\n"
     ),
-    "odometry.csv": "robot,t,v,omega\n# a comment line\nrun1,0.0,0.5,0.0\nrun1,0.5,0.5,0.1\n\nrun2,0.0,0.4,0.0\n",
+    "odometry.csv": ("robot,t,v,omega\n# a comment line\nrun1,0.0,0.5,0.0\nrun1,0.5,0.5,0.1\n\n"
+                     "run2,0.0,0.4,0.0\n"),
     "ground_truth.csv": "robot,t,x,y,theta\nrun1,0.0,0.0,0.0,0.0\nrun1,0.5,0.25,0.0,0.0\n",
     "landmarks.csv": "id,x,y\n7,2.0,1.0\n9,2.0,-1.0\n",
     "sightings.csv": "robot,t,landmark,range,bearing\nrun1,0.5,9,2.0,-0.5\n",
@@ -161,7 +164,8 @@ def test_hand_written_dataset(tmp_path):
 
 
 def test_angles_are_wrapped(tmp_path):
-    ds = load_dataset(_write_hand(tmp_path, **{"ground_truth.csv": "robot,t,x,y,theta\nrun1,0.0,0,0,4.0\nrun1,1,0,0,-3.0\n"}))
+    ds = load_dataset(_write_hand(
+        tmp_path, **{"ground_truth.csv": "robot,t,x,y,theta\nrun1,0.0,0,0,4.0\nrun1,1,0,0,-3.0\n"}))
     th = ds.robots[0].ground_truth.theta
     assert th[0] == pytest.approx(4.0 - 2 * math.pi) and th[1] == -3.0
 
@@ -185,12 +189,18 @@ def test_angles_are_wrapped(tmp_path):
         ("odometry.csv", "robot,t,v,omega\nrun1,0.0,inf,0.0\n", DatasetFormatError,
          r"line 2, column 3 \('v'\): expected a finite number, got 'inf'"),
         ("odometry.csv", "", DatasetFormatError, r"odometry\.csv: empty file"),
-        ("frames.csv", "frame,robot,timestamp,image,x,y,theta,traversal\n0,run1,0.0,images/f0.png,0,0,0,database\n",
-         DatasetFormatError, r"frames\.csv: line 2, column 8 \('traversal'\): expected one of \['db', 'query', 'train', 'cal'\]"),
-        ("frames.csv", "frame,robot,timestamp,image,x,y,theta,traversal\n0,run1,0.0,images/nope.png,0,0,0,db\n",
+        ("frames.csv",
+         "frame,robot,timestamp,image,x,y,theta,traversal\n0,run1,0.0,images/f0.png,0,0,0,database\n",
+         DatasetFormatError,
+         r"frames\.csv: line 2, column 8 \('traversal'\): expected one of \['db', 'query', 'train', 'cal'\]"),
+        ("frames.csv",
+         "frame,robot,timestamp,image,x,y,theta,traversal\n0,run1,0.0,images/nope.png,0,0,0,db\n",
          FileNotFoundError, r"frames\.csv: line 2, column 4 \('image'\): image file not found: .*nope\.png"),
-        ("frames.csv", "frame,robot,timestamp,image,x,y,theta,traversal\n0,r,0,images/f0.png,0,0,0,db\n0,r,1,images/f1.png,0,0,0,db\n",
-         DatasetFormatError, r"frames\.csv: line 3, column 1 \('frame'\): duplicate frame 0 of robot 'r' \(first on line 2\)"),
+        ("frames.csv",
+         "frame,robot,timestamp,image,x,y,theta,traversal\n0,r,0,images/f0.png,0,0,0,db\n"
+         "0,r,1,images/f1.png,0,0,0,db\n",
+         DatasetFormatError,
+         r"frames\.csv: line 3, column 1 \('frame'\): duplicate frame 0 of robot 'r' \(first on line 2\)"),
         ("frames.csv", "frame,robot,timestamp,image,x,y,theta,traversal\n1.5,r,0,images/f0.png,0,0,0,db\n",
          DatasetFormatError, r"frames\.csv: line 2, column 1 \('frame'\): expected an integer, got '1\.5'"),
         ("sightings.csv", "robot,t,landmark,range,bearing\nrun1,0.5,8,2.0,-0.5\n", DatasetFormatError,
@@ -198,7 +208,8 @@ def test_angles_are_wrapped(tmp_path):
         ("landmarks.csv", "id,x,y\n7,2.0,1.0\n7,2.0,-1.0\n", DatasetFormatError,
          r"landmarks\.csv: line 3, column 1 \('id'\): duplicate id 7 \(first on line 2\)"),
         ("landmarks.csv", None, FileNotFoundError, r"landmarks\.csv: file not found \(sightings\.csv refers"),
-        ("meta.json", '{"name": "x",\n "units": }\n', DatasetFormatError, r"meta\.json: line 2, column 11: invalid JSON"),
+        ("meta.json", '{"name": "x",\n "units": }\n', DatasetFormatError,
+         r"meta\.json: line 2, column 11: invalid JSON"),
         ("meta.json", '{"format": "other/9"}', DatasetFormatError, r"meta\.json: 'format' is 'other/9'"),
     ],
 )
@@ -225,7 +236,8 @@ def test_corridor_counts(corridor_dir):
     assert len(db.frames) == 111 and len(query.frames) == 111
     assert db.frames.traversal == ["db"] * 111 and query.frames.traversal == ["query"] * 111
     assert np.isnan(db.frames.pose).all()
-    assert Path(db.frames.image[0]).name == "0000000.jpg" and Path(query.frames.image[-1]).name == "0000110.jpg"
+    assert (Path(db.frames.image[0]).name == "0000000.jpg"
+            and Path(query.frames.image[-1]).name == "0000110.jpg")
     assert all(Path(p).is_file() for p in db.frames.image + query.frames.image)
     c = ds.correspondences
     assert len(c) == 111 and c[0] == [0, 1, 2] and c[110] == [108, 109, 110]
@@ -310,10 +322,13 @@ def test_image_folder_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match=r"poses\.csv: file not found"):
         load_image_folder(tmp_path)
     (tmp_path / "poses.csv").write_text("image,x,y,theta\nimg0.png,1,2,0\nimg9.png,1,2,0\n")
-    with pytest.raises(FileNotFoundError, match=r"poses\.csv: line 3, column 1 \('image'\): image file not found"):
+    with pytest.raises(FileNotFoundError,
+                       match=r"poses\.csv: line 3, column 1 \('image'\): image file not found"):
         load_image_folder(tmp_path)
     (tmp_path / "poses.csv").write_text("image,x,y,theta\nimg0.png,1,two,0\n")
-    with pytest.raises(DatasetFormatError, match=r"poses\.csv: line 2, column 3 \('y'\): expected a number or an empty field, got 'two'"):
+    with pytest.raises(DatasetFormatError,
+                       match=r"poses\.csv: line 2, column 3 \('y'\): expected a number or an empty field, "
+                             r"got 'two'"):
         load_image_folder(tmp_path)
     with pytest.raises(FileNotFoundError, match=r"image folder not found"):
         load_image_folder(tmp_path / "nope")

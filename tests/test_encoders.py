@@ -37,7 +37,8 @@ def ref_weights_rnn(xn: np.ndarray, C: np.ndarray, r: int, decay: float) -> np.n
     return w / w.sum()
 
 
-def ref_weights_ssa(xn: np.ndarray, C: np.ndarray, radii: np.ndarray, sigma: float, no_sphere: str) -> np.ndarray:
+def ref_weights_ssa(xn: np.ndarray, C: np.ndarray, radii: np.ndarray, sigma: float,
+                    no_sphere: str) -> np.ndarray:
     d = np.array([np.sqrt(((xn - c) ** 2).sum()) for c in C])
     attrib = d <= radii  # Eq. 2
     if not attrib.any():  # inside no hypersphere
@@ -46,7 +47,8 @@ def ref_weights_ssa(xn: np.ndarray, C: np.ndarray, radii: np.ndarray, sigma: flo
     return w / w.sum()  # Eq. 4
 
 
-def ref_encode(x: np.ndarray, C: np.ndarray, weights, *, power=0.5, intra=False, mass=False, l2=True) -> np.ndarray:
+def ref_encode(x: np.ndarray, C: np.ndarray, weights, *, power=0.5, intra=False, mass=False,
+               l2=True) -> np.ndarray:
     """Eqs. 5-6 and VLFeat's post-processing order, with loops."""
     K, D = C.shape
     V, M = np.zeros((K, D)), np.zeros(K)
@@ -77,28 +79,34 @@ def ref_batch(x: torch.Tensor, mask: torch.Tensor, C: torch.Tensor, weights, **n
 def toy() -> tuple[torch.Tensor, torch.Tensor, Codebook]:
     g = torch.Generator().manual_seed(0)
     C = torch.randn(12, 6, generator=g, dtype=torch.float64) * 2
-    train = (C[torch.randint(0, 12, (3000,), generator=g)] + torch.randn(3000, 6, generator=g, dtype=torch.float64))
+    train = (C[torch.randint(0, 12, (3000,), generator=g)]
+             + torch.randn(3000, 6, generator=g, dtype=torch.float64))
     cb = Codebook(C).fit_stats(train)
-    x = C[torch.randint(0, 12, (5, 40), generator=g)] + 1.3 * torch.randn(5, 40, 6, generator=g, dtype=torch.float64)
+    x = (C[torch.randint(0, 12, (5, 40), generator=g)]
+         + 1.3 * torch.randn(5, 40, 6, generator=g, dtype=torch.float64))
     x[2, 10] = 50.0  # a descriptor far outside every hypersphere
     mask = torch.rand(5, 40, generator=g) > 0.25
     mask[3] = False  # an image with no descriptor
     return x, mask, cb
 
 
-NORMS = [dict(power=p, intra=i, mass=m, l2=l) for p, i, m, l in itertools.product([0.5, None, 0.3], [False, True], [False, True], [True, False])]
+NORMS = [dict(power=p, intra=i, mass=m, l2=n2)
+         for p, i, m, n2 in itertools.product([0.5, None, 0.3], [False, True], [False, True], [True, False])]
 
 
 @pytest.mark.parametrize("norm", NORMS[::3] + [NORMS[-1]], ids=str)
 def test_all_encoders_match_loops(toy, norm) -> None:
     x, mask, cb = toy
     C, radii = cb.centers, cb.radii
-    torch.testing.assert_close(VLAD(cb, **norm)(x, mask), ref_batch(x, mask, C, lambda v: ref_weights_vlad(v, C.numpy()), **norm), **TOL)
+    torch.testing.assert_close(VLAD(cb, **norm)(x, mask),
+                               ref_batch(x, mask, C, lambda v: ref_weights_vlad(v, C.numpy()), **norm), **TOL)
     got = RNNVLAD(cb, r=3, **norm)(x, mask)
-    torch.testing.assert_close(got, ref_batch(x, mask, C, lambda v: ref_weights_rnn(v, C.numpy(), 3, 0.5), **norm), **TOL)
+    torch.testing.assert_close(got, ref_batch(x, mask, C, lambda v: ref_weights_rnn(v, C.numpy(), 3, 0.5),
+                                              **norm), **TOL)
     for no_sphere in ("drop", "nearest"):
         enc = SSAVLAD(cb, sigma=1.7, no_sphere=no_sphere, **norm)
-        ref = ref_batch(x, mask, C, lambda v: ref_weights_ssa(v, C.numpy(), radii.numpy(), 1.7, no_sphere), **norm)
+        ref = ref_batch(x, mask, C, lambda v: ref_weights_ssa(v, C.numpy(), radii.numpy(), 1.7, no_sphere),
+                        **norm)
         torch.testing.assert_close(enc(x, mask), ref, **TOL)
 
 
@@ -121,8 +129,10 @@ def test_real_corridor_sift_matches_loops(corridor_dir: Path) -> None:
     x, mask = q.padded(dtype=torch.float64)
     C = cb.centers
     sigma = 0.25 * cb.stats["nn_dist_median"]
-    torch.testing.assert_close(VLAD(cb)(x, mask), ref_batch(x, mask, C, lambda v: ref_weights_vlad(v, C.numpy())), **TOL)
-    torch.testing.assert_close(RNNVLAD(cb)(x, mask), ref_batch(x, mask, C, lambda v: ref_weights_rnn(v, C.numpy(), 3, 0.5)), **TOL)
+    torch.testing.assert_close(VLAD(cb)(x, mask),
+                               ref_batch(x, mask, C, lambda v: ref_weights_vlad(v, C.numpy())), **TOL)
+    torch.testing.assert_close(RNNVLAD(cb)(x, mask),
+                               ref_batch(x, mask, C, lambda v: ref_weights_rnn(v, C.numpy(), 3, 0.5)), **TOL)
     enc = SSAVLAD(cb)  # sigma="auto"
     assert float(enc.sigma) == pytest.approx(sigma)
     ref = ref_batch(x, mask, C, lambda v: ref_weights_ssa(v, C.numpy(), cb.radii.numpy(), sigma, "drop"))
@@ -162,7 +172,8 @@ def test_limits(toy) -> None:
         att = np.sqrt(((v - cb.centers.numpy()) ** 2).sum(1)) <= r
         return att / att.sum() if att.any() else np.zeros(len(r))
 
-    torch.testing.assert_close(SSAVLAD(cb, sigma=1e12)(x, mask), ref_batch(x, mask, cb.centers, uniform), **TOL)
+    torch.testing.assert_close(SSAVLAD(cb, sigma=1e12)(x, mask), ref_batch(x, mask, cb.centers, uniform),
+                               **TOL)
     # RNN-VLAD with r=1: VLAD
     torch.testing.assert_close(RNNVLAD(cb, r=1)(x, mask), hard, **TOL)
 
@@ -215,7 +226,8 @@ def test_empty_images_give_zero_vectors_and_are_reported(toy) -> None:
 def test_pca_whitening_against_numpy_and_state_dict(toy, tmp_path: Path) -> None:
     x, mask, cb = toy
     g = torch.Generator().manual_seed(3)
-    xt = cb.centers[torch.randint(0, 12, (40, 30), generator=g)] + torch.randn(40, 30, 6, generator=g, dtype=torch.float64)
+    xt = (cb.centers[torch.randint(0, 12, (40, 30), generator=g)]
+          + torch.randn(40, 30, 6, generator=g, dtype=torch.float64))
     enc = SSAVLAD(cb, sigma=1.5)
     raw = enc(xt, None)
     evals = enc.fit_pca(xt, None, dim=10)
@@ -225,7 +237,8 @@ def test_pca_whitening_against_numpy_and_state_dict(toy, tmp_path: Path) -> None
     np.testing.assert_allclose(evals.numpy(), (s[:10] ** 2) / (len(c) - 1), rtol=1e-8)
     proj = (c @ enc.pca_proj.numpy().T)
     np.testing.assert_allclose(np.cov(proj.T), np.eye(10), atol=1e-6)  # whitened
-    np.testing.assert_allclose(np.abs(enc.pca_proj.numpy() * np.sqrt(evals.numpy())[:, None]), np.abs(vt[:10]), atol=1e-8)
+    np.testing.assert_allclose(np.abs(enc.pca_proj.numpy() * np.sqrt(evals.numpy())[:, None]),
+                               np.abs(vt[:10]), atol=1e-8)
     out = enc(x, mask)
     assert out.shape == (5, 10) and enc.out_dim == 10
     torch.testing.assert_close(out.norm(dim=1)[[0, 1, 2, 4]], torch.ones(4, dtype=torch.float64))
@@ -245,7 +258,8 @@ def test_dtype_moves_inference_mode_and_compile(toy) -> None:
     cb32 = cb.to(dtype=torch.float32)
     x32 = x.float()
     for cls in (VLAD, RNNVLAD, SSAVLAD):
-        enc = cls(cb32, check_inputs=False) if cls is not SSAVLAD else cls(cb32, sigma=1.5, check_inputs=False)
+        enc = (cls(cb32, check_inputs=False) if cls is not SSAVLAD
+               else cls(cb32, sigma=1.5, check_inputs=False))
         with torch.inference_mode():
             ref = enc(x32, mask)
         assert ref.dtype == torch.float32
@@ -309,7 +323,8 @@ print(json.dumps({{"before_kb": before, "after_kb": after, "shape": list(v.shape
 @pytest.mark.parametrize("cls", ["VLAD", "SSAVLAD"])
 def test_peak_memory_is_bounded(cls: str) -> None:
     # (B, N, K, D) float32 would be 64*2000*256*128*4 B = 16.8 GB; even one dense (B, N, K) W is 131 MB.
-    out = subprocess.run([sys.executable, "-c", _MEM_SCRIPT.format(cls=cls)], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-c", _MEM_SCRIPT.format(cls=cls)], capture_output=True, text=True,
+                         check=True)
     r = json.loads(out.stdout.strip().splitlines()[-1])
     grew_mb = (r["after_kb"] - r["before_kb"]) / 1024
     assert r["shape"] == [64, 256 * 128]
@@ -327,7 +342,8 @@ def test_encode_multi_shares_one_distance_pass(toy, monkeypatch) -> None:
     # patched where they are looked up: the driver (aggregation) and the Sphere rule (assignment)
     monkeypatch.setattr(aggregation, "squared_distances", lambda *a: calls.append(1) or real(*a))
     monkeypatch.setattr(assignment, "sphere_prepare", lambda *a: preps.append(1) or real_prep(*a))
-    outs = E.encode_multi(x, mask, cb.centers, [E.Hard(), E.Ranked(3)] + [E.Sphere(cb.radii, s) for s in sigmas])
+    outs = E.encode_multi(x, mask, cb.centers,
+                          [E.Hard(), E.Ranked(3)] + [E.Sphere(cb.radii, s) for s in sigmas])
     assert len(calls) == 1  # one chunk here: one distance matrix for all five encodings
     assert len(preps) == 1  # and one hypersphere attribution for the three sigmas
     monkeypatch.setattr(aggregation, "squared_distances", real)

@@ -82,7 +82,8 @@ def test_floorplan_errors_name_the_wall():
     with pytest.raises(ValueError, match=r"walls\[0\]: door .* does not fit"):
         build_floorplan(FloorplanConfig(size=(8, 5), walls=(WallConfig((4, 0), (4, 5), ((4.8, 1.0),)),)))
     with pytest.raises(ValueError, match=r"walls\[1\]: point \[9.0, 1.0\] is outside the outline"):
-        build_floorplan(FloorplanConfig(size=(8, 5), walls=(WallConfig((1, 1), (2, 1)), WallConfig((1, 1), (9, 1)))))
+        build_floorplan(FloorplanConfig(size=(8, 5),
+                                        walls=(WallConfig((1, 1), (2, 1)), WallConfig((1, 1), (9, 1)))))
 
 
 # ---------------------------------------------------------------- motion model and odometry
@@ -101,7 +102,8 @@ def test_arc_step_matches_paper_equations():
         dth = (s_r - s_l) / b
         D = S if dth == 0 else 2 * (S / dth) * math.sin(dth / 2)
         ref = [x + D * math.cos(th + dth / 2), y + D * math.sin(th + dth / 2), th + dth]
-        np.testing.assert_allclose(arc_step(np.array([x, y, th]), np.float64(S), np.float64(dth)), ref, atol=1e-12)
+        np.testing.assert_allclose(arc_step(np.array([x, y, th]), np.float64(S), np.float64(dth)), ref,
+                                   atol=1e-12)
 
 
 def test_integrate_odometry_matches_a_loop(small_cfg):
@@ -137,7 +139,8 @@ def test_odometry_noise_follows_eq19(small_cfg):
         assert abs(e.mean()) < 0.1 and 0.9 < e.var() < 1.1, (e.mean(), e.var())
     # Integrated: the final heading error spreads as the sum of the step variances, and the
     # dead-reckoned trajectory stays near the truth within that spread.
-    finals = np.array([integrate_odometry(run.pose[0], noisy_odometry(run, noise, rng))[-1] for _ in range(300)])
+    finals = np.array([integrate_odometry(run.pose[0], noisy_odometry(run, noise, rng))[-1]
+                       for _ in range(300)])
     err_th = np.angle(np.exp(1j * (finals[:, 2] - run.pose[-1, 2])))
     assert err_th.var() == pytest.approx(var_th.sum(), rel=0.2)
     pos_err = np.linalg.norm(finals[:, :2] - run.pose[-1, :2], axis=1)
@@ -154,7 +157,8 @@ def test_generated_odometry_agrees_with_the_motion_model(tiny_world):
     r = tiny_world.robot("query0")
     o, gt = r.odometry, r.ground_truth
     dt = torch.as_tensor(np.diff(o.t))
-    u = travels_from_velocity(torch.as_tensor(o.v[:-1]), torch.as_tensor(o.omega[:-1]), dt, meta["wheel_base"])
+    u = travels_from_velocity(torch.as_tensor(o.v[:-1]), torch.as_tensor(o.omega[:-1]), dt,
+                              meta["wheel_base"])
     x0 = torch.tensor([[gt.x[0], gt.y[0], gt.theta[0]]], dtype=torch.float64)
     theirs = model.pose_trajectory(x0, u[None])[0].numpy()
     ours = integrate_odometry(np.array([gt.x[0], gt.y[0], gt.theta[0]]), o)
@@ -174,7 +178,8 @@ def test_generated_odometry_dead_reckons_within_noise(tiny_world):
         # Position error after dead reckoning: bounded by 5 sigma of travel noise plus the lever
         # arm of 5 sigma of heading noise over the distance travelled.
         sig_s = math.sqrt(meta["k_s"] * s.sum())
-        sig_th = math.sqrt(meta["k_s_theta"] * s.sum() + meta["k_theta_theta"] * np.abs(r.odometry.omega[:-1] * dt).sum())
+        sig_th = math.sqrt(meta["k_s_theta"] * s.sum()
+                           + meta["k_theta_theta"] * np.abs(r.odometry.omega[:-1] * dt).sum())
         err = np.linalg.norm(est[:, :2] - gt.xy, axis=1)
         assert err.max() < 5 * sig_s + 5 * sig_th * s.sum()
         assert err.max() > 0  # the noise is there
@@ -188,7 +193,8 @@ def test_trajectories_never_cross_walls(small_cfg):
     route = np.asarray(small_cfg.route)
     runs = [follow_route(route, small_cfg.robot)]
     for q in small_cfg.queries:
-        runs.append(follow_route(offset_route(route, q.lateral_offset), small_cfg.robot, speed_scale=q.speed_scale))
+        runs.append(follow_route(offset_route(route, q.lateral_offset), small_cfg.robot,
+                                 speed_scale=q.speed_scale))
     for run in runs:
         xy = run.pose[:, :2]
         assert not world.floorplan.crossings(xy[:-1], xy[1:]).any()
@@ -236,7 +242,8 @@ def test_sightings_only_when_visible_and_noise_free_geometry(small_cfg):
     run = follow_route(np.asarray(small_cfg.route), small_cfg.robot)
     cfg = SightingConfig(range_std=0.0, bearing_std=0.0, rel_theta_std=0.0)
     hfov = small_cfg.camera.hfov_deg
-    sg = simulate_sightings(world.posters, run.t, run.pose, world.floorplan, hfov, cfg, np.random.default_rng(0))
+    sg = simulate_sightings(world.posters, run.t, run.pose, world.floorplan, hfov, cfg,
+                            np.random.default_rng(0))
     assert len(sg) > 100
     assert np.all(np.diff(sg.t) >= 0)
     lm = world.posters.landmarks
@@ -255,11 +262,13 @@ def test_sightings_only_when_visible_and_noise_free_geometry(small_cfg):
         # Eq. 20: the landmark in the robot frame is R(theta)^T (m - p) = range (cos b, sin b).
         c, s = math.cos(th), math.sin(th)
         local = (c * (mx - x) + s * (my - y), -s * (mx - x) + c * (my - y))
-        np.testing.assert_allclose(local, [r * math.cos(sg.bearing[k]), r * math.sin(sg.bearing[k])], atol=1e-9)
+        np.testing.assert_allclose(local, [r * math.cos(sg.bearing[k]), r * math.sin(sg.bearing[k])],
+                                   atol=1e-9)
     # Never through a wall: every sighting has a clear line of sight.
     i = np.searchsorted(run.t, sg.t)
     normal = np.stack([np.cos(lm.theta), np.sin(lm.theta)], axis=1)
-    assert world.floorplan.line_of_sight(run.pose[i, :2], lm.xy[sg.landmark] + 0.02 * normal[sg.landmark]).all()
+    assert world.floorplan.line_of_sight(run.pose[i, :2],
+                                         lm.xy[sg.landmark] + 0.02 * normal[sg.landmark]).all()
     # Looking straight at a poster from 1 m in front sights it; from 1 m behind its wall, never.
     for side, expected in ((1.0, True), (-1.0, False)):
         for i in range(len(lm)):
@@ -398,7 +407,8 @@ def test_generate_refuses_foreign_folder_and_ensure_reuses(tmp_path):
 def test_make_world_cli(tmp_path, capsys):
     cfg = tmp_path / "tiny.yaml"
     cfg.write_text(yaml.safe_dump({**TINY, "queries": [], "train": {"count": 2}}))
-    rc = cli_main(["make-world", "--config", str(cfg), "--out", str(tmp_path / "out"), "--seed", "3", "--no-progress"])
+    rc = cli_main(["make-world", "--config", str(cfg), "--out", str(tmp_path / "out"), "--seed", "3",
+                   "--no-progress"])
     assert rc == 0
     ds = load_dataset(tmp_path / "out")
     assert ds.meta["seed"] == 3

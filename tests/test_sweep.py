@@ -27,7 +27,8 @@ TINY_WORLD = {
     "textures": {"texels_per_m": 60},
     "posters": {"count": 3},
     "camera": {"width": 160, "height": 120},
-    "robot": {"camera_rate_hz": 2.0, "odometry_noise": {"k_s": 5e-4, "k_s_theta": 2e-4, "k_theta_theta": 1e-3}},
+    "robot": {"camera_rate_hz": 2.0,
+              "odometry_noise": {"k_s": 5e-4, "k_s_theta": 2e-4, "k_theta_theta": 1e-3}},
     "route": [[1.0, 2.5], [3.0, 2.5], [5.5, 2.5], [6.5, 3.8], [6.5, 1.2], [5.5, 2.5], [1.5, 2.5]],
     "queries": [{"gain": 0.8, "gamma": 1.1, "noise_std": 0.02, "blur_sigma": 0.8, "lateral_offset": 0.2}],
     "calibration": [{"gain": 0.9, "noise_std": 0.02, "blur_sigma": 0.8, "lateral_offset": -0.15}],
@@ -64,7 +65,8 @@ def test_sweep_writes_every_output(tiny_sweep) -> None:
     for png in out.glob("*.png"):
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     m = json.loads((out / "manifest.json").read_text())
-    assert {"config", "seeds", "versions", "git_revision", "timings_s", "total_s", "units", "outputs"} <= set(m)
+    assert {"config", "seeds", "versions", "git_revision", "timings_s", "total_s", "units",
+            "outputs"} <= set(m)
     assert m["versions"]["torch"] and m["config"]["name"] == "tiny" and m["seeds"] == [0, 1]
     assert m["units"] == {"done": 5, "resumed": 0}  # baselines + 2 K x 2 seeds
     wsn = next(iter(m["calibration"].values()))["wsn"]  # the WSN covariance the filter used, and from what
@@ -73,8 +75,8 @@ def test_sweep_writes_every_output(tiny_sweep) -> None:
     c0 = (wsn["cov"][0][0] + wsn["cov"][1][1]) / 2
     assert bm["tau"] == 8.0 and math.isclose(bm["sigma"] ** 2, 0.5 * c0) and bm["white_share"] == 1.0
     t1 = (out / "table1.md").read_text()
-    for label in ("odometry-only", "WSN-only", "VLAD (vision only)", "SSA-VLAD-R (vision + WSN)", "robustness",
-                  "dead reckoning"):
+    for label in ("odometry-only", "WSN-only", "VLAD (vision only)", "SSA-VLAD-R (vision + WSN)",
+                  "robustness", "dead reckoning"):
         assert label in t1, label
 
 
@@ -83,7 +85,8 @@ def test_results_are_tidy_and_complete(tiny_sweep) -> None:
     header = (out / "results.csv").read_text().splitlines()[0]
     assert header.split(",") == COLUMNS
     rows = read_rows(out / "results.csv")
-    keys = {(r.dataset, r.method, r.scenario, r.K, r.dim, None if math.isnan(r.sigma) else r.sigma, r.seed, r.metric)
+    keys = {(r.dataset, r.method, r.scenario, r.K, r.dim, None if math.isnan(r.sigma) else r.sigma, r.seed,
+             r.metric)
             for r in rows}
     assert len(keys) == len(rows), "one row per dataset x method x scenario x K x dim x sigma x seed x metric"
     methods = {r.method for r in rows}
@@ -96,7 +99,8 @@ def test_results_are_tidy_and_complete(tiny_sweep) -> None:
                 for m, s in (("VLAD", None), ("RNN-VLAD", None), ("SSA-VLAD", 0.25), ("SSA-VLAD", 1.0)):
                     for sc in SCENARIOS:
                         for metric in ("pos_mean", "head_rmse"):
-                            assert ("tiny", m, sc, K, dim, s, seed, metric) in keys, (m, sc, K, dim, s, seed, metric)
+                            assert ("tiny", m, sc, K, dim, s, seed, metric) in keys, \
+                                (m, sc, K, dim, s, seed, metric)
                     assert ("tiny", m, "retrieval", K, dim, s, seed, "recall@1_2m") in keys
     pos = [r.value for r in rows if r.metric == "pos_mean"]
     assert all(np.isfinite(pos)) and all(v >= 0 for v in pos)
@@ -106,7 +110,8 @@ def test_results_are_tidy_and_complete(tiny_sweep) -> None:
     fused = [r.value for r in rows if r.scenario == "fused" and r.metric == "pos_mean"]
     assert min(dr) > 0 and np.mean(fused) < 5.0  # the filter is not lost in a 8 m x 5 m world
     head = [r.value for r in rows if r.metric == "head_rmse"]  # radians, |wrapped difference|
-    assert all(0 <= v <= math.pi for v in head) and {r.method for r in rows if r.metric == "head_rmse"} == methods
+    assert (all(0 <= v <= math.pi for v in head)
+            and {r.method for r in rows if r.metric == "head_rmse"} == methods)
 
 
 def test_interrupted_sweep_resumes(tiny_sweep) -> None:
@@ -196,8 +201,8 @@ def test_config_overrides() -> None:
     base = {"name": "x", "filter": {"dt": 0.1}, "ks": [16], "datasets": [{"name": "a", "path": "p"}]}
     out = apply_overrides(base, ["filter.wsn.bias.share=1.0", "ks=[8, 16]", "report.table_k=8", "name=y",
                                  "filter.wsn.sigma=null", "datasets.0.path=/data/q"])
-    assert out == {"name": "y", "filter": {"dt": 0.1, "wsn": {"bias": {"share": 1.0}, "sigma": None}}, "ks": [8, 16],
-                   "report": {"table_k": 8}, "datasets": [{"name": "a", "path": "/data/q"}]}
+    assert out == {"name": "y", "filter": {"dt": 0.1, "wsn": {"bias": {"share": 1.0}, "sigma": None}},
+                   "ks": [8, 16], "report": {"table_k": 8}, "datasets": [{"name": "a", "path": "/data/q"}]}
     assert base["filter"] == {"dt": 0.1} and base["datasets"][0]["path"] == "p"  # the input is not changed
     with pytest.raises(ValueError, match="expected KEY=VALUE"):
         apply_overrides(base, ["filter.dt"])
@@ -234,7 +239,8 @@ def test_results_csv_stats_match_the_saved_errors(tiny_sweep) -> None:
     """results.csv's mean / std / max of the position error are those of the saved per-step errors."""
     _, out, _ = tiny_sweep
     rows = read_rows(out / "results.csv")
-    value = {(r.method, r.scenario, r.K, r.dim, None if math.isnan(r.sigma) else r.sigma, r.seed, r.metric): r.value
+    value = {(r.method, r.scenario, r.K, r.dim, None if math.isnan(r.sigma) else r.sigma, r.seed,
+              r.metric): r.value
              for r in rows}
     checked = 0
     for sdir in (out / "parts" / "tiny").glob("*.samples"):
@@ -270,7 +276,8 @@ def test_sweep_vectors_equal_the_encoder_modules(tmp_path: Path) -> None:
     fs = FeatureSet(paths=[f"{i}.png" for i in range(len(descs))], descriptors=descs, config=SIFTConfig())
     frames = type("F", (), {"__len__": lambda self: len(descs), "traversal": ["train"] * len(descs)})()
     sets = {"a": ImageSet("a", frames, fs)}
-    cfg = sweep_config_from_dict({"name": "v", "datasets": [{"name": "w", "kind": "world", "config": "w.yaml"}],
+    cfg = sweep_config_from_dict({"name": "v",
+                                  "datasets": [{"name": "w", "kind": "world", "config": "w.yaml"}],
                                   "sigma_scales": [0.25, 1.0]})
     spec = EncoderSpec(intra=True)
     x_all, m_all = fs.padded()

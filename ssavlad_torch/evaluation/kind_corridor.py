@@ -39,14 +39,14 @@ class CorridorRunner:
         train = [d for s in self.sets.values() for d, tr in zip(s.features.descriptors, s.frames.traversal)
                  if tr in self.train_on]
         if not train:
-            raise ValueError(f"{spec.name}: no frames of traversal(s) {self.train_on} to train the codebook on "
-                             f"(set train_on in the dataset entry)")
+            raise ValueError(f"{spec.name}: no frames of traversal(s) {self.train_on} to train the codebook "
+                             f"on (set train_on in the dataset entry)")
         self.train = np.concatenate(train)
         self.descriptor_dim = int(self.train.shape[1])
         self.fingerprint = stable_hash(ds.name, [(n, s.features.files_hash()) for n, s in self.sets.items()])
         self.calibration: dict = {}
-        self._units = [Unit.make(spec.name, f"K{K}_seed{sd}", self.fingerprint, unit_config, K, sd, self.train_on,
-                                 K=K, seed=sd) for K in cfg.ks for sd in cfg.seeds]
+        self._units = [Unit.make(spec.name, f"K{K}_seed{sd}", self.fingerprint, unit_config, K, sd,
+                                 self.train_on, K=K, seed=sd) for K in cfg.ks for sd in cfg.seeds]
 
     def units(self) -> list[Unit]:
         return list(self._units)
@@ -61,7 +61,8 @@ class CorridorRunner:
     def _unit(self, K: int, seed: int) -> list[Row]:
         cfg, sets, name = self.cfg, self.sets, self.spec.name
         cb = cached_codebook(self.train, K, seed, cfg.codebook, cache_dir=self.cache,
-                             key={"dataset": self.fingerprint, "train_on": self.train_on, "sift": cfg.sift.as_dict()},
+                             key={"dataset": self.fingerprint, "train_on": self.train_on,
+                                  "sift": cfg.sift.as_dict()},
                              feature_type=cfg.sift.feature_type)
         db = next(n for n, s in sets.items() if "db" in set(s.frames.traversal))
         q = next(n for n, s in sets.items() if "query" in set(s.frames.traversal))
@@ -77,9 +78,10 @@ class CorridorRunner:
             for kk, val in recall_at_k(correct, (1, 5)).items():
                 rows.append(Row(name, v.method, "retrieval", K, dim, sig, seed, f"recall@{kk}", val))
             # frame error of the top match: frames between it and the nearest correct reference frame
-            ferr = [min(abs(int(idx[i, 0]) - r) for r in refs) for i, refs in enumerate(self.ds.correspondences)
-                    if refs]
-            rows.append(Row(name, v.method, "retrieval", K, dim, sig, seed, "frame_err_mean", float(np.mean(ferr))))
+            ferr = [min(abs(int(idx[i, 0]) - r) for r in refs)
+                    for i, refs in enumerate(self.ds.correspondences) if refs]
+            rows.append(Row(name, v.method, "retrieval", K, dim, sig, seed, "frame_err_mean",
+                            float(np.mean(ferr))))
         return rows
 
     def collect(self, parts: dict[Unit, Part]) -> tuple[list[Row], dict[str, np.ndarray]]:

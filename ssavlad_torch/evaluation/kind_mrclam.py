@@ -39,8 +39,8 @@ class MrclamRunner:
         self.descriptor_dim = 0
         # The experiment's own config: the Dataset6-tuned defaults, or the YAML the entry's ``config`` names.
         self.mrclam = load_config(MrclamConfig, spec.config) if spec.config else MrclamConfig()
-        self.unit = Unit.make(spec.name, "mrclam", dataclasses.asdict(spec), to_plain(self.mrclam), cfg.seeds[0],
-                              __version__)
+        self.unit = Unit.make(spec.name, "mrclam", dataclasses.asdict(spec), to_plain(self.mrclam),
+                              cfg.seeds[0], __version__)
 
     def units(self) -> list[Unit]:
         return [self.unit]
@@ -54,8 +54,8 @@ class MrclamRunner:
         for v, entry in res["variants"].items():
             for k, val in entry["overall"].items():
                 if k != "n":
-                    rows.append(Row(self.spec.name, VARIANT_LABELS.get(v, v), "-", 0, 0, math.nan, self.cfg.seeds[0],
-                                    f"pos_{k}", float(val)))
+                    rows.append(Row(self.spec.name, VARIANT_LABELS.get(v, v), "-", 0, 0, math.nan,
+                                    self.cfg.seeds[0], f"pos_{k}", float(val)))
         self.timer.add("mrclam", t0)
         yield self.unit, (rows, {})
 

@@ -62,7 +62,8 @@ class WorldContext:
 
 
 def _robots_with(ds: Dataset, traversal: str) -> list[RobotLog]:
-    return [r for r in ds.robots if r.frames is not None and len(r.frames) and traversal in set(r.frames.traversal)]
+    return [r for r in ds.robots
+            if r.frames is not None and len(r.frames) and traversal in set(r.frames.traversal)]
 
 
 def centroid_fixes(robot: RobotLog, loc: CentroidLocalizer, rate_hz: float
@@ -73,8 +74,10 @@ def centroid_fixes(robot: RobotLog, loc: CentroidLocalizer, rate_hz: float
     b = robot.beacons
     if b is None or len(b) == 0 or robot.odometry is None:
         return np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2))
-    qt = torch.arange(float(robot.odometry.t[0]), float(robot.odometry.t[-1]), 1.0 / rate_hz, dtype=torch.float64)[None]
-    fix = loc.localize(torch.as_tensor(b.t)[None], torch.as_tensor(b.anchor)[None], qt, rssi=torch.as_tensor(b.rssi)[None])
+    qt = torch.arange(float(robot.odometry.t[0]), float(robot.odometry.t[-1]), 1.0 / rate_hz,
+                      dtype=torch.float64)[None]
+    fix = loc.localize(torch.as_tensor(b.t)[None], torch.as_tensor(b.anchor)[None], qt,
+                       rssi=torch.as_tensor(b.rssi)[None])
     ok = fix.valid[0]
     t = qt[0][ok].numpy()
     return t, fix.xy[0][ok].numpy(), odometry_offsets(robot.odometry, t, loc.window / 2)
@@ -111,7 +114,8 @@ def _wsn_stream(queries: list[RobotLog], runs: list[RobotLog], ds: Dataset, cfg:
     else:
         errs = [torch.from_numpy(e) for e in (_centroid_errors(r, loc, cfg) for r in runs) if e is not None]
         if not errs:
-            raise ValueError(f"too few centroid fixes on {[r.name for r in runs]} to calibrate the WSN covariance")
+            raise ValueError(f"too few centroid fixes on {[r.name for r in runs]} "
+                             f"to calibrate the WSN covariance")
         R_t, info = calibrate_fix_covariance(errs)
         R, info = R_t.numpy(), {"source": f"calibrated on {[r.name for r in runs]}", **info}
     bias = None
@@ -177,10 +181,11 @@ def prepare_world(ds: Dataset, cfg: SweepConfig, cache: Path, progress: bool, ti
                                           np.diag([lm.sigma_range**2, lm.sigma_bearing**2]), gate=lm.gate)
     span = lambda q: (float(q.odometry.t[0]), float(q.odometry.t[-1]))  # noqa: E731
     t_mid = [a + cfg.robustness.silent_after * (b - a) for a, b in map(span, queries)]
-    fp = stable_hash(ds.name, ds.meta, [(r.name, len(r.frames) if r.frames is not None else 0) for r in ds.robots])
-    return WorldContext(ds, sets, dbs[0].name, [q.name for q in queries], train, int(train.shape[1]), grid, truth,
-                        tvalid, truth[:, 0].clone(), P0, DiffDrive(wheel_base, **noise), wsn, lm_stream,
-                        torch.as_tensor(ds.landmarks.xy), adaptive, t_mid, fp, {"wsn": wsn_cal},
+    fp = stable_hash(ds.name, ds.meta,
+                     [(r.name, len(r.frames) if r.frames is not None else 0) for r in ds.robots])
+    return WorldContext(ds, sets, dbs[0].name, [q.name for q in queries], train, int(train.shape[1]), grid,
+                        truth, tvalid, truth[:, 0].clone(), P0, DiffDrive(wheel_base, **noise), wsn,
+                        lm_stream, torch.as_tensor(ds.landmarks.xy), adaptive, t_mid, fp, {"wsn": wsn_cal},
                         [r.name for r in cal], list(train_on))
 
 
@@ -209,7 +214,8 @@ class WorldRunner:
         ``filter.max_batch`` trajectories (the baselines join the first)."""
         todo = [u for u in self.vision if u in pending]
         stage: dict[Unit, tuple[list[Row], Fixes]] = {}
-        for u in tqdm(todo, desc=f"vision {self.spec.name}", unit="unit", disable=not self.progress, leave=False):
+        for u in tqdm(todo, desc=f"vision {self.spec.name}", unit="unit", disable=not self.progress,
+                      leave=False):
             stage[u] = vision_unit(self.ctx, self.cfg, self.spec.name, u.K, u.seed, self.cache, self.timer)
         need_base = self.baselines in pending
         for group in self._groups(stage):

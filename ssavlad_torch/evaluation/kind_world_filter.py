@@ -82,7 +82,8 @@ def _vision_jobs(ctx: Any, cfg: SweepConfig, units: dict[tuple[int, int], Fixes]
                     job_seed = int(stable_hash(seed, K, v.label, dim, sc, r, n=8), 16)
                     jobs.append(Job(v.method, r, K, seed, v.label, dim, v.sigma, sc))
                     fixes.append(fx)
-                    out_v = Perturbation(outlier_rate=rb.outlier_rate, outlier_std=rb.outlier_std, seed=job_seed)
+                    out_v = Perturbation(outlier_rate=rb.outlier_rate, outlier_std=rb.outlier_std,
+                                         seed=job_seed)
                     out_w = dataclasses.replace(out_v, seed=job_seed + 1)
                     silent = Perturbation(silent_after=ctx.t_mid[r])
                     pv.append({"vision-silent": silent, "outliers": out_v}.get(sc))
@@ -104,7 +105,8 @@ def _baseline_jobs(ctx: Any) -> tuple[list[Job], list[tuple], list[None], list[P
 
 
 def run_jobs(ctx: Any, cfg: SweepConfig, jobs: list[Job], vision: Stream, perturb: dict[str, list]) -> Any:
-    """ONE batched EKF-SLAM run over every job's trajectory (a :class:`~ssavlad_torch.fusion.FilterResult`)."""
+    """ONE batched EKF-SLAM run over every job's trajectory
+    (a :class:`~ssavlad_torch.fusion.FilterResult`)."""
     idx = torch.tensor([j.robot for j in jobs])
     streams = [vision, ctx.wsn.take(idx)]
     if ctx.landmarks is not None:
@@ -148,8 +150,10 @@ def _baseline_part(ctx: Any, cfg: SweepConfig, name: str, pos: dict, feat: dict,
     R = len(ctx.queries)
     dr = dead_reckoning(ctx.grid, ctx.motion, ctx.x0)
     ok = ctx.truth_valid
-    e_dr = np.concatenate([(dr[r, :, :2] - ctx.truth[r, :, :2]).norm(dim=-1)[ok[r]].numpy() for r in range(R)])
-    h_dr = np.concatenate([wrap_angle(dr[r, :, 2] - ctx.truth[r, :, 2]).abs()[ok[r]].numpy() for r in range(R)])
+    e_dr = np.concatenate([(dr[r, :, :2] - ctx.truth[r, :, :2]).norm(dim=-1)[ok[r]].numpy()
+                           for r in range(R)])
+    h_dr = np.concatenate([wrap_angle(dr[r, :, 2] - ctx.truth[r, :, 2]).abs()[ok[r]].numpy()
+                           for r in range(R)])
     rows: list[Row] = []
     samples = {"dead-reckoning": e_dr}
     groups = {m: Job(m, -1).group for m in BASELINES}

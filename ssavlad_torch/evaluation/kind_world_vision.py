@@ -86,7 +86,8 @@ def vision_unit(ctx: Any, cfg: SweepConfig, name: str, K: int, seed: int, cache:
     """Codebook, encodings, retrieval rows and vision fixes of one (K, seed) unit."""
     t0 = time.perf_counter()
     cb = cached_codebook(ctx.train_descriptors, K, seed, cfg.codebook, cache_dir=cache,
-                         key={"dataset": ctx.fingerprint, "train_on": ctx.train_on, "sift": cfg.sift.as_dict()},
+                         key={"dataset": ctx.fingerprint, "train_on": ctx.train_on,
+                              "sift": cfg.sift.as_dict()},
                          feature_type=cfg.sift.feature_type)
     timer.add("codebook", t0)
     t0 = time.perf_counter()
@@ -102,9 +103,11 @@ def vision_unit(ctx: Any, cfg: SweepConfig, name: str, K: int, seed: int, cache:
     for v, enc, vecs in zip(vs, encoders, raw):
         for dim in [None, *cfg.pca_dims]:
             if dim is not None and dim >= n_train:
-                log.warning("%s: PCA dimension %d needs more than %d training images; skipped", name, dim, n_train)
+                log.warning("%s: PCA dimension %d needs more than %d training images; skipped", name, dim,
+                            n_train)
                 continue
-            vv = vecs if dim is None else project_pca(enc, vecs, train_names, dim, whiten=cfg.encoder.pca_whiten)
+            vv = vecs if dim is None else project_pca(enc, vecs, train_names, dim,
+                                                      whiten=cfg.encoder.pca_whiten)
             d = full_dim(K, cb.D) if dim is None else dim
             r, fixes[(v, d)] = _retrieval(ctx, cfg, name, K, seed, v, d, vv)
             rows += r

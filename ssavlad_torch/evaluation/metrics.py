@@ -12,7 +12,8 @@ __all__ = ["position_errors", "error_stats", "stat_values", "STAT_NAMES"]
 STAT_NAMES = ("rmse", "mean", "median", "std", "p95", "max", "n")
 
 
-def position_errors(est_xy: torch.Tensor, true_xy: torch.Tensor, valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def position_errors(est_xy: torch.Tensor, true_xy: torch.Tensor,
+                    valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Euclidean position errors.
 
     Args:
@@ -26,7 +27,8 @@ def position_errors(est_xy: torch.Tensor, true_xy: torch.Tensor, valid: torch.Te
     est_xy = as_tensor(est_xy, "est_xy")
     true_xy = as_tensor(true_xy, "true_xy", device=est_xy.device)
     if est_xy.shape != true_xy.shape or est_xy.shape[-1:] != (2,):
-        raise ValueError(f"est_xy/true_xy: expected the same shape (..., 2), got {tuple(est_xy.shape)} and {tuple(true_xy.shape)}")
+        raise ValueError(f"est_xy/true_xy: expected the same shape (..., 2), got {tuple(est_xy.shape)} "
+                         f"and {tuple(true_xy.shape)}")
     err = torch.linalg.vector_norm(est_xy - true_xy, dim=-1)
     ok = torch.isfinite(err)
     if valid is not None:
@@ -81,8 +83,8 @@ def error_stats(err: torch.Tensor, valid: torch.Tensor | None = None, dim: int |
     nan = torch.full_like(mean, float("nan"))
     empty = n == 0
     pick = lambda v: torch.where(empty, nan, v)  # noqa: E731
-    return {"rmse": pick(rmse), "mean": pick(mean), "median": pick(median), "std": pick(std), "p95": pick(p95),
-            "max": pick(mx), "n": n}
+    return {"rmse": pick(rmse), "mean": pick(mean), "median": pick(median), "std": pick(std),
+            "p95": pick(p95), "max": pick(mx), "n": n}
 
 
 def stat_values(err: np.ndarray | torch.Tensor, prefix: str, *, ddof: int = 1) -> dict[str, float]:

@@ -199,7 +199,8 @@ def prepare_mrclam(dataset: Dataset, cfg: MrclamConfig) -> MrclamSetup:
         s_t=_pad_rows([s.t if s is not None else empty for s in sights], float("nan"), torch.float64),
         s_landmark=_pad_rows([s.landmark if s is not None else empty for s in sights], -1, torch.long),
         s_range=_pad_rows([s.range if s is not None else empty for s in sights], float("nan"), torch.float64),
-        s_bearing=_pad_rows([s.bearing if s is not None else empty for s in sights], float("nan"), torch.float64),
+        s_bearing=_pad_rows([s.bearing if s is not None else empty for s in sights], float("nan"),
+                            torch.float64),
         s_valid=_pad_rows([np.ones(len(s.t)) if s is not None else empty for s in sights], 0, torch.bool),
     )
 
@@ -216,23 +217,26 @@ def _range_bearing_stream(setup: MrclamSetup) -> Stream:
     z = torch.stack([setup.s_range, setup.s_bearing], -1)
     t = torch.where(valid, setup.s_t, torch.full_like(setup.s_t, float("nan")))
     model = RangeBearing(torch.as_tensor(setup.dataset.landmarks.xy))
-    return Stream(name="landmarks", t=t, z=z, R=R, valid=valid, model=model, landmark=setup.s_landmark.clamp_min(0),
-                  gate=c.gate)
+    return Stream(name="landmarks", t=t, z=z, R=R, valid=valid, model=model,
+                  landmark=setup.s_landmark.clamp_min(0), gate=c.gate)
 
 
 def _centroid_stride(setup: MrclamSetup) -> int:
     return max(1, int(round(1.0 / (setup.cfg.centroid.rate_hz * setup.grid.dt))))
 
 
-def centroid_fixes(setup: MrclamSetup, max_range: float | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def centroid_fixes(setup: MrclamSetup,
+                   max_range: float | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Landmark-centroid fixes at ``rate_hz``: query times (B, Q), fixes (B, Q, 2), valid (B, Q)."""
     c = setup.cfg.centroid
     stride = _centroid_stride(setup)
     q = setup.grid.t[:, ::stride]
     qv = setup.grid.valid[:, ::stride]
-    loc = CentroidLocalizer(torch.as_tensor(setup.dataset.landmarks.xy), window=c.window, threshold=c.threshold,
-                            min_anchors=c.min_anchors, weighting=c.weighting, max_range=max_range)
-    fix = loc.localize(setup.s_t, setup.s_landmark.clamp_min(0), torch.where(qv, q, torch.full_like(q, float("nan"))),
+    loc = CentroidLocalizer(torch.as_tensor(setup.dataset.landmarks.xy), window=c.window,
+                            threshold=c.threshold, min_anchors=c.min_anchors, weighting=c.weighting,
+                            max_range=max_range)
+    fix = loc.localize(setup.s_t, setup.s_landmark.clamp_min(0),
+                       torch.where(qv, q, torch.full_like(q, float("nan"))),
                        valid=setup.s_valid, ranges=torch.nan_to_num(setup.s_range, nan=float("inf")))
     return q, fix.xy, fix.valid & qv
 
@@ -241,8 +245,8 @@ def _centroid_stream(setup: MrclamSetup, max_range: float | None) -> Stream:
     c = setup.cfg.centroid
     q, xy, ok = centroid_fixes(setup, max_range)
     R = torch.eye(2, dtype=torch.float64) * c.sigma**2
-    return Stream(name="centroid", t=torch.where(ok, q, torch.full_like(q, float("nan"))), z=xy, R=R, valid=ok,
-                  model=PositionFix(), gate=c.gate)
+    return Stream(name="centroid", t=torch.where(ok, q, torch.full_like(q, float("nan"))), z=xy, R=R,
+                  valid=ok, model=PositionFix(), gate=c.gate)
 
 
 def run_variant(

@@ -45,7 +45,8 @@ def _full(rows: Sequence[Row], K: int) -> int:
     return max((x.dim for x in rows if x.K == K), default=0)
 
 
-def _pick(rows: Sequence[Row], method: str, scenario: str, K: int, sigma: float | None, metric: str) -> tuple[float, float, int]:
+def _pick(rows: Sequence[Row], method: str, scenario: str, K: int, sigma: float | None,
+          metric: str) -> tuple[float, float, int]:
     if method in BASELINES or method == "dead-reckoning":
         return seed_stats(select(rows, method=method, metric=metric))
     return seed_stats(select(rows, method=method, scenario=scenario, K=K, sigma=sigma, metric=metric,
@@ -60,11 +61,14 @@ def _table1_world(rows: Sequence[Row], dataset: str, methods: list[str], K: int,
     r = select(rows, dataset=dataset)
     seeds = sorted({x.seed for x in r})
     lines = [
-        f"### {dataset}: K = {K} (dimension {_full(r, K)}), SSA-VLAD sigma = {sig:g} x median nearest-center distance",
+        f"### {dataset}: K = {K} (dimension {_full(r, K)}), "
+        f"SSA-VLAD sigma = {sig:g} x median nearest-center distance",
         "",
-        f"Mean ± standard deviation over {len(seeds)} seed(s) {seeds}; errors pooled over the query traversals.",
+        f"Mean ± standard deviation over {len(seeds)} seed(s) {seeds}; "
+        "errors pooled over the query traversals.",
         "",
-        "| Method | std of position error (cm) | std of feature error (cm) | mean position error (cm) | position RMSE (cm) | max position error (cm) | mean feature error (cm) | heading RMSE (deg) |",
+        "| Method | std of position error (cm) | std of feature error (cm) | mean position error (cm) "
+        "| position RMSE (cm) | max position error (cm) | mean feature error (cm) | heading RMSE (deg) |",
         "|---|---|---|---|---|---|---|---|",
     ]
     entries = [(b, b, "-") for b in BASELINES]
@@ -75,8 +79,9 @@ def _table1_world(rows: Sequence[Row], dataset: str, methods: list[str], K: int,
                  for met in ("pos_std", "feat_std", "pos_mean", "pos_rmse", "pos_max", "feat_mean")]
         cells.append(_deg(*_pick(r, m, sc, K, _sigma_of(m, sig), "head_rmse")))
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
-    lines += ["", "Std: of the error's magnitude about its own mean, as Table 1 (it does not reward accuracy by "
-              "itself: a constant error has std 0); RMSE: about zero.", "", *_verdicts(r, methods, K, sig), ""]
+    lines += ["", "Std: of the error's magnitude about its own mean, as Table 1 (it does not reward "
+              "accuracy by itself: a constant error has std 0); RMSE: about zero.", "",
+              *_verdicts(r, methods, K, sig), ""]
     return lines
 
 
@@ -108,19 +113,22 @@ def _verdicts(r: Sequence[Row], methods: list[str], K: int, sig: float) -> list[
                 out.append(
                     f"- {what}: SSA-VLAD-R {100 * a:.1f} cm vs {FUSED_LABEL[other]} {100 * b:.1f} cm "
                     f"({100 * rel:+.0f}%); SSA-VLAD-R lower in {wins} of {len(paired)} seeds "
-                    f"(paired difference {100 * float(np.mean(paired)):+.1f} ± {100 * float(np.std(paired, ddof=1)) if len(paired) > 1 else 0:.1f} cm)."
+                    f"(paired difference {100 * float(np.mean(paired)):+.1f} ± "
+                    f"{100 * float(np.std(paired, ddof=1)) if len(paired) > 1 else 0:.1f} cm)."
                 )
     return out
 
 
-def _fusion_triple(r: Sequence[Row], method: str, K: int, sig: float, metric: str) -> tuple[float, float, float]:
+def _fusion_triple(r: Sequence[Row], method: str, K: int, sig: float,
+                   metric: str) -> tuple[float, float, float]:
     """Seed means of ``metric`` for the fused filter, vision only, and WSN only."""
     s = _sigma_of(method, sig)
     return (_pick(r, method, "fused", K, s, metric)[0], _pick(r, method, "vision-only", K, s, metric)[0],
             _pick(r, "WSN-only", "-", K, None, metric)[0])
 
 
-def _fusion_summary(rows: Sequence[Row], worlds: list[str], methods: list[str], K: int, sig: float) -> list[str]:
+def _fusion_summary(rows: Sequence[Row], worlds: list[str], methods: list[str], K: int,
+                    sig: float) -> list[str]:
     """Across several worlds: per world and method, is the fused error below both single-source
     errors? One table (std and mean of position error) and the count per metric."""
     lines = [f"## Fusion across {len(worlds)} worlds (K = {K}; fused / vision only / WSN only, cm; "
@@ -138,12 +146,14 @@ def _fusion_summary(rows: Sequence[Row], worlds: list[str], methods: list[str], 
                 f, v, wsn = _fusion_triple(r, m, K, sig, metric)
                 ok = f < v and f < wsn
                 wins[metric] += ok
-                cells[(metric, m)] = f"{100 * f:.1f} / {100 * v:.1f} / {100 * wsn:.1f}{' (below both)' if ok else ''}"
+                cells[(metric, m)] = (f"{100 * f:.1f} / {100 * v:.1f} / {100 * wsn:.1f}"
+                                      f"{' (below both)' if ok else ''}")
         n += len(methods)
         lines.append(f"| {w} | " + " | ".join(cells[("pos_std", m)] for m in methods) + " | "
                      + " | ".join(cells[("pos_mean", m)] for m in methods) + " |")
     lines += ["", "The fused filter is below both single-source filters in "
-              + "; ".join(f"{wins[metric]} of {n} (world, method) pairs by the {what}" for metric, what in FUSION_METRICS)
+              + "; ".join(f"{wins[metric]} of {n} (world, method) pairs by the {what}"
+                          for metric, what in FUSION_METRICS)
               + ".", ""]
     return lines
 
@@ -238,7 +248,8 @@ def _savefig(fig, path: Path) -> None:
     plt.close(fig)
 
 
-def _plot_sigma(rows: Sequence[Row], dataset: str, metric: str, ylabel: str, path: Path, *, scale: float = 100.0) -> bool:
+def _plot_sigma(rows: Sequence[Row], dataset: str, metric: str, ylabel: str, path: Path, *,
+                scale: float = 100.0) -> bool:
     r = select(rows, dataset=dataset, metric=metric)
     ssa = [x for x in r if x.method == "SSA-VLAD" and x.scenario in ("fused", "retrieval")]
     if len({x.sigma for x in ssa}) < 1:
@@ -249,8 +260,8 @@ def _plot_sigma(rows: Sequence[Row], dataset: str, metric: str, ylabel: str, pat
         sel = [x for x in ssa if x.K == K and x.dim == full]
         sig = sorted({x.sigma for x in sel})
         st = [seed_stats([x for x in sel if x.sigma == s]) for s in sig]
-        line = ax.errorbar(sig, [scale * s[0] for s in st], yerr=[scale * s[1] for s in st], marker="o", capsize=3,
-                           label=f"SSA-VLAD K={K}")
+        line = ax.errorbar(sig, [scale * s[0] for s in st], yerr=[scale * s[1] for s in st], marker="o",
+                           capsize=3, label=f"SSA-VLAD K={K}")
         for m, style in (("VLAD", "--"), ("RNN-VLAD", ":")):
             ref = seed_stats([x for x in r if x.method == m and x.K == K and x.dim == full
                               and x.scenario in ("fused", "retrieval")])[0]
@@ -289,7 +300,8 @@ def _table_corridor(rows: Sequence[Row], dataset: str, methods: list[str], sig: 
     lines = [f"### {dataset}: retrieval (recall@k against the frame correspondences), mean ± sd over seeds",
              "", "| Method | K | R@1 | R@5 | mean frame error |", "|---|---|---|---|---|"]
     for K in sorted({x.K for x in r}):
-        at = lambda m, s, metric: seed_stats(select(r, method=m, K=K, dim=_full(r, K), sigma=s, metric=metric))  # noqa: E731
+        at = lambda m, s, metric: seed_stats(  # noqa: E731
+            select(r, method=m, K=K, dim=_full(r, K), sigma=s, metric=metric))
         for m in methods:
             show: list[float | None] = [None]
             if m == "SSA-VLAD":
@@ -300,10 +312,12 @@ def _table_corridor(rows: Sequence[Row], dataset: str, methods: list[str], sig: 
                 show = ([sig] if any(math.isclose(sig, s_) for s_ in sigmas) else []) + [best]
                 show = list(dict.fromkeys(show))
             for s in show:
-                name = m if s is None else f"{m} (sigma {s:g}x{', best' if s == show[-1] and len(sigmas) > 1 else ''})"
+                name = m if s is None else (f"{m} (sigma {s:g}x"
+                                            f"{', best' if s == show[-1] and len(sigmas) > 1 else ''})")
                 r1, r5, fe = at(m, s, "recall@1"), at(m, s, "recall@5"), at(m, s, "frame_err_mean")
                 if r1[2]:
-                    lines.append(f"| {name} | {K} | {r1[0]:.3f} ± {r1[1]:.3f} | {r5[0]:.3f} ± {r5[1]:.3f} | {fe[0]:.1f} |")
+                    lines.append(f"| {name} | {K} | {r1[0]:.3f} ± {r1[1]:.3f} | "
+                                 f"{r5[0]:.3f} ± {r5[1]:.3f} | {fe[0]:.1f} |")
     return lines + [""]
 
 
@@ -314,7 +328,8 @@ def _table_mrclam(rows: Sequence[Row], dataset: str) -> list[str]:
              "| Variant | position RMSE (cm) | mean (cm) | std (cm) | max (cm) | std of feature error (cm) |",
              "|---|---|---|---|---|---|"]
     for m in methods:
-        cells = [_cm(*seed_stats(select(r, method=m, metric=k))) for k in ("pos_rmse", "pos_mean", "pos_std", "pos_max", "feat_std")]
+        cells = [_cm(*seed_stats(select(r, method=m, metric=k)))
+                 for k in ("pos_rmse", "pos_mean", "pos_std", "pos_max", "feat_std")]
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
     lines += ["| VLAD-R / RNN-VLAD-R / SSA-VLAD-R | N/A (no images) | N/A | N/A | N/A | N/A |", ""]
     return lines
@@ -348,7 +363,8 @@ def write_report(
         suffix = "" if i == 0 else f"_{d}"
         for n, (metric, ylabel) in enumerate(
             [("feat_mean", "average feature error (cm)"), ("pos_mean", "average position error (cm)"),
-             ("feat_max", "maximum feature error (cm)"), ("pos_max", "maximum position error (cm)")], start=1):
+             ("feat_max", "maximum feature error (cm)"), ("pos_max", "maximum position error (cm)")],
+            start=1):
             p = out / f"fig{n}{suffix}.png"
             _plot_vs_dim(rows, d, methods, table_sigma, metric, ylabel, p)
             written.append(p)

@@ -1,6 +1,6 @@
-"""The evaluation sweep, run by ``ssavlad eval`` (paper section 3): datasets x methods x codebook size / PCA dimension x
-sigma scale x seed, through SIFT, encoding, retrieval, the WSN centroid and the batched EKF, into
-tidy results, Table 1, Figs 1-4, sigma curves, CDFs and a manifest.
+"""The evaluation sweep, run by ``ssavlad eval`` (paper section 3): datasets x methods x codebook size /
+PCA dimension x sigma scale x seed, through SIFT, encoding, retrieval, the WSN centroid and the batched
+EKF, into tidy results, Table 1, Figs 1-4, sigma curves, CDFs and a manifest.
 
 Each dataset kind has its runner, which splits the work into units (:mod:`.parts`):
 
@@ -68,11 +68,13 @@ def _versions() -> dict[str, str]:
     import faiss
 
     return {"ssavlad_torch": __version__, "torch": torch.__version__, "numpy": np.__version__,
-            "opencv": cv2.__version__, "faiss": getattr(faiss, "__version__", "?"), "python": platform.python_version()}
+            "opencv": cv2.__version__, "faiss": getattr(faiss, "__version__", "?"),
+            "python": platform.python_version()}
 
 
 # -- the sweep --------------------------------------------------------------------------------------
-def run_sweep(cfg: SweepConfig, out_dir: str | os.PathLike, *, progress: bool = True, force: bool = False) -> dict[str, Any]:
+def run_sweep(cfg: SweepConfig, out_dir: str | os.PathLike, *, progress: bool = True,
+              force: bool = False) -> dict[str, Any]:
     """Run the sweep into ``out_dir``; returns the manifest. Existing parts are reused unless ``force``."""
     t_start = time.perf_counter()
     validate_inputs(cfg)
@@ -103,8 +105,8 @@ def run_sweep(cfg: SweepConfig, out_dir: str | os.PathLike, *, progress: bool = 
     write_rows(out / "results.csv", all_rows)
     table_k = cfg.report.table_k or max(cfg.ks)
     table_sigma = cfg.report.table_sigma if cfg.report.table_sigma is not None else cfg.sigma_scales[0]
-    files = write_report(all_rows, out, kinds=kinds, methods=cfg.methods, table_k=table_k, table_sigma=table_sigma,
-                         cdf_samples={k: v for k, v in cdf.items() if v})
+    files = write_report(all_rows, out, kinds=kinds, methods=cfg.methods, table_k=table_k,
+                         table_sigma=table_sigma, cdf_samples={k: v for k, v in cdf.items() if v})
     timer.add("report", t0)
     manifest = {
         "config": cfg.to_dict(), "seeds": cfg.seeds, "versions": _versions(), "git_revision": _git_revision(),
@@ -131,7 +133,8 @@ def _load_dataset(spec: DatasetSpec, cache: Path, progress: bool) -> Dataset | N
     if spec.kind == "world":
         from ..sim import ensure_world
 
-        return ensure_world(Path(spec.config), cache / "worlds" / spec.name, seed=spec.seed, progress=progress)
+        return ensure_world(Path(spec.config), cache / "worlds" / spec.name, seed=spec.seed,
+                            progress=progress)
     if spec.kind == "corridor":
         from ..datasets import load_corridor
 

@@ -272,8 +272,8 @@ def _deprecated_aliases(data: dict[str, Any]) -> dict[str, Any]:
     if "sigmas" in data:
         if "sigma_scales" in data:
             raise ConfigError("sigmas: deprecated alias of sigma_scales; give only sigma_scales")
-        warnings.warn("config key 'sigmas' is deprecated: it is a scale, use 'sigma_scales'", DeprecationWarning,
-                      stacklevel=3)
+        warnings.warn("config key 'sigmas' is deprecated: it is a scale, use 'sigma_scales'",
+                      DeprecationWarning, stacklevel=3)
         data["sigma_scales"] = data.pop("sigmas")
     return data
 
