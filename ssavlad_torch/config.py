@@ -40,7 +40,8 @@ from typing import Annotated, Any, Callable, Literal, TypeVar
 
 import yaml
 
-__all__ = ["ConfigError", "ConfigPath", "load_yaml", "from_dict", "apply_overrides", "load_config", "to_plain"]
+__all__ = ["ConfigError", "ConfigPath", "load_yaml", "from_dict", "apply_overrides", "load_config",
+           "to_plain"]
 
 T = TypeVar("T")
 
@@ -82,7 +83,8 @@ def load_yaml(path: str | os.PathLike) -> dict[str, Any]:
 
 
 def _describe(value: Any) -> str:
-    return repr(value) if isinstance(value, (str, int, float, bool)) or value is None else type(value).__name__
+    return (repr(value) if isinstance(value, (str, int, float, bool)) or value is None
+            else type(value).__name__)
 
 
 _EXPECT = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
@@ -171,7 +173,8 @@ def from_dict(cls: type[T], data: Any, path: str = "", *, base_dir: str | os.Pat
     where = f"{path}." if path else ""
     for k in data:
         if k not in fields:
-            raise ConfigError(f"{where}{k}: unknown key; allowed in {path or 'the top level'}: {sorted(fields)}")
+            raise ConfigError(f"{where}{k}: unknown key; allowed in {path or 'the top level'}: "
+                              f"{sorted(fields)}")
     missing = [n for n, f in fields.items() if n not in data and f.default is dataclasses.MISSING
                and f.default_factory is dataclasses.MISSING]
     if missing:
@@ -202,7 +205,8 @@ def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any
             last = i == len(parts)
             if isinstance(node, list):
                 if not part.isdigit() or int(part) >= len(node):
-                    raise ConfigError(f"--set {item!r}: {here}: no list item {part!r} (the list has {len(node)})")
+                    raise ConfigError(f"--set {item!r}: {here}: no list item {part!r} "
+                                      f"(the list has {len(node)})")
                 idx: Any = int(part)
             elif isinstance(node, dict):
                 idx = part

@@ -30,10 +30,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 def add_config_arguments(p: argparse.ArgumentParser, *, what: str, required: bool = False) -> None:
     """``--config FILE`` and repeatable ``--set KEY=VALUE`` (every subcommand has both)."""
-    p.add_argument("--config", required=required, help=f"{what} YAML; relative paths in it resolve against its folder")
+    p.add_argument("--config", required=required,
+                   help=f"{what} YAML; relative paths in it resolve against its folder")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config value (repeatable; YAML values; dotted keys into sections, list items "
-                        "by index, e.g. --set datasets.0.path=/data/corridor)")
+                   help="override a config value (repeatable; YAML values; dotted keys into sections, "
+                        "list items by index, e.g. --set datasets.0.path=/data/corridor)")
 
 
 def flag_overrides(args: argparse.Namespace, flags: dict[str, str]) -> list[str]:

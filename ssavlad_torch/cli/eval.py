@@ -10,7 +10,8 @@ from . import add_config_arguments
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p, what="sweep (see configs/quick.yaml)", required=True)
-    p.add_argument("--out", required=True, help="run folder: results.csv, table1.md, fig1-4.png, manifest.json")
+    p.add_argument("--out", required=True,
+                   help="run folder: results.csv, table1.md, fig1-4.png, manifest.json")
     p.add_argument("--force", action="store_true", help="recompute every unit instead of resuming")
     p.add_argument("--no-progress", action="store_true")
 

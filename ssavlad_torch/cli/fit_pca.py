@@ -1,5 +1,5 @@
-"""CLI subcommand ``ssavlad fit-pca IMAGE_DIR --codebook cb.pt --method SSA-VLAD --dim 128 -o encoder.pt``: fit the
-encoder's PCA (the paper's "dimension length") on training images and save the encoder."""
+"""CLI subcommand ``ssavlad fit-pca IMAGE_DIR --codebook cb.pt --method SSA-VLAD --dim 128 -o encoder.pt``:
+fit the encoder's PCA (the paper's "dimension length") on training images and save the encoder."""
 
 from __future__ import annotations
 
@@ -37,7 +37,8 @@ class FitPCAConfig:
         return {"r": self.r} if self.method == "RNN-VLAD" else {}
 
 
-FLAGS = {"method": "method", "dim": "dim", "sigma": "sigma", "sigma_scale": "sigma_scale", "r": "r", "whiten": "whiten"}
+FLAGS = {"method": "method", "dim": "dim", "sigma": "sigma", "sigma_scale": "sigma_scale", "r": "r",
+         "whiten": "whiten"}
 
 
 def _number_or_auto(v: str) -> float | str:
@@ -54,7 +55,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sigma", type=_number_or_auto, help="SSA-VLAD sigma: a number or 'auto' (default)")
     p.add_argument("--sigma-scale", type=float, help="with --sigma auto: x median nn distance (default 0.25)")
     p.add_argument("--r", type=int, help="RNN-VLAD: centers per descriptor (default 3)")
-    p.add_argument("--no-whiten", dest="whiten", action="store_const", const=False, help="plain PCA, no whitening")
+    p.add_argument("--no-whiten", dest="whiten", action="store_const", const=False,
+                   help="plain PCA, no whitening")
     p.add_argument("--root-sift", action="store_true", help="RootSIFT (must match the codebook)")
     p.add_argument("--on-error", choices=["raise", "skip"], default="raise")
     p.add_argument("--workers", type=int)
@@ -66,7 +68,8 @@ def run(args: argparse.Namespace) -> int:
     if cfg.dim is None:
         raise ConfigError("dim: give --dim (or dim in the config)")
     cb = Codebook.load(args.codebook, expected_dim=128)
-    sift = SIFTConfig(**(cb.meta.get("sift") or {})) if cb.meta.get("sift") else SIFTConfig(root_sift=args.root_sift)
+    sift = (SIFTConfig(**(cb.meta.get("sift") or {})) if cb.meta.get("sift")
+            else SIFTConfig(root_sift=args.root_sift))
     options = cfg.encoder_options()
     enc = build_encoder(cfg.method, cb, **options)
     fs = extract_folder(args.image_dir, sift, num_workers=args.workers, on_error=args.on_error,
@@ -77,7 +80,8 @@ def run(args: argparse.Namespace) -> int:
     kept = enc.pca_explained
     save_encoder(args.out, enc, cfg.method, options)
     print(f"images       {len(fs)} read, {len(fs.skipped)} skipped, {fs.n_empty} without keypoints")
-    print(f"encoder      {cfg.method} K={enc.K} D={enc.D} -> PCA {cfg.dim}{' (whitened)' if cfg.whiten else ''}")
+    print(f"encoder      {cfg.method} K={enc.K} D={enc.D} -> PCA {cfg.dim}"
+          f"{' (whitened)' if cfg.whiten else ''}")
     print(f"variance     {100 * kept:.1f}% of the training descriptors' variance kept")
     print(f"wrote        {args.out}")
     return 0

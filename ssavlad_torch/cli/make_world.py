@@ -10,7 +10,8 @@ from . import add_config_arguments, flag_overrides
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(parser, what="world (e.g. configs/world_small.yaml)", required=True)
-    parser.add_argument("--out", required=True, help="dataset folder to write (replaced if it holds a dataset)")
+    parser.add_argument("--out", required=True,
+                        help="dataset folder to write (replaced if it holds a dataset)")
     parser.add_argument("--seed", type=int, default=None, help="override the config's seed")
     parser.add_argument("--device", default="cpu", help="torch device to render on (default: cpu)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")

@@ -1,5 +1,5 @@
-"""CLI subcommand ``ssavlad mrclam DATASET_DIR --out OUT.json``: the five localization variants (plus range-gated
-connectivity) on one MRCLAM dataset folder, all robots batched; per-robot and overall errors."""
+"""CLI subcommand ``ssavlad mrclam DATASET_DIR --out OUT.json``: the five localization variants (plus
+range-gated connectivity) on one MRCLAM dataset folder, all robots batched; per-robot and overall errors."""
 
 from __future__ import annotations
 
@@ -19,13 +19,17 @@ from . import add_config_arguments
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("dataset_dir", nargs="?", help="an MRCLAM dataset folder (Barcodes.dat, RobotN_*.dat, ...)")
+    p.add_argument("dataset_dir", nargs="?",
+                   help="an MRCLAM dataset folder (Barcodes.dat, RobotN_*.dat, ...)")
     p.add_argument("--out", help="output JSON file")
     add_config_arguments(p, what="MRCLAM experiment (sections as --print-config writes; every key optional)")
     p.add_argument("--print-config", action="store_true",
-                   help="print the config in effect (the Dataset6-tuned defaults with --config/--set applied) and exit")
-    p.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated subset of {','.join(VARIANTS)}")
-    p.add_argument("--compile", action="store_true", help="torch.compile the filter kernels (faster runs after a one-off compile)")
+                   help="print the config in effect (the Dataset6-tuned defaults with --config/--set "
+                        "applied) and exit")
+    p.add_argument("--variants", default=",".join(VARIANTS),
+                   help=f"comma-separated subset of {','.join(VARIANTS)}")
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile the filter kernels (faster runs after a one-off compile)")
     p.add_argument("--progress", action="store_true", help="progress bar per filter run")
 
 
@@ -52,7 +56,8 @@ def run(args: argparse.Namespace) -> int:
     if bad:
         raise ConfigError(f"--variants: unknown {bad}; choose from {list(VARIANTS)}")
     t0 = time.perf_counter()
-    result = evaluate_mrclam(args.dataset_dir, cfg, variants=variants, compile=args.compile, progress=args.progress)
+    result = evaluate_mrclam(args.dataset_dir, cfg, variants=variants, compile=args.compile,
+                             progress=args.progress)
     result["manifest"] = {"version": __version__, "git_revision": _git_revision(),
                           "seconds": round(time.perf_counter() - t0, 2), "config_file": args.config,
                           "overrides": list(args.overrides)}
@@ -62,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"{'variant':<{width}}  {'rmse':>7} {'mean':>7} {'median':>7} {'std':>7} {'max':>7} {'n':>7}")
     for v in variants:
         o = result["variants"][v]["overall"]
-        print(f"{v:<{width}}  {o['rmse']:7.3f} {o['mean']:7.3f} {o['median']:7.3f} {o['std']:7.3f} {o['max']:7.3f} {o['n']:7d}")
+        print(f"{v:<{width}}  {o['rmse']:7.3f} {o['mean']:7.3f} {o['median']:7.3f} {o['std']:7.3f} "
+              f"{o['max']:7.3f} {o['n']:7d}")
     print(f"wrote {args.out}")
     return 0

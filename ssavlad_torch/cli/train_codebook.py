@@ -1,4 +1,5 @@
-"""CLI subcommand ``ssavlad train-codebook IMAGE_DIR -k 64 -o codebook.pt``: SIFT from a folder, then k-means."""
+"""CLI subcommand ``ssavlad train-codebook IMAGE_DIR -k 64 -o codebook.pt``: SIFT from a folder, then
+k-means."""
 
 from __future__ import annotations
 
@@ -80,14 +81,16 @@ def run(args: argparse.Namespace) -> int:
     cb.save(args.out)
 
     r = cb.radii
-    q = {f"q{lvl:g}": float(cb.radius_quantiles[i].median()) for i, lvl in enumerate(cb.quantile_levels.tolist())}
+    q = {f"q{lvl:g}": float(cb.radius_quantiles[i].median())
+         for i, lvl in enumerate(cb.quantile_levels.tolist())}
     print(f"images       {len(fs)} read, {len(fs.skipped)} skipped, {fs.n_empty} without keypoints")
     for path, why in fs.skipped:
         print(f"  skipped    {path}: {why}")
     print(f"descriptors  {x.shape[0]} x {x.shape[1]} ({sift.feature_type}), extracted in {t_feat:.1f} s"
           f" ({fs.n_cached} from cache)")
     print(f"k-means      K={cb.K}, backend={km.backend}, {cb.meta['n_iter']} iterations"
-          f" ({'converged' if cb.meta['converged'] else 'iteration limit'}), {cb.meta['train_seconds']:.1f} s")
+          f" ({'converged' if cb.meta['converged'] else 'iteration limit'}),"
+          f" {cb.meta['train_seconds']:.1f} s")
     print(f"objective    {cb.stats['objective']:.6g} (sum of squared distances)")
     print(f"re-seeded    {cb.meta['n_reseeded']} empty clusters during training;"
           f" {cb.stats['empty_clusters']} empty after the full pass")
@@ -95,6 +98,7 @@ def run(args: argparse.Namespace) -> int:
     print("radius quantiles (median over centers)  " + "  ".join(f"{k} {v:.4g}" for k, v in q.items()))
     print(f"nn distance  median {cb.stats['nn_dist_median']:.4g}  mean {cb.stats['nn_dist_mean']:.4g}")
     counts = cb.counts.to(torch.float64)
-    print(f"counts       min {int(counts.min())}  median {float(counts.median()):.0f}  max {int(counts.max())}")
+    print(f"counts       min {int(counts.min())}  median {float(counts.median()):.0f}"
+          f"  max {int(counts.max())}")
     print(f"wrote        {args.out}")
     return 0
