@@ -177,7 +177,10 @@ class KeyframeDatabase:
 
 
 def correct_by_distance(
-    index: torch.Tensor, db_xy: torch.Tensor | np.ndarray, query_xy: torch.Tensor | np.ndarray, threshold: float
+    index: torch.Tensor,
+    db_xy: torch.Tensor | np.ndarray,
+    query_xy: torch.Tensor | np.ndarray,
+    threshold: float,
 ) -> torch.Tensor:
     """(Q, k) bool: is the j-th retrieved keyframe within ``threshold`` metres of the query?
 
@@ -189,7 +192,9 @@ def correct_by_distance(
     return (dbp[index.cpu()] - qp.unsqueeze(1)).norm(dim=-1) <= threshold
 
 
-def correct_by_frames(index: torch.Tensor, correspondences: Sequence[Sequence[int]], tolerance: int = 0) -> torch.Tensor:
+def correct_by_frames(
+    index: torch.Tensor, correspondences: Sequence[Sequence[int]], tolerance: int = 0
+) -> torch.Tensor:
     """(Q, k) bool: is the j-th retrieved keyframe within ``tolerance`` frames of a ground-truth match?
 
     ``correspondences[q]`` lists the database frames that show query q's place (Corridor's
@@ -220,8 +225,8 @@ def recall_at_k(correct: torch.Tensor, ks: Sequence[int] = (1, 5)) -> dict[int, 
     return out
 
 
-def calibrate_fix_scale(db: KeyframeDatabase, runs: Sequence[tuple[torch.Tensor, torch.Tensor]], *, k: int = 5,
-                        temperature: float = 0.02, sigma0: float = 0.5) -> float:
+def calibrate_fix_scale(db: KeyframeDatabase, runs: Sequence[tuple[torch.Tensor, torch.Tensor]], *,
+                        k: int = 5, temperature: float = 0.02, sigma0: float = 0.5) -> float:
     """The factor on the retrieval covariance of :meth:`KeyframeDatabase.localize` that makes the
     fixes consistent, from calibration runs with known positions.
 

@@ -65,7 +65,10 @@ def gaussian_blur(images: torch.Tensor, sigma: float) -> torch.Tensor:
         n = out.shape[dim]
         if n <= radius:
             raise ValueError(f"gaussian_blur: image side {n} too small for sigma {sigma}")
-        pad = torch.cat([out.narrow(dim, 1, radius).flip(dim), out, out.narrow(dim, n - 1 - radius, radius).flip(dim)], dim)
+        pad = torch.cat(
+            [out.narrow(dim, 1, radius).flip(dim), out, out.narrow(dim, n - 1 - radius, radius).flip(dim)],
+            dim,
+        )
         acc = torch.zeros_like(out)
         for j, w in enumerate(k):  # fixed-order sum over the 2r+1 taps: deterministic
             acc = acc + w * pad.narrow(dim, j, n)

@@ -81,7 +81,8 @@ class Floorplan:
         """(N,) whether points (N, 2) lie inside the outline, at least ``margin`` from it."""
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         w, h = self.size
-        return (xy[:, 0] >= margin) & (xy[:, 0] <= w - margin) & (xy[:, 1] >= margin) & (xy[:, 1] <= h - margin)
+        return ((xy[:, 0] >= margin) & (xy[:, 0] <= w - margin)
+                & (xy[:, 1] >= margin) & (xy[:, 1] <= h - margin))
 
     def crossings(self, p0: np.ndarray, p1: np.ndarray, *, strict: bool = False) -> np.ndarray:
         """(N, S) whether the segment ``p0[n] -> p1[n]`` (N, 2) intersects wall segment ``s``.
@@ -141,7 +142,8 @@ class Floorplan:
         p1 = np.asarray(p1, dtype=np.float64).reshape(-1, 2)
         c = self._chunk()
         return np.concatenate(
-            [self.crossings(p0[i : i + c], p1[i : i + c], strict=True).sum(axis=1) for i in range(0, len(p0), c)]
+            [self.crossings(p0[i : i + c], p1[i : i + c], strict=True).sum(axis=1)
+             for i in range(0, len(p0), c)]
             or [np.zeros(0, dtype=np.int64)]
         )
 

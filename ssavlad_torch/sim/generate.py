@@ -78,7 +78,10 @@ def world_meta(cfg: WorldConfig, world: World, conditions: dict[str, Condition])
         },
         "noise": {
             "odometry": {
-                "model": "per step: S_m = S + N(0, k_s |S|), dtheta_m = dtheta + N(0, k_s_theta |S| + k_theta_theta |dtheta|)",
+                "model": (
+                    "per step: S_m = S + N(0, k_s |S|), "
+                    "dtheta_m = dtheta + N(0, k_s_theta |S| + k_theta_theta |dtheta|)"
+                ),
                 **dataclasses.asdict(noise),
                 "eq19": noise.eq19(),
             },
@@ -93,7 +96,8 @@ def world_meta(cfg: WorldConfig, world: World, conditions: dict[str, Condition])
         "walls": world.floorplan.segments.reshape(-1, 4).tolist(),
         "wall_height": float(world.floorplan.height),
         "posters": [
-            {"id": int(i), "picture": p} for i, p in zip(world.posters.landmarks.ids.tolist(), world.posters.picture)
+            {"id": int(i), "picture": p}
+            for i, p in zip(world.posters.landmarks.ids.tolist(), world.posters.picture)
         ],
         "generator": {"package": "ssavlad_torch", "version": __version__, "config": cfg.to_dict()},
     }
@@ -168,7 +172,9 @@ def generate_world(
             runs[name] = _drive(world, name, offset_route(route, cond.lateral_offset), cond.speed_scale)
             conditions[name] = cond
             traversal[name] = trav
-    train_poses = sample_free_poses(plan, int(cfg.train.count), cfg.train.clearance, seeded_rng(cfg.seed, "train"))
+    train_poses = sample_free_poses(
+        plan, int(cfg.train.count), cfg.train.clearance, seeded_rng(cfg.seed, "train")
+    )
 
     beacons = simulate_beacon_logs(
         world.anchors, [r.ground_truth() for r in runs.values()], plan, cfg.wsn,
@@ -230,7 +236,9 @@ def _check_replaceable(out: Path) -> None:
     if not out.is_dir():
         raise FileExistsError(f"{out}: exists and is not a folder")
     if any(out.iterdir()) and not _is_dataset(out):
-        raise FileExistsError(f"{out}: folder is not empty and holds no dataset (meta.json); refusing to replace it")
+        raise FileExistsError(
+            f"{out}: folder is not empty and holds no dataset (meta.json); refusing to replace it"
+        )
 
 
 def _is_dataset(out: Path) -> bool:

@@ -42,7 +42,9 @@ class PosterConfig:
     centre_height: float = 1.4
     frame: float = 0.04
     margin: float = 0.3
-    pool: tuple[str, ...] = ("astronaut", "chelsea", "coffee", "rocket", "cat", "camera", "clock", "colorwheel", "logo")
+    pool: tuple[str, ...] = (
+        "astronaut", "chelsea", "coffee", "rocket", "cat", "camera", "clock", "colorwheel", "logo",
+    )
     along_route: bool = True
 
     def __post_init__(self) -> None:
@@ -74,7 +76,9 @@ class SightingConfig:
 
     def __post_init__(self) -> None:
         if not 0 <= self.min_range < self.max_range:
-            raise ValueError(f"sightings: expected 0 <= min_range < max_range, got {self.min_range}, {self.max_range}")
+            raise ValueError(
+                f"sightings: expected 0 <= min_range < max_range, got {self.min_range}, {self.max_range}"
+            )
         for name in ("range_std", "bearing_std", "rel_theta_std"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"sightings.{name}: expected >= 0")
@@ -91,7 +95,9 @@ class Posters:
     picture: list[str]
 
 
-def _poster_pose(floorplan: Floorplan, face: np.ndarray, s_along: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _poster_pose(
+    floorplan: Floorplan, face: np.ndarray, s_along: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Centre (N, 2) on the wall line and unit normal (N, 2) of posters at ``s_along`` on ``face``."""
     seg = floorplan.segments[face // 2]
     unit = (seg[:, 1] - seg[:, 0]) / np.linalg.norm(seg[:, 1] - seg[:, 0], axis=1)[:, None]
@@ -99,8 +105,8 @@ def _poster_pose(floorplan: Floorplan, face: np.ndarray, s_along: np.ndarray) ->
     return seg[:, 0] + s_along[:, None] * unit, np.where((face % 2 == 0)[:, None], nl, -nl)
 
 
-def _seen_from(floorplan: Floorplan, xy: np.ndarray, normal: np.ndarray, viewpoints: np.ndarray, max_range: float,
-               max_view_deg: float) -> bool:
+def _seen_from(floorplan: Floorplan, xy: np.ndarray, normal: np.ndarray, viewpoints: np.ndarray,
+               max_range: float, max_view_deg: float) -> bool:
     rel = viewpoints - xy  # poster -> viewpoints
     dist = np.linalg.norm(rel, axis=1)
     front = (rel @ normal) >= np.cos(np.radians(max_view_deg)) * dist
@@ -171,7 +177,8 @@ def place_posters(
         level0[v_top : v_top + hpx, u_left : u_left + wpx] = pic
     atlas.rebuild_mips()
     return Posters(
-        landmarks=PointSet(np.arange(1, len(placed) + 1), xy, theta), face=face, segment=segment, picture=pictures,
+        landmarks=PointSet(np.arange(1, len(placed) + 1), xy, theta), face=face, segment=segment,
+        picture=pictures,
     )
 
 

@@ -75,7 +75,8 @@ class CameraConfig:
         """fx, fy, cx, cy (pixels), width, height, camera height (m), hfov (deg), for meta.json."""
         return {
             "fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "width": int(self.width),
-            "height": int(self.height), "camera_height": float(self.height_m), "hfov_deg": float(self.hfov_deg),
+            "height": int(self.height), "camera_height": float(self.height_m),
+            "hfov_deg": float(self.hfov_deg),
         }
 
 
@@ -138,7 +139,8 @@ class Renderer:
         >>> from ssavlad_torch.sim.textures import TextureConfig, build_atlas
         >>> plan = build_floorplan(FloorplanConfig(size=(10.0, 8.0), wall_height=2.5))
         >>> atlas = build_atlas(plan, TextureConfig(pool=("noise",), levels=4), np.random.default_rng(0))
-        >>> img = Renderer(plan, atlas, CameraConfig(width=64, height=48)).render(torch.tensor([[2.0, 4.0, 0.0]]))
+        >>> img = Renderer(plan, atlas, CameraConfig(width=64, height=48)).render(
+        ...     torch.tensor([[2.0, 4.0, 0.0]]))
         >>> tuple(img.shape), img.dtype, bool(((img >= 0) & (img <= 1)).all())
         ((1, 48, 64), torch.float32, True)
     """
@@ -165,7 +167,9 @@ class Renderer:
         self.seg_nl = torch.stack([-self.seg_e[:, 1], self.seg_e[:, 0]], dim=1) / self.seg_len[:, None]
         self.wall_height = float(floorplan.height)
         if abs(atlas.wall_height - self.wall_height) > 1e-9:
-            raise ValueError(f"atlas: wall height {atlas.wall_height} differs from the floor plan's {self.wall_height}")
+            raise ValueError(
+                f"atlas: wall height {atlas.wall_height} differs from the floor plan's {self.wall_height}"
+            )
         if len(atlas.u0) != 2 * len(floorplan):
             raise ValueError(f"atlas: has {len(atlas.u0)} faces, the floor plan {2 * len(floorplan)}")
         self.face_u0 = torch.as_tensor(atlas.u0, **f64)
@@ -174,7 +178,8 @@ class Renderer:
         self.ppm = float(atlas.texels_per_m)
         self.n_levels = len(atlas.levels)
         packed, xo, yo = _pack_pyramid(atlas.levels)
-        self.tex = torch.as_tensor(packed, dtype=torch.float32, device=self.device)[None, None]  # (1, 1, Hp, Wp)
+        # (1, 1, Hp, Wp)
+        self.tex = torch.as_tensor(packed, dtype=torch.float32, device=self.device)[None, None]
         f32 = dict(dtype=torch.float32, device=self.device)
         self.lvl_x0 = torch.as_tensor(xo, **f32)
         self.lvl_y0 = torch.as_tensor(yo, **f32)

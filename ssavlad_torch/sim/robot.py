@@ -54,7 +54,8 @@ class OdometryNoise:
     def eq19(self) -> dict[str, float]:
         """The Eq. 19 process-noise constants that match this noise (``K_x = K_y = k_s``), keyed as
         :class:`ssavlad_torch.motion.DiffDrive`'s keyword arguments."""
-        return {"k_x": self.k_s, "k_y": self.k_s, "k_s_theta": self.k_s_theta, "k_theta_theta": self.k_theta_theta}
+        return {"k_x": self.k_s, "k_y": self.k_s, "k_s_theta": self.k_s_theta,
+                "k_theta_theta": self.k_theta_theta}
 
 
 @dataclass(frozen=True)
@@ -196,10 +197,14 @@ def check_route(floorplan: Floorplan, waypoints: np.ndarray, radius: float, name
     cross = floorplan.crossings(p[:-1], p[1:]).any(axis=1)
     if cross.any():
         k = int(np.flatnonzero(cross)[0])
-        raise ValueError(f"{name}: the leg from waypoint {k} {p[k].tolist()} to {p[k + 1].tolist()} crosses a wall")
+        raise ValueError(
+            f"{name}: the leg from waypoint {k} {p[k].tolist()} to {p[k + 1].tolist()} crosses a wall"
+        )
     # Sample the legs densely for the clearance check.
     n = np.maximum(2, np.ceil(np.linalg.norm(np.diff(p, axis=0), axis=1) / 0.05).astype(int))
-    pts = np.concatenate([p[k] + np.linspace(0, 1, n[k])[:, None] * (p[k + 1] - p[k]) for k in range(len(p) - 1)])
+    pts = np.concatenate(
+        [p[k] + np.linspace(0, 1, n[k])[:, None] * (p[k + 1] - p[k]) for k in range(len(p) - 1)]
+    )
     dist = floorplan.distance(pts)
     if dist.min() < radius:
         i = int(np.argmin(dist))

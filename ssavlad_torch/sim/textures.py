@@ -190,7 +190,9 @@ class TextureAtlas:
         """Recompute levels 1.. from level 0 (after painting posters)."""
         for k in range(1, len(self.levels)):
             prev = self.levels[k - 1]
-            self.levels[k] = cv2.resize(prev, (prev.shape[1] // 2, prev.shape[0] // 2), interpolation=cv2.INTER_AREA)
+            self.levels[k] = cv2.resize(
+                prev, (prev.shape[1] // 2, prev.shape[0] // 2), interpolation=cv2.INTER_AREA
+            )
 
 
 _PAD = 8  # texels of edge-replicated border around each face, so filtering never bleeds across faces

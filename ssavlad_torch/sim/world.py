@@ -118,7 +118,10 @@ def seeded_torch(seed: int, stream: str, *sub: int) -> torch.Generator:
 def _densify(route: np.ndarray, step: float) -> np.ndarray:
     """Points every ``step`` metres or less along a polyline (N, 2)."""
     legs = [
-        route[k] + np.linspace(0.0, 1.0, max(2, int(np.ceil(np.linalg.norm(route[k + 1] - route[k]) / step)) + 1))[:, None]
+        route[k]
+        + np.linspace(
+            0.0, 1.0, max(2, int(np.ceil(np.linalg.norm(route[k + 1] - route[k]) / step)) + 1)
+        )[:, None]
         * (route[k + 1] - route[k])
         for k in range(len(route) - 1)
     ]
