@@ -48,8 +48,8 @@ def main() -> None:
         xn = x.numpy()
         for k in args.ks:
             t = time.perf_counter()
-            init = kmeans_plusplus(x[torch.randperm(n, generator=torch.Generator().manual_seed(0))[:100_000]], k,
-                                   generator=torch.Generator().manual_seed(1))
+            init = kmeans_plusplus(x[torch.randperm(n, generator=torch.Generator().manual_seed(0))[:100_000]],
+                                   k, generator=torch.Generator().manual_seed(1))
             t_seed = time.perf_counter() - t
             xd = x.to(args.device)
             if args.device.startswith("cuda"):
@@ -59,7 +59,8 @@ def main() -> None:
             if args.device.startswith("cuda"):
                 torch.cuda.synchronize()
             t_torch = time.perf_counter() - t
-            km = faiss.Kmeans(d, k, niter=args.iters, seed=1, max_points_per_centroid=n, min_points_per_centroid=1)
+            km = faiss.Kmeans(d, k, niter=args.iters, seed=1, max_points_per_centroid=n,
+                              min_points_per_centroid=1)
             t = time.perf_counter()
             km.train(xn, init_centroids=init.numpy())
             t_faiss = time.perf_counter() - t

@@ -64,7 +64,8 @@ def filterpy_steps_per_s(steps: int, seed: int = 0) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def torch_steps_per_s(B: int, steps: int, device: torch.device, compile: bool, warmup: int) -> tuple[float, float]:
+def torch_steps_per_s(B: int, steps: int, device: torch.device, compile: bool,
+                      warmup: int) -> tuple[float, float]:
     """BatchedEKF: B trajectories, ``steps`` timed predict+update pairs; returns (steps/s, warm-up s)."""
     gen = torch.Generator(device="cpu").manual_seed(0)
     n_in = 8  # a few input sets, cycled (all distinct per trajectory)

@@ -83,7 +83,8 @@ def main() -> None:
     # SIFT-like data: non-negative, norm ~512
     x = torch.rand(B, N, D, generator=g) ** 3
     x = x / x.norm(dim=-1, keepdim=True) * 512
-    print(f"device={dev} torch={torch.__version__} threads={torch.get_num_threads()} B={B} N={N} D={D} float32")
+    print(f"device={dev} torch={torch.__version__} threads={torch.get_num_threads()} "
+          f"B={B} N={N} D={D} float32")
     for K in args.ks:
         centers = x.reshape(-1, D)[torch.randperm(B * N, generator=g)[:K]].clone()
         cb = Codebook(centers).fit_stats(x.reshape(-1, D)[:20000])
@@ -98,8 +99,10 @@ def main() -> None:
         xn, cn = x.numpy(), centers.numpy()
         index = faiss.IndexFlatL2(D)
         index.add(cn)
-        t_base = timeit(lambda: [baseline_vlad(xn[b], cn, index) for b in range(B)], args.reps, torch.device("cpu"))
-        t_scat = timeit(lambda: [scatter_vlad(xn[b], cn, index) for b in range(B)], args.reps, torch.device("cpu"))
+        t_base = timeit(lambda: [baseline_vlad(xn[b], cn, index) for b in range(B)], args.reps,
+                        torch.device("cpu"))
+        t_scat = timeit(lambda: [scatter_vlad(xn[b], cn, index) for b in range(B)], args.reps,
+                        torch.device("cpu"))
         base, scat = B / t_base, B / t_scat
         print(f"\nK={K}: matmul peak {peak / 1e9:.0f} GFLOP/s -> FLOP bound {bound:.0f} img/s; "
               f"baseline (numpy+faiss, per image) {base:.0f} img/s; np.add.at variant {scat:.0f} img/s")
@@ -109,7 +112,8 @@ def main() -> None:
             "SSA-VLAD (sigma auto)": SSAVLAD(cb),
         }
         if args.compile:
-            for name, cls in (("VLAD", VLAD), ("RNN-VLAD (r=3)", RNNVLAD), ("SSA-VLAD (sigma auto)", SSAVLAD)):
+            for name, cls in (("VLAD", VLAD), ("RNN-VLAD (r=3)", RNNVLAD),
+                              ("SSA-VLAD (sigma auto)", SSAVLAD)):
                 encs[name + " compiled"] = torch.compile(cls(cb, check_inputs=False).to(dev), fullgraph=True)
         ref = torch.from_numpy(np.stack([baseline_vlad(xn[b], cn, index) for b in range(B)]))
         for name, enc in encs.items():
@@ -122,9 +126,10 @@ def main() -> None:
             extra = f"  (max |diff| vs baseline {err:.1e})" if name == "VLAD" else ""
             if name.endswith("compiled"):
                 with torch.inference_mode():
-                    extra = f"  (max |diff| vs eager {float((enc(xs, mask) - encs[name[:-9]](xs, mask)).abs().max()):.1e})"
-            print(f"  {name:24s} {ips:8.0f} img/s  {ips / base:5.2f}x baseline  {ips / scat:5.2f}x np.add.at  "
-                  f"{ips / bound:5.1%} of FLOP bound{extra}")
+                    extra = (f"  (max |diff| vs eager "
+                             f"{float((enc(xs, mask) - encs[name[:-9]](xs, mask)).abs().max()):.1e})")
+            print(f"  {name:24s} {ips:8.0f} img/s  {ips / base:5.2f}x baseline  "
+                  f"{ips / scat:5.2f}x np.add.at  {ips / bound:5.1%} of FLOP bound{extra}")
 
 
 if __name__ == "__main__":

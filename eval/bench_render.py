@@ -40,7 +40,8 @@ def main() -> int:
     ap.add_argument("--config", default="configs/world_small.yaml")
     ap.add_argument("--frames", type=int, default=512, help="poses rendered per timing")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's default)")
-    ap.add_argument("--generate", action="store_true", help="also time a full world generation and count SIFT keypoints")
+    ap.add_argument("--generate", action="store_true",
+                    help="also time a full world generation and count SIFT keypoints")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -85,8 +86,10 @@ def main() -> int:
             print(f"\ngenerate {cfg.name}: {gen_s:.1f} s, {sum(len(x.frames) for x in ds.robots)} frames")
             print("\n| robot | frames | mean SIFT keypoints | min | 10th pct |\n|---|---:|---:|---:|---:|")
             for robot in ds.robots:
-                k = np.array([len(sift.detect(cv2.imread(p, cv2.IMREAD_GRAYSCALE), None)) for p in robot.frames.image])
-                print(f"| {robot.name} | {len(k)} | {k.mean():.0f} | {k.min()} | {np.percentile(k, 10):.0f} |")
+                k = np.array([len(sift.detect(cv2.imread(p, cv2.IMREAD_GRAYSCALE), None))
+                              for p in robot.frames.image])
+                print(f"| {robot.name} | {len(k)} | {k.mean():.0f} | {k.min()} | "
+                      f"{np.percentile(k, 10):.0f} |")
     return 0
 
 

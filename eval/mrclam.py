@@ -1,4 +1,5 @@
-"""Entry point ``python -m eval.mrclam``: the MRCLAM real-data experiment, same as ``ssavlad mrclam`` (see ``--help``).
+"""Entry point ``python -m eval.mrclam``: the MRCLAM real-data experiment, same as ``ssavlad mrclam``
+(see ``--help``).
 
     python -m eval.mrclam ../shared/data/mrclam/Dataset6 --out mrclam.json
 """

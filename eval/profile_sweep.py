@@ -24,7 +24,8 @@ def show(title: str, manifest: dict, wall: float) -> None:
     for k, v in sorted(t.items(), key=lambda kv: -kv[1]):
         print(f"  {k:26s} {v:7.2f} s  {100 * v / total:5.1f}%")
     inherent = sum(v for k, v in t.items() if k.startswith(("features", "dataset")))
-    print(f"  {'outside SIFT + rendering':26s} {total - inherent:7.2f} s  {100 * (total - inherent) / total:5.1f}%")
+    print(f"  {'outside SIFT + rendering':26s} {total - inherent:7.2f} s  "
+          f"{100 * (total - inherent) / total:5.1f}%")
 
 
 def main() -> None:
@@ -36,9 +37,11 @@ def main() -> None:
     shutil.rmtree(out, ignore_errors=True)
     cfg = load_sweep_config(args.config)
     t = time.perf_counter()
-    show("fresh (renders the world, extracts SIFT)", run_sweep(cfg, out, progress=False), time.perf_counter() - t)
+    show("fresh (renders the world, extracts SIFT)", run_sweep(cfg, out, progress=False),
+         time.perf_counter() - t)
     t = time.perf_counter()
-    show("features cached, every unit recomputed", run_sweep(cfg, out, progress=False, force=True), time.perf_counter() - t)
+    show("features cached, every unit recomputed", run_sweep(cfg, out, progress=False, force=True),
+         time.perf_counter() - t)
 
 
 if __name__ == "__main__":

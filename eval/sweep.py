@@ -1,4 +1,5 @@
-"""Entry point ``python -m eval.sweep``: the evaluation sweep, same as ``ssavlad eval`` (``python -m eval.sweep --config C --out DIR``)."""
+"""Entry point ``python -m eval.sweep``: the evaluation sweep, same as ``ssavlad eval``
+(``python -m eval.sweep --config C --out DIR``)."""
 
 import sys
 

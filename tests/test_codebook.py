@@ -187,4 +187,5 @@ def test_real_corridor_codebook_and_cli(corridor_dir: Path, tmp_path: Path) -> N
     for key in ("images       111 read", "descriptors  ", "K=16", "objective", "re-seeded", "radius (Eq.1)"):
         assert key in res.stdout, (key, res.stdout)
     loaded = Codebook.load(out, expected_dim=128)
-    assert loaded.K == 16 and loaded.meta["n_images"] == 111 and loaded.meta["train_files_hash"] == fs.files_hash()
+    assert (loaded.K == 16 and loaded.meta["n_images"] == 111
+            and loaded.meta["train_files_hash"] == fs.files_hash())

@@ -42,7 +42,8 @@ def test_loader_dataset6(dataset6) -> None:
     for i in range(1, 6):
         lines = (Path(dataset6.root) / f"Robot{i}_Measurement.dat").read_text().splitlines()
         raw += sum(1 for ln in lines if ln.strip() and not ln.startswith("#"))
-    assert kept + dataset6.stats["dropped_unknown_barcodes"] + dataset6.stats["dropped_robot_sightings"] == raw
+    assert (kept + dataset6.stats["dropped_unknown_barcodes"]
+            + dataset6.stats["dropped_robot_sightings"]) == raw
     for r in dataset6.robots:
         for track in (r.odometry, r.ground_truth, r.sightings):
             assert bool((np.diff(track.t) >= 0).all())
@@ -83,7 +84,8 @@ def test_loader_errors_name_file_and_line(mrclam_dir: Path, tmp_path: Path) -> N
         load_mrclam(d)
     lines[10] = b"1248444190.1 \t 14 \t 2.0"
     p.write_bytes(b"\r\n".join(lines))
-    with pytest.raises(DatasetFormatError, match=r"Robot2_Measurement\.dat: line 11: expected 4 columns, got 3"):
+    with pytest.raises(DatasetFormatError,
+                       match=r"Robot2_Measurement\.dat: line 11: expected 4 columns, got 3"):
         load_mrclam(d)
     lines[10] = b"1248444190.1 \t 14.5 \t 2.0 \t 0.1"
     p.write_bytes(b"\r\n".join(lines))
@@ -113,7 +115,8 @@ def test_printed_config_round_trips_and_errors_name_the_key(tmp_path: Path, caps
     p = tmp_path / "m.yaml"
     p.write_text(capsys.readouterr().out)
     back = load_config(MrclamConfig, p)
-    assert back == dataclasses.replace(MrclamConfig(), centroid=dataclasses.replace(MrclamConfig().centroid, window=3.0))
+    assert back == dataclasses.replace(MrclamConfig(),
+                                       centroid=dataclasses.replace(MrclamConfig().centroid, window=3.0))
     with pytest.raises(ValueError, match="motion.k_z: unknown key"):
         load_config(MrclamConfig, data={"motion": {"k_z": 1.0}})
     with pytest.raises(ValueError, match="centroid.weighting: expected one of"):
@@ -155,7 +158,8 @@ def test_cli_writes_json(mrclam_dir: Path, tmp_path: Path, capsys) -> None:
     assert set(res["variants"]) == {"dead_reckoning", "centroid"}
     st = res["variants"]["centroid"]
     assert set(st["overall"]) == {"rmse", "mean", "median", "std", "p95", "max", "n"}
-    assert set(st["per_robot"]) == {f"Robot{i}" for i in range(1, 6)} and set(st["coverage"]) == set(st["per_robot"])
+    assert (set(st["per_robot"]) == {f"Robot{i}" for i in range(1, 6)}
+            and set(st["coverage"]) == set(st["per_robot"]))
     assert "dead_reckoning" in capsys.readouterr().out
     assert main(["mrclam", str(mrclam_dir), "--out", str(out), "--variants", "bogus"]) == 2
     assert "--variants: unknown ['bogus']" in capsys.readouterr().err

@@ -30,8 +30,10 @@ def test_cli_help(command: str, capsys) -> None:
 
 
 def test_script_shims_run_from_the_repo_root() -> None:
-    for args in (["training/train_codebook.py", "--help"], ["-m", "eval.mrclam", "--help"], ["-m", "eval.sweep", "--help"]):
-        out = subprocess.run([sys.executable, *args], cwd=REPO, capture_output=True, text=True, check=True).stdout
+    for args in (["training/train_codebook.py", "--help"], ["-m", "eval.mrclam", "--help"],
+                 ["-m", "eval.sweep", "--help"]):
+        out = subprocess.run([sys.executable, *args], cwd=REPO, capture_output=True, text=True,
+                             check=True).stdout
         assert "usage:" in out
 
 

@@ -155,7 +155,8 @@ def test_nearby_poses_more_similar_than_distant(small_world):
     near = bases + [0.1, 0.05, 0.02]
     far = bases + [3.0, 0.0, 0.0]
     turned = bases + [0.0, 0.0, math.pi / 2]
-    imgs = r.render(torch.as_tensor(np.concatenate([bases, near, far, turned]))).numpy().reshape(4, len(bases), -1)
+    imgs = (r.render(torch.as_tensor(np.concatenate([bases, near, far, turned]))).numpy()
+            .reshape(4, len(bases), -1))
     for i in range(len(bases)):
         s_near = _ncc(imgs[0, i], imgs[1, i])
         assert s_near > _ncc(imgs[0, i], imgs[2, i])

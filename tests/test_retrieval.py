@@ -24,7 +24,8 @@ def unit(x: torch.Tensor) -> torch.Tensor:
 def db() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     g = torch.Generator().manual_seed(0)
     d = unit(torch.randn(50, 16, generator=g, dtype=torch.float64))
-    poses = torch.cat([torch.rand(50, 2, generator=g, dtype=torch.float64) * 10, torch.zeros(50, 1, dtype=torch.float64)], 1)
+    poses = torch.cat([torch.rand(50, 2, generator=g, dtype=torch.float64) * 10,
+                       torch.zeros(50, 1, dtype=torch.float64)], 1)
     q = unit(d[[3, 17, 40]] + 0.3 * torch.randn(3, 16, generator=g, dtype=torch.float64))
     return d, poses, q
 
@@ -102,6 +103,7 @@ def test_corridor_vlad_beats_raw_pixels(corridor_dir: Path) -> None:
     enc = VLAD(cb)
     _, idx = KeyframeDatabase(enc(*fr.padded())).search(enc(*fq.padded()), 5)
     r_vlad = recall_at_k(correct_by_frames(idx, ds.correspondences), (1, 5))
-    r_sad = recall_at_k(correct_by_frames(torch.from_numpy(sad_baseline(ref.image, qry.image)), ds.correspondences), (1, 5))
+    r_sad = recall_at_k(correct_by_frames(torch.from_numpy(sad_baseline(ref.image, qry.image)),
+                                          ds.correspondences), (1, 5))
     assert 0.2 < r_sad[1] < 0.45  # the raw-pixel baseline is a real, weak baseline (0.315 reported)
     assert r_vlad[1] > r_sad[1] and r_vlad[5] > r_sad[5], (r_vlad, r_sad)

@@ -53,7 +53,8 @@ def test_simulated_reception_matches_probability_and_is_seeded() -> None:
     assert torch.equal(torch.isnan(rssi), torch.isnan(again))
     # Wall attenuation lowers reception.
     walls = torch.full((5, T, 1), 10.0, dtype=torch.float64)
-    rssi_w = simulate_beacons(anchors, robot, pl, generator=torch.Generator().manual_seed(0), extra_loss_db=walls)
+    rssi_w = simulate_beacons(anchors, robot, pl, generator=torch.Generator().manual_seed(0),
+                              extra_loss_db=walls)
     rate_w = (~torch.isnan(rssi_w[..., 0])).double().mean(1)
     torch.testing.assert_close(rate_w, pl.reception_probability(dists, 10.0), rtol=0, atol=0.015)
 
@@ -72,14 +73,16 @@ def test_centroid_equals_hand_computation() -> None:
     # Count weighting: anchor 2 was heard twice by robot 0.
     loc_c = CentroidLocalizer(ANCHORS, window=1.0, threshold=1, min_anchors=2, weighting="count")
     fix_c = loc_c.localize(times, anchor, torch.tensor([[0.5], [0.5]], dtype=torch.float64), valid=valid)
-    torch.testing.assert_close(fix_c.xy[0, 0], torch.tensor([(0 + 4 + 8) / 4.0, 6.0 / 4.0], dtype=torch.float64))
+    torch.testing.assert_close(fix_c.xy[0, 0],
+                               torch.tensor([(0 + 4 + 8) / 4.0, 6.0 / 4.0], dtype=torch.float64))
 
 
 def test_rssi_weighting() -> None:
     times = torch.tensor([[0.0, 0.0, 0.1]], dtype=torch.float64)
     anchor = torch.tensor([[0, 1, 1]])
     rssi = torch.tensor([[-50.0, -80.0, -60.0]], dtype=torch.float64)
-    loc = CentroidLocalizer(ANCHORS, window=1.0, threshold=1, min_anchors=1, weighting="rssi", rssi_scale_db=30.0)
+    loc = CentroidLocalizer(ANCHORS, window=1.0, threshold=1, min_anchors=1, weighting="rssi",
+                            rssi_scale_db=30.0)
     fix = loc.localize(times, anchor, torch.tensor([[0.5]], dtype=torch.float64), rssi=rssi)
     w0, w1 = 10 ** (-50 / 30), 10 ** (-70 / 30)  # anchor 1: mean of -80 and -60 dBm
     torch.testing.assert_close(fix.xy[0, 0], torch.tensor([4.0 * w1 / (w0 + w1), 0.0], dtype=torch.float64))
@@ -104,8 +107,10 @@ def test_connectivity_follows_threshold_and_window() -> None:
     anchor = torch.randint(0, 4, (R, E), generator=gen)
     valid = torch.rand(R, E, generator=gen) > 0.2
     q = 10 * torch.rand(R, T, generator=gen, dtype=torch.float64)
-    fix = CentroidLocalizer(ANCHORS, window=2.0, threshold=3, min_anchors=2).localize(times, anchor, q, valid=valid)
-    inwin = (times[:, None, :] > q[:, :, None] - 2.0) & (times[:, None, :] <= q[:, :, None]) & valid[:, None, :]
+    fix = CentroidLocalizer(ANCHORS, window=2.0, threshold=3, min_anchors=2).localize(times, anchor, q,
+                                                                                      valid=valid)
+    inwin = ((times[:, None, :] > q[:, :, None] - 2.0) & (times[:, None, :] <= q[:, :, None])
+             & valid[:, None, :])
     counts = (inwin[..., None] & (anchor[:, None, :, None] == torch.arange(4))).sum(2)
     conn = counts >= 3
     assert torch.equal(fix.connected, conn)
@@ -128,7 +133,8 @@ def test_range_gate_for_sighting_logs() -> None:
 
 def test_simulation_to_fixes_end_to_end_and_covariance() -> None:
     gen = torch.Generator().manual_seed(4)
-    grid = torch.stack(torch.meshgrid(torch.arange(0, 13.0, 4.0), torch.arange(0, 9.0, 4.0), indexing="ij"), -1)
+    grid = torch.stack(torch.meshgrid(torch.arange(0, 13.0, 4.0), torch.arange(0, 9.0, 4.0), indexing="ij"),
+                       -1)
     anchors = grid.reshape(-1, 2).double()
     R, T = 4, 400
     t = torch.arange(T, dtype=torch.float64) * 0.25  # 4 Hz beacons
@@ -159,7 +165,8 @@ def test_bad_inputs() -> None:
     with pytest.raises(ValueError, match="anchor"):
         loc.localize(torch.zeros(1, 2), torch.tensor([[0, 9]]), torch.zeros(1, 1))
     with pytest.raises(ValueError, match="rssi"):
-        CentroidLocalizer(ANCHORS, weighting="rssi").localize(torch.zeros(1, 2), torch.zeros(1, 2, dtype=torch.long),
+        CentroidLocalizer(ANCHORS, weighting="rssi").localize(torch.zeros(1, 2),
+                                                              torch.zeros(1, 2, dtype=torch.long),
                                                               torch.zeros(1, 1))
 
 

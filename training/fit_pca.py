@@ -1,4 +1,5 @@
-"""Entry point ``python -m training.fit_pca``: fit an encoder's PCA on training images: same as ``ssavlad fit-pca`` (see ``--help``)."""
+"""Entry point ``python -m training.fit_pca``: fit an encoder's PCA on training images: same as
+``ssavlad fit-pca`` (see ``--help``)."""
 
 import sys
 

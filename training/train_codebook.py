@@ -1,4 +1,5 @@
-"""Entry point ``python -m training.train_codebook``: train a codebook from an image folder: same as ``ssavlad train-codebook`` (see ``--help``)."""
+"""Entry point ``python -m training.train_codebook``: train a codebook from an image folder: same as
+``ssavlad train-codebook`` (see ``--help``)."""
 
 import sys
 
