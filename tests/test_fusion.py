@@ -304,8 +304,12 @@ def test_composite_prediction_equals_step_by_step(monkeypatch, bias) -> None:
     args = (grid, motion, torch.zeros(2, 3), 1e-4 * torch.eye(3), streams)
     fast = run_filter(*args, num_landmarks=2, record_cov=False)
     slow = run_filter(*args, num_landmarks=2, record_cov=True)
-    import ssavlad_torch.fusion as fusion
-    monkeypatch.setattr(fusion, "_COMPOSITE_ENTRIES", 7)  # long gaps split into windows of 3 steps
+    from ssavlad_torch.fusion import runner
+    monkeypatch.setattr(runner, "_COMPOSITE_ENTRIES", 7)  # long gaps split into windows of 3 steps
+    sched = runner._schedule([s.n_slots for s in (runner._bin(grid, st, None, torch.Generator()) for st in streams)],
+                             2, grid.num_steps, record_cov=False)
+    assert max(w.stop - w.start for st in sched for w in st.windows) == 3
+    assert any(len(st.windows) > 1 for st in sched)  # the patch reaches the schedule
     split = run_filter(*args, num_landmarks=2, record_cov=False)
     for res in (fast, split):
         assert res.x.shape == slow.x.shape == (2, grid.num_steps, 3)
