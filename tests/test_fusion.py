@@ -306,8 +306,8 @@ def test_composite_prediction_equals_step_by_step(monkeypatch, bias) -> None:
     slow = run_filter(*args, num_landmarks=2, record_cov=True)
     from ssavlad_torch.fusion import runner
     monkeypatch.setattr(runner, "_COMPOSITE_ENTRIES", 7)  # long gaps split into windows of 3 steps
-    sched = runner._schedule([s.n_slots for s in (runner._bin(grid, st, None, torch.Generator()) for st in streams)],
-                             2, grid.num_steps, record_cov=False)
+    n_slots = [runner._bin(grid, st, None, torch.Generator()).n_slots for st in streams]
+    sched = runner._schedule(n_slots, 2, grid.num_steps, record_cov=False)
     assert max(w.stop - w.start for st in sched for w in st.windows) == 3
     assert any(len(st.windows) > 1 for st in sched)  # the patch reaches the schedule
     split = run_filter(*args, num_landmarks=2, record_cov=False)

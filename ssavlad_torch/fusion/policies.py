@@ -201,7 +201,8 @@ class _ReacquireHook(Hook):
     """:class:`Reacquire` during a run: the (3, 3) inflation ``Q``, each trajectory's current run
     of rejections ``rejected_run`` (B,) and its number of inflations ``count`` (B,)."""
 
-    def __init__(self, config: Reacquire, Q: torch.Tensor, rejected_run: torch.Tensor, count: torch.Tensor) -> None:
+    def __init__(self, config: Reacquire, Q: torch.Tensor, rejected_run: torch.Tensor,
+                 count: torch.Tensor) -> None:
         self.config, self.Q, self.rejected_run, self.count = config, Q, rejected_run, count
 
     def update(self, ekf: BatchedEKF, R: torch.Tensor, apply: Apply) -> UpdateDiagnostics:

@@ -166,8 +166,10 @@ class _StreamRun:
         return c
 
 
-def _stream_runs(binned: Sequence[_Binned], reacquire: Reacquire | None, bias_start: int, B: int,
-                 dtype: torch.dtype, dev: torch.device) -> tuple[list[_StreamRun], torch.Tensor | None, _ReacquireHook | None]:
+def _stream_runs(
+    binned: Sequence[_Binned], reacquire: Reacquire | None, bias_start: int, B: int, dtype: torch.dtype,
+    dev: torch.device,
+) -> tuple[list[_StreamRun], torch.Tensor | None, _ReacquireHook | None]:
     """Each stream's run state, with its hooks: its bias (two state columns per biased stream from
     ``bias_start``, in stream order), its adaptive noise, and the one shared :class:`Reacquire` hook
     on every gated stream.
@@ -278,7 +280,8 @@ def run_filter(
     dev = torch.device(device) if device is not None else grid.t.device
     B, T = grid.batch_size, grid.num_steps
     x0 = as_tensor(x0, "x0")
-    runs, bias_cov, re_hook = _stream_runs(binned, reacquire, x0.shape[1] + 2 * int(num_landmarks), B, dtype, dev)
+    bias_start = x0.shape[1] + 2 * int(num_landmarks)  # bias columns follow the pose and the landmarks
+    runs, bias_cov, re_hook = _stream_runs(binned, reacquire, bias_start, B, dtype, dev)
     ekf = BatchedEKF(x0, P0, num_landmarks=num_landmarks, bias_cov=bias_cov, dtype=dtype, device=dev,
                      layout=layout, compile=compile)
     hooks = list({id(h): h for r in runs for h in r.hooks}.values())  # each once, in stream order

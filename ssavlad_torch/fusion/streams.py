@@ -33,7 +33,8 @@ __all__ = ["Stream", "Perturbation"]
 
 logger = logging.getLogger(__name__)
 
-def _pad(seqs: Sequence, name: str, trailing: tuple[int, ...], dtype: torch.dtype, fill: float) -> torch.Tensor:
+def _pad(seqs: Sequence, name: str, trailing: tuple[int, ...], dtype: torch.dtype,
+         fill: float) -> torch.Tensor:
     """Per-trajectory arrays (E_b, *trailing) -> one (B, max E_b, *trailing) tensor, ``fill`` after
     each row's end."""
     arrs = [torch.as_tensor(np.asarray(s) if not torch.is_tensor(s) else s).to(dtype) for s in seqs]
@@ -108,7 +109,8 @@ class Stream:
 
     def __post_init__(self) -> None:
         if self.bias is not None and not isinstance(self.model, PositionFix):
-            raise ValueError(f"{self.name}: a bias state applies to PositionFix streams, not {type(self.model).__name__}")
+            raise ValueError(f"{self.name}: a bias state applies to PositionFix streams, "
+                             f"not {type(self.model).__name__}")
 
     @classmethod
     def from_lists(
@@ -145,8 +147,8 @@ class Stream:
                 raise ValueError(f"{name}: {type(model).__name__} needs landmark indices")
             lm = _pad(landmark, f"{name}.landmark", (), torch.long, -1)
         off = None if offset is None else _check_offset(name, model, offset, tt, valid)
-        return cls(name=name, t=tt, z=zz, R=RR, valid=valid, model=model, landmark=lm, gate=gate, adaptive=adaptive,
-                   offset=off, bias=bias)
+        return cls(name=name, t=tt, z=zz, R=RR, valid=valid, model=model, landmark=lm, gate=gate,
+                   adaptive=adaptive, offset=off, bias=bias)
 
     @classmethod
     def from_sightings(
@@ -170,7 +172,8 @@ class Stream:
         ts, zs, ls = [], [], []
         for s in sightings:
             if s is None:
-                s = Sightings(t=np.zeros(0), landmark=np.zeros(0, np.int64), range=np.zeros(0), bearing=np.zeros(0))
+                s = Sightings(t=np.zeros(0), landmark=np.zeros(0, np.int64), range=np.zeros(0),
+                              bearing=np.zeros(0))
             if model.dim == 2:
                 z = np.stack([s.range, s.bearing], 1)
             else:
@@ -247,8 +250,8 @@ def _perturb(stream: Stream, p: PerturbSpec,
     valid, z = stream.valid, stream.z
     B, m = valid.shape[0], z.shape[-1]
     zeros = torch.zeros(B, dtype=torch.long)
-    counts = {"events": valid.sum(1), "off": zeros.clone(), "silenced": zeros.clone(), "dropped": zeros.clone(),
-              "corrupted": zeros.clone()}
+    counts = {"events": valid.sum(1)}
+    counts.update({k: zeros.clone() for k in ("off", "silenced", "dropped", "corrupted")})
     if p is None:
         return z, valid, counts
     rows = [p] * B if isinstance(p, Perturbation) else list(p)
@@ -264,7 +267,8 @@ def _perturb(stream: Stream, p: PerturbSpec,
     late = keep & (stream.t >= silent)
     counts["silenced"] = late.sum(1)
     keep = keep & ~late
-    row_gens = {i: torch.Generator().manual_seed(int(r.seed)) for i, r in enumerate(rows) if r.seed is not None}
+    row_gens = {i: torch.Generator().manual_seed(int(r.seed))
+                for i, r in enumerate(rows) if r.seed is not None}
 
     def draw(fn, shape):  # (B, ...) random numbers; seeded rows from their own generator
         out = fn(shape, generator=gen, dtype=torch.float64)
@@ -280,7 +284,8 @@ def _perturb(stream: Stream, p: PerturbSpec,
     outlier_rate = col(lambda r: r.outlier_rate)
     if bool((outlier_rate > 0).any()):
         bad = (draw(torch.rand, valid.shape) < outlier_rate) & keep
-        std = torch.stack([torch.as_tensor(r.outlier_std, dtype=torch.float64).expand(m) for r in rows])  # (B, m)
+        # (B, m): one standard deviation per trajectory and component
+        std = torch.stack([torch.as_tensor(r.outlier_std, dtype=torch.float64).expand(m) for r in rows])
         noise = draw(torch.randn, z.shape) * std[:, None, :]
         z = torch.where(bad[..., None], z + noise, z)
         for d in stream.model.angle_dims:  # keep corrupted angles in range
