@@ -4,6 +4,11 @@ Every model maps a batch of states ``x`` (B, n) to predicted measurements (B, m)
 ``H`` (B, m, n) and a residual ``z - h(x)`` whose angle components are wrapped to (-pi, pi]. The
 state's first three columns are the robot pose (x, y, theta), theta counter-clockwise.
 
+The second argument of ``h`` and ``jacobian`` is a per-event input: the landmark index (B,) of a
+landmark model, or, for a model that needs one, e.g. :class:`OffsetPositionFix`, its (B, ...) input
+(the filter passes it from ``BatchedEKF.update(..., event=...)``), so one model object serves a
+whole stream of events.
+
 Landmark models (:class:`LandmarkPose`, Eq. 20, and :class:`RangeBearing`) take a landmark index per
 trajectory (B,) and work in one of two modes:
 
@@ -95,29 +100,48 @@ class OffsetPositionFix(ObservationModel):
     half a window ago (:func:`~ssavlad_torch.fusion.odometry_offsets` gives that point in the
     current body frame from odometry alone). Treating it as a fix of the current position biases it
     backwards along the track. ``H`` has a heading column, ``d(R(theta) o) / d theta``.
+
+    The offset changes with every event: pass it per update as the second argument of :meth:`h` /
+    :meth:`jacobian` (``BatchedEKF.update(..., event=o)``). An offset given to the constructor is
+    used when none comes with the update.
+
+    Args:
+        offset: (B, 2) a fixed offset, or None (it comes with each update).
+
+    >>> x = torch.tensor([[1.0, 2.0, torch.pi / 2]], dtype=torch.float64)
+    >>> OffsetPositionFix().h(x, torch.tensor([[-0.5, 0.0]], dtype=torch.float64)).round(decimals=12).tolist()
+    [[1.0, 1.5]]
     """
 
     dim = 2
 
-    def __init__(self, offset: torch.Tensor) -> None:
-        offset = torch.as_tensor(offset)
-        check_shape(offset, "offset", ("B", 2))
+    def __init__(self, offset: torch.Tensor | None = None) -> None:
+        if offset is not None:
+            offset = torch.as_tensor(offset)
+            check_shape(offset, "offset", ("B", 2))
         self.offset = offset
 
-    def _rotated(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``R(theta) o`` (B,) x 2."""
-        if self.offset.shape[0] != x.shape[0]:
-            raise ValueError(f"offset: {self.offset.shape[0]} trajectories, the state {x.shape[0]}")
-        o = self.offset.to(dtype=x.dtype, device=x.device)
+    def _rotated(self, x: torch.Tensor, event: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``R(theta) o`` (B,) x 2, ``o`` the update's offset ``event`` or else the constructor's."""
+        o = self.offset
+        if event is not None:
+            o = torch.as_tensor(event)
+            check_shape(o, "offset", ("B", 2))
+        if o is None:
+            raise ValueError("offset: OffsetPositionFix needs a body-frame offset (B, 2), per update or at "
+                             "construction")
+        if o.shape[0] != x.shape[0]:
+            raise ValueError(f"offset: {o.shape[0]} trajectories, the state {x.shape[0]}")
+        o = o.to(dtype=x.dtype, device=x.device)
         c, s = torch.cos(x[:, 2]), torch.sin(x[:, 2])
         return c * o[:, 0] - s * o[:, 1], s * o[:, 0] + c * o[:, 1]
 
-    def h(self, x: torch.Tensor, landmark: torch.Tensor | None = None) -> torch.Tensor:
-        ox, oy = self._rotated(x)
+    def h(self, x: torch.Tensor, event: torch.Tensor | None = None) -> torch.Tensor:
+        ox, oy = self._rotated(x, event)
         return torch.stack([x[:, 0] + ox, x[:, 1] + oy], dim=1)
 
-    def jacobian(self, x: torch.Tensor, landmark: torch.Tensor | None = None) -> torch.Tensor:
-        ox, oy = self._rotated(x)
+    def jacobian(self, x: torch.Tensor, event: torch.Tensor | None = None) -> torch.Tensor:
+        ox, oy = self._rotated(x, event)
         H = torch.zeros(x.shape[0], 2, x.shape[1], dtype=x.dtype, device=x.device)
         H[:, 0, 0] = 1.0
         H[:, 1, 1] = 1.0
@@ -134,6 +158,7 @@ class Biased(ObservationModel):
     (:meth:`~ssavlad_torch.ekf.BatchedEKF.markov_step`) instead of white noise. A white-noise model
     of such fixes reads a run of errors in one direction as motion, and corrects the heading from
     it; with the bias in the state, the other sources (odometry, vision, landmarks) estimate it.
+    A per-event input (e.g. an :class:`OffsetPositionFix` offset) is handed to the wrapped model.
 
     Args:
         model: the fix's model without bias (e.g. :class:`PositionFix`, :class:`OffsetPositionFix`).
@@ -154,13 +179,13 @@ class Biased(ObservationModel):
             raise ValueError(f"column: bias columns {self.column}..{self.column + self.dim - 1} are outside the "
                              f"state's {x.shape[1]} columns (bias_cov of the filter?)")
 
-    def h(self, x: torch.Tensor, landmark: torch.Tensor | None = None) -> torch.Tensor:
+    def h(self, x: torch.Tensor, event: torch.Tensor | None = None) -> torch.Tensor:
         self._check(x)
-        return self.model.h(x) + x[:, self.column:self.column + self.dim]
+        return self.model.h(x, event) + x[:, self.column:self.column + self.dim]
 
-    def jacobian(self, x: torch.Tensor, landmark: torch.Tensor | None = None) -> torch.Tensor:
+    def jacobian(self, x: torch.Tensor, event: torch.Tensor | None = None) -> torch.Tensor:
         self._check(x)
-        H = self.model.jacobian(x).clone()
+        H = self.model.jacobian(x, event).clone()
         i = torch.arange(self.dim, device=x.device)
         H[:, i, self.column + i] += 1.0
         return H

@@ -127,6 +127,27 @@ def test_offset_position_fix_values_and_jacobian() -> None:
         model.h(x[:2])
 
 
+def test_offset_position_fix_takes_its_offset_per_event() -> None:
+    """One model for a whole stream: the offset comes with each update (the second argument of
+    ``h`` / ``jacobian``), bit for bit what a model built with that offset gives."""
+    x = _states(n=5)
+    off = torch.randn(x.shape[0], 2, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    per_event, built = OffsetPositionFix(), OffsetPositionFix(off)
+    assert torch.equal(per_event.h(x, off), built.h(x))
+    assert torch.equal(per_event.jacobian(x, off), built.jacobian(x))
+    assert torch.equal(built.h(x, -off), OffsetPositionFix(-off).h(x))  # the update's offset wins
+    with pytest.raises(ValueError, match="offset"):
+        per_event.h(x)
+    with pytest.raises(ValueError, match="offset"):
+        per_event.h(x, torch.zeros(x.shape[0], 3))
+    with pytest.raises(ValueError, match="trajectories"):
+        per_event.jacobian(x, off[:2])
+    wrapped = torch.cat([x, torch.randn(x.shape[0], 2, generator=torch.Generator().manual_seed(5),
+                                        dtype=torch.float64)], 1)
+    assert torch.equal(Biased(per_event, 3).h(wrapped, off), Biased(built, 3).h(wrapped))  # Biased forwards it
+    assert torch.equal(Biased(per_event, 3).jacobian(wrapped, off), Biased(built, 3).jacobian(wrapped))
+
+
 def test_biased_fix_adds_state_columns() -> None:
     x = torch.cat([_states(n=3, B=5), torch.randn(5, 4, generator=torch.Generator().manual_seed(3), dtype=torch.float64)], 1)
     off = torch.randn(5, 2, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
