@@ -71,10 +71,12 @@ _LAZY: dict[str, str] = {
     "Perturbation": "fusion",
     "Reacquire": "fusion",
     "GaussMarkov": "fusion",
+    "AdaptiveNoise": "fusion",
     "FilterResult": "fusion",
     "run_filter": "fusion",
     "dead_reckoning": "fusion",
     "odometry_offsets": "fusion",
+    "bin_times": "fusion",
     # data
     "Dataset": "datasets",
     "load_dataset": "datasets",

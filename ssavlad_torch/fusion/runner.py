@@ -131,6 +131,7 @@ class _StreamRun:
 
     @property
     def name(self) -> str:
+        """The stream's name, keying the diagnostics."""
         return self.binned.stream.name
 
     def _model(self, k: int, s: int) -> ObservationModel:
@@ -175,7 +176,7 @@ def _stream_runs(
     on every gated stream.
 
     Returns:
-        The runs, the (B, 2 E, 2 E) stationary prior of the E biased streams' columns (None without
+        The runs, the (B, 2 G, 2 G) stationary prior of the G biased streams' columns (None without
         any) and the reacquire hook (None without ``reacquire``).
     """
     re_hook = None if reacquire is None else reacquire.start(B, dtype, dev)
@@ -196,6 +197,8 @@ def _stream_runs(
 
 # -- the run ----------------------------------------------------------------------------------------
 def _check(streams: Sequence[Stream], perturb: Mapping | None, num_landmarks: int) -> None:
+    """Raise on what no stream can fix: duplicate names, perturbations of unknown streams, a SLAM
+    model without landmark columns."""
     names = [s.name for s in streams]
     if len(set(names)) != len(names):
         raise ValueError(f"streams: names must be unique, got {names}")
