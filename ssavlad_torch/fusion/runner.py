@@ -23,7 +23,7 @@ from tqdm import tqdm
 from .._checks import as_tensor, check_choice
 from ..ekf import BatchedEKF, UpdateDiagnostics
 from ..motion import DiffDrive
-from ..observation import Biased, ObservationModel, OffsetPositionFix
+from ..observation import Biased, OffsetPositionFix
 from .grid import TimeGrid
 from .policies import Hook, Reacquire, _ReacquireHook
 from .streams import PerturbSpec, Stream, _bin, _Binned
@@ -119,12 +119,14 @@ def _schedule(n_slots: Sequence[np.ndarray], B: int, T: int, record_cov: bool) -
 
 # -- per-run state ----------------------------------------------------------------------------------
 class _StreamRun:
-    """One stream during a run: its binned events (on the filter's device), its observation model,
-    its policies' hooks (innermost first) and the per-slot diagnostics (B, T, S) it records."""
+    """One stream during a run: its binned events (on the filter's device), its observation model
+    (built once; a per-event offset goes with each update), its policies' hooks (innermost first)
+    and the per-slot diagnostics (B, T, S) it records."""
 
-    def __init__(self, binned: _Binned, model: ObservationModel, bias_column: int | None,
-                 hooks: list[Hook]) -> None:
-        self.binned, self.model, self.bias_column, self.hooks = binned, model, bias_column, hooks
+    def __init__(self, binned: _Binned, bias_column: int | None, hooks: list[Hook]) -> None:
+        self.binned, self.hooks = binned, hooks
+        model = binned.stream.model if binned.offset is None else OffsetPositionFix()
+        self.model = model if bias_column is None else Biased(model, bias_column)
         dev = binned.z.device
         self.nis = torch.full(binned.has.shape, float("nan"), dtype=binned.z.dtype, device=dev)
         self.accepted = torch.zeros(binned.has.shape, dtype=torch.bool, device=dev)
@@ -134,21 +136,16 @@ class _StreamRun:
         """The stream's name, keying the diagnostics."""
         return self.binned.stream.name
 
-    def _model(self, k: int, s: int) -> ObservationModel:
-        b = self.binned
-        model = self.model if b.offset is None else OffsetPositionFix(b.offset[:, k, s])
-        return model if self.bias_column is None else Biased(model, self.bias_column)
-
     def update(self, ekf: BatchedEKF, k: int, s: int) -> None:
         """Apply slot ``s`` of step ``k`` (Eq. 13) through the hooks, and record its NIS and gate."""
         b = self.binned
         R = b.R[:, k, s] if b.stream.per_event_R else b.R
         lm = None if b.landmark is None else b.landmark[:, k, s]
-        model = self._model(k, s)
+        event = None if b.offset is None else b.offset[:, k, s]
 
         def apply(R_: torch.Tensor) -> UpdateDiagnostics:
-            return ekf.update(b.z[:, k, s], model, R_, b.has[:, k, s], gate=b.stream.gate, landmark=lm,
-                              diagnostics=True)
+            return ekf.update(b.z[:, k, s], self.model, R_, b.has[:, k, s], gate=b.stream.gate, landmark=lm,
+                              event=event, diagnostics=True)
 
         for h in self.hooks:
             apply = functools.partial(h.update, ekf, apply=apply)
@@ -191,7 +188,7 @@ def _stream_runs(
             hooks.append(st.adaptive.start(B, dtype, dev))
         if re_hook is not None and st.gate is not None:
             hooks.append(re_hook)
-        runs.append(_StreamRun(bs.to(dev, dtype), st.model, col, hooks))
+        runs.append(_StreamRun(bs.to(dev, dtype), col, hooks))
     return runs, torch.diag_embed(torch.stack(variances, 1)) if variances else None, re_hook
 
 
