@@ -18,7 +18,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, replace
-from typing import Optional, Sequence, Union
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -118,7 +118,7 @@ class Stream:
         name: str,
         t: Sequence,
         z: Sequence,
-        R,
+        R: np.ndarray | torch.Tensor | Sequence,
         model: ObservationModel,
         *,
         landmark: Sequence | None = None,
@@ -156,7 +156,7 @@ class Stream:
         name: str,
         sightings: Sequence[Sightings | None],
         model: ObservationModel,
-        R,
+        R: np.ndarray | torch.Tensor | Sequence,
         *,
         gate: float | None = None,
     ) -> "Stream":
@@ -236,7 +236,7 @@ class Perturbation:
 
 
 #: One perturbation for every trajectory, a sequence of B (None: none for that one), or None.
-PerturbSpec = Union[Perturbation, Sequence[Optional[Perturbation]], None]
+PerturbSpec = Perturbation | Sequence[Perturbation | None] | None
 
 
 def _perturb(stream: Stream, p: PerturbSpec,
@@ -270,7 +270,8 @@ def _perturb(stream: Stream, p: PerturbSpec,
     row_gens = {i: torch.Generator().manual_seed(int(r.seed))
                 for i, r in enumerate(rows) if r.seed is not None}
 
-    def draw(fn, shape):  # (B, ...) random numbers; seeded rows from their own generator
+    def draw(fn: Callable[..., torch.Tensor], shape: torch.Size) -> torch.Tensor:
+        # (B, ...) random numbers; seeded rows from their own generator
         out = fn(shape, generator=gen, dtype=torch.float64)
         for i, g in row_gens.items():  # once per run, not per step
             out[i] = fn(shape[1:], generator=g, dtype=torch.float64)
