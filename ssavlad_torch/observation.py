@@ -176,7 +176,8 @@ class Biased(ObservationModel):
 
     def _check(self, x: torch.Tensor) -> None:
         if not POSE_DIM <= self.column <= x.shape[1] - self.dim:
-            raise ValueError(f"column: bias columns {self.column}..{self.column + self.dim - 1} are outside the "
+            last = self.column + self.dim - 1
+            raise ValueError(f"column: bias columns {self.column}..{last} are outside the "
                              f"state's {x.shape[1]} columns (bias_cov of the filter?)")
 
     def h(self, x: torch.Tensor, event: torch.Tensor | None = None) -> torch.Tensor:
@@ -234,14 +235,17 @@ class _LandmarkModel(ObservationModel):
         table = self.table.to(device=x.device, dtype=x.dtype)
         return table[landmark.clamp(0, table.shape[0] - 1), :2]
 
-    def _fill(self, x: torch.Tensor, landmark: torch.Tensor, H_pose: torch.Tensor, H_lm: torch.Tensor) -> torch.Tensor:
-        """Full Jacobian (B, m, n) from its pose block (B, m, 3) and, in SLAM mode, landmark block (B, m, 2)."""
+    def _fill(self, x: torch.Tensor, landmark: torch.Tensor, H_pose: torch.Tensor,
+              H_lm: torch.Tensor) -> torch.Tensor:
+        """Full Jacobian (B, m, n) from its pose block (B, m, 3) and, in SLAM mode, landmark block
+        (B, m, 2)."""
         B, n = x.shape
         H = torch.zeros(B, self.dim, n, dtype=x.dtype, device=x.device)
         H[:, :, :POSE_DIM] = H_pose
         if self.in_state:
             n_lm = (n - POSE_DIM) // 2
-            cols = landmark_columns(torch.as_tensor(landmark, device=x.device).long().clamp(0, max(n_lm - 1, 0)))
+            index = torch.as_tensor(landmark, device=x.device).long().clamp(0, max(n_lm - 1, 0))
+            cols = landmark_columns(index)
             H.scatter_(2, cols[:, None, :].expand(B, self.dim, 2), H_lm)
         return H
 
@@ -287,7 +291,8 @@ class RangeBearing(_LandmarkModel):
         r = torch.sqrt(q)
         zero = torch.zeros_like(r)
         H_pose = torch.stack(
-            [torch.stack([-dx / r, -dy / r, zero], -1), torch.stack([dy / q, -dx / q, -torch.ones_like(r)], -1)], dim=1
+            [torch.stack([-dx / r, -dy / r, zero], -1),
+             torch.stack([dy / q, -dx / q, -torch.ones_like(r)], -1)], dim=1
         )
         H_lm = torch.stack([torch.stack([dx / r, dy / r], -1), torch.stack([-dy / q, dx / q], -1)], dim=1)
         return self._fill(x, landmark, H_pose, H_lm)
@@ -318,7 +323,8 @@ class LandmarkPose(_LandmarkModel):
     dim = 3
     angle_dims = (2,)
 
-    def __init__(self, landmarks: torch.Tensor | None = None, *, landmark_theta: torch.Tensor | None = None) -> None:
+    def __init__(self, landmarks: torch.Tensor | None = None, *,
+                 landmark_theta: torch.Tensor | None = None) -> None:
         super().__init__(landmarks, 3, "landmarks")
         if self.in_state:
             if landmark_theta is None:
@@ -357,9 +363,11 @@ class LandmarkPose(_LandmarkModel):
         z1, z2 = c * dx + s * dy, -s * dx + c * dy
         zero, one = torch.zeros_like(c), torch.ones_like(c)
         H_pose = torch.stack(
-            [torch.stack([-c, -s, z2], -1), torch.stack([s, -c, -z1], -1), torch.stack([zero, zero, -one], -1)], dim=1
+            [torch.stack([-c, -s, z2], -1), torch.stack([s, -c, -z1], -1),
+             torch.stack([zero, zero, -one], -1)], dim=1
         )
-        H_lm = torch.stack([torch.stack([c, s], -1), torch.stack([-s, c], -1), torch.stack([zero, zero], -1)], dim=1)
+        H_lm = torch.stack([torch.stack([c, s], -1), torch.stack([-s, c], -1),
+                            torch.stack([zero, zero], -1)], dim=1)
         return self._fill(x, landmark, H_pose, H_lm)
 
     def inverse(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
@@ -370,7 +378,8 @@ class LandmarkPose(_LandmarkModel):
         c, s = torch.cos(x[:, 2]), torch.sin(x[:, 2])
         one, zero = torch.ones_like(c), torch.zeros_like(c)
         Gx = torch.stack(
-            [torch.stack([one, zero, -s * z[:, 0] - c * z[:, 1]], -1), torch.stack([zero, one, c * z[:, 0] - s * z[:, 1]], -1)],
+            [torch.stack([one, zero, -s * z[:, 0] - c * z[:, 1]], -1),
+             torch.stack([zero, one, c * z[:, 0] - s * z[:, 1]], -1)],
             dim=1,
         )
         Gz = torch.stack([torch.stack([c, -s, zero], -1), torch.stack([s, c, zero], -1)], dim=1)

@@ -34,13 +34,15 @@ def _circle_odometry(t0: float, duration: float, v: float, w: float, hz: float =
 
 def _circle_truth(t: np.ndarray, v: float, w: float, x0=(0.0, 0.0, 0.0)) -> np.ndarray:
     th = x0[2] + w * t
-    return np.stack([x0[0] + v / w * (np.sin(th) - math.sin(x0[2])), x0[1] - v / w * (np.cos(th) - math.cos(x0[2])), th], 1)
+    return np.stack([x0[0] + v / w * (np.sin(th) - math.sin(x0[2])),
+                     x0[1] - v / w * (np.cos(th) - math.cos(x0[2])), th], 1)
 
 
 def _range_bearing(xy: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """Exact (range, bearing) of points ``xy`` (E, 2) from poses (E, 3)."""
     d = xy - pose[:, :2]
-    return np.stack([np.hypot(d[:, 0], d[:, 1]), np.angle(np.exp(1j * (np.arctan2(d[:, 1], d[:, 0]) - pose[:, 2])))], 1)
+    return np.stack([np.hypot(d[:, 0], d[:, 1]),
+                     np.angle(np.exp(1j * (np.arctan2(d[:, 1], d[:, 0]) - pose[:, 2])))], 1)
 
 
 def test_grid_integrates_odometry_and_dead_reckoning_is_exact_on_a_circle() -> None:
@@ -117,7 +119,8 @@ def test_fixes_beat_dead_reckoning_and_batched_equals_single() -> None:
     assert res.counts["gps"]["accepted"].tolist() == stream.valid.sum(1).tolist()
     assert res.P.shape == (3, grid.num_steps, 3, 3)
     for b in range(3):
-        single = Stream(name="gps", t=stream.t[b:b + 1], z=stream.z[b:b + 1], R=stream.R, valid=stream.valid[b:b + 1],
+        single = Stream(name="gps", t=stream.t[b:b + 1], z=stream.z[b:b + 1], R=stream.R,
+                        valid=stream.valid[b:b + 1],
                         model=stream.model, gate=stream.gate)
         g1 = type(grid)(t=grid.t[b:b + 1], u=grid.u[b:b + 1], valid=grid.valid[b:b + 1], dt=grid.dt,
                         wheel_base=grid.wheel_base)
@@ -161,7 +164,8 @@ def test_perturbations_off_drop_outliers_and_seeds() -> None:
     assert 0.3 < float(dropped.sum()) / float(rep_stream.valid.sum()) < 0.7
     assert len({tuple(a.accepted["gps"][i].flatten().tolist()) for i in range(4)}) > 1
     # Outliers of 20 m are rejected by the gate; the estimate stays good.
-    q = run_filter(grid, MOTION, x0, P0, [stream], perturb={"gps": Perturbation(outlier_rate=0.3, outlier_std=20.0)}, seed=1)
+    q = run_filter(grid, MOTION, x0, P0, [stream],
+                   perturb={"gps": Perturbation(outlier_rate=0.3, outlier_std=20.0)}, seed=1)
     c = q.counts["gps"]
     assert int(c["corrupted"].sum()) > 0
     assert int(c["rejected"].sum()) >= 0.8 * int(c["corrupted"].sum())
@@ -202,7 +206,8 @@ def test_reacquire_after_heading_loss() -> None:
     x0[:, 2] = 1.2
     truth = _truth_on_grid(grid, truths)
     lost = run_filter(grid, MOTION, x0, P0, [stream])
-    found = run_filter(grid, MOTION, x0, P0, [stream], reacquire=Reacquire(after=3, var_xy=1.0, var_theta=1.0))
+    found = run_filter(grid, MOTION, x0, P0, [stream],
+                       reacquire=Reacquire(after=3, var_xy=1.0, var_theta=1.0))
     assert int(lost.counts["gps"]["rejected"].sum()) > 0.8 * int(stream.valid.sum())
     assert int(found.counts["gps"]["accepted"].sum()) > 0.5 * int(stream.valid.sum())
     assert bool((found.reacquisitions >= 1).all()) and int(lost.reacquisitions.sum()) == 0
@@ -226,7 +231,8 @@ def test_slam_through_the_runner() -> None:
         ts.append(t)
         zs.append(z + gen.standard_normal(z.shape) * [0.02, 0.005])
         ls.append(lm)
-    stream = Stream.from_lists("lm", ts, zs, np.diag([0.02**2, 0.005**2]), RangeBearing(), landmark=ls, gate=0.999)
+    stream = Stream.from_lists("lm", ts, zs, np.diag([0.02**2, 0.005**2]), RangeBearing(), landmark=ls,
+                               gate=0.999)
     res = run_filter(grid, DiffDrive(WB, k_x=1e-4, k_y=1e-4, k_s_theta=1e-4, k_theta_theta=1e-4),
                      torch.zeros(2, 3), 1e-6 * torch.eye(3), [stream], num_landmarks=3)
     assert bool(res.landmark_initialized.all())
@@ -271,7 +277,8 @@ def test_seeded_perturbations_do_not_depend_on_the_batch() -> None:
     x0 = torch.zeros(B, 3, dtype=torch.float64)
     p = Perturbation(outlier_rate=0.3, drop_rate=0.2, seed=11)
     alone = run_filter(grid.take([0]), MOTION, x0[:1], P0, [stream.take([0])], perturb={"gps": [p]}, seed=1)
-    both = run_filter(grid.take([1, 0]), MOTION, x0[:2], P0, [stream.take([1, 0])], perturb={"gps": [None, p]}, seed=5)
+    both = run_filter(grid.take([1, 0]), MOTION, x0[:2], P0, [stream.take([1, 0])],
+                      perturb={"gps": [None, p]}, seed=5)
     torch.testing.assert_close(both.x[1], alone.x[0], rtol=0, atol=0)
     assert both.counts["gps"]["corrupted"][1] == alone.counts["gps"]["corrupted"][0] > 0
 
@@ -299,7 +306,8 @@ def test_composite_prediction_equals_step_by_step(monkeypatch, bias) -> None:
         ft.append(tf)
         fz.append(_circle_truth(tf, v, w)[:, :2] + gen.standard_normal((len(tf), 2)) * 0.3)
     streams = [Stream.from_lists("fix", ft, fz, 0.09 * np.eye(2), PositionFix(), gate=0.999, bias=bias),
-               Stream.from_lists("lm", ts, zs, np.diag([0.05**2, 0.02**2]), RangeBearing(), landmark=ls, gate=0.999)]
+               Stream.from_lists("lm", ts, zs, np.diag([0.05**2, 0.02**2]), RangeBearing(), landmark=ls,
+                                 gate=0.999)]
     motion = DiffDrive(WB, k_x=1e-3, k_y=1e-3, k_s_theta=1e-3, k_theta_theta=1e-3, input_var_per_m=1e-4)
     args = (grid, motion, torch.zeros(2, 3), 1e-4 * torch.eye(3), streams)
     fast = run_filter(*args, num_landmarks=2, record_cov=False)
@@ -328,7 +336,8 @@ def test_odometry_offsets_on_a_circle_and_a_line() -> None:
     want = np.tile([r * math.sin(a), r * (1 - math.cos(a))], (3, 1))
     np.testing.assert_allclose(odometry_offsets(od, q, lag), want, atol=1e-12)
     line = Odometry(t=np.arange(0.0, 10.0, 0.1), v=np.full(100, 0.4), omega=np.zeros(100))
-    np.testing.assert_allclose(odometry_offsets(line, np.array([5.0, 0.5]), 2.0), [[-0.8, 0.0], [-0.2, 0.0]], atol=1e-12)
+    np.testing.assert_allclose(odometry_offsets(line, np.array([5.0, 0.5]), 2.0), [[-0.8, 0.0], [-0.2, 0.0]],
+                               atol=1e-12)
     np.testing.assert_allclose(odometry_offsets(line, np.array([5.0]), 0.0), [[0.0, 0.0]], atol=1e-15)
     with pytest.raises(ValueError, match="lag"):
         odometry_offsets(line, np.array([1.0]), -1.0)
@@ -353,7 +362,8 @@ def test_offset_fixes_of_a_lagged_point_are_unbiased() -> None:
         err[name] = float((res.x[0, 100:, :2] - truth[100:]).norm(dim=-1).mean())
     assert err["plain"] > 0.3 and err["offset"] < 0.05, err
     with pytest.raises(ValueError, match="PositionFix"):
-        Stream.from_lists("lm", [tf], [z], np.eye(2), RangeBearing(), landmark=[np.zeros(len(tf), np.int64)], offset=[off])
+        Stream.from_lists("lm", [tf], [z], np.eye(2), RangeBearing(), landmark=[np.zeros(len(tf), np.int64)],
+                          offset=[off])
     bad = off.copy()
     bad[3, 1] = np.nan
     with pytest.raises(ValueError, match=r"wsn.offset\[0\]\[3\]: not finite"):
@@ -382,7 +392,8 @@ def test_bias_state_absorbs_time_correlated_fix_errors() -> None:
     tf = np.arange(0.5, 120.0, 1.0)
     truth = _circle_truth(tf, v, w)[:, :2]
     gen = np.random.default_rng(5)
-    wz = [truth + _gauss_markov_path(tf, sigma, tau, gen) + gen.standard_normal((len(tf), 2)) * 0.05 for _ in range(3)]
+    wz = [truth + _gauss_markov_path(tf, sigma, tau,
+                                     gen) + gen.standard_normal((len(tf), 2)) * 0.05 for _ in range(3)]
     vz = [truth + gen.standard_normal((len(tf), 2)) * 0.5 for _ in range(3)]
     vision = Stream.from_lists("vision", [tf] * 3, vz, 0.25 * np.eye(2), PositionFix())
     motion = DiffDrive(WB, k_x=1e-3, k_y=1e-3, k_s_theta=1e-3, k_theta_theta=1e-3)
@@ -391,7 +402,8 @@ def test_bias_state_absorbs_time_correlated_fix_errors() -> None:
     for name, R, bias in (("white", (sigma**2 + 0.05**2) * np.eye(2), None),
                           ("bias", 0.05**2 * np.eye(2), GaussMarkov(sigma, tau))):
         wsn = Stream.from_lists("wsn", [tf] * 3, wz, R, PositionFix(), bias=bias)
-        res = run_filter(grid, motion, torch.zeros(3, 3), 1e-4 * torch.eye(3), [vision, wsn], record_cov=False)
+        res = run_filter(grid, motion, torch.zeros(3, 3), 1e-4 * torch.eye(3), [vision, wsn],
+                         record_cov=False)
         err[name] = float((res.x[:, 100:, :2] - gt[100:]).norm(dim=-1).mean())
     assert err["bias"] < 0.75 * err["white"], err
     f32 = run_filter(grid, motion, torch.zeros(3, 3), 1e-4 * torch.eye(3), [vision, wsn], record_cov=False,
@@ -399,20 +411,25 @@ def test_bias_state_absorbs_time_correlated_fix_errors() -> None:
     assert f32.x.dtype == torch.float32 and f32.filter.P.dtype == torch.float32
     torch.testing.assert_close(f32.x.double(), res.x, rtol=0, atol=1e-3)
     # Per-trajectory models side by side == one run per model.
-    sig, taus = torch.tensor([0.3, 0.6, 1.2], dtype=torch.float64), torch.tensor([5.0, 20.0, 40.0], dtype=torch.float64)
-    wsn = Stream.from_lists("wsn", [tf] * 3, wz, 0.05**2 * np.eye(2), PositionFix(), bias=GaussMarkov(sig, taus))
+    sig = torch.tensor([0.3, 0.6, 1.2], dtype=torch.float64)
+    taus = torch.tensor([5.0, 20.0, 40.0], dtype=torch.float64)
+    wsn = Stream.from_lists("wsn", [tf] * 3, wz, 0.05**2 * np.eye(2), PositionFix(),
+                            bias=GaussMarkov(sig, taus))
     both = run_filter(grid, motion, torch.zeros(3, 3), 1e-4 * torch.eye(3), [vision, wsn], record_cov=False)
     for b in range(3):
         one = run_filter(grid.take([b]), motion, torch.zeros(1, 3), 1e-4 * torch.eye(3),
-                         [vision.take([b]), Stream.from_lists("wsn", [tf], [wz[b]], 0.05**2 * np.eye(2), PositionFix(),
-                                                              bias=GaussMarkov(float(sig[b]), float(taus[b])))],
+                         [vision.take([b]),
+                          Stream.from_lists("wsn", [tf], [wz[b]], 0.05**2 * np.eye(2), PositionFix(),
+                                            bias=GaussMarkov(float(sig[b]), float(taus[b])))],
                          record_cov=False)
         torch.testing.assert_close(both.x[b], one.x[0], rtol=0, atol=1e-12)
     with pytest.raises(ValueError, match="2 values for 3 trajectories"):
         run_filter(grid, motion, torch.zeros(3, 3), 1e-4 * torch.eye(3),
-                   [Stream.from_lists("wsn", [tf] * 3, wz, np.eye(2), PositionFix(), bias=GaussMarkov(sig[:2], 5.0))])
+                   [Stream.from_lists("wsn", [tf] * 3, wz, np.eye(2), PositionFix(),
+                                      bias=GaussMarkov(sig[:2], 5.0))])
     with pytest.raises(ValueError, match="tau"):
         GaussMarkov(0.3, 0.0)
     with pytest.raises(ValueError, match="PositionFix"):
-        Stream.from_lists("lm", [tf], [truth], np.eye(2), RangeBearing(), landmark=[np.zeros(len(tf), np.int64)],
+        Stream.from_lists("lm", [tf], [truth], np.eye(2), RangeBearing(),
+                          landmark=[np.zeros(len(tf), np.int64)],
                           bias=GaussMarkov(0.3, 5.0))

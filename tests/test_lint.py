@@ -11,6 +11,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def test_ruff_check_is_clean() -> None:
-    r = subprocess.run([sys.executable, "-m", "ruff", "check", "--no-cache", "--output-format", "concise", "."],
+    r = subprocess.run([sys.executable, "-m", "ruff", "check", "--no-cache", "--output-format", "concise",
+                        "."],
                        cwd=REPO, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr

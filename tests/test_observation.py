@@ -9,7 +9,14 @@ import torch
 from torch.autograd.functional import jacobian
 
 from ssavlad_torch.geometry import wrap_angle
-from ssavlad_torch.observation import Biased, LandmarkPose, OffsetPositionFix, PoseFix, PositionFix, RangeBearing
+from ssavlad_torch.observation import (
+    Biased,
+    LandmarkPose,
+    OffsetPositionFix,
+    PoseFix,
+    PositionFix,
+    RangeBearing,
+)
 
 
 def _states(n: int = 3, B: int = 8) -> torch.Tensor:
@@ -29,7 +36,8 @@ def _check_jacobian(model, x: torch.Tensor, idx: torch.Tensor | None) -> None:
 
 
 def test_wrap_angle() -> None:
-    a = torch.tensor([0.0, math.pi, -math.pi, 3 * math.pi, -3 * math.pi + 1e-9, 7.0, -7.0], dtype=torch.float64)
+    a = torch.tensor([0.0, math.pi, -math.pi, 3 * math.pi, -3 * math.pi + 1e-9, 7.0, -7.0],
+                     dtype=torch.float64)
     w = wrap_angle(a)
     assert bool(((w > -math.pi) & (w <= math.pi)).all())
     assert float(w[1]) == math.pi and float(w[2]) == math.pi
@@ -42,7 +50,8 @@ def test_fix_models_and_residual_wrap() -> None:
     torch.testing.assert_close(PositionFix().h(x), x[:, :2])
     _check_jacobian(PositionFix(), x, None)
     _check_jacobian(PoseFix(), x, None)
-    y = PoseFix().residual(torch.tensor([[0.0, 0.0, math.pi - 0.1]]), torch.tensor([[0.0, 0.0, -math.pi + 0.1]]))
+    y = PoseFix().residual(torch.tensor([[0.0, 0.0, math.pi - 0.1]]),
+                           torch.tensor([[0.0, 0.0, -math.pi + 0.1]]))
     torch.testing.assert_close(y, torch.tensor([[0.0, 0.0, -0.2]]))
 
 
@@ -51,7 +60,8 @@ def test_range_bearing_values_jacobian_inverse() -> None:
     model = RangeBearing(lm)
     x = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, math.pi / 2]], dtype=torch.float64)
     z = model.h(x, torch.tensor([0, 0]))
-    torch.testing.assert_close(z, torch.tensor([[math.sqrt(2), math.pi / 4], [1.0, 0.0]], dtype=torch.float64))
+    torch.testing.assert_close(z,
+                               torch.tensor([[math.sqrt(2), math.pi / 4], [1.0, 0.0]], dtype=torch.float64))
     xs = _states()
     idx = torch.arange(8) % 3
     _check_jacobian(model, xs, idx)
@@ -144,12 +154,14 @@ def test_offset_position_fix_takes_its_offset_per_event() -> None:
         per_event.jacobian(x, off[:2])
     wrapped = torch.cat([x, torch.randn(x.shape[0], 2, generator=torch.Generator().manual_seed(5),
                                         dtype=torch.float64)], 1)
-    assert torch.equal(Biased(per_event, 3).h(wrapped, off), Biased(built, 3).h(wrapped))  # Biased forwards it
+    assert torch.equal(Biased(per_event, 3).h(wrapped, off),
+                       Biased(built, 3).h(wrapped))  # Biased forwards it
     assert torch.equal(Biased(per_event, 3).jacobian(wrapped, off), Biased(built, 3).jacobian(wrapped))
 
 
 def test_biased_fix_adds_state_columns() -> None:
-    x = torch.cat([_states(n=3, B=5), torch.randn(5, 4, generator=torch.Generator().manual_seed(3), dtype=torch.float64)], 1)
+    x = torch.cat([_states(n=3, B=5),
+                   torch.randn(5, 4, generator=torch.Generator().manual_seed(3), dtype=torch.float64)], 1)
     off = torch.randn(5, 2, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
     for inner in (PositionFix(), OffsetPositionFix(off)):
         model = Biased(inner, 5)  # the bias is columns 5-6 of the 7
