@@ -8,7 +8,8 @@ unions or further dataclasses. :func:`from_dict` converts a parsed YAML mapping 
   naming the key's full path (``filter.wsn.window: expected a number, got 'abc'``);
 - a field typed :data:`ConfigPath` is a file or folder path: a relative one resolves against
   ``base_dir`` (:func:`load_config` passes the config file's folder), so a config runs from any
-  working directory; ``~`` and ``$VARS`` expand;
+  working directory; one given with ``--set`` resolves against the current folder; ``~`` and
+  ``$VARS`` expand;
 - ``KEY=VALUE`` overrides (:func:`apply_overrides`, the CLI's ``--set``) address sections with
   dots and list items with their index (``datasets.0.path=/data/corridor``).
 
@@ -36,7 +37,7 @@ import os
 import types
 import typing
 from pathlib import Path
-from typing import Annotated, Any, Callable, Literal, TypeVar
+from typing import Annotated, Any, Callable, Literal, NamedTuple, TypeVar
 
 import yaml
 
@@ -102,21 +103,33 @@ def _scalar(tp: type, value: Any, path: str) -> Any:
     return float(value) if tp is float else value
 
 
-def _resolve(value: str, base_dir: Path | None) -> str:
-    p = Path(os.path.expandvars(os.path.expanduser(value)))
-    return str(p if p.is_absolute() or base_dir is None else base_dir / p)
+class _Bases(NamedTuple):
+    """Where relative paths resolve: ``file`` (the config file's folder), except for the keys set on
+    the command line (``cli_keys``), which resolve against the current folder, as a user typing
+    them expects."""
+
+    file: Path | None
+    cli_keys: frozenset[str] = frozenset()
+
+    def resolve(self, value: str, path: str) -> str:
+        p = Path(os.path.expandvars(os.path.expanduser(value)))
+        if p.is_absolute():
+            return str(p)
+        on_cli = any(path == k or path.startswith(k + ".") for k in self.cli_keys)
+        base = Path.cwd() if on_cli else self.file
+        return str(p if base is None else base / p)
 
 
-def _convert(tp: Any, value: Any, path: str, base_dir: Path | None) -> Any:
+def _convert(tp: Any, value: Any, path: str, base_dir: _Bases) -> Any:
     """Convert a YAML value to the annotated type ``tp``, naming ``path`` in errors."""
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     if tp is Any:
         return value
     if origin is Annotated:
         out = _convert(args[0], value, path, base_dir)
-        return _resolve(out, base_dir) if _PATH in args[1:] and out is not None else out
+        return base_dir.resolve(out, path) if _PATH in args[1:] and out is not None else out
     if dataclasses.is_dataclass(tp):
-        return from_dict(tp, value, path, base_dir=base_dir)
+        return _build(tp, value, path, base_dir)
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
@@ -150,7 +163,8 @@ def _convert(tp: Any, value: Any, path: str, base_dir: Path | None) -> Any:
     raise TypeError(f"{path}: unsupported config type {tp!r}")
 
 
-def from_dict(cls: type[T], data: Any, path: str = "", *, base_dir: str | os.PathLike | None = None) -> T:
+def from_dict(cls: type[T], data: Any, path: str = "", *, base_dir: str | os.PathLike | None = None,
+              cli_keys: frozenset[str] = frozenset()) -> T:
     """Build dataclass ``cls`` from a mapping, recursively; missing keys take their defaults.
 
     Args:
@@ -158,12 +172,18 @@ def from_dict(cls: type[T], data: Any, path: str = "", *, base_dir: str | os.Pat
         data: the parsed mapping (None: all defaults).
         path: the section's key path, named in errors (``""``: the top level).
         base_dir: where relative :data:`ConfigPath` values resolve (None: left as written).
+        cli_keys: keys set on the command line (``--set``): their relative paths resolve against
+            the current folder instead.
 
     Raises:
         ConfigError: unknown key, missing required key, wrong type or a value the dataclass's
             own checks refuse, with the key's full path.
     """
-    base = Path(base_dir) if base_dir is not None else None
+    base = _Bases(Path(base_dir) if base_dir is not None else None, frozenset(cli_keys))
+    return _build(cls, data, path, base)
+
+
+def _build(cls: type[T], data: Any, path: str, base: _Bases) -> T:
     if data is None:
         data = {}
     if not isinstance(data, dict):
@@ -244,12 +264,13 @@ def load_config(cls: type[T], path: str | os.PathLike | None = None, *, override
     """
     raw = load_yaml(path) if path is not None else dict(data or {})
     raw = apply_overrides(raw, list(overrides or []))
+    cli_keys = frozenset(item.partition("=")[0] for item in overrides or [])
     if path is not None:
         base = Path(path).resolve().parent
     else:
         base = Path(base_dir) if base_dir is not None else Path.cwd()
     try:
-        return from_dict(cls, transform(raw) if transform else raw, base_dir=base)
+        return from_dict(cls, transform(raw) if transform else raw, base_dir=base, cli_keys=cli_keys)
     except ConfigError as e:
         raise ConfigError(f"{path}: {e}" if path is not None else str(e)) from None
 

@@ -186,6 +186,16 @@ def test_config_paths_resolve_against_the_config_folder(tmp_path: Path) -> None:
     assert Path(cfg.datasets[0].path).resolve() == (REPO.parent / "shared" / "data" / "corridor").resolve()
 
 
+def test_paths_set_on_the_command_line_resolve_against_the_current_folder(tmp_path: Path,
+                                                                          monkeypatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    cfg = load_sweep_config(REPO / "configs" / "corridor.yaml",
+                            overrides=["datasets.0.path=data/c", "cache_dir=c"])
+    assert Path(cfg.datasets[0].path) == tmp_path / "data" / "c" and Path(cfg.cache_dir) == tmp_path / "c"
+    cfg = load_sweep_config(REPO / "configs" / "quick.yaml", overrides=["seeds=[0]"])  # the file's own paths
+    assert Path(cfg.datasets[0].config) == REPO / "configs" / "world_small.yaml"
+
+
 def test_wrong_typed_value_is_rejected_before_any_work(tmp_path: Path, capsys) -> None:
     """A wrong-typed value names its key in one line, and nothing (world, features) is computed."""
     out = tmp_path / "run"
