@@ -113,7 +113,8 @@ class GaussMarkov:
     ``Var w = sigma^2 (1 - exp(-2 d / tau))``). :func:`~ssavlad_torch.fusion.run_filter` keeps it
     in the state (two columns after the landmarks) and adds it to the stream's fixes
     (:class:`~ssavlad_torch.observation.Biased`); the stream's R is then the white part only.
-    :func:`~ssavlad_torch.wsn.fit_gauss_markov` fits both from errors with known truth.
+    The sweep sets ``sigma`` from a share of the calibrated WSN error variance and ``tau`` from its
+    config (``filter.wsn.bias``; :func:`~ssavlad_torch.wsn.calibrate_fix_covariance`).
 
     Attributes:
         sigma: stationary standard deviation per component (m): a float, or (B,) one per trajectory
