@@ -80,8 +80,11 @@ class KeyframeDatabase:
 
     Example::
 
-        >>> db = KeyframeDatabase(enc(x_db, m_db), poses_db)          # doctest: +SKIP
-        >>> fix = db.localize(enc(x_q, m_q), k=5, sigma0=0.5)          # doctest: +SKIP
+        >>> import torch
+        >>> db = KeyframeDatabase(torch.eye(3), torch.tensor([[0.0, 0, 0], [1, 0, 0], [2, 0, 0]]))
+        >>> fix = db.localize(torch.tensor([[0.0, 1.0, 0.5]]), k=2, sigma0=0.5)
+        >>> fix.index.tolist(), [round(v, 3) for v in fix.xy[0].tolist()], bool(fix.valid[0])
+        ([[1, 2]], [1.0, 0.0], True)
     """
 
     def __init__(

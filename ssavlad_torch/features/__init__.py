@@ -11,9 +11,17 @@ The first box of the data flow: ``image -> SIFT descriptors (N, 128)``.
 
 Example::
 
-    >>> from ssavlad_torch.features import SIFTConfig, extract_folder, pad_descriptors
-    >>> fs = extract_folder("../shared/data/corridor/ref", SIFTConfig(root_sift=True))  # doctest: +SKIP
-    >>> x, mask = fs.padded()                       # (B, N, 128), (B, N)       # doctest: +SKIP
+    >>> import pathlib, tempfile
+    >>> import cv2, numpy as np
+    >>> from ssavlad_torch.features import SIFTConfig, extract_folder
+    >>> folder = pathlib.Path(tempfile.mkdtemp())
+    >>> img = cv2.GaussianBlur((np.random.default_rng(0).random((120, 160)) * 255).astype(np.uint8), (5, 5), 2)
+    >>> cv2.imwrite(str(folder / "a.png"), img)
+    True
+    >>> fs = extract_folder(folder, SIFTConfig(root_sift=True), num_workers=0, progress=False)
+    >>> x, mask = fs.padded()                       # (B, N, 128), (B, N)
+    >>> x.shape[0], x.shape[2], bool(mask.sum() > 0)
+    (1, 128, True)
 """
 
 from __future__ import annotations
