@@ -15,7 +15,8 @@ Example::
     >>> import cv2, numpy as np
     >>> from ssavlad_torch.features import SIFTConfig, extract_folder
     >>> folder = pathlib.Path(tempfile.mkdtemp())
-    >>> img = cv2.GaussianBlur((np.random.default_rng(0).random((120, 160)) * 255).astype(np.uint8), (5, 5), 2)
+    >>> noise = (np.random.default_rng(0).random((120, 160)) * 255).astype(np.uint8)
+    >>> img = cv2.GaussianBlur(noise, (5, 5), 2)
     >>> cv2.imwrite(str(folder / "a.png"), img)
     True
     >>> fs = extract_folder(folder, SIFTConfig(root_sift=True), num_workers=0, progress=False)
