@@ -15,7 +15,6 @@ from ssavlad_torch.ekf.motion_adapter import transition_grids
 from ssavlad_torch.motion import DiffDrive
 from ssavlad_torch.observation import (
     LandmarkPose,
-    ObservationModel,
     OffsetPositionFix,
     PoseFix,
     PositionFix,
@@ -470,32 +469,10 @@ def test_markov_step_is_the_gauss_markov_transition() -> None:
         one.markov_step(phi, q, columns=slice(2, 4))
 
 
-class EventOffsetFix(ObservationModel):
-    """A fix of the point at a body-frame offset ``o`` (B, 2) that comes with each event:
-    ``z = (x, y) + R(theta) o``, the maths of OffsetPositionFix with the offset as ``event``."""
-
-    dim = 2
-
-    def _rotated(self, x: torch.Tensor, o: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        c, s = torch.cos(x[:, 2]), torch.sin(x[:, 2])
-        return c * o[:, 0] - s * o[:, 1], s * o[:, 0] + c * o[:, 1]
-
-    def h(self, x: torch.Tensor, event: torch.Tensor | None = None) -> torch.Tensor:
-        ox, oy = self._rotated(x, event)
-        return torch.stack([x[:, 0] + ox, x[:, 1] + oy], dim=1)
-
-    def jacobian(self, x: torch.Tensor, event: torch.Tensor | None = None) -> torch.Tensor:
-        ox, oy = self._rotated(x, event)
-        H = torch.zeros(x.shape[0], 2, x.shape[1], dtype=x.dtype, device=x.device)
-        H[:, 0, 0] = H[:, 1, 1] = 1.0
-        H[:, 0, 2], H[:, 1, 2] = -oy, ox
-        return H
-
-
 def _run_offset_fixes(ekf: BatchedEKF, motion, u, z, mask, offsets, per_event: bool) -> list[torch.Tensor]:
     """Predict, then a gated offset fix per step: with the offset as ``event`` of one model
     (``per_event``), or as a new OffsetPositionFix per step."""
-    model = EventOffsetFix()
+    model = OffsetPositionFix()  # its offset comes per update, as event
     R = torch.tensor([[0.05, 0.01], [0.01, 0.04]], dtype=torch.float64)
     out = []
     for t in range(u.shape[1]):
@@ -544,9 +521,9 @@ def test_event_and_landmark_arguments_are_checked() -> None:
     ekf = BatchedEKF(torch.zeros(2, 3), torch.eye(3))
     z, R = torch.zeros(2, 2), torch.eye(2)
     with pytest.raises(ValueError, match="event: expected shape"):
-        ekf.update(z, EventOffsetFix(), R, event=torch.zeros(3, 2))
+        ekf.update(z, OffsetPositionFix(), R, event=torch.zeros(3, 2))
     with pytest.raises(ValueError, match="event: 1 of 4 values"):
-        ekf.update(z, EventOffsetFix(), R, event=torch.tensor([[0.0, float("nan")], [0.0, 0.0]]))
+        ekf.update(z, OffsetPositionFix(), R, event=torch.tensor([[0.0, float("nan")], [0.0, 0.0]]))
     with pytest.raises(ValueError, match="event: RangeBearing is a landmark model"):
         ekf.update(z, RangeBearing(torch.zeros(3, 2)), R, landmark=torch.tensor([0, 1]),
                    event=torch.zeros(2, 2))
