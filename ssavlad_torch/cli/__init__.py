@@ -25,6 +25,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "make-world": ("make_world", "generate a synthetic indoor world dataset from a YAML config"),
     "mrclam": ("mrclam", "run the EKF / WSN-centroid variants on an MRCLAM dataset folder"),
     "eval": ("eval", "run an evaluation sweep from a YAML config (Table 1, Figs 1-4)"),
+    "build-map": ("build_map", "build a map file (codebook, encoder, posed keyframes) from images + poses"),
+    "localize": ("localize", "localize query images against a map, with optional odometry and radio"),
 }
 
 
