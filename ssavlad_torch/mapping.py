@@ -154,7 +154,11 @@ class LocalizationMap:
         try:
             obj = torch.load(p, map_location="cpu", weights_only=True)
         except Exception as e:  # a damaged zip / pickle stream raises many types
-            raise MapFileError(f"{p}: truncated or corrupt map file ({type(e).__name__}: {e})") from None
+            if "Weights only load failed" in str(e):
+                raise MapFileError(f"{p}: not a map file (a weights-only load refuses it: damaged, or "
+                                   f"holding Python objects; nothing in it was run)") from None
+            first = (str(e).strip().splitlines() or [""])[0][:200]
+            raise MapFileError(f"{p}: truncated or corrupt map file ({type(e).__name__}: {first})") from None
         if not isinstance(obj, dict) or obj.get("format") != MAP_FORMAT:
             raise MapFileError(f"{p}: not an ssavlad_torch map file (made by 'ssavlad build-map')")
         if obj.get("format_version") != MAP_FORMAT_VERSION:
