@@ -98,6 +98,16 @@ _LAZY: dict[str, str] = {
     "error_stats": "evaluation.metrics",
     "evaluate_mrclam": "evaluation.mrclam",
     "MrclamConfig": "evaluation.mrclam",
+    # a user's own robot: map, localization, trajectory files
+    "build_map": "mapping",
+    "LocalizationMap": "mapping",
+    "MapConfig": "mapping",
+    "localize": "localize",
+    "LocalizeConfig": "localize",
+    "write_tum": "trajectory_io",
+    "write_kitti": "trajectory_io",
+    "read_tum": "trajectory_io",
+    "read_kitti": "trajectory_io",
 }
 
 __all__ = ["__version__", *_LAZY]
