@@ -261,7 +261,7 @@ def localize(
     fix = kf.localize(q, k=r.k, temperature=r.temperature, sigma0=r.sigma0)
     top_theta = m.poses[:, 2].numpy()[fix.index[:, 0].numpy()]
     ok = fix.valid.numpy()
-    logger.info("vision fixes: %d of %d query images", int(ok.sum()), len(ok))
+    logger.debug("vision fixes: %d of %d query images", int(ok.sum()), len(ok))
     wsn = None
     if od is not None and beacons is not None and anchors_xy is not None:
         wsn = _wsn_fixes(anchors_xy, beacons, od, cfg)
