@@ -3,7 +3,8 @@
 
 1. **Vision fixes.** Each query image is encoded like the map images and retrieved against the
    keyframes (:meth:`~ssavlad_torch.retrieval.KeyframeDatabase.localize`): a position (m) with a
-   covariance R (m^2), times ``retrieval.r_scale``. Its heading is the best keyframe's.
+   covariance R (m^2), times ``retrieval.r_scale``. Its heading is the best keyframe's
+   (0 where the map has none).
 2. **WSN fixes** (with radio RSS and anchors, and odometry): the connected-anchor centroid, Eq. 7
    (:class:`~ssavlad_torch.wsn.CentroidLocalizer`), at ``wsn.rate_hz``, R = ``wsn.sigma``^2 I.
 3. **The EKF** (with odometry): the differential-drive model (Eqs. 14-19) on a grid of
@@ -34,10 +35,9 @@ import torch
 from ._io import atomic_write_text
 from .config import ConfigError
 from .datasets.types import Beacons, Odometry, RobotLog
-from .features import extract_folder
 from .fusion import Stream, bin_times, make_grid, run_filter
 from .localize_inputs import QueryFrames, read_anchors, read_frames, read_odometry, read_radio
-from .mapping import LocalizationMap, encode_images
+from .mapping import LocalizationMap, encode_images, extract_images
 from .motion import DiffDrive
 from .observation import PositionFix
 from .retrieval import KeyframeDatabase
@@ -254,12 +254,12 @@ def localize(
     m = map_ if isinstance(map_, LocalizationMap) else LocalizationMap.load(map_)
     if cfg.retrieval.k > len(m.images):
         raise ConfigError(f"retrieval.k: {cfg.retrieval.k} is more than the map's {len(m.images)} keyframes")
-    fs = extract_folder(fr.paths, m.sift, num_workers=workers, progress=progress, desc="SIFT query")
+    fs = extract_images(fr.paths, m.sift, workers=workers, progress=progress, desc="SIFT query")
     q = encode_images(m.encoder, fs.descriptors)
     r = cfg.retrieval
     kf = KeyframeDatabase(m.descriptors, m.poses)
     fix = kf.localize(q, k=r.k, temperature=r.temperature, sigma0=r.sigma0)
-    top_theta = m.poses[:, 2].numpy()[fix.index[:, 0].numpy()]
+    top_theta = np.nan_to_num(m.poses[:, 2].numpy()[fix.index[:, 0].numpy()], nan=0.0)  # unknown: 0
     ok = fix.valid.numpy()
     logger.debug("vision fixes: %d of %d query images", int(ok.sum()), len(ok))
     wsn = None

@@ -31,7 +31,8 @@ from .config import ConfigError
 from .datasets._csv import Col, DatasetFormatError, read_table
 from .encoders import build_encoder
 from .encoders.modules import encoder_options
-from .features import SIFTConfig, extract_folder, pad_descriptors
+from .features import FeatureSet, SIFTConfig, extract_folder, pad_descriptors
+from .features.sift import ImageReadError
 
 __all__ = ["MapConfig", "LocalizationMap", "MapFileError", "build_map", "read_map_poses", "encode_images"]
 
@@ -207,6 +208,15 @@ def read_map_poses(images: str | os.PathLike, poses_csv: str | os.PathLike) -> t
     return paths, np.stack([c["x"], c["y"], c["theta"]], 1)
 
 
+def extract_images(paths: list[str], sift: SIFTConfig, *, workers: int | None, cache: str | None = None,
+                   progress: bool = False, desc: str = "SIFT") -> FeatureSet:
+    """SIFT of the listed images; an unreadable image is a :class:`DatasetFormatError` naming it."""
+    try:
+        return extract_folder(paths, sift, num_workers=workers, cache=cache, progress=progress, desc=desc)
+    except ImageReadError as e:
+        raise DatasetFormatError(str(e)) from None
+
+
 def encode_images(encoder: torch.nn.Module, descriptors: list[np.ndarray], *,
                   chunk: int = 256) -> torch.Tensor:
     """(B, F) float32 image descriptors of B images' local descriptors, ``chunk`` images per batch
@@ -233,7 +243,7 @@ def build_map(images: str | os.PathLike, poses_csv: str | os.PathLike, config: M
     cfg = config or MapConfig()
     cfg.validate()
     paths, poses = read_map_poses(images, poses_csv)
-    fs = extract_folder(paths, cfg.sift, num_workers=workers, cache=cache, progress=progress, desc="SIFT map")
+    fs = extract_images(paths, cfg.sift, workers=workers, cache=cache, progress=progress, desc="SIFT map")
     x = fs.stack()
     if x.shape[0] < cfg.codebook.k:
         raise ConfigError(f"codebook.k: {cfg.codebook.k} centers need at least as many descriptors; the "

@@ -3,6 +3,8 @@ Corridor images (vision only) and on a rendered world with odometry and radio (t
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +15,7 @@ from evo.core import metrics
 from evo.tools import file_interface
 from test_sweep import TINY_WORLD
 
-from ssavlad_torch import localize as localize_mod
+from ssavlad_torch import mapping
 from ssavlad_torch.cli import main as cli_main
 from ssavlad_torch.config import load_config
 from ssavlad_torch.evaluation.metrics import error_stats
@@ -231,13 +233,33 @@ def test_world_story_cli_and_evo(world_inputs, capsys) -> None:
     assert src.count("vision") == n and src.count("wsn") == len(res.wsn_t)
 
 
+def test_evo_command_line_reads_the_files(world_inputs, tmp_path) -> None:
+    """``evo_ape`` and ``evo_traj`` (the commands a user runs) on localize's files."""
+    d, sets, n = world_inputs
+    lc = load_config(LocalizeConfig, None, overrides=sets)
+    res = localize(d / "map.pt", Path("/"), frames=d / "frames.csv", odometry=d / "odom.csv", config=lc,
+                   out=tmp_path / "loc", workers=0)
+    bin_ = Path(sys.executable).parent
+    env = {"HOME": str(tmp_path), "PATH": str(bin_), "MPLBACKEND": "Agg"}  # evo keeps settings in $HOME
+    for kind in ("tum", "kitti"):
+        p = subprocess.run([str(bin_ / "evo_ape"), kind, str(tmp_path / "loc" / f"ground_truth.{kind}"),
+                            str(tmp_path / "loc" / f"trajectory.{kind}")], capture_output=True, text=True,
+                           env=env, timeout=120)
+        assert p.returncode == 0, p.stderr
+        rmse = float(next(ln.split()[1] for ln in p.stdout.splitlines() if ln.strip().startswith("rmse")))
+        assert abs(rmse - float(np.sqrt(np.mean(res.errors**2)))) < 1e-5  # evo prints 6 decimals
+    p = subprocess.run([str(bin_ / "evo_traj"), "tum", str(tmp_path / "loc" / "trajectory.tum")],
+                       capture_output=True, text=True, env=env, timeout=120)
+    assert p.returncode == 0 and f"{n} poses" in p.stdout, p.stdout + p.stderr
+
+
 # -- inputs the user gets wrong: one line, exit 2, before any SIFT -----------------------------------
 @pytest.fixture
 def bad_inputs(world_inputs, monkeypatch):
     def boom(*a, **k):
         raise AssertionError("SIFT ran before the inputs were checked")
 
-    monkeypatch.setattr(localize_mod, "extract_folder", boom)
+    monkeypatch.setattr(mapping, "extract_folder", boom)
     return world_inputs
 
 

@@ -147,6 +147,15 @@ def test_bad_config_names_the_key_before_sift(tmp_path, capsys, no_sift) -> None
         assert rc == 2 and len(err.splitlines()) == 1 and key in err, err
 
 
+def test_unreadable_image_is_one_line_exit_2(tmp_path, capsys) -> None:
+    (tmp_path / "a.png").write_bytes(b"not an image")
+    (tmp_path / "poses.csv").write_text("image,x,y\na.png,0,0\n")
+    rc = cli_main(["build-map", str(tmp_path), str(tmp_path / "poses.csv"), "--out", str(tmp_path / "m.pt"),
+                   "--workers", "0", "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "a.png" in err, err
+
+
 def test_too_few_descriptors_for_k_is_a_config_error(tmp_path) -> None:
     import cv2
 
