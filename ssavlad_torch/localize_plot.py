@@ -9,7 +9,7 @@ import numpy as np
 
 
 def plot_localization(res: Any, map_poses: np.ndarray, path: str | os.PathLike) -> None:
-    """Plot a :class:`~ssavlad_torch.localize.LocalizeResult` over the map's (M, 3) poses to a PNG."""
+    """Plot a :class:`~ssavlad_torch.localization.LocalizeResult` over the map's (M, 3) poses to a PNG."""
     import matplotlib
 
     matplotlib.use("Agg")

@@ -1,6 +1,6 @@
 """A user's map in one file: ``build_map(images, poses.csv) -> map.pt`` (``ssavlad build-map``).
 
-The map holds everything :func:`~ssavlad_torch.localize.localize` needs: the SIFT settings the
+The map holds everything :func:`~ssavlad_torch.localization.localize` needs: the SIFT settings the
 query images must be read with, a codebook trained on the map images' descriptors only, the
 encoder (its buffers and how to rebuild it) and the keyframe database (one descriptor per map
 image, with its pose). It is one ``torch.save`` file of tensors and plain values, read with

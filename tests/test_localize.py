@@ -19,7 +19,7 @@ from ssavlad_torch import mapping
 from ssavlad_torch.cli import main as cli_main
 from ssavlad_torch.config import load_config
 from ssavlad_torch.evaluation.metrics import error_stats
-from ssavlad_torch.localize import LocalizeConfig, localize
+from ssavlad_torch.localization import LocalizeConfig, localize
 from ssavlad_torch.mapping import LocalizationMap
 from ssavlad_torch.sim import generate_world
 
@@ -336,3 +336,12 @@ def test_bad_arguments(bad_inputs, tmp_path, capsys, args, expect) -> None:
     )
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1 and expect in err, err
+
+
+def test_public_localize_is_the_function_whatever_was_imported_first() -> None:
+    import ssavlad_torch
+    import ssavlad_torch.cli.localize  # noqa: F401  (imports the module that holds the function)
+    from ssavlad_torch import localize as f
+
+    assert callable(f) and f.__module__ == "ssavlad_torch.localization" and ssavlad_torch.localize is f
+    assert ssavlad_torch.build_map.__module__ == "ssavlad_torch.mapping"

@@ -1,5 +1,5 @@
 """CLI subcommand ``ssavlad localize map.pt QUERY_IMAGES --out DIR``: vision and WSN fixes and the
-EKF (:func:`~ssavlad_torch.localize.localize`)."""
+EKF (:func:`~ssavlad_torch.localization.localize`)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import argparse
 import numpy as np
 
 from ..config import load_config
-from ..localize import LocalizeConfig, localize
+from ..localization import LocalizeConfig, localize
 from . import add_config_arguments
 
 
