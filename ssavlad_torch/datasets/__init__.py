@@ -5,20 +5,25 @@
 - :func:`load_corridor`: the Corridor image dataset (ref/query traversals, frame correspondences).
 - :func:`load_image_folder`: any image folder with a poses CSV.
 - :func:`load_mrclam`: UTIAS MRCLAM logs (:mod:`.mrclam`, imported on first use).
+- :func:`load_ble_flat`, :func:`load_ble_tracks`, :func:`load_librsf`: the radio recordings (BLE
+  flat, BLE tracks, libRSF UWB; :mod:`.ble_flat`, :mod:`.ble_tracks`, :mod:`.librsf`).
 """
 
 from typing import Any
 
 from ._csv import DatasetFormatError
+from .ble_flat import load_ble_flat
+from .ble_tracks import load_ble_tracks
 from .corridor import load_corridor
 from .folder import load_image_folder
 from .format import load_dataset, write_dataset
+from .librsf import load_librsf
 from .types import Beacons, Dataset, Frames, Odometry, PointSet, PoseTrack, RobotLog, Sightings
 
 __all__ = [
     "Beacons", "Dataset", "Frames", "Odometry", "PointSet", "PoseTrack", "RobotLog", "Sightings",
     "DatasetFormatError", "load_dataset", "write_dataset", "load_corridor", "load_image_folder",
-    "load_mrclam",
+    "load_mrclam", "load_ble_flat", "load_ble_tracks", "load_librsf",
 ]
 
 
