@@ -16,7 +16,7 @@ from typing import Sequence
 import numpy as np
 
 from ._csv import DatasetFormatError, where
-from ._lines import check_anchor_xy, number, read_lines
+from ._lines import number, read_lines
 from .types import Beacons, Dataset, PointSet, PoseTrack, RobotLog
 
 __all__ = ["load_ble_tracks", "read_dongles"]
@@ -39,7 +39,8 @@ def read_dongles(path: str | os.PathLike) -> tuple[PointSet, list[str], list[str
         try:
             blocks[key.strip()] = (ln, json.loads(rest))
         except json.JSONDecodeError as e:
-            raise DatasetFormatError(f"{where(path, ln, len(key) + 1 + e.colno)}: invalid JSON: {e.msg}") from None
+            col = len(key) + 1 + e.colno
+            raise DatasetFormatError(f"{where(path, ln, col)}: invalid JSON: {e.msg}") from None
     if "Dongles" not in blocks:
         raise DatasetFormatError(f"{path}: no 'Dongles:' line (the receiver table)")
     ln, dongles = blocks["Dongles"]
@@ -56,12 +57,12 @@ def read_dongles(path: str | os.PathLike) -> tuple[PointSet, list[str], list[str
     bad = np.flatnonzero(~np.isfinite(xy_a).all(1))
     if len(bad):
         raise DatasetFormatError(f"{where(path, ln)}: receiver {macs[bad[0]]}: position is not finite")
-    check_anchor_xy(xy_a, path, [ln] * len(macs), (1, 1))
     beacons = [m.lower() for m in blocks.get("Beacons", (0, {}))[1]]
     return PointSet(ids=np.arange(len(macs)), xy=xy_a), macs, beacons
 
 
-def load_ble_tracks(tracks: Sequence[str | os.PathLike], dev_path: str | os.PathLike | None = None) -> Dataset:
+def load_ble_tracks(tracks: Sequence[str | os.PathLike],
+                    dev_path: str | os.PathLike | None = None) -> Dataset:
     """Load BLE tracks: one robot run per track file (named by the file's stem without
     ``_all_sensors``).
 
@@ -73,7 +74,8 @@ def load_ble_tracks(tracks: Sequence[str | os.PathLike], dev_path: str | os.Path
         A :class:`Dataset`: per track ``beacons`` (t, receiver index, rssi) and ``ground_truth``
         (the beacon's camera position x, y at each packet; theta NaN: the tracks carry no heading
         in the plane we use); ``anchors`` the receivers. ``stats["other_beacon_packets"]`` counts
-        packets of a beacon MAC not in ``Beacons:`` or with RSS >= 0 dBm (a logging glitch; dropped), ``stats["resorted_packets"]`` the
+        packets of a beacon MAC not in ``Beacons:`` or with RSS >= 0 dBm (a logging glitch;
+        dropped), ``stats["resorted_packets"]`` the
         packets logged out of time order by under 1 ms (the logger's clock rounding; re-sorted).
 
     Raises:
@@ -132,4 +134,5 @@ def _read_track(path: Path, index: dict[str, int], beacons: set[str]) -> tuple[R
     t_a, xy_a, a, rssi = t_a[order], xy_a[order], np.asarray(a)[order], np.asarray(rssi)[order]
     name = path.stem.removesuffix("_all_sensors")
     gt = PoseTrack(t=t_a, x=xy_a[:, 0], y=xy_a[:, 1], theta=np.full(len(t_a), np.nan))
-    return RobotLog(name=name, ground_truth=gt, beacons=Beacons(t=t_a, anchor=a, rssi=rssi)), dropped, resorted
+    beacons = Beacons(t=t_a, anchor=a, rssi=rssi)
+    return RobotLog(name=name, ground_truth=gt, beacons=beacons), dropped, resorted

@@ -1,0 +1,159 @@
+"""The UWB experiment (libRSF Labyrinth): differential drive from the real wheel velocities
+(Eqs. 14-19) with range-only updates (:class:`~ssavlad_torch.wsn.range_model.RangeOnly`), against
+dead reckoning and per-epoch multilateration.
+
+Rules fitted on the calibration segment (ground truth there only):
+- range bias and standard deviation per anchor: mean and std of ``range - true distance``; the
+  ranges are corrected by the bias everywhere, R = the pooled variance;
+- the odometry noise scale s (the wheel-velocity variances of the file times s, as the travel
+  variance ``s var dt^2`` per step, plus Eq. 19 terms ``k = s * 1e-4``): the grid value with the
+  smallest calibration RMSE of the EKF.
+
+The EKF starts at each segment's first multilateration fix (position covariance from LM) with a bank
+of ``n_headings`` heading hypotheses evenly spread, all run at once (batched); its output at each
+epoch is the hypothesis with the largest cumulative measurement log-likelihood so far (causal; no
+ground truth). Dead reckoning is given the true start pose (the heading from the first 0.1 m of
+true motion): a baseline, not a method.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+
+from ..motion import DiffDrive
+from ..wsn.multilateration import multilaterate
+from ..wsn.range_model import RangeOnly
+
+__all__ = ["UwbConfig", "UwbSegment", "fit_uwb", "run_uwb", "last_ranges"]
+
+
+@dataclass
+class UwbConfig:
+    """``noise_scale``: the odometry-noise grid; ``n_headings``: heading hypotheses."""
+
+    noise_scale: list[float] = field(default_factory=lambda: [0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0])
+    n_headings: int = 16
+
+
+@dataclass
+class UwbSegment:
+    """t (T,) epochs; odometry v_r, v_l (T,) at the epochs; range r (T,), anchor index (T,) (one
+    range per epoch, NaN none); gt (T, 2), gt_ok (T,); wheel base b."""
+
+    t: torch.Tensor
+    v_r: torch.Tensor
+    v_l: torch.Tensor
+    var_v: torch.Tensor
+    r: torch.Tensor
+    anchor: torch.Tensor
+    gt: torch.Tensor
+    gt_ok: torch.Tensor
+    b: float
+
+
+def last_ranges(r: torch.Tensor, anchor: torch.Tensor, n_anchors: int) -> torch.Tensor:
+    """(T, A): at each epoch the latest range to every anchor (NaN before its first), batched by a
+    cumulative max of row indices."""
+    T = len(r)
+    one = torch.nn.functional.one_hot(anchor.clamp_min(0), n_anchors).bool() & torch.isfinite(r)[:, None]
+    idx = torch.where(one, torch.arange(T, device=r.device)[:, None], torch.full_like(one, -1, dtype=torch.long))
+    last = idx.cummax(0).values
+    return torch.where(last >= 0, r[last.clamp_min(0)], torch.full(last.shape, float("nan"), dtype=r.dtype))
+
+
+def per_epoch_multilateration(seg: UwbSegment, axy: torch.Tensor, sd: float):
+    """Per-epoch LM fix from the last range to each anchor (no odometry): (xy (T, 2), cov, valid)."""
+    R = last_ranges(seg.r, seg.anchor, len(axy))
+    x0 = axy.mean(0).expand(len(seg.t), 2)
+    return multilaterate(axy, R, torch.full_like(R, sd), x0, min_anchors=len(axy))
+
+
+def fit_uwb(cal: UwbSegment, axy: torch.Tensor, cfg: UwbConfig) -> dict:
+    """Range bias / sigma per anchor, then the noise scale (module docstring)."""
+    A = len(axy)
+    ok = torch.isfinite(cal.r) & cal.gt_ok
+    res = cal.r[ok] - (cal.gt[ok] - axy[cal.anchor[ok]]).norm(dim=-1)
+    a = cal.anchor[ok]
+    n = torch.zeros(A, dtype=res.dtype).index_add_(0, a, torch.ones_like(res))
+    bias = torch.zeros(A, dtype=res.dtype).index_add_(0, a, res) / n.clamp_min(1)
+    var = float(((res - bias[a]) ** 2).sum() / max(len(res) - A, 1))
+    fit = {"bias": bias, "sigma": math.sqrt(var)}
+    rmse = []
+    for s in cfg.noise_scale:
+        est = ekf_uwb(cal, axy, fit, s, cfg)
+        e = (est - cal.gt).norm(dim=-1)[cal.gt_ok]
+        rmse.append(float(torch.sqrt(torch.nanmean(e**2))))
+    fit["noise_scale"] = cfg.noise_scale[min(range(len(rmse)), key=rmse.__getitem__)]
+    fit["cal_rmse"] = min(rmse)
+    return fit
+
+
+def _corrected(seg: UwbSegment, fit: dict) -> torch.Tensor:
+    return seg.r - fit["bias"][seg.anchor.clamp_min(0)]
+
+
+def ekf_uwb(seg: UwbSegment, axy: torch.Tensor, fit: dict, scale: float, cfg: UwbConfig) -> torch.Tensor:
+    """The EKF over one segment: (T, 2) estimates (NaN before the first multilateration fix)."""
+    T, H = len(seg.t), cfg.n_headings
+    r = _corrected(seg, fit)
+    xy, cov, ok = per_epoch_multilateration(UwbSegment(**{**seg.__dict__, "r": r}), axy, fit["sigma"])
+    out = torch.full((T, 2), float("nan"), dtype=r.dtype)
+    start = int(torch.nonzero(ok)[0]) if bool(ok.any()) else T
+    if start >= T:
+        return out
+    model = DiffDrive(seg.b, k_x=1e-4 * scale, k_y=1e-4 * scale, k_s_theta=1e-4 * scale,
+                      k_theta_theta=1e-4 * scale)
+    obs = RangeOnly(axy)
+    x = torch.zeros(H, 3, dtype=r.dtype)
+    x[:, :2] = xy[start]
+    x[:, 2] = torch.arange(H, dtype=r.dtype) * (2 * math.pi / H) - math.pi + math.pi / H
+    P = torch.zeros(H, 3, 3, dtype=r.dtype)
+    P[:, :2, :2] = cov[start] + 1e-4 * torch.eye(2, dtype=r.dtype)
+    P[:, 2, 2] = (math.pi / H) ** 2
+    ll = torch.zeros(H, dtype=r.dtype)
+    R = fit["sigma"] ** 2
+    out[start] = xy[start]
+    for k in range(start + 1, T):  # the filter's time recursion over epochs; all hypotheses at once
+        dt = float(seg.t[k] - seg.t[k - 1])
+        u = torch.stack([seg.v_l[k - 1] * dt, seg.v_r[k - 1] * dt]).expand(H, 2).to(r.dtype)
+        F, G = model.jacobians(x, u)
+        Q = model.noise(x, u) + scale * float(seg.var_v[k - 1]) * dt**2 * (G @ G.transpose(1, 2))
+        x = model.f(x, u).contiguous()
+        P = F @ P @ F.transpose(1, 2) + Q
+        if torch.isfinite(r[k]):
+            lm = seg.anchor[k].expand(H)
+            Hk = obs.jacobian(x, lm)
+            y = r[k] - obs.h(x, lm)[:, 0]
+            S = (Hk @ P @ Hk.transpose(1, 2))[:, 0, 0] + R
+            K = (P @ Hk.transpose(1, 2))[:, :, 0] / S[:, None]
+            x = x + K * y[:, None]
+            x[:, 2] = torch.atan2(torch.sin(x[:, 2]), torch.cos(x[:, 2]))
+            IKH = torch.eye(3, dtype=r.dtype) - K[:, :, None] * Hk
+            P = IKH @ P @ IKH.transpose(1, 2) + R * K[:, :, None] * K[:, None, :]
+            ll = ll - 0.5 * (y**2 / S + torch.log(S))
+        out[k] = x[int(torch.argmax(ll)), :2]
+    return out
+
+
+def dead_reckoning_uwb(seg: UwbSegment) -> torch.Tensor:
+    """Wheel odometry integrated from the true start pose: (T, 2)."""
+    g = seg.gt[seg.gt_ok]
+    moved = torch.nonzero((g - g[0]).norm(dim=-1) > 0.1)
+    d = g[int(moved[0])] - g[0] if len(moved) else torch.tensor([1.0, 0.0], dtype=g.dtype)
+    dt = torch.diff(seg.t)
+    u = torch.stack([seg.v_l[:-1] * dt, seg.v_r[:-1] * dt], -1)
+    x0 = torch.stack([g[0, 0], g[0, 1], torch.atan2(d[1], d[0])])[None]
+    model = DiffDrive(seg.b)
+    traj = model.pose_trajectory(x0, u[None])
+    return traj[0, :, :2]
+
+
+def run_uwb(seg: UwbSegment, axy: torch.Tensor, fit: dict, cfg: UwbConfig) -> dict[str, torch.Tensor]:
+    """(T, 2) estimates of ``dead-reckoning``, ``multilateration`` and ``EKF-multilateration``."""
+    r = _corrected(seg, fit)
+    ml, _, ok = per_epoch_multilateration(UwbSegment(**{**seg.__dict__, "r": r}), axy, fit["sigma"])
+    return {"dead-reckoning": dead_reckoning_uwb(seg), "multilateration": ml,
+            "EKF-multilateration": ekf_uwb(seg, axy, fit, fit["noise_scale"], cfg)}
