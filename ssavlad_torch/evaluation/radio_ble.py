@@ -94,7 +94,8 @@ def _fit_centroids(segs: list[Segment], axy: torch.Tensor, cfg: RadioConfig) -> 
                 best_c = (sc, W, thr)
         for k in cfg.wc_k:
             for p in cfg.wc_power:
-                sc, _ = _score([weighted_centroid(axy, r, connected(r, -1e9), k=k, power=p) for r in rss], segs)
+                fx = [weighted_centroid(axy, r, connected(r, -1e9), k=k, power=p) for r in rss]
+                sc, _ = _score(fx, segs)
                 if sc < best_w[0]:
                     best_w = (sc, W, k, p)
     if len(best_c) == 1:

@@ -34,7 +34,8 @@ __all__ = ["UwbConfig", "UwbSegment", "fit_uwb", "run_uwb", "last_ranges"]
 class UwbConfig:
     """``noise_scale``: the odometry-noise grid; ``n_headings``: heading hypotheses."""
 
-    noise_scale: list[float] = field(default_factory=lambda: [0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0])
+    noise_scale: list[float] = field(
+        default_factory=lambda: [0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0])
     n_headings: int = 16
 
 
@@ -59,7 +60,8 @@ def last_ranges(r: torch.Tensor, anchor: torch.Tensor, n_anchors: int) -> torch.
     cumulative max of row indices."""
     T = len(r)
     one = torch.nn.functional.one_hot(anchor.clamp_min(0), n_anchors).bool() & torch.isfinite(r)[:, None]
-    idx = torch.where(one, torch.arange(T, device=r.device)[:, None], torch.full_like(one, -1, dtype=torch.long))
+    rows = torch.arange(T, device=r.device)[:, None].expand(one.shape)
+    idx = torch.where(one, rows, torch.full_like(rows, -1))
     last = idx.cummax(0).values
     return torch.where(last >= 0, r[last.clamp_min(0)], torch.full(last.shape, float("nan"), dtype=r.dtype))
 

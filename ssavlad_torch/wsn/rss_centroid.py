@@ -35,7 +35,8 @@ def centroid(anchor_xy: torch.Tensor, conn: torch.Tensor) -> tuple[torch.Tensor,
         ``(xy (Q, 2), valid (Q,))``; xy NaN where no anchor is connected.
 
     Example:
-        >>> xy, ok = centroid(torch.tensor([[0.0, 0.0], [2.0, 0.0]]), torch.tensor([[True, True], [False, False]]))
+        >>> conn = torch.tensor([[True, True], [False, False]])
+        >>> xy, ok = centroid(torch.tensor([[0.0, 0.0], [2.0, 0.0]]), conn)
         >>> xy[0].tolist(), ok.tolist()
         ([1.0, 0.0], [True, False])
     """

@@ -53,7 +53,8 @@ def kalman_track(
         if model == "cv":
             F[0, 2] = F[1, 3] = dt
             Qb = torch.zeros(n, n, dtype=dtype, device=dev)
-            Qb[:2, :2], Qb[:2, 2:], Qb[2:, :2], Qb[2:, 2:] = dt**3 / 3 * I2, dt**2 / 2 * I2, dt**2 / 2 * I2, dt * I2
+            Qb[:2, :2], Qb[2:, 2:] = dt**3 / 3 * I2, dt * I2
+            Qb[:2, 2:] = Qb[2:, :2] = dt**2 / 2 * I2
         else:
             Qb = dt * torch.eye(n, dtype=dtype, device=dev)
         x = x @ F.T
