@@ -57,7 +57,8 @@ def load_librsf(input_path: str | os.PathLike, gt_path: str | os.PathLike | None
         ``sightings`` the UWB ranges (``landmark`` = anchor index, ``range`` [m], ``bearing`` NaN:
         range-only), ``ground_truth`` (theta NaN: the set gives positions only). ``anchors`` and
         ``landmarks`` are the UWB modules (positions from the range lines);
-        ``meta["range_var"]`` the median range variance [m^2].
+        ``meta["range_var"]`` the median range variance [m^2], ``meta["wheel_velocity_var"]`` the
+        median wheel-velocity variance [(m/s)^2].
 
     Raises:
         DatasetFormatError: an unknown type, a wrong token count, a non-finite number, an anchor id
@@ -97,6 +98,7 @@ def load_librsf(input_path: str | os.PathLike, gt_path: str | os.PathLike | None
         sightings=Sightings(t=rng[:, 0], landmark=a_idx, range=rng[:, 1], bearing=np.full(len(rng), np.nan)),
     )
     meta = {"source": "librsf", "wheel_base": wheel_base,
-            "range_var": float(np.median(rng[:, 2])) if len(rng) else float("nan")}
+            "range_var": float(np.median(rng[:, 2])) if len(rng) else float("nan"),
+            "wheel_velocity_var": float(np.median(odo[:, 5:7])) if len(odo) else float("nan")}
     return Dataset(name=robot.name, root=path.parent, robots=[robot], landmarks=anchors, anchors=anchors,
                    meta=meta, stats={})

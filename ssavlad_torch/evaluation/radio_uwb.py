@@ -154,8 +154,9 @@ def dead_reckoning_uwb(seg: UwbSegment) -> torch.Tensor:
 
 
 def run_uwb(seg: UwbSegment, axy: torch.Tensor, fit: dict, cfg: UwbConfig) -> dict[str, torch.Tensor]:
-    """(T, 2) estimates of ``dead-reckoning``, ``multilateration`` and ``EKF-multilateration``."""
+    """(T, 2) estimates of ``dead-reckoning``, ``multilateration`` and ``EKF-range`` (ranges fused
+    with the wheel odometry)."""
     r = _corrected(seg, fit)
     ml, _, ok = per_epoch_multilateration(UwbSegment(**{**seg.__dict__, "r": r}), axy, fit["sigma"])
     return {"dead-reckoning": dead_reckoning_uwb(seg), "multilateration": ml,
-            "EKF-multilateration": ekf_uwb(seg, axy, fit, fit["noise_scale"], cfg)}
+            "EKF-range": ekf_uwb(seg, axy, fit, fit["noise_scale"], cfg)}

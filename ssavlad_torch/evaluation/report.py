@@ -388,6 +388,10 @@ def write_report(
                 written.append(p)
         elif k == "mrclam":
             md += _table_mrclam(rows, d)
+        elif k == "radio":
+            from .radio_figures import write_radio_figures
+
+            written += write_radio_figures(cdf_samples.get(d, {}), d, out)
     p = out / "table1.md"
     atomic_write_text(p, "\n".join(md) + "\n")
     written.append(p)

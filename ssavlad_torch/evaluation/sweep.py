@@ -31,6 +31,7 @@ from .._io import atomic_write_json
 from ..datasets.types import Dataset
 from .kind_corridor import CorridorRunner
 from .kind_mrclam import MrclamRunner
+from .kind_radio import RadioRunner
 from .kind_world import WorldRunner
 from .kind_world_filter import SCENARIOS
 from .parts import PartStore
@@ -40,7 +41,8 @@ from .sweep_config import DatasetSpec, SweepConfig
 
 __all__ = ["run_sweep", "validate_inputs", "SCENARIOS", "RUNNERS"]
 
-RUNNERS = {"world": WorldRunner, "format": WorldRunner, "corridor": CorridorRunner, "mrclam": MrclamRunner}
+RUNNERS = {"world": WorldRunner, "format": WorldRunner, "corridor": CorridorRunner, "mrclam": MrclamRunner,
+           "radio": RadioRunner}
 
 
 class _Timer:
@@ -139,7 +141,7 @@ def _load_dataset(spec: DatasetSpec, cache: Path, progress: bool) -> Dataset | N
         from ..datasets import load_corridor
 
         return load_corridor(Path(spec.path))
-    if spec.kind == "mrclam":
+    if spec.kind in ("mrclam", "radio"):
         return None
     from ..datasets import load_dataset
 
@@ -163,5 +165,11 @@ def validate_inputs(cfg: SweepConfig) -> None:
             from .mrclam import MrclamConfig
 
             load_config(MrclamConfig, spec.config)  # errors name the file and key
+        if spec.kind == "radio":
+            for key in ("calibrate", "evaluate"):
+                for j, f in enumerate(getattr(spec, key)):
+                    if not Path(f).is_file():
+                        raise ConfigError(f"datasets.{i}.{key}.{j} ({spec.name}): no such file: {f}")
+            continue
         if not Path(spec.path).is_dir():
             raise ConfigError(f"datasets.{i}.path ({spec.name}): no such folder: {spec.path}")

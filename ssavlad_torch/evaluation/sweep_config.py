@@ -36,7 +36,7 @@ __all__ = [
 ]
 
 METHODS = ("VLAD", "RNN-VLAD", "SSA-VLAD")
-KINDS = ("world", "format", "corridor", "mrclam")
+KINDS = ("world", "format", "corridor", "mrclam", "radio")
 
 
 @dataclass
@@ -48,16 +48,31 @@ class DatasetSpec:
     only: recall@k against frame correspondences) or ``mrclam`` (no images: odometry, landmark
     sightings and the WSN centroid from sightings; vision rows are N/A). ``train_on`` overrides
     ``codebook.train_on`` for this dataset (Corridor has no ``train`` traversal).
+
+    ``radio`` (:mod:`.kind_radio`): a radio recording of ``format`` ``ble_flat`` / ``ble_tracks`` /
+    ``librsf``; everything is fitted on the ``calibrate`` files and measured on the ``evaluate``
+    files. A file in both lists is split in time: its first ``split`` fraction of fixes calibrates,
+    the rest evaluates. ``config``: an optional YAML of :class:`.kind_radio.RadioSpec`.
     """
 
     name: str
-    kind: Literal["world", "format", "corridor", "mrclam"]
+    kind: Literal["world", "format", "corridor", "mrclam", "radio"]
     config: ConfigPath | None = None
     path: ConfigPath | None = None
     seed: int | None = None
     train_on: list[str] | None = None
+    format: Literal["ble_flat", "ble_tracks", "librsf"] | None = None
+    calibrate: list[ConfigPath] | None = None
+    evaluate: list[ConfigPath] | None = None
+    split: float = 0.5
 
     def __post_init__(self) -> None:
+        if self.kind == "radio":
+            if not (self.format and self.calibrate and self.evaluate):
+                raise ValueError(f"{self.name}: kind 'radio' needs 'format', 'calibrate' and 'evaluate'")
+            if not 0.0 < self.split < 1.0:
+                raise ValueError(f"{self.name}: split: expected a fraction in (0, 1), got {self.split}")
+            return
         if self.kind == "world" and not self.config:
             raise ValueError(f"{self.name}: kind 'world' needs 'config' (a world YAML)")
         if self.kind != "world" and not self.path:
