@@ -28,6 +28,10 @@ Modules, one job each:
   (:func:`centroid_localize`, :class:`CentroidLocalizer`, :class:`CentroidFix`).
 - :mod:`.calibration`: fix error statistics and the EKF's ``R`` (:func:`fix_covariance`,
   :func:`correlation_time`, :func:`calibrate_fix_covariance`).
+- real radio recordings, batched over fixes: :mod:`.rss_window` (windowed RSS per anchor),
+  :mod:`.rss_centroid` (RSS connectivity, Eq. 7, weighted centroid), :mod:`.pathloss_fit`,
+  :mod:`.multilateration`, :mod:`.fingerprint`, :mod:`.track_filter` (Kalman tracking of fixes),
+  :mod:`.range_model` (range-only observation).
 
 Example (two anchors 4 m apart, both heard in the window: the fix is their midpoint):
 
