@@ -59,3 +59,14 @@ def test_radio_entry_errors(tmp_path):
                                  base_dir=tmp_path)
     with pytest.raises(ConfigError, match=r"datasets.0.calibrate.0 \(r\): no such file"):
         run_sweep(cfg, tmp_path / "out", progress=False)
+
+
+def test_evaluate_override_same_file_written_differently(tmp_path):
+    # the same file named by another path still splits in time (head calibrates, tail evaluates)
+    f = (shared_data_dir() / "uwb_labyrinth" / "Indoor_UWB_Input.txt").resolve()
+    other = f.parent / ".." / "uwb_labyrinth" / f.name
+    cfg = load_sweep_config(REPO / "configs" / "uwb_labyrinth.yaml",
+                            overrides=[f"datasets.0.evaluate=[{other}]"])
+    run_sweep(cfg, tmp_path, progress=False)
+    rows = _rows(tmp_path / "results.csv")
+    assert rows[("EKF-range", "pos_n")] < 120  # the tail only (233 epochs in all)

@@ -115,10 +115,12 @@ class RadioRunner:
         return [self.unit]
 
     def _parts(self) -> tuple[list[tuple[Dataset, str]], list[tuple[Dataset, str]]]:
-        cal_set, ev_set = set(self.spec.calibrate), set(self.spec.evaluate)
-        load = {f: load_radio(self.spec.format, f) for f in dict.fromkeys(list(cal_set) + list(ev_set))}
-        cal = [(load[f], "head" if f in ev_set else "all") for f in self.spec.calibrate]
-        ev = [(load[f], "tail" if f in cal_set else "all") for f in self.spec.evaluate]
+        key = lambda f: str(Path(f).resolve())  # noqa: E731  (one file however it is written)
+        cal_set, ev_set = {key(f) for f in self.spec.calibrate}, {key(f) for f in self.spec.evaluate}
+        files = list(self.spec.calibrate) + list(self.spec.evaluate)
+        load = {key(f): load_radio(self.spec.format, f) for f in files}
+        cal = [(load[key(f)], "head" if key(f) in ev_set else "all") for f in self.spec.calibrate]
+        ev = [(load[key(f)], "tail" if key(f) in cal_set else "all") for f in self.spec.evaluate]
         a0 = cal[0][0].anchors
         for d, _ in cal + ev:
             if len(d.anchors) != len(a0) or not np.allclose(d.anchors.xy, a0.xy):
