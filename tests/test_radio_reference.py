@@ -38,3 +38,18 @@ def test_uwb_reference_dead_reckoning_and_multilateration():
     xy, _, ok = per_epoch_multilateration(seg, axy, 0.1)
     e = (xy - seg.gt).norm(dim=-1)[ok & seg.gt_ok]
     assert round(float(torch.sqrt((e**2).mean())), 2) == 0.21
+
+
+def test_uwb_ekf_bank_batched_equals_per_hypothesis():
+    from ssavlad_torch.evaluation.radio_uwb import ekf_bank
+
+    ds = load_librsf(shared_data_dir() / "uwb_labyrinth" / "Indoor_UWB_Input.txt")
+    seg = uwb_segment(ds, "head", 0.5)
+    axy = torch.as_tensor(ds.anchors.xy)
+    fit = {"bias": torch.zeros(4, dtype=torch.float64), "sigma": 0.1}
+    heads = torch.tensor([-2.0, 0.3, 1.9], dtype=torch.float64)
+    xy, ll = ekf_bank(seg, axy, fit, 100.0, heads, 0.4)
+    for h in range(3):
+        x1, l1 = ekf_bank(seg, axy, fit, 100.0, heads[h:h + 1], 0.4)
+        assert torch.allclose(x1[:, 0], xy[:, h], atol=1e-12, equal_nan=True)
+        assert torch.allclose(l1[:, 0], ll[:, h], atol=1e-10)

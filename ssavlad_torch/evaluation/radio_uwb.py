@@ -27,7 +27,7 @@ from ..motion import DiffDrive
 from ..wsn.multilateration import multilaterate
 from ..wsn.range_model import RangeOnly
 
-__all__ = ["UwbConfig", "UwbSegment", "fit_uwb", "run_uwb", "last_ranges"]
+__all__ = ["UwbConfig", "UwbSegment", "fit_uwb", "run_uwb", "last_ranges", "ekf_bank", "ekf_uwb"]
 
 
 @dataclass
@@ -98,23 +98,38 @@ def _corrected(seg: UwbSegment, fit: dict) -> torch.Tensor:
 
 
 def ekf_uwb(seg: UwbSegment, axy: torch.Tensor, fit: dict, scale: float, cfg: UwbConfig) -> torch.Tensor:
-    """The EKF over one segment: (T, 2) estimates (NaN before the first multilateration fix)."""
-    T, H = len(seg.t), cfg.n_headings
+    """The EKF over one segment: (T, 2) estimates (NaN before the first multilateration fix): at
+    each epoch the hypothesis of :func:`ekf_bank` with the largest cumulative log-likelihood."""
+    H = cfg.n_headings
+    headings = torch.arange(H, dtype=torch.float64) * (2 * math.pi / H) - math.pi + math.pi / H
+    xy, ll = ekf_bank(seg, axy, fit, scale, headings, math.pi / H)
+    best = ll.argmax(-1)
+    return xy[torch.arange(len(best)), best]
+
+
+def ekf_bank(seg: UwbSegment, axy: torch.Tensor, fit: dict, scale: float, headings: torch.Tensor,
+             heading_sd: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The differential-drive EKF with range-only updates, one filter per initial heading (H,),
+    batched: started at the first multilateration fix (its LM covariance) with heading std
+    ``heading_sd``. Returns ``(xy (T, H, 2), ll (T, H))``: positions (NaN before the start) and the
+    cumulative measurement log-likelihood of each hypothesis."""
+    T, H = len(seg.t), len(headings)
     r = _corrected(seg, fit)
     xy, cov, ok = per_epoch_multilateration(UwbSegment(**{**seg.__dict__, "r": r}), axy, fit["sigma"])
-    out = torch.full((T, 2), float("nan"), dtype=r.dtype)
+    out = torch.full((T, H, 2), float("nan"), dtype=r.dtype)
+    lls = torch.zeros(T, H, dtype=r.dtype)
     start = int(torch.nonzero(ok)[0]) if bool(ok.any()) else T
     if start >= T:
-        return out
+        return out, lls
     model = DiffDrive(seg.b, k_x=1e-4 * scale, k_y=1e-4 * scale, k_s_theta=1e-4 * scale,
                       k_theta_theta=1e-4 * scale)
     obs = RangeOnly(axy)
     x = torch.zeros(H, 3, dtype=r.dtype)
     x[:, :2] = xy[start]
-    x[:, 2] = torch.arange(H, dtype=r.dtype) * (2 * math.pi / H) - math.pi + math.pi / H
+    x[:, 2] = headings.to(r.dtype)
     P = torch.zeros(H, 3, 3, dtype=r.dtype)
     P[:, :2, :2] = cov[start] + 1e-4 * torch.eye(2, dtype=r.dtype)
-    P[:, 2, 2] = (math.pi / H) ** 2
+    P[:, 2, 2] = heading_sd**2
     ll = torch.zeros(H, dtype=r.dtype)
     R = fit["sigma"] ** 2
     out[start] = xy[start]
@@ -134,10 +149,11 @@ def ekf_uwb(seg: UwbSegment, axy: torch.Tensor, fit: dict, scale: float, cfg: Uw
             x = x + K * y[:, None]
             x[:, 2] = torch.atan2(torch.sin(x[:, 2]), torch.cos(x[:, 2]))
             IKH = torch.eye(3, dtype=r.dtype) - K[:, :, None] * Hk
-            P = IKH @ P @ IKH.transpose(1, 2) + R * K[:, :, None] * K[:, None, :]
+            P = IKH @ P @ IKH.transpose(1, 2) + R * K[:, :, None] * K[:, None, :]  # Joseph form
             ll = ll - 0.5 * (y**2 / S + torch.log(S))
-        out[k] = x[int(torch.argmax(ll)), :2]
-    return out
+        out[k] = x[:, :2]
+        lls[k] = ll
+    return out, lls
 
 
 def dead_reckoning_uwb(seg: UwbSegment) -> torch.Tensor:
