@@ -126,13 +126,19 @@ class KeyframeDatabase:
         """Top-k database entries of each query by inner product.
 
         Args:
-            queries: (Q, F) descriptors; k: ``1 <= k <= M``.
+            queries: (Q, F) descriptors, finite (a NaN or inf is a ``ValueError`` naming the
+                query); k: ``1 <= k <= M``.
 
         Returns:
             similarity (Q, k) descending and index (Q, k) int64.
         """
         q = torch.as_tensor(queries)
         check_shape(q, "queries", ("Q", "F"), F=self.descriptors.shape[1])
+        bad = ~torch.isfinite(q).all(1)
+        if bool(bad.any()):
+            i = int(bad.nonzero()[0, 0])
+            raise ValueError(f"queries: query {i} holds NaN or inf "
+                             f"({int(bad.sum())} of {q.shape[0]} queries)")
         if not 1 <= k <= len(self):
             raise ValueError(f"k: expected 1 <= k <= M={len(self)}, got {k}")
         if self._index is not None:

@@ -46,6 +46,13 @@ class BatchedEKF(StateStorage):
             execution, with a warning, where compilation fails.
         layout: ``"auto"`` (batch-last for a pose-only state with B >= 128, else batch-first),
             ``"batch_last"`` or ``"batch_first"``.
+        validate: check the numbers of every call (the default): ``x0`` finite, ``P0``, ``R``
+            symmetric positive definite, ``Q`` / ``Q_add`` positive semi-definite, all finite;
+            an inf measurement component, or NaN/inf odometry, of a trajectory the call uses is a
+            ``ValueError`` naming the trajectory, the component and the step (NaN measurement
+            components stay "missing", counted in ``nan_components``). Each check is vectorised
+            with one host sync; ``validate=False`` (or setting the attribute) skips them in a tight
+            loop whose inputs are known good (cost: ``eval/bench_ekf.py``).
 
     Attributes:
         x: (B, n) state estimate; ``x[:, 2]`` is kept wrapped to (-pi, pi].
@@ -53,14 +60,19 @@ class BatchedEKF(StateStorage):
         initialized: (B, L) which landmarks each trajectory has initialised (SLAM mode; (B, 0) else).
         bias_start: the first bias column (``n - E``).
         nan_components: (B,) running count of NaN measurement components met in updates.
+        predict_count, update_count: time updates and measurement updates so far (the step numbers
+            that errors name).
     """
 
     def __init__(self, x0: torch.Tensor, P0: torch.Tensor, *, num_landmarks: int = 0,
                  bias_cov: torch.Tensor | None = None, dtype: torch.dtype = torch.float64,
                  device: torch.device | str | None = None, compile: bool = False,
-                 layout: str = "auto") -> None:
+                 layout: str = "auto", validate: bool = True) -> None:
         check_choice(layout, "layout", ("auto", "batch_last", "batch_first"))
-        x, P, self.bias_start = state.initial_state(x0, P0, num_landmarks, bias_cov, dtype, device)
+        x, P, self.bias_start = state.initial_state(x0, P0, num_landmarks, bias_cov, dtype, device,
+                                                    bool(validate))
+        self.validate = bool(validate)
+        self.predict_count = self.update_count = 0
         B, n = x.shape
         if layout == "batch_last" and n != POSE_DIM:
             raise ValueError(f"layout: 'batch_last' needs a pose-only state (n={POSE_DIM}), got n={n}")
@@ -92,6 +104,8 @@ class BatchedEKF(StateStorage):
         """
         B = self.batch_size
         Q = inputs.pose_matrix(Q, "Q", B, self.dtype, self.device)
+        if self.validate:
+            inputs.check_covariance(Q, "Q", definite=False)
         Q = batch_first.sym(Q.expand(B, POSE_DIM, POSE_DIM))
         if mask is not None:
             Q = Q * inputs.batch_mask(mask, B, self.device).to(self.dtype)[:, None, None]
@@ -114,6 +128,12 @@ class BatchedEKF(StateStorage):
         u = inputs.motion_input(u, B=B, steps=False, dtype=self.dtype, device=self.device)
         mask = None if mask is None else inputs.batch_mask(mask, B, self.device)
         Q_add = None if Q_add is None else inputs.pose_matrix(Q_add, "Q_add", B, self.dtype, self.device)
+        if self.validate:
+            inputs.check_finite_at(u, "u", "non-finite odometry", "predict", self.predict_count,
+                                   None if mask is None else mask[:, None])
+            if Q_add is not None:
+                inputs.check_covariance(Q_add, "Q_add", definite=False)
+        self.predict_count += 1
         if self._batch_last:
             # Batch-last inputs keep every load of a compiled loop contiguous (and so vectorised).
             self._x, self._P = self._kernel(batch_last.predict)(
@@ -138,12 +158,18 @@ class BatchedEKF(StateStorage):
         if mask is not None:
             mask = as_tensor(mask, "mask", device=self.device).bool()
             check_shape(mask, "mask", ("B", "W"), B=B, W=u.shape[1])
-        if not hasattr(motion, "propagate"):
+        if not hasattr(motion, "propagate"):  # predict() checks and counts each step
             out = []
             for k in range(u.shape[1]):
                 self.predict(motion, u[:, k], None if mask is None else mask[:, k])
                 out.append(self.x[:, :POSE_DIM].clone())
             return torch.stack(out, 1)
+        if self.validate:
+            inputs.check_finite_at(u, "u", "non-finite odometry", "predict", self.predict_count,
+                                   None if mask is None else mask[..., None], stepped=True)
+        self.predict_count += u.shape[1]
+        if mask is not None:  # a masked step's input is unused: keep a NaN there out of the products
+            u = u.masked_fill(~mask[..., None], 0.0)
         poses, Phi, Qc = motion.propagate(self.x, u, mask)
         self.x, self.P = batch_first.compose(self.x, self.P, poses[:, -1], Phi, Qc)
         return poses
@@ -174,7 +200,8 @@ class BatchedEKF(StateStorage):
         """Measurement update (Eq. 13) in Joseph form, with gating, masks and NaN handling.
 
         Args:
-            z: (B, m) measurements; NaN components are missing (and counted in ``nan_components``).
+            z: (B, m) measurements; NaN components are missing (and counted in ``nan_components``);
+                an inf is an error (see ``validate``).
             model: an :class:`~ssavlad_torch.observation.ObservationModel`.
             R: (m, m) or (B, m, m) measurement covariance.
             mask: (B,) or (B, m) bool: False marks a missing measurement or component.
@@ -194,6 +221,11 @@ class BatchedEKF(StateStorage):
         """
         B, m, dt, dev = self.batch_size, model.dim, self.dtype, self.device
         z, R, mask = inputs.measurement(z, R, mask, gate, B=B, m=m, dtype=dt, device=dev)
+        if self.validate:
+            inputs.check_covariance(R, "R")
+            inputs.check_finite_at(z, "z", "non-finite measurement", "update", self.update_count, mask,
+                                   allow_nan=True)
+        self.update_count += 1
         thr = None if gate is None else gate_thresholds(float(gate), m, dt, dev)
         aux = inputs.model_input(model, landmark, event, B=B, dtype=dt, device=dev)
         if self._batch_last and self.compile and not model.uses_landmark:

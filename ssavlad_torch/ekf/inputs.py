@@ -7,8 +7,10 @@ import torch
 
 from .._checks import as_tensor, check_finite, check_shape
 from ..geometry import POSE_DIM
+from . import _smallmat as sm
 
-__all__ = ["motion_input", "pose_matrix", "batch_mask", "measurement", "model_input", "landmark_index"]
+__all__ = ["motion_input", "pose_matrix", "batch_mask", "measurement", "model_input", "landmark_index",
+           "check_covariance", "check_finite_at"]
 
 
 def motion_input(u, *, B: int, steps: bool, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
@@ -98,3 +100,82 @@ def landmark_index(landmark, model, present: torch.Tensor, num_landmarks: int, *
     if bool(bad.any()):
         raise ValueError(f"landmark: {int(bad.sum())} active measurements index outside [0, {n_lm})")
     return landmark.clamp(0, max(n_lm - 1, 0))
+
+
+def _where_bad(bad: torch.Tensor) -> str:
+    """' (trajectory b)' for the first True of a (B,) flag, '' for a shared (0-dim) one."""
+    if bad.ndim == 0:
+        return ""
+    return f" (trajectory {int(bad.nonzero()[0, 0])}; {int(bad.sum())} of {bad.numel()} trajectories)"
+
+
+def check_covariance(M: torch.Tensor, name: str, *, definite: bool = True) -> None:
+    """Raise unless the (m, m) or (B, m, m) ``M`` is finite, symmetric and positive definite
+    (``definite``; else positive semi-definite), naming the first bad trajectory.
+
+    Vectorised: one pass of entrywise tests and an unrolled Cholesky factorisation (:mod:`._smallmat`,
+    each step one elementwise pass over the batch), then one host sync. Symmetry is to a relative
+    ``sqrt(eps)`` of the largest entry; semi-definiteness is definiteness of ``M + sqrt(eps) s I``
+    with ``s`` the largest diagonal entry (or the
+    smallest normal number, so that a zero matrix is semi-definite).
+
+    >>> check_covariance(torch.eye(2), "R")
+    >>> check_covariance(-0.05 * torch.eye(2), "R")
+    Traceback (most recent call last):
+    ...
+    ValueError: R: not positive definite (a Cholesky pivot <= 0)
+    >>> check_covariance(torch.tensor([[1.0, 0.5], [0.0, 1.0]]), "R")
+    Traceback (most recent call last):
+    ...
+    ValueError: R: not symmetric (|R - R^T| up to 0.5)
+    """
+    finite = torch.isfinite(M).all(-1).all(-1)
+    Mf = torch.where(finite[..., None, None], M, torch.eye(M.shape[-1], dtype=M.dtype, device=M.device))
+    tol = torch.finfo(M.dtype).eps ** 0.5 if M.is_floating_point() else 0.0
+    asym_abs = (Mf - Mf.mT).abs().amax((-2, -1))
+    asym = asym_abs > tol * Mf.abs().amax((-2, -1))
+    if not definite:
+        tiny = torch.finfo(M.dtype).tiny
+        scale = Mf.diagonal(dim1=-2, dim2=-1).abs().amax(-1).clamp_min(tiny)
+        Mf = Mf + (tol * scale)[..., None, None] * torch.eye(M.shape[-1], dtype=M.dtype, device=M.device)
+    spd = sm.cholesky(sm.entries(Mf))[2] if M.shape[-1] else torch.ones_like(finite)
+    fails = torch.stack(torch.broadcast_tensors(~finite, asym, ~spd))  # (3,) or (3, B)
+    if not bool(fails.any()):  # the one host sync of a valid call
+        return
+    if bool(fails[0].any()):
+        raise ValueError(f"{name}: holds NaN or inf{_where_bad(fails[0])}")
+    if bool(fails[1].any()):
+        worst = float(asym_abs.amax())
+        raise ValueError(f"{name}: not symmetric (|{name} - {name}^T| up to {worst:.3g})"
+                         f"{_where_bad(fails[1])}")
+    kind = "definite" if definite else "semi-definite"
+    raise ValueError(f"{name}: not positive {kind} (a Cholesky pivot <= 0){_where_bad(fails[2])}")
+
+
+def check_finite_at(values: torch.Tensor, name: str, what: str, kind: str, step0: int,
+                    use: torch.Tensor | None = None, *, stepped: bool = False,
+                    allow_nan: bool = False) -> None:
+    """Raise if ``values`` (B, ...) holds inf (or NaN, unless ``allow_nan``: there NaN means
+    "missing") where ``use`` (broadcastable bool, default everywhere) is True, naming the first
+    such trajectory, its component and the filter's step: ``kind`` step ``step0`` (plus the index
+    along dimension 1 when ``stepped``: (B, W, ...) values of W steps). One host sync when all is
+    well.
+
+    >>> check_finite_at(torch.tensor([[0.1, 0.2], [float("inf"), 0.0]]), "u", "non-finite odometry",
+    ...                 "predict", 7)
+    Traceback (most recent call last):
+    ...
+    ValueError: u: non-finite odometry inf in trajectory 1, component 0 at predict step 7 (1 such values)
+    """
+    bad = torch.isinf(values) if allow_nan else ~torch.isfinite(values)
+    if use is not None:
+        bad = bad & use
+    if not bool(bad.any()):
+        return
+    idx = bad.nonzero()[0].tolist()
+    step = step0 + (idx[1] if stepped else 0)
+    comp = idx[2:] if stepped else idx[1:]
+    where = f", component {comp[0] if len(comp) == 1 else comp}" if comp else ""
+    v = float(values[tuple(idx)])
+    raise ValueError(f"{name}: {what} {v} in trajectory {idx[0]}{where} at {kind} step {step}"
+                     f" ({int(bad.sum())} such values)")

@@ -9,17 +9,20 @@ from __future__ import annotations
 
 import torch
 
-from .._checks import as_tensor, check_shape
+from .._checks import as_tensor, check_finite, check_shape
 from ..geometry import POSE_DIM, wrap_angle
 from .batch_first import sym
+from .inputs import check_covariance
 
 __all__ = ["initial_state", "bias_columns", "markov_step"]
 
 
 def initial_state(x0, P0, num_landmarks: int, bias_cov, dtype: torch.dtype,
-                  device: torch.device | str | None) -> tuple[torch.Tensor, torch.Tensor, int]:
+                  device: torch.device | str | None,
+                  validate: bool = True) -> tuple[torch.Tensor, torch.Tensor, int]:
     """``x`` (B, n), ``P`` (B, n, n) and the first bias column, from the arguments of
-    :class:`~ssavlad_torch.ekf.BatchedEKF` (checked here)."""
+    :class:`~ssavlad_torch.ekf.BatchedEKF` (checked here; with ``validate``, also that ``x0`` is
+    finite and ``P0`` and ``bias_cov`` are symmetric positive definite)."""
     x0 = as_tensor(x0, "x0")
     device = torch.device(device) if device is not None else x0.device
     x0 = x0.to(device=device, dtype=dtype)
@@ -32,6 +35,9 @@ def initial_state(x0, P0, num_landmarks: int, bias_cov, dtype: torch.dtype,
         P0 = P0.expand(B, n0, n0)
     else:
         check_shape(P0, "P0", (B, n0, n0))
+    if validate:
+        check_finite(x0, "x0")
+        check_covariance(P0, "P0")
     if int(num_landmarks) < 0:
         raise ValueError(f"num_landmarks: expected >= 0, got {num_landmarks}")
     if num_landmarks and n0 != POSE_DIM:
@@ -45,6 +51,8 @@ def initial_state(x0, P0, num_landmarks: int, bias_cov, dtype: torch.dtype,
             bias_cov = bias_cov.expand(B, E, E)
         else:
             check_shape(bias_cov, "bias_cov", (B, E, E))
+        if validate:
+            check_covariance(bias_cov, "bias_cov")
     n = n0 + 2 * int(num_landmarks) + E
     x = torch.zeros(B, n, dtype=dtype, device=device)
     x[:, :n0] = x0

@@ -113,6 +113,30 @@ def _weights(
     return torch.where(connected, 10.0 ** ((mean - ref) / rssi_scale_db), torch.zeros_like(mean)).to(dtype)
 
 
+def check_anchors(anchors_xy: torch.Tensor) -> None:
+    """Raise unless every anchor position (A, 2) is finite, naming the first bad anchor.
+
+    >>> check_anchors(torch.tensor([[0.0, 0.0], [float("nan"), 1.0]]))
+    Traceback (most recent call last):
+    ...
+    ValueError: anchors_xy: anchor 1 has a non-finite position [nan, 1.0] (1 of 2 anchors)
+    """
+    bad = ~torch.isfinite(anchors_xy).all(-1) if anchors_xy.is_floating_point() else None
+    if bad is not None and bool(bad.any()):
+        a = int(bad.nonzero()[0, 0])
+        raise ValueError(f"anchors_xy: anchor {a} has a non-finite position {anchors_xy[a].tolist()} "
+                         f"({int(bad.sum())} of {bad.numel()} anchors)")
+
+
+def _refuse_bad_rssi(rssi: torch.Tensor, counted: torch.Tensor) -> None:
+    """Raise if an RSS value (R, E) of a counted event is NaN or inf, naming robot and event."""
+    bad = counted & ~torch.isfinite(rssi)
+    if bool(bad.any()):
+        r, e = bad.nonzero()[0].tolist()
+        raise ValueError(f"rssi: non-finite value {float(rssi[r, e])} at robot {r}, event {e} "
+                         f"({int(bad.sum())} such events; mark unreceived events with valid=False)")
+
+
 def centroid_localize(
     anchors_xy: torch.Tensor,
     times: torch.Tensor,
@@ -142,7 +166,7 @@ def centroid_localize(
     default 30 dB and an exponent of 3).
 
     Args:
-        anchors_xy: (A, 2) anchor positions.
+        anchors_xy: (A, 2) anchor positions, finite (else a ``ValueError`` naming the anchor).
         times: (R, E) event times (s), padded; any order.
         anchor: (R, E) anchor index of each event.
         query_times: (R, T) times to localize at (non-finite -> no fix).
@@ -150,7 +174,9 @@ def centroid_localize(
         threshold: beacons needed in the window to be connected, >= 1.
         min_anchors: connected anchors needed for a fix, >= 1.
         weighting: ``"none"`` | ``"count"`` | ``"rssi"``.
-        rssi: (R, E) dBm, required for ``"rssi"`` weighting.
+        rssi: (R, E) dBm, required for ``"rssi"`` weighting; must be finite on every event that
+            counts (valid, finite time, within ``max_range``): a NaN or inf there is a
+            ``ValueError`` naming the robot and event.
         valid: (R, E) bool, False for padding / not received. Non-finite times are invalid too.
         ranges: (R, E) measured range of each event (m), required with ``max_range``.
         max_range: range gate: events with a range above it do not count as received.
@@ -168,6 +194,7 @@ def centroid_localize(
         raise ValueError(f"min_anchors: expected >= 1, got {min_anchors}")
     anchors_xy = as_tensor(anchors_xy, "anchors_xy")
     A = check_shape(anchors_xy, "anchors_xy", ("A", 2))["A"]
+    check_anchors(anchors_xy)
     dev = anchors_xy.device
     times = as_tensor(times, "times", device=dev)
     s = check_shape(times, "times", ("R", "E"))
@@ -197,7 +224,7 @@ def centroid_localize(
             raise ValueError("rssi: required for weighting='rssi'")
         rssi = as_tensor(rssi, "rssi", device=dev)
         check_shape(rssi, "rssi", ("R", "E"), **s)
-        ok = ok & torch.isfinite(rssi)
+        _refuse_bad_rssi(rssi, ok)
     count, rsum = _window_sums(
         times.to(torch.float64), anchor.clamp(0, A - 1), ok, rssi if weighting == "rssi" else None,
         query_times, A, float(window),
@@ -247,6 +274,7 @@ class CentroidLocalizer:
     ) -> None:
         anchors_xy = as_tensor(anchors_xy, "anchors_xy")
         check_shape(anchors_xy, "anchors_xy", ("A", 2))
+        check_anchors(anchors_xy)
         check_choice(weighting, "weighting", ("none", "count", "rssi"))
         if not anchors_xy.is_floating_point():
             anchors_xy = anchors_xy.to(torch.float64)
