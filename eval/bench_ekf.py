@@ -9,6 +9,7 @@ printed.
     python eval/bench_ekf.py                       # CPU, B = 1, 1e3, 1e5
     python eval/bench_ekf.py --device cuda
     python eval/bench_ekf.py --batch-sizes 1,1000 --no-compile --json out.json
+    python eval/bench_ekf.py --validation-cost     # eager, checks on vs validate=False, side by side
 """
 
 from __future__ import annotations
@@ -65,7 +66,7 @@ def filterpy_steps_per_s(steps: int, seed: int = 0) -> float:
 
 
 def torch_steps_per_s(B: int, steps: int, device: torch.device, compile: bool,
-                      warmup: int) -> tuple[float, float]:
+                      warmup: int, validate: bool = True) -> tuple[float, float]:
     """BatchedEKF: B trajectories, ``steps`` timed predict+update pairs; returns (steps/s, warm-up s)."""
     gen = torch.Generator(device="cpu").manual_seed(0)
     n_in = 8  # a few input sets, cycled (all distinct per trajectory)
@@ -76,7 +77,7 @@ def torch_steps_per_s(B: int, steps: int, device: torch.device, compile: bool,
     R = torch.as_tensor(R_POS, device=device)
     motion, pos = DiffDrive(WHEEL_BASE, **K), PositionFix()
     ekf = BatchedEKF(torch.zeros(B, 3), 0.01 * torch.eye(3), device=device, compile=compile,
-                     layout="batch_last" if compile else "auto")
+                     layout="batch_last" if compile else "auto", validate=validate)
 
     def sync() -> None:
         if device.type == "cuda":
@@ -96,6 +97,26 @@ def torch_steps_per_s(B: int, steps: int, device: torch.device, compile: bool,
     return B * steps / (time.perf_counter() - t0), t_warm
 
 
+def validation_cost(sizes: list[int], args: argparse.Namespace, device: torch.device) -> None:
+    """Steps/s with ``validate=True`` and ``False``, interleaved (same process, same load); prints
+    the median over rounds of each and their ratio."""
+    rows = []
+    for B in sizes:
+        steps = min(args.max_steps, max(20, int(args.traj_steps / B)))
+        rates: dict[bool, list[float]] = {True: [], False: []}
+        for _ in range(args.repeats):
+            for v in (True, False):
+                rates[v].append(torch_steps_per_s(B, steps, device, False, warmup=3, validate=v)[0])
+        on, off = (float(np.median(rates[v])) for v in (True, False))
+        rows.append({"B": B, "steps": steps, "validate_on": on, "validate_off": off, "cost": off / on - 1})
+    print(f"BatchedEKF eager on {device}, predict+update per step, median of {args.repeats} rounds:")
+    print(f"{'B':>8} {'checks on':>14} {'checks off':>14} {'extra time':>11}")
+    for r in rows:
+        print(f"{r['B']:>8} {r['validate_on']:>14,.0f} {r['validate_off']:>14,.0f} {100 * r['cost']:>10.1f}%")
+    if args.json:
+        atomic_write_json(args.json, {"validation_cost": rows, "device": str(device)})
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--device", default="cpu")
@@ -107,11 +128,18 @@ def main() -> None:
     p.add_argument("--no-compile", action="store_true", help="skip the torch.compile runs")
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     p.add_argument("--json", help="also write the figures here")
+    p.add_argument("--validation-cost", action="store_true",
+                   help="instead: eager steps/s with the input checks on and off (validate=False), "
+                        "interleaved over --repeats rounds")
+    p.add_argument("--repeats", type=int, default=3, help="rounds of --validation-cost (default 3)")
     args = p.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     sizes = [int(float(b)) for b in args.batch_sizes.split(",")]
+    if args.validation_cost:
+        validation_cost(sizes, args, device)
+        return
     fp = filterpy_steps_per_s(args.filterpy_steps)
     rows = []
     for compile in ([False] if args.no_compile else [False, True]):

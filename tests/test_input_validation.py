@@ -167,3 +167,12 @@ def test_wsn_refuses_non_finite_anchors_and_rssi_naming_the_index() -> None:
     fix = loc.localize(t, a, torch.tensor([[1.0]]), rssi=torch.tensor([[-60.0, NAN]]),
                        valid=torch.tensor([[True, False]]))  # an unreceived event, marked
     assert fix.xy[0, 0].tolist() == [0.0, 0.0]
+
+
+def test_a_constant_R_is_checked_once_but_an_in_place_change_is_seen() -> None:
+    ekf = _ekf()
+    Rc = R.clone()
+    ekf.update(torch.zeros(4, 2), PositionFix(), Rc)
+    Rc[0, 0] = -1.0  # in place: the version counter moves, so the cached check is void
+    with pytest.raises(ValueError, match="R: not positive definite"):
+        ekf.update(torch.zeros(4, 2), PositionFix(), Rc)

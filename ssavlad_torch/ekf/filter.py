@@ -73,6 +73,7 @@ class BatchedEKF(StateStorage):
                                                     bool(validate))
         self.validate = bool(validate)
         self.predict_count = self.update_count = 0
+        self._checked: dict = {}  # covariances already validated (inputs.check_covariance_once)
         B, n = x.shape
         if layout == "batch_last" and n != POSE_DIM:
             raise ValueError(f"layout: 'batch_last' needs a pose-only state (n={POSE_DIM}), got n={n}")
@@ -103,9 +104,9 @@ class BatchedEKF(StateStorage):
             mask: (B,) bool, default all.
         """
         B = self.batch_size
-        Q = inputs.pose_matrix(Q, "Q", B, self.dtype, self.device)
+        Q_arg, Q = Q, inputs.pose_matrix(Q, "Q", B, self.dtype, self.device)
         if self.validate:
-            inputs.check_covariance(Q, "Q", definite=False)
+            inputs.check_covariance_once(Q_arg, Q, "Q", self._checked, definite=False)
         Q = batch_first.sym(Q.expand(B, POSE_DIM, POSE_DIM))
         if mask is not None:
             Q = Q * inputs.batch_mask(mask, B, self.device).to(self.dtype)[:, None, None]
@@ -127,12 +128,13 @@ class BatchedEKF(StateStorage):
         B = self.batch_size
         u = inputs.motion_input(u, B=B, steps=False, dtype=self.dtype, device=self.device)
         mask = None if mask is None else inputs.batch_mask(mask, B, self.device)
-        Q_add = None if Q_add is None else inputs.pose_matrix(Q_add, "Q_add", B, self.dtype, self.device)
+        Q_arg, Q_add = Q_add, None if Q_add is None else inputs.pose_matrix(Q_add, "Q_add", B, self.dtype,
+                                                                             self.device)
         if self.validate:
             inputs.check_finite_at(u, "u", "non-finite odometry", "predict", self.predict_count,
                                    None if mask is None else mask[:, None])
             if Q_add is not None:
-                inputs.check_covariance(Q_add, "Q_add", definite=False)
+                inputs.check_covariance_once(Q_arg, Q_add, "Q_add", self._checked, definite=False)
         self.predict_count += 1
         if self._batch_last:
             # Batch-last inputs keep every load of a compiled loop contiguous (and so vectorised).
@@ -220,9 +222,10 @@ class BatchedEKF(StateStorage):
             The diagnostics if asked, else None.
         """
         B, m, dt, dev = self.batch_size, model.dim, self.dtype, self.device
+        R_arg = R
         z, R, mask = inputs.measurement(z, R, mask, gate, B=B, m=m, dtype=dt, device=dev)
         if self.validate:
-            inputs.check_covariance(R, "R")
+            inputs.check_covariance_once(R_arg, R, "R", self._checked)
             inputs.check_finite_at(z, "z", "non-finite measurement", "update", self.update_count, mask,
                                    allow_nan=True)
         self.update_count += 1

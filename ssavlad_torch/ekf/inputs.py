@@ -3,6 +3,8 @@ as a tensor of the filter's dtype and device, or raises ``ValueError`` naming it
 
 from __future__ import annotations
 
+import weakref
+
 import torch
 
 from .._checks import as_tensor, check_finite, check_shape
@@ -10,7 +12,7 @@ from ..geometry import POSE_DIM
 from . import _smallmat as sm
 
 __all__ = ["motion_input", "pose_matrix", "batch_mask", "measurement", "model_input", "landmark_index",
-           "check_covariance", "check_finite_at"]
+           "check_covariance", "check_covariance_once", "check_finite_at"]
 
 
 def motion_input(u, *, B: int, steps: bool, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
@@ -150,6 +152,20 @@ def check_covariance(M: torch.Tensor, name: str, *, definite: bool = True) -> No
                          f"{_where_bad(fails[1])}")
     kind = "definite" if definite else "semi-definite"
     raise ValueError(f"{name}: not positive {kind} (a Cholesky pivot <= 0){_where_bad(fails[2])}")
+
+
+def check_covariance_once(original, M: torch.Tensor, name: str, seen: dict, *, definite: bool = True) -> None:
+    """:func:`check_covariance` of ``M`` (``original`` converted), skipped when ``original`` is the
+    very tensor last checked under ``name`` (a weak reference in ``seen``) and unmodified since (its
+    version counter, bumped by every in-place write): a constant R passed at every step is checked
+    once."""
+    if isinstance(original, torch.Tensor):
+        ref = seen.get(name)
+        if ref is not None and ref[0]() is original and ref[1] == original._version:
+            return
+    check_covariance(M, name, definite=definite)
+    if isinstance(original, torch.Tensor):
+        seen[name] = (weakref.ref(original), original._version)
 
 
 def check_finite_at(values: torch.Tensor, name: str, what: str, kind: str, step0: int,
