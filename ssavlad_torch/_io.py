@@ -20,6 +20,7 @@ __all__ = [
     "atomic_write_json",
     "atomic_save_npy",
     "stable_hash",
+    "current_umask",
 ]
 
 
@@ -28,7 +29,8 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO[Any]]:
     """Open a temporary file beside ``path``; on success it is fsynced and renamed onto ``path``.
 
     A crash or an exception inside the ``with`` block leaves ``path`` as it was (old content or
-    absent) and removes the temporary file.
+    absent) and removes the temporary file. The file gets the permissions of an ordinary new file
+    (``0o666`` less the umask), not the ``0o600`` of :func:`tempfile.mkstemp`.
     """
     if mode not in ("w", "wb"):
         raise ValueError(f"atomic_open: mode must be 'w' or 'wb', got {mode!r}")
@@ -39,12 +41,20 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO[Any]]:
         with os.fdopen(fd, mode, **({} if "b" in mode else {"encoding": "utf-8", "newline": ""})) as f:
             yield f
             f.flush()
+            os.fchmod(f.fileno(), 0o666 & ~current_umask())
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def current_umask() -> int:
+    """The process's umask (read by setting and restoring it)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:

@@ -26,6 +26,7 @@ import hashlib
 import math
 import os
 import time
+import warnings
 from typing import Any, Literal, Sequence
 
 import numpy as np
@@ -374,4 +375,28 @@ def train_codebook(
     )
     cb.fit_stats(x, quantiles=quantiles, chunk_elems=chunk_elems)
     cb.meta["train_seconds"] = time.perf_counter() - t0
+    warn_degenerate_radii(cb)
     return cb
+
+
+def warn_degenerate_radii(cb: Codebook) -> int:
+    """Warn (``UserWarning``) when centers have radius 0 (Eq. 1): a cluster of one point or of
+    duplicates, e.g. ``k`` equal to the number of descriptors. SSA-VLAD's sigma and the radius
+    gate need positive radii, so such a codebook fails later. Returns how many are degenerate.
+
+    >>> import warnings
+    >>> cb = Codebook(torch.eye(2), radii=torch.tensor([0.0, 0.5]))
+    >>> with warnings.catch_warnings(record=True) as w:
+    ...     warnings.simplefilter("always")
+    ...     n = warn_degenerate_radii(cb)
+    >>> n, str(w[0].message).split(";")[0]
+    (1, 'codebook: 1 of 2 centers have radius 0 (Eq. 1)')
+    """
+    if cb.radii is None:
+        return 0
+    n = int((cb.radii <= 0).sum())
+    if n:
+        warnings.warn(f"codebook: {n} of {cb.K} centers have radius 0 (Eq. 1); their clusters hold one "
+                      "point or duplicates (is k close to the number of descriptors?), and SSA-VLAD "
+                      "needs positive radii", UserWarning, stacklevel=2)
+    return n

@@ -137,9 +137,17 @@ def test_changed_config_does_not_reuse_stale_parts(tiny_sweep, tmp_path: Path) -
     p.write_text(yaml.safe_dump(changed))
     copy = tmp_path / "run"  # a copy of the finished run: the other tests read the original
     shutil.copytree(out, copy)
-    assert cli_main(["eval", "--config", str(p), "--out", str(copy), "--no-progress"]) == 0
+    # another config into the same folder is refused (issue 12), nothing recomputed ...
+    assert cli_main(["eval", "--config", str(p), "--out", str(copy), "--no-progress"]) == 2
+    # ... unless forced; then an earlier run's output this run does not write is removed
+    m = json.loads((copy / "manifest.json").read_text())
+    (copy / "cdf_old.png").write_bytes(b"old figure")
+    (copy / "manifest.json").write_text(json.dumps(dict(m, outputs=m["outputs"] + ["cdf_old.png"])))
+    assert cli_main(["eval", "--config", str(p), "--out", str(copy), "--no-progress", "--force"]) == 0
     m = json.loads((copy / "manifest.json").read_text())
     assert m["units"]["done"] == 5 and m["units"]["resumed"] == 0
+    assert not (copy / "cdf_old.png").exists()
+    assert not (copy / ".lock").exists()
 
 
 def test_corridor_sweep_rows(corridor_dir: Path, tmp_path: Path) -> None:

@@ -10,6 +10,7 @@ import importlib
 import json
 import logging
 import sys
+import traceback
 from typing import Sequence
 
 from ..config import ConfigError
@@ -31,10 +32,35 @@ COMMANDS: dict[str, tuple[str, str]] = {
 def add_config_arguments(p: argparse.ArgumentParser, *, what: str, required: bool = False) -> None:
     """``--config FILE`` and repeatable ``--set KEY=VALUE`` (every subcommand has both)."""
     p.add_argument("--config", required=required,
-                   help=f"{what} YAML; relative paths in it resolve against its folder")
+                   help=f"{what} YAML; relative paths in it resolve against its folder"
+                        + (" (required)" if required else " (default: none, the built-in defaults)"))
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value (repeatable; YAML values; dotted keys into sections, "
-                        "list items by index, e.g. --set datasets.0.path=/data/corridor)")
+                        "list items by index, e.g. --set datasets.0.path=/data/corridor; default: none)")
+
+
+def show_progress(args: argparse.Namespace) -> bool:
+    """Progress bars unless ``--no-progress``, and only on a terminal: a log file or a pipe gets no
+    carriage-return noise."""
+    return not getattr(args, "no_progress", False) and sys.stderr.isatty()
+
+
+def check_device(device: str) -> str:
+    """``device`` if torch can use it, else a :class:`ConfigError` saying why (before any work: a
+    missing CUDA would otherwise fail deep inside, after SIFT)."""
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as e:
+        raise ConfigError(f"--device {device!r}: not a torch device ({e})") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        build = "a CPU-only build" if torch.version.cuda is None else f"built for CUDA {torch.version.cuda}"
+        raise ConfigError(f"--device {device}: CUDA is not available (torch {torch.__version__}, {build}); "
+                          "use --device cpu")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise ConfigError(f"--device {device}: only {torch.cuda.device_count()} CUDA device(s)")
+    return device
 
 
 def flag_overrides(args: argparse.Namespace, flags: dict[str, str]) -> list[str]:
@@ -60,6 +86,17 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def subcommand_parser(name: str, verbose: int = 0) -> argparse.ArgumentParser:
+    """The parser of subcommand ``name`` (its module imported); every option's help shows its
+    default."""
+    mod = importlib.import_module(f"ssavlad_torch.cli.{COMMANDS[name][0]}")
+    sub = argparse.ArgumentParser(prog=f"ssavlad {name}", description=COMMANDS[name][1])
+    sub.add_argument("-v", "--verbose", action="count", default=verbose,
+                     help="more logging, and a traceback with an error (-vv: debug; default: off)")
+    mod.add_arguments(sub)
+    return sub
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     top = build_parser()
@@ -72,9 +109,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     glob = top.parse_args(argv[:cmd_at])
     name = argv[cmd_at]
     mod = importlib.import_module(f"ssavlad_torch.cli.{COMMANDS[name][0]}")
-    sub = argparse.ArgumentParser(prog=f"ssavlad {name}", description=COMMANDS[name][1])
-    sub.add_argument("-v", "--verbose", action="count", default=glob.verbose)
-    mod.add_arguments(sub)
+    sub = subcommand_parser(name, glob.verbose)
     args = sub.parse_args(argv[cmd_at + 1 :])
     # Default: this package's INFO messages, other libraries' warnings; -v: everything at INFO;
     # -vv: DEBUG.
@@ -84,7 +119,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.getLogger("ssavlad_torch").setLevel(logging.INFO if v <= 1 else logging.DEBUG)
     try:
         return int(mod.run(args) or 0)
-    except UserError as e:  # a user's mistake: one line naming the culprit, no traceback
+    except UserError as e:  # a user's mistake: one line naming the culprit; -v adds the traceback
+        if v:
+            traceback.print_exc(file=sys.stderr)
         print(f"ssavlad {name}: error: {e}", file=sys.stderr)
         return 2
 

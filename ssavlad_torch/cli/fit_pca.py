@@ -13,7 +13,7 @@ from ..codebook import Codebook
 from ..config import ConfigError, load_config
 from ..encoders import ENCODERS, build_encoder, save_encoder
 from ..features import SIFTConfig, extract_folder
-from . import add_config_arguments, flag_overrides
+from . import add_config_arguments, flag_overrides, show_progress
 
 
 @dataclasses.dataclass
@@ -47,8 +47,8 @@ def _number_or_auto(v: str) -> float | str:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("image_dir", help="folder of training images (more images than --dim)")
-    p.add_argument("--codebook", required=True, help="codebook file from train-codebook")
-    p.add_argument("-o", "--out", required=True, help="encoder file (.pt)")
+    p.add_argument("--codebook", required=True, help="codebook file from train-codebook (required)")
+    p.add_argument("-o", "--out", required=True, help="encoder file (.pt) (required)")
     add_config_arguments(p, what="encoder (keys of FitPCAConfig: method, dim, sigma, sigma_scale, r, whiten)")
     p.add_argument("--method", choices=list(ENCODERS), help="encoder (default SSA-VLAD)")
     p.add_argument("--dim", type=int, help="output dimension (required here or in the config)")
@@ -56,11 +56,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sigma-scale", type=float, help="with --sigma auto: x median nn distance (default 0.25)")
     p.add_argument("--r", type=int, help="RNN-VLAD: centers per descriptor (default 3)")
     p.add_argument("--no-whiten", dest="whiten", action="store_const", const=False,
-                   help="plain PCA, no whitening")
-    p.add_argument("--root-sift", action="store_true", help="RootSIFT (must match the codebook)")
-    p.add_argument("--on-error", choices=["raise", "skip"], default="raise")
-    p.add_argument("--workers", type=int)
-    p.add_argument("--no-progress", action="store_true")
+                   help="plain PCA, no whitening (default: whitened, or the config's whiten)")
+    p.add_argument("--root-sift", action="store_true",
+                   help="RootSIFT (must match the codebook; default: off)")
+    p.add_argument("--on-error", choices=["raise", "skip"], default="raise",
+                   help="an unreadable image: stop, or skip it and report it (default: raise)")
+    p.add_argument("--workers", type=int, help="extraction worker processes (default: all cores)")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bars (default: shown when stderr is a terminal)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -73,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     options = cfg.encoder_options()
     enc = build_encoder(cfg.method, cb, **options)
     fs = extract_folder(args.image_dir, sift, num_workers=args.workers, on_error=args.on_error,
-                        progress=not args.no_progress)
+                        progress=show_progress(args))
     x, mask = fs.padded()
     with torch.inference_mode():
         enc.fit_pca(x, mask, cfg.dim, whiten=cfg.whiten)

@@ -15,22 +15,27 @@ from .. import __version__
 from .._io import atomic_write_json
 from ..config import ConfigError, load_config, to_plain
 from ..evaluation.mrclam import VARIANTS, MrclamConfig, evaluate_mrclam
-from . import add_config_arguments
+from . import add_config_arguments, show_progress
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dataset_dir", nargs="?",
-                   help="an MRCLAM dataset folder (Barcodes.dat, RobotN_*.dat, ...)")
-    p.add_argument("--out", help="output JSON file")
+                   help="an MRCLAM dataset folder (Barcodes.dat, RobotN_*.dat, ...; "
+                        "required unless --print-config)")
+    p.add_argument("--out", help="output JSON file (default: print only)")
     add_config_arguments(p, what="MRCLAM experiment (sections as --print-config writes; every key optional)")
     p.add_argument("--print-config", action="store_true",
                    help="print the config in effect (the Dataset6-tuned defaults with --config/--set "
-                        "applied) and exit")
+                        "applied) and exit (default: off)")
     p.add_argument("--variants", default=",".join(VARIANTS),
-                   help=f"comma-separated subset of {','.join(VARIANTS)}")
+                   help=f"comma-separated subset of {','.join(VARIANTS)} (default: all)")
     p.add_argument("--compile", action="store_true",
-                   help="torch.compile the filter kernels (faster runs after a one-off compile)")
-    p.add_argument("--progress", action="store_true", help="progress bar per filter run")
+                   help="torch.compile the filter kernels (faster runs after a one-off compile; "
+                        "default: off)")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar per filter run (default: shown when stderr is a terminal)")
+    p.add_argument("--progress", action="store_true",
+                   help="kept for old scripts: progress is now the default on a terminal (default: off)")
 
 
 def _git_revision() -> str | None:
@@ -57,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--variants: unknown {bad}; choose from {list(VARIANTS)}")
     t0 = time.perf_counter()
     result = evaluate_mrclam(args.dataset_dir, cfg, variants=variants, compile=args.compile,
-                             progress=args.progress)
+                             progress=show_progress(args))
     result["manifest"] = {"version": __version__, "git_revision": _git_revision(),
                           "seconds": round(time.perf_counter() - t0, 2), "config_file": args.config,
                           "overrides": list(args.overrides)}

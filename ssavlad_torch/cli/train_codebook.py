@@ -11,9 +11,9 @@ from typing import Literal
 import torch
 
 from ..codebook import train_codebook
-from ..config import load_config
+from ..config import ConfigError, load_config
 from ..features import SIFTConfig, extract_folder
-from . import add_config_arguments, flag_overrides
+from . import add_config_arguments, check_device, flag_overrides, show_progress
 
 
 @dataclasses.dataclass
@@ -43,39 +43,60 @@ FLAGS = {"root_sift": "sift.root_sift", "max_keypoints": "sift.max_keypoints", "
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("image_dir", help="folder of training images")
-    p.add_argument("-o", "--out", required=True, help="output codebook file (.pt)")
+    p.add_argument("-o", "--out", required=True, help="output codebook file (.pt) (required)")
     add_config_arguments(p, what="sections 'sift' (SIFTConfig) and 'kmeans'; flags and --set override it")
     p.add_argument("-k", type=int, help="number of centers (default 64)")
-    p.add_argument("--seed", type=int)
-    p.add_argument("--backend", choices=["torch", "faiss"])
-    p.add_argument("--n-iter", type=int)
-    p.add_argument("--root-sift", action="store_true", default=None, help="RootSIFT descriptors")
-    p.add_argument("--max-keypoints", type=int, help="strongest keypoints kept per image (0 = all)")
-    p.add_argument("--resize", type=int, help="resize so the longer image side has this many pixels")
-    p.add_argument("--recursive", action="store_true", help="also read images in sub-folders")
-    p.add_argument("--on-error", choices=["raise", "skip"], default="raise", help="unreadable images")
+    p.add_argument("--seed", type=int, help="k-means seed (default 0)")
+    p.add_argument("--backend", choices=["torch", "faiss"],
+                   help="k-means implementation (default torch)")
+    p.add_argument("--n-iter", type=int, help="most Lloyd iterations (default 50)")
+    p.add_argument("--root-sift", action="store_true", default=None,
+                   help="RootSIFT descriptors (default: off)")
+    p.add_argument("--max-keypoints", type=int,
+                   help="strongest keypoints kept per image (0 = all; default 0)")
+    p.add_argument("--resize", type=int,
+                   help="resize so the longer image side has this many pixels (default: no resize)")
+    p.add_argument("--recursive", action="store_true", help="also read images in sub-folders (default: off)")
+    p.add_argument("--on-error", choices=["raise", "skip"], default="raise",
+                   help="an unreadable image: stop, or skip it and report it (default: raise)")
     p.add_argument("--workers", type=int, help="extraction worker processes (default: all cores)")
-    p.add_argument("--cache", help="feature cache folder")
-    p.add_argument("--device", default="cpu", help="torch device for k-means")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--cache", help="feature cache folder (default: none)")
+    p.add_argument("--device", default="cpu", help="torch device for k-means (default: cpu)")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bars (default: shown when stderr is a terminal)")
+
+
+def _check_enough(fs, n: int, k: int, image_dir: str) -> None:
+    """A user error, naming the cause, when the images gave fewer descriptors than centers."""
+    if n == 0:
+        raise ConfigError(f"{image_dir}: no keypoints in any of the {len(fs)} images read"
+                          f"{f' ({len(fs.skipped)} skipped)' if fs.skipped else ''}: SIFT found nothing to "
+                          "cluster (images too small or featureless, e.g. 1x1?)")
+    if n < k:
+        raise ConfigError(f"-k {k}: the {len(fs)} images gave only {n} descriptors "
+                          f"({fs.n_empty} images without keypoints); use a smaller -k or more images")
 
 
 def run(args: argparse.Namespace) -> int:
     cfg = load_config(TrainCodebookConfig, args.config, overrides=flag_overrides(args, FLAGS))
     sift, km = cfg.sift, cfg.kmeans
+    if km.k < 1:  # before SIFT over the whole folder
+        raise ConfigError(f"kmeans.k (-k): expected a positive number of centers, got {km.k}")
+    check_device(args.device)
 
     t0 = time.perf_counter()
     fs = extract_folder(
         args.image_dir, sift, num_workers=args.workers, on_error=args.on_error, cache=args.cache,
-        recursive=args.recursive, progress=not args.no_progress,
+        recursive=args.recursive, progress=show_progress(args),
     )
     t_feat = time.perf_counter() - t0
     x = fs.stack()
+    _check_enough(fs, x.shape[0], km.k, args.image_dir)
     cb = train_codebook(
         x, km.k, seed=km.seed, backend=km.backend, n_iter=km.n_iter, tol=km.tol,  # type: ignore[arg-type]
         init_max_points=km.init_max_points, faiss_max_points_per_centroid=km.faiss_max_points_per_centroid,
         device=args.device, feature_type=sift.feature_type, train_files_hash=fs.files_hash(),
-        progress=not args.no_progress,
+        progress=show_progress(args),
     )
     cb.meta.update({"sift": sift.as_dict(), "n_images": len(fs), "image_dir": str(args.image_dir)})
     cb.save(args.out)

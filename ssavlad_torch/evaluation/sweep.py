@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from .. import __version__
-from .._io import atomic_write_json
+from .._io import atomic_write_json, stable_hash
 from ..datasets.types import Dataset
 from .kind_corridor import CorridorRunner
 from .kind_mrclam import MrclamRunner
@@ -36,6 +36,7 @@ from .kind_world_filter import SCENARIOS
 from .parts import PartStore
 from .report import write_report
 from .results import Row, write_rows
+from .run_folder import guarded_run_folder, remove_stale_outputs
 from .sweep_config import DatasetSpec, SweepConfig
 
 __all__ = ["run_sweep", "validate_inputs", "SCENARIOS", "RUNNERS"]
@@ -75,10 +76,20 @@ def _versions() -> dict[str, str]:
 # -- the sweep --------------------------------------------------------------------------------------
 def run_sweep(cfg: SweepConfig, out_dir: str | os.PathLike, *, progress: bool = True,
               force: bool = False) -> dict[str, Any]:
-    """Run the sweep into ``out_dir``; returns the manifest. Existing parts are reused unless ``force``."""
+    """Run the sweep into ``out_dir``; returns the manifest. Existing parts are reused unless ``force``.
+
+    The folder is held for the run (:mod:`.run_folder`): locked, refused if it holds a run of
+    another config (unless ``force``), cleaned of a killed run's temporaries and of an earlier
+    run's outputs that this run does not write."""
     t_start = time.perf_counter()
     validate_inputs(cfg)
-    out = Path(out_dir)
+    config_hash = stable_hash({k: v for k, v in cfg.to_dict().items() if k != "workers"})
+    with guarded_run_folder(out_dir, config_hash, force=force) as out:
+        return _run(cfg, out, progress, force, t_start)
+
+
+def _run(cfg: SweepConfig, out: Path, progress: bool, force: bool, t_start: float) -> dict[str, Any]:
+    """The sweep inside its held run folder."""
     store = PartStore(out / "parts", force=force)
     cache = Path(cfg.cache_dir) if cfg.cache_dir else out / "cache"
     timer = _Timer()
@@ -115,6 +126,7 @@ def run_sweep(cfg: SweepConfig, out_dir: str | os.PathLike, *, progress: bool = 
         "outputs": sorted(str(p.relative_to(out)) for p in files) + ["results.csv"],
         "rows": len(all_rows), "threads": torch.get_num_threads(), "calibration": calibration,
     }
+    remove_stale_outputs(out, manifest["outputs"])
     atomic_write_json(out / "manifest.json", manifest)
     return manifest
 

@@ -78,6 +78,12 @@ class FeatureSet:
     def __len__(self) -> int:
         return len(self.paths)
 
+    def __repr__(self) -> str:
+        """One line of counts, not the arrays (the dataclass default printed every descriptor)."""
+        return (f"FeatureSet(images={len(self)}, descriptors={int(self.counts.sum())}, "
+                f"empty={self.n_empty}, skipped={len(self.skipped)}, cached={self.n_cached}, "
+                f"max_keypoints={self.config.max_keypoints}, root_sift={self.config.root_sift})")
+
     @property
     def counts(self) -> np.ndarray:
         """(B,) number of descriptors per image."""
