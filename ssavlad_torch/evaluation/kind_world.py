@@ -248,13 +248,38 @@ class WorldRunner:
         largest K), pooled over seeds."""
         rows, base_samples = parts[self.baselines]
         rows = list(rows)
-        cdf = dict(base_samples)
-        ck = self.cfg.report.cdf_k or max(self.cfg.ks)
         for u in self.vision:
-            r, samples = parts[u]
-            rows += r
-            for label, e in samples.items():
-                if f"|K{ck}|" in label:
-                    lab = label.split("|")[0]
-                    cdf[lab] = np.concatenate([cdf.get(lab, np.zeros(0)), e])
-        return rows, cdf
+            rows += parts[u][0]
+        ck = self.cfg.report.cdf_k or max(self.cfg.ks)
+        return rows, cdf_curves(base_samples, [parts[u][1] for u in self.vision], ck)
+
+
+_CDF_SCENARIOS = {"fused": "fused", "vision-only": "vision-only"}
+
+
+def cdf_curves(base: dict[str, np.ndarray], units: list[dict[str, np.ndarray]],
+               K: int) -> dict[str, np.ndarray]:
+    """The CDF figure's curves: the baselines' samples, then each encoder's fused and vision-only
+    samples at codebook size ``K`` pooled over seeds, labelled e.g. ``"SSA-VLAD fused, K=64"``.
+    Unit samples are keyed ``label|scenario|K<K>|seed<s>`` (robustness scenarios are left out);
+    a part written before the scenario was in the key (``label|K<K>|seed<s>``) gives ``label, K=..``.
+
+    >>> e = np.array([0.1, 0.2])
+    >>> sorted(cdf_curves({"WSN-only": e}, [{"VLAD|fused|K8|seed0": e, "VLAD|vision-only|K8|seed0": e,
+    ...                                       "VLAD|outliers|K8|seed0": e, "VLAD|fused|K4|seed0": e}], 8))
+    ['VLAD fused, K=8', 'VLAD vision-only, K=8', 'WSN-only']
+    """
+    cdf = dict(base)
+    for samples in units:
+        for key, e in samples.items():
+            f = key.split("|")
+            if f"K{K}" not in f[1:]:
+                continue
+            if len(f) == 4:
+                if f[1] not in _CDF_SCENARIOS:
+                    continue
+                label = f"{f[0]} {_CDF_SCENARIOS[f[1]]}, K={K}"
+            else:
+                label = f"{f[0]}, K={K}"
+            cdf[label] = np.concatenate([cdf.get(label, np.zeros(0)), e])
+    return cdf

@@ -16,7 +16,7 @@ import numpy as np
 
 from .._io import atomic_write_text
 
-__all__ = ["Row", "COLUMNS", "write_rows", "read_rows", "select", "seed_stats"]
+__all__ = ["Row", "COLUMNS", "ROW_COLUMNS", "metric_unit", "write_rows", "read_rows", "select", "seed_stats"]
 
 
 @dataclass(frozen=True)
@@ -44,7 +44,37 @@ class Row:
     value: float
 
 
-COLUMNS = [f.name for f in fields(Row)]
+ROW_COLUMNS = [f.name for f in fields(Row)]
+"""The columns of a :class:`Row`, and of a ``results.csv`` written before the ``unit`` column."""
+COLUMNS = ROW_COLUMNS + ["unit"]
+"""The columns of ``results.csv``: a row's fields, then the unit of its value (:func:`metric_unit`)."""
+
+
+def metric_unit(metric: str) -> str:
+    """The unit of a metric's value, from its name: ``m`` (position and feature errors: ``pos_*``,
+    ``feat_*``, ``wsn_*``, ``fix_*``), ``rad`` (heading: ``head_*``, ``heading_*``), ``fraction``
+    (``recall@*``, ``*_rate``, ``*_frac``), ``count`` (``*_n``, ``n_*``, ``*_count``), ``s``
+    (``*_s``, ``*_seconds``), ``frames`` (``frame_err_*``, Corridor's frame error), ``ratio``
+    (``*_factor``); ``""`` for a name none of these rules covers.
+
+    >>> [metric_unit(m) for m in ("pos_mean", "head_rmse", "recall@1_2m", "pos_n", "filter_s")]
+    ['m', 'rad', 'fraction', 'count', 's']
+    """
+    if metric.startswith("recall@") or metric.endswith(("_rate", "_frac", "_fraction")):
+        return "fraction"
+    if metric.endswith(("_n", "_count")) or metric.startswith("n_"):
+        return "count"
+    if metric.endswith(("_s", "_seconds")):
+        return "s"
+    if metric.startswith("frame_err_"):
+        return "frames"
+    if metric.endswith("_factor"):
+        return "ratio"
+    if metric.startswith(("head_", "heading_")):
+        return "rad"
+    if metric.startswith(("pos_", "feat_", "wsn_", "fix_")):
+        return "m"
+    return ""
 
 
 def _fmt(v: object) -> str:
@@ -58,21 +88,23 @@ def write_rows(path: str | os.PathLike, rows: Iterable[Row]) -> None:
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(COLUMNS)
     for r in rows:
-        w.writerow([_fmt(getattr(r, c)) for c in COLUMNS])
+        w.writerow([_fmt(getattr(r, c)) for c in ROW_COLUMNS] + [metric_unit(r.metric)])
     atomic_write_text(path, buf.getvalue())
 
 
 def read_rows(path: str | os.PathLike) -> list[Row]:
+    """The rows of a ``results.csv``, with the ``unit`` column (:data:`COLUMNS`) or from before it
+    (:data:`ROW_COLUMNS`); the unit is derived from the metric, so it is not read back."""
     p = Path(path)
     with open(p, newline="", encoding="utf-8") as f:
         rd = csv.reader(f)
         header = next(rd, None)
-        if header != COLUMNS:
+        if header not in (COLUMNS, ROW_COLUMNS):
             raise ValueError(f"{p}: line 1: expected columns {COLUMNS}, got {header}")
         out = []
         for i, rec in enumerate(rd, start=2):
-            if len(rec) != len(COLUMNS):
-                raise ValueError(f"{p}: line {i}: expected {len(COLUMNS)} fields, got {len(rec)}")
+            if len(rec) != len(header):
+                raise ValueError(f"{p}: line {i}: expected {len(header)} fields, got {len(rec)}")
             try:
                 out.append(Row(rec[0], rec[1], rec[2], int(rec[3]), int(rec[4]),
                                float(rec[5]) if rec[5] else math.nan, int(rec[6]), rec[7],
