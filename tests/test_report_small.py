@@ -70,3 +70,13 @@ def test_cdf_curves_name_the_scenario_and_K() -> None:
     cdf = cdf_curves({"odometry-only": e}, units, 64)
     assert sorted(cdf) == ["SSA-VLAD fused, K=64", "SSA-VLAD vision-only, K=64", "odometry-only"]
     assert cdf["SSA-VLAD fused, K=64"].size == 4  # pooled over the two seeds
+
+
+def test_report_stage_shows_progress_when_asked(tmp_path: Path, capsys) -> None:
+    kw = dict(kinds={"corridor": "corridor"}, methods=["VLAD", "SSA-VLAD"], table_k=16, table_sigma=0.25,
+              cdf_samples={})
+    report.write_report(_retrieval_rows(), tmp_path, progress=True, **kw)
+    err = capsys.readouterr().err
+    assert "report: 1file" in err.replace(" ", "").replace(":", ": "), err  # a bar that counted a file
+    report.write_report(_retrieval_rows(), tmp_path, progress=False, **kw)
+    assert capsys.readouterr().err == ""

@@ -265,11 +265,11 @@ def test_results_csv_stats_match_the_saved_errors(tiny_sweep) -> None:
         labels = json.loads((sdir / "index.json").read_text())
         for i, label in enumerate(labels):
             e = np.load(sdir / f"{i}.npy").astype(np.float64)
-            if "|" in label:  # "<variant label>|K<K>|seed<seed>": the fused run at full dimension
-                vlabel, k, sd = label.split("|")
+            if "|" in label:  # "<variant label>|<scenario>|K<K>|seed<seed>": fused / vision-only, full dim
+                vlabel, scenario, k, sd = label.split("|")
                 K, seed = int(k[1:]), int(sd[4:])
                 sigma = float(vlabel.split("sigma ")[1].rstrip("x)")) if "sigma" in vlabel else None
-                key = (vlabel.split(" ")[0], "fused", K, K * 128, sigma, seed)
+                key = (vlabel.split(" ")[0], scenario, K, K * 128, sigma, seed)
             else:  # a baseline: the same numbers for every seed
                 key = (label, "-", 0, 0, None, 0)
             for metric, ref in (("pos_mean", e.mean()), ("pos_std", e.std(ddof=1)), ("pos_max", e.max()),
@@ -324,3 +324,32 @@ def test_results_csv_round_trip_and_errors(tmp_path: Path) -> None:
     (tmp_path / "bad.csv").write_text(",".join(COLUMNS) + "\nd,VLAD,fused,eight,1024,,0,pos_mean,0.1\n")
     with pytest.raises(ValueError, match="bad.csv: line 2"):
         read_rows(tmp_path / "bad.csv")
+
+
+def test_an_interrupt_keeps_the_finished_filter_units(tiny_sweep, monkeypatch) -> None:
+    """With one unit per filter batch, a run interrupted in its second filter batch keeps the
+    baselines and the first unit on disk, and the re-run resumes them (issue 12)."""
+    import ssavlad_torch.evaluation.kind_world as kw
+
+    root, _, cfg = tiny_sweep
+    p = root / "one_per_batch.yaml"  # beside the fixture's: the same cached world and features
+    p.write_text(yaml.safe_dump(dict(cfg, ks=[8], filter=dict(cfg["filter"], max_batch=1))))
+    out = root / "interrupted"
+    real, calls = kw.filter_units, []
+
+    def interrupt_second(*a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # as a Ctrl-C during the second batched filter run
+        return real(*a, **k)
+
+    monkeypatch.setattr(kw, "filter_units", interrupt_second)
+    with pytest.raises(KeyboardInterrupt):
+        cli_main(["eval", "--config", str(p), "--out", str(out), "--no-progress"])
+    assert not (out / ".lock").exists(), "the lock is released on an interrupt"
+    kept = sorted(q.name.split("_")[0] for q in (out / "parts" / "tiny").glob("*.csv"))
+    assert kept == ["K8", "baselines"], kept
+    monkeypatch.setattr(kw, "filter_units", real)
+    assert cli_main(["eval", "--config", str(p), "--out", str(out), "--no-progress"]) == 0
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["units"] == {"done": 1, "resumed": 2}

@@ -42,6 +42,14 @@ Gating
     rejected, as is one whose ``S`` fails its Cholesky factorisation: that trajectory keeps its
     ``x`` and ``P`` bit for bit. :class:`UpdateDiagnostics` reports NIS, likelihood and acceptance.
 
+Validation
+    Every call checks its numbers first (vectorised, one host sync each): ``x0`` finite, ``P0`` and
+    ``R`` symmetric positive definite, ``Q`` / ``Q_add`` positive semi-definite; an inf measurement
+    or a NaN/inf odometry input of a trajectory the call uses is a ``ValueError`` naming the
+    trajectory, component and step (``predict_count`` / ``update_count``). ``validate=False`` skips
+    the checks in a loop whose inputs are already known good (cost: ``eval/bench_ekf.py
+    --validation-cost``, docs/benchmarks.md).
+
 Per-event model input
     ``model.h(x, aux)`` and ``model.jacobian(x, aux)`` take one per-event argument. For a landmark
     model (``model.uses_landmark``) it is the ``landmark`` index (B,) given to ``update``: checked

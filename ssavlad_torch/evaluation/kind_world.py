@@ -218,7 +218,8 @@ class WorldRunner:
                       leave=False):
             stage[u] = vision_unit(self.ctx, self.cfg, self.spec.name, u.K, u.seed, self.cache, self.timer)
         need_base = self.baselines in pending
-        for group in self._groups(stage):
+        for group in tqdm(self._groups(stage), desc=f"filter {self.spec.name}", unit="batch",
+                          disable=not self.progress or not stage, leave=False):
             t0 = time.perf_counter()
             filtered, base = filter_units(self.ctx, self.cfg, self.spec.name,
                                           {(u.K, u.seed): stage[u][1] for u in group}, baselines=need_base)

@@ -200,6 +200,6 @@ def filter_units(ctx: Any, cfg: SweepConfig, name: str, units: dict[tuple[int, i
         sig = math.nan if job.sigma is None else job.sigma
         for kk, val in vals.items():
             rows.append(Row(name, job.method, job.scenario, job.K, job.dim, sig, job.seed, kk, val))
-        if job.scenario == "fused" and job.dim == full_dim(job.K, ctx.descriptor_dim):
+        if job.scenario in ("fused", "vision-only") and job.dim == full_dim(job.K, ctx.descriptor_dim):
             samples[f"{job.label}|{job.scenario}|K{job.K}|seed{job.seed}"] = pos[g]
     return out, (_baseline_part(ctx, cfg, name, pos, feat, head) if baselines else None)

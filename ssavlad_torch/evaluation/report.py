@@ -346,6 +346,20 @@ def _table_mrclam(rows: Sequence[Row], dataset: str) -> list[str]:
     return lines
 
 
+class _Written(list):
+    """The files written so far, with a progress bar that advances per file."""
+
+    def __init__(self, progress: bool) -> None:
+        super().__init__()
+        from tqdm.auto import tqdm
+
+        self.bar = tqdm(desc="report", unit="file", disable=not progress, leave=False)
+
+    def append(self, p: Path) -> None:
+        super().append(p)
+        self.bar.update(1)
+
+
 def _intro(filtered_world: bool, mrclam: bool) -> list[str]:
     """table1.md's title and opening paragraph: the EKF's Table 1 text only where a filter ran
     (a world, or MRCLAM); a retrieval-only run (Corridor) says what it holds instead."""
@@ -372,14 +386,15 @@ def write_report(
     table_k: int,
     table_sigma: float,
     cdf_samples: dict[str, dict[str, np.ndarray]],
+    progress: bool = False,
 ) -> list[Path]:
     """Write table1.md, fig1-4.png, sigma curves and CDFs into ``out_dir``; returns the files written.
 
     ``kinds`` maps dataset name -> kind (world / format / corridor / mrclam); ``cdf_samples`` maps
-    dataset -> curve label -> per-step position errors (m).
+    dataset -> curve label -> per-step position errors (m). ``progress``: a bar over the files.
     """
     out = Path(out_dir)
-    written: list[Path] = []
+    written = _Written(progress)
     world = [d for d, k in kinds.items() if k in ("world", "format")]
     md = _intro(bool(world), any(k == "mrclam" for k in kinds.values()))
     for i, d in enumerate(world):
@@ -416,4 +431,5 @@ def write_report(
     p = out / "table1.md"
     atomic_write_text(p, "\n".join(md) + "\n")
     written.append(p)
-    return written
+    written.bar.close()
+    return list(written)

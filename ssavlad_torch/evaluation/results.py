@@ -53,14 +53,14 @@ COLUMNS = ROW_COLUMNS + ["unit"]
 def metric_unit(metric: str) -> str:
     """The unit of a metric's value, from its name: ``m`` (position and feature errors: ``pos_*``,
     ``feat_*``, ``wsn_*``, ``fix_*``), ``rad`` (heading: ``head_*``, ``heading_*``), ``fraction``
-    (``recall@*``, ``*_rate``, ``*_frac``), ``count`` (``*_n``, ``n_*``, ``*_count``), ``s``
+    (``recall@*``, ``*_rate``, ``*_frac``, ``*_accepted``), ``count`` (``*_n``, ``n_*``, ``*_count``), ``s``
     (``*_s``, ``*_seconds``), ``frames`` (``frame_err_*``, Corridor's frame error), ``ratio``
     (``*_factor``); ``""`` for a name none of these rules covers.
 
     >>> [metric_unit(m) for m in ("pos_mean", "head_rmse", "recall@1_2m", "pos_n", "filter_s")]
     ['m', 'rad', 'fraction', 'count', 's']
     """
-    if metric.startswith("recall@") or metric.endswith(("_rate", "_frac", "_fraction")):
+    if metric.startswith("recall@") or metric.endswith(("_rate", "_frac", "_fraction", "_accepted")):
         return "fraction"
     if metric.endswith(("_n", "_count")) or metric.startswith("n_"):
         return "count"

@@ -117,7 +117,8 @@ def _run(cfg: SweepConfig, out: Path, progress: bool, force: bool, t_start: floa
     table_k = cfg.report.table_k or max(cfg.ks)
     table_sigma = cfg.report.table_sigma if cfg.report.table_sigma is not None else cfg.sigma_scales[0]
     files = write_report(all_rows, out, kinds=kinds, methods=cfg.methods, table_k=table_k,
-                         table_sigma=table_sigma, cdf_samples={k: v for k, v in cdf.items() if v})
+                         table_sigma=table_sigma, cdf_samples={k: v for k, v in cdf.items() if v},
+                         progress=progress)
     timer.add("report", t0)
     manifest = {
         "config": cfg.to_dict(), "seeds": cfg.seeds, "versions": _versions(), "git_revision": _git_revision(),
