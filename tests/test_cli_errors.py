@@ -34,6 +34,14 @@ def test_every_help_option_has_text_and_its_default(name: str) -> None:
             f"{name} {flag}: help does not say its default: {a.help!r}"
 
 
+def test_top_level_options_say_their_default() -> None:
+    from ssavlad_torch.cli import build_parser
+
+    for a in build_parser()._actions:
+        if a.option_strings and not isinstance(a, (argparse._HelpAction, argparse._SubParsersAction)):
+            assert a.help and "default" in a.help, a.option_strings
+
+
 def test_mrclam_has_no_progress_like_the_others() -> None:
     for name in ("mrclam", "eval", "train-codebook", "fit-pca", "make-world"):
         assert subcommand_parser(name).parse_args(

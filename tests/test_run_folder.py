@@ -77,8 +77,11 @@ def test_temporaries_of_a_killed_run_are_cleaned(tmp_path: Path) -> None:
     for p in left:
         p.write_text("half")
     (out / "keep.tmp").write_text("not ours")  # not the atomic writers' pattern
+    world_tmp = out / "cache" / "worlds" / ".world_small.tmp-ab12cd"  # a killed make-world
+    world_tmp.mkdir(parents=True)
+    (world_tmp / "frame.png").write_bytes(b"x")
     with guarded_run_folder(out, "abc"):
-        assert not any(p.exists() for p in left)
+        assert not any(p.exists() for p in left) and not world_tmp.exists()
     assert (out / "keep.tmp").exists()
 
 

@@ -79,7 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="ssavlad",
         description="Indoor robot localization: SSA-VLAD retrieval + WSN centroid + batched EKF.",
     )
-    p.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv: debug)")
+    p.add_argument("-v", "--verbose", action="count", default=0,
+                   help="more logging, and a traceback with an error (-vv: debug; default: off)")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     for name, (_, help_) in COMMANDS.items():
         sub.add_parser(name, help=help_, add_help=False)

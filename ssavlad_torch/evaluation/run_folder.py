@@ -9,7 +9,9 @@
   interrupted run is covered too). A different config into the same folder is refused unless
   ``force`` (which also recomputes every unit).
 - **Temporaries.** The atomic writers' temporary files (``.NAME.*.tmp``, :mod:`ssavlad_torch._io`)
-  left anywhere under the folder by a killed run are removed when the lock is taken.
+  and the world generator's temporary folders (``.NAME.tmp-*``, ``.NAME.old-*``) left anywhere
+  under the folder (its default ``cache/`` included) by a killed run are removed when the lock is
+  taken. A ``cache_dir`` outside the folder is not touched: other runs may be using it.
 - **Stale outputs.** After the run, :func:`remove_stale_outputs` deletes the outputs an earlier run
   listed in its manifest that this run did not write (e.g. figures of a dataset no longer in the
   config), and logs any other file it did not write (left alone: it may be the user's).
@@ -21,6 +23,7 @@ import contextlib
 import json
 import logging
 import os
+import shutil
 import socket
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -81,12 +84,19 @@ def _take_lock(out: Path) -> Path:
 
 
 def _clean_temporaries(out: Path) -> int:
-    """Remove the atomic writers' leftovers (``.NAME.*.tmp``) under ``out``; returns how many."""
+    """Remove what a killed run left under ``out``: the atomic writers' files (``.NAME.*.tmp``)
+    and the world generator's folders (``.NAME.tmp-*``, ``.NAME.old-*``, :mod:`ssavlad_torch.sim`);
+    returns how many."""
     n = 0
     for p in out.rglob(".*.tmp"):
         if p.is_file():
             p.unlink(missing_ok=True)
             n += 1
+    for pattern in (".*.tmp-*", ".*.old-*"):
+        for p in list(out.rglob(pattern)):
+            if p.is_dir():
+                shutil.rmtree(p, ignore_errors=True)
+                n += 1
     if n:
         log.warning("%s: removed %d temporary file(s) left by an interrupted run", out, n)
     return n
