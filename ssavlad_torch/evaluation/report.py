@@ -294,7 +294,8 @@ def _plot_cdf(samples: dict[str, np.ndarray], dataset: str, path: Path) -> None:
     for label, e in samples.items():
         e = np.sort(e[np.isfinite(e) & (e > 0)])
         if e.size:
-            ax.plot(100 * e, np.arange(1, e.size + 1) / e.size, label=label)
+            ls = "--" if "vision-only" in label else "-" if "K=" in label else ":"  # baselines dotted
+            ax.plot(100 * e, np.arange(1, e.size + 1) / e.size, ls=ls, label=label)
             lo = min(lo, 100 * float(e[0]))
     ax.set_xlabel("position error (cm)")
     ax.set_ylabel("fraction of time steps")
