@@ -354,7 +354,7 @@ class _Written(list):
         super().__init__()
         from tqdm.auto import tqdm
 
-        self.bar = tqdm(desc="report", unit="file", disable=not progress, leave=False)
+        self.bar = tqdm(desc="report", unit="file", disable=not progress, leave=False, mininterval=0)
 
     def append(self, p: Path) -> None:
         super().append(p)
