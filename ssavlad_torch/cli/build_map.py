@@ -16,7 +16,7 @@ FLAGS = {"k": "codebook.k", "method": "encoder.method"}
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("images", help="folder of the map images")
     p.add_argument("poses", help="CSV 'image, x, y[, theta]' with each map image's pose (docs/datasets.md)")
-    p.add_argument("--out", required=True, help="the map file to write (.pt)")
+    p.add_argument("--out", required=True, help="the map file to write (.pt) (required)")
     add_config_arguments(p, what="sections 'sift', 'codebook', 'encoder' (docs/config.md)")
     p.add_argument("-k", type=int, help="codebook size K (default: codebook.k = 64)")
     p.add_argument("--method", choices=["VLAD", "RNN-VLAD", "SSA-VLAD"],

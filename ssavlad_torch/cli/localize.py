@@ -16,7 +16,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("map", help="a map file from 'ssavlad build-map'")
     p.add_argument("images", help="folder of the query images")
     p.add_argument("--out", required=True,
-                   help="output folder (trajectory.tum/.kitti, fixes.csv, localization.png)")
+                   help="output folder: trajectory.tum/.kitti, fixes.csv, localization.png (required)")
     p.add_argument("--frames", help="CSV 'image, t[, x, y, theta]': image times and optional ground truth "
                                     "(default: every image, t = its index)")
     p.add_argument("--odometry", help="CSV 't, v, omega' (enables the EKF; needs --frames; default: none)")
