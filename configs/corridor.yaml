@@ -1,7 +1,13 @@
 # Real indoor images (Corridor, Milford 2013, via VPR-Bench): retrieval recall@1/@5 and the frame error
 # of the top match, per method x K x sigma x seed. No poses, so no filter rows.
 #   ssavlad eval --config configs/corridor.yaml --out runs/corridor
-# The visual vocabulary is unsupervised (no labels), trained on the descriptors of both traversals.
+# Map-only protocol: the visual vocabulary (and any PCA) is trained on the reference (db) images only,
+# never on the queries. The transductive variant (codebook on db + query, which no user can do) is an
+# explicit option, not the headline:
+#   ssavlad eval --config configs/corridor.yaml --out runs/corridor_trans \
+#       --set 'codebook.train_on=[db, query]' --set codebook.transductive=true
+# Features: dense multi-scale RootSIFT (patch sizes 8/12/16 px, step half the size), the setting of the
+# issue that asked for it, fixed before any query was looked at (docs/results.md, "Corridor").
 name: corridor
 datasets:
   - {name: corridor, kind: corridor, path: ../../shared/data/corridor}
@@ -9,6 +15,7 @@ methods: [VLAD, RNN-VLAD, SSA-VLAD]
 ks: [16, 32, 64, 128]
 sigma_scales: [0.1, 0.15, 0.25, 0.5, 1.0]
 seeds: [0, 1, 2]
-sift: {}                      # OpenCV SIFT defaults, native 160x120 images
-codebook: {train_on: [db, query]}
+sift: {detector: dense, dense_sizes: [8, 12, 16], dense_step: 0.5, root_sift: true}
+encoder: {intra: true}
+codebook: {train_on: [db], backend: faiss}
 report: {table_sigma: 0.25}

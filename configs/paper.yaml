@@ -6,7 +6,7 @@
 name: paper
 datasets:
   - {name: world_paper, kind: world, config: world_paper.yaml}
-  - {name: corridor, kind: corridor, path: ../../shared/data/corridor, train_on: [db, query]}
+  - {name: corridor, kind: corridor, path: ../../shared/data/corridor, train_on: [db]}
   - {name: Dataset6, kind: mrclam, path: ../../shared/data/mrclam/Dataset6}
 methods: [VLAD, RNN-VLAD, SSA-VLAD]
 ks: [16, 32, 64, 128, 256]

@@ -155,3 +155,55 @@ def test_pad_descriptors_places_rows_and_checks_dims() -> None:
     assert torch.all(x[0, 2:] == 0) and torch.all(x[1] == 0) and torch.all(x[2] == 9)
     with pytest.raises(ValueError, match="dimensions differ"):
         pad_descriptors([np.zeros((1, 3)), np.zeros((1, 4))])
+
+
+# ---------------------------------------------------------------- dense multi-scale SIFT
+
+
+def test_dense_sift_equals_per_keypoint_opencv_reference(corridor_dir: Path) -> None:
+    """Every dense descriptor equals ``cv2.SIFT.compute`` of that one grid keypoint alone, and the
+    grid is where the docs say (centres s/2 from the border, step round(step * s))."""
+    from ssavlad_torch.features.dense import grid_keypoints
+
+    img = read_image(sorted((corridor_dir / "ref").glob("*.jpg"))[7])
+    gray = to_gray_uint8(img, color_order="bgr")
+    cfg = SIFTConfig(detector="dense", dense_sizes=(8, 12, 16), dense_step=0.5)
+    des, kp = extract_sift(img, cfg, color_order="bgr", return_keypoints=True)
+    h, w = gray.shape
+    n = sum(len(np.arange(s / 2, w - s / 2 + 1e-9, s // 2))
+            * len(np.arange(s / 2, h - s / 2 + 1e-9, s // 2)) for s in (8, 12, 16))
+    assert des.shape == (n, 128) and np.array_equal(kp[:, :3], grid_keypoints(h, w, (8, 12, 16), 0.5))
+    sift = cv2.SIFT_create()
+    rng = np.random.default_rng(0)
+    for j in [0, n - 1, *rng.choice(n, 40, replace=False)]:
+        _, ref = sift.compute(gray, [cv2.KeyPoint(float(kp[j, 0]), float(kp[j, 1]), float(kp[j, 2]), 0.0)])
+        np.testing.assert_array_equal(des[j], ref[0])
+    root = extract_sift(img, dataclasses_replace(cfg, root_sift=True), color_order="bgr")
+    np.testing.assert_allclose(root, np.sqrt(des / des.sum(1, keepdims=True)), rtol=1e-6, atol=1e-7)
+    capped = extract_sift(img, dataclasses_replace(cfg, max_keypoints=100), color_order="bgr")
+    assert capped.shape == (100, 128)
+    assert np.array_equal(capped[0], des[0]) and np.array_equal(capped[-1], des[-1])
+
+
+def test_dense_sift_small_image_config_errors_and_cache_key() -> None:
+    cfg = SIFTConfig(detector="dense", dense_sizes=[8, 16])
+    assert cfg.dense_sizes == (8, 16) and cfg.feature_type == "dense-sift"
+    assert extract_sift(np.zeros((6, 6), np.uint8), cfg).shape == (0, 128)   # smaller than a patch
+    flat = extract_sift(np.zeros((32, 32), np.uint8), cfg)                    # no texture: still described
+    assert flat.shape[0] > 0 and np.isfinite(flat).all()
+    with pytest.raises(ValueError, match="detector"):
+        SIFTConfig(detector="grid")
+    with pytest.raises(ValueError, match=r"dense_sizes: expected positive ints"):
+        SIFTConfig(detector="dense", dense_sizes=(8, 0))
+    with pytest.raises(ValueError, match=r"dense_step"):
+        SIFTConfig(dense_step=0)
+    # DoG keys are unchanged by the dense fields; the dense keys carry the grid
+    assert "detector" not in SIFTConfig().as_dict()
+    assert cfg.as_dict()["dense_sizes"] == [8, 16] and "contrast_threshold" not in cfg.as_dict()
+    assert cfg.as_dict() != SIFTConfig(detector="dense", dense_step=0.25).as_dict()
+
+
+def dataclasses_replace(cfg: SIFTConfig, **kw) -> SIFTConfig:
+    import dataclasses
+
+    return dataclasses.replace(cfg, **kw)

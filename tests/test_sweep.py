@@ -144,7 +144,8 @@ def test_changed_config_does_not_reuse_stale_parts(tiny_sweep, tmp_path: Path) -
 
 def test_corridor_sweep_rows(corridor_dir: Path, tmp_path: Path) -> None:
     cfg = {"name": "c", "datasets": [{"name": "corridor", "kind": "corridor", "path": str(corridor_dir)}],
-           "ks": [16], "sigma_scales": [0.25], "seeds": [0], "codebook": {"train_on": ["db", "query"]},
+           "ks": [16], "sigma_scales": [0.25], "seeds": [0],
+           "codebook": {"train_on": ["db", "query"], "transductive": True},
            "cache_dir": str(tmp_path / "cache")}
     p = tmp_path / "c.yaml"
     p.write_text(yaml.safe_dump(cfg))
@@ -316,3 +317,54 @@ def test_results_csv_round_trip_and_errors(tmp_path: Path) -> None:
     (tmp_path / "bad.csv").write_text(",".join(COLUMNS) + "\nd,VLAD,fused,eight,1024,,0,pos_mean,0.1\n")
     with pytest.raises(ValueError, match="bad.csv: line 2"):
         read_rows(tmp_path / "bad.csv")
+
+
+def _small_corridor(src: Path, dst: Path, n: int = 8) -> Path:
+    for sub in ("ref", "query"):
+        (dst / sub).mkdir(parents=True)
+        for p in sorted((src / sub).iterdir())[:n]:
+            (dst / sub / p.name).symlink_to(p)
+    gt = np.empty((n, 2), dtype=object)
+    for i in range(n):
+        gt[i] = [i, [j for j in (i - 1, i, i + 1) if 0 <= j < n]]
+    np.save(dst / "ground_truth_new.npy", gt, allow_pickle=True)
+    return dst
+
+
+def test_map_only_protocol_never_trains_on_queries(corridor_dir: Path, tmp_path: Path, monkeypatch,
+                                                   capsys) -> None:
+    """The codebook's training descriptors are exactly the map's; the queries' reach it only with
+    ``codebook.transductive`` (which shows this test can see a leak), and asking for them without
+    it is a one-line config error naming the key."""
+    import ssavlad_torch.evaluation.vision as vision
+    from ssavlad_torch.features import extract_folder
+
+    root = _small_corridor(corridor_dir, tmp_path / "c")
+    seen: list[np.ndarray] = []
+    real = vision.train_codebook
+    monkeypatch.setattr(vision, "train_codebook",
+                        lambda x, *a, **kw: (seen.append(x.copy()), real(x, *a, **kw))[1])
+    db = {r.tobytes() for r in extract_folder(root / "ref", num_workers=0, progress=False).stack()}
+    qu = {r.tobytes() for r in extract_folder(root / "query", num_workers=0, progress=False).stack()}
+    assert db and qu and not db & qu
+
+    def run(extra: dict, out: str) -> int:
+        cfg = {"name": "c", "datasets": [{"name": "corridor", "kind": "corridor", "path": str(root)}],
+               "ks": [4], "methods": ["VLAD"], "seeds": [0], "cache_dir": str(tmp_path / out / "cache"),
+               **extra}
+        p = tmp_path / f"{out}.yaml"
+        p.write_text(yaml.safe_dump(cfg))
+        return cli_main(["eval", "--config", str(p), "--out", str(tmp_path / out), "--no-progress"])
+
+    assert run({}, "map") == 0                                    # the default: the map (db) only
+    rows = {r.tobytes() for r in seen[-1]}
+    assert rows == db and not rows & qu and len(seen[-1]) == len(db)
+    assert run({"codebook": {"train_on": ["db", "query"], "transductive": True}}, "trans") == 0
+    assert {r.tobytes() for r in seen[-1]} == db | qu            # the named option does reach the queries
+    capsys.readouterr()
+    assert run({"codebook": {"train_on": ["db", "query"]}}, "leak") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "codebook.train_on" in err[0] and "transductive" in err[0], err
+    assert run({"datasets": [{"name": "corridor", "kind": "corridor", "path": str(root),
+                              "train_on": ["query"]}]}, "leak2") == 2
+    assert "datasets.0.train_on" in capsys.readouterr().err

@@ -19,10 +19,24 @@ from ..retrieval import KeyframeDatabase, correct_by_frames, recall_at_k
 from .kind_world_vision import full_dim, variants
 from .parts import Part, Unit
 from .results import Row
-from .sweep_config import DatasetSpec, SweepConfig
+from .sweep_config import QUERY_TRAVERSAL, DatasetSpec, SweepConfig
 from .vision import cached_codebook, encode_variants, load_features, variant_encoders
 
-__all__ = ["CorridorRunner"]
+__all__ = ["CorridorRunner", "map_traversals"]
+
+
+def map_traversals(spec: DatasetSpec, cfg: SweepConfig, present: set[str]) -> list[str]:
+    """The traversals that train the codebook (and any PCA): the dataset's ``train_on``, else
+    ``codebook.train_on``, else (the default ``[train]``, absent from Corridor) the map ``[db]``.
+    ``query`` only when ``codebook.transductive`` is set (checked again here, not only in the
+    config, so no path around it trains on the test queries)."""
+    train_on = list(spec.train_on or cfg.codebook.train_on)
+    if not spec.train_on and train_on == ["train"] and "train" not in present:
+        train_on = ["db"]
+    if QUERY_TRAVERSAL in train_on and not cfg.codebook.transductive:
+        raise ValueError(f"{spec.name}: train_on {train_on} holds the queries; map-only unless "
+                         f"codebook.transductive is true")
+    return train_on
 
 
 class CorridorRunner:
@@ -35,7 +49,7 @@ class CorridorRunner:
         t0 = time.perf_counter()
         self.sets = load_features(ds, cfg.sift, cache_dir=cache, workers=cfg.workers, progress=progress)
         timer.add("features (SIFT)", t0)
-        self.train_on = spec.train_on or cfg.codebook.train_on
+        self.train_on = map_traversals(spec, cfg, {t for s in self.sets.values() for t in s.frames.traversal})
         train = [d for s in self.sets.values() for d, tr in zip(s.features.descriptors, s.frames.traversal)
                  if tr in self.train_on]
         if not train:

@@ -64,12 +64,19 @@ class DatasetSpec:
             raise ValueError(f"{self.name}: kind {self.kind!r} needs 'path'")
 
 
+QUERY_TRAVERSAL = "query"
+
+
 @dataclass
 class CodebookSpec:
     """k-means settings. ``train_on``: the traversals whose descriptors train the vocabulary
-    (unsupervised: no labels are used)."""
+    (unsupervised: no labels are used); a Corridor dataset uses ``[db]`` (its map) while this is left
+    at its default. The protocol is map-only: a traversal named ``query`` may be in ``train_on``
+    (codebook and PCA fitted on the test queries, which no user can do) only with
+    ``transductive: true``, and such rows are never the headline."""
 
     train_on: list[str] = field(default_factory=lambda: ["train"])
+    transductive: bool = False
     backend: Literal["torch", "faiss"] = "torch"
     n_iter: int = 50
     tol: float = 1e-4
@@ -261,6 +268,12 @@ class SweepConfig:
             raise ValueError(f"ks: expected positive codebook sizes, got {self.ks}")
         if any(s <= 0 for s in self.sigma_scales):
             raise ValueError(f"sigma_scales: expected positive sigma scales, got {self.sigma_scales}")
+        for i, d in enumerate(self.datasets):
+            key = f"datasets.{i}.train_on" if d.train_on else "codebook.train_on"
+            if QUERY_TRAVERSAL in (d.train_on or self.codebook.train_on) and not self.codebook.transductive:
+                raise ValueError(f"{key}: {d.name!r} would train the codebook/PCA on its '{QUERY_TRAVERSAL}' "
+                                 f"traversal; the protocol is map-only (set codebook.transductive: true to "
+                                 f"allow it, never as the headline)")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from .._checks import check_choice
+from .dense import dense_sift
 
 __all__ = ["SIFT_DIM", "ImageReadError", "SIFTConfig", "read_image", "to_gray_uint8", "extract_sift"]
 
@@ -54,7 +55,12 @@ class SIFTConfig:
         resize: ``None`` keeps the image size; an ``int`` resizes so the longer side has that many
             pixels (aspect kept); a ``(width, height)`` pair resizes to exactly that size.
         contrast_threshold, edge_threshold, sigma, n_octave_layers: OpenCV SIFT parameters
-            (OpenCV's defaults).
+            (OpenCV's defaults; DoG only).
+        detector: ``"dog"`` (OpenCV's DoG keypoints) or ``"dense"`` (a grid at several patch sizes,
+            :mod:`~ssavlad_torch.features.dense`); with ``"dense"``, ``max_keypoints`` keeps that
+            many evenly spaced grid points.
+        dense_sizes: patch sizes in pixels of the dense grid (dense only).
+        dense_step: grid step as a fraction of each patch size (dense only).
     """
 
     max_keypoints: int = 0
@@ -64,8 +70,18 @@ class SIFTConfig:
     edge_threshold: float = 10.0
     sigma: float = 1.6
     n_octave_layers: int = 3
+    detector: Literal["dog", "dense"] = "dog"
+    dense_sizes: tuple[int, ...] = (8, 12, 16)
+    dense_step: float = 0.5
 
     def __post_init__(self) -> None:
+        check_choice(self.detector, "detector", ("dog", "dense"))
+        if isinstance(self.dense_sizes, list):
+            object.__setattr__(self, "dense_sizes", tuple(self.dense_sizes))
+        if not self.dense_sizes or not all(isinstance(v, int) and v > 0 for v in self.dense_sizes):
+            raise ValueError(f"dense_sizes: expected positive ints, got {self.dense_sizes!r}")
+        if not 0 < self.dense_step <= 4:
+            raise ValueError(f"dense_step: expected a fraction of the size in (0, 4], got {self.dense_step}")
         if self.max_keypoints < 0:
             raise ValueError(f"max_keypoints: expected >= 0, got {self.max_keypoints}")
         r = self.resize
@@ -80,13 +96,22 @@ class SIFTConfig:
 
     @property
     def feature_type(self) -> str:
-        """``"rootsift"`` or ``"sift"``, stored with codebooks trained on these features."""
-        return "rootsift" if self.root_sift else "sift"
+        """``"rootsift"`` or ``"sift"`` (``"dense-"`` before it for the dense grid), stored with
+        codebooks trained on these features."""
+        t = "rootsift" if self.root_sift else "sift"
+        return f"dense-{t}" if self.detector == "dense" else t
 
     def as_dict(self) -> dict[str, Any]:
         """The fields as plain YAML/JSON values (``resize`` as a list), for cache keys and metadata."""
         d = dataclasses.asdict(self)
         d["resize"] = list(self.resize) if isinstance(self.resize, tuple) else self.resize
+        if self.detector == "dog":  # DoG keys stay what they were before the dense option existed
+            for k in ("detector", "dense_sizes", "dense_step"):
+                del d[k]
+        else:
+            d["dense_sizes"] = list(self.dense_sizes)
+            for k in ("contrast_threshold", "edge_threshold", "sigma", "n_octave_layers"):
+                del d[k]
         return d
 
 
@@ -183,6 +208,11 @@ def _resize(gray: np.ndarray, resize: int | tuple[int, int] | None) -> np.ndarra
     return cv2.resize(gray, size, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
 
 
+def _root(des: np.ndarray) -> np.ndarray:
+    """RootSIFT of (N, 128) descriptors: L1-normalise, then the element-wise square root."""
+    return np.sqrt(des / np.maximum(des.sum(axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+
 def extract_sift(
     image: str | os.PathLike | np.ndarray,
     config: SIFTConfig | None = None,
@@ -210,6 +240,11 @@ def extract_sift(
     else:
         arr, order = image, color_order or "rgb"
     gray = _resize(to_gray_uint8(arr, color_order=order), config.resize)
+    if config.detector == "dense":
+        des, kp = dense_sift(gray, config.dense_sizes, config.dense_step, config.max_keypoints)
+        if config.root_sift:
+            des = _root(des)
+        return (des, kp) if return_keypoints else des
     kps, des = _sift(config).detectAndCompute(gray, None)
     if des is None or len(kps) == 0:  # OpenCV gives None, not an empty array, without keypoints
         des = np.zeros((0, SIFT_DIM), np.float32)
@@ -222,5 +257,5 @@ def extract_sift(
             order_ = order_[: config.max_keypoints]
         des, kp = np.ascontiguousarray(des[order_], np.float32), kp[order_]
         if config.root_sift:
-            des = np.sqrt(des / np.maximum(des.sum(axis=1, keepdims=True), 1e-12)).astype(np.float32)
+            des = _root(des)
     return (des, kp) if return_keypoints else des
