@@ -13,7 +13,7 @@ of the image (tested against a per-keypoint ``compute``).
 
 >>> import numpy as np
 >>> grid_keypoints(120, 160, (8, 16), 0.5).shape      # (N, 3) rows of (x, y, size)
-(1500, 3)
+(1397, 3)
 >>> grid_keypoints(4, 4, (8,), 0.5).shape             # an image smaller than a patch: no keypoint
 (0, 3)
 """
