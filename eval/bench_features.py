@@ -1,0 +1,99 @@
+"""Dense multi-scale SIFT: OpenCV ``compute`` at grid keypoints vs batched torch (kornia), side by side.
+
+    python eval/bench_features.py [--device cpu|cuda] [--sizes 8 12 16] [--step 0.5] [--batch 64]
+                                  [--seeds 0 1 2] [--k 64] [--no-recall]
+
+On the Corridor images (ref + query, 160x120): images/s of each extractor in the same run (OpenCV in
+this process, one image at a time, as the sweep's workers call it; torch in batches of ``--batch``),
+and, unless ``--no-recall``, the hard-VLAD (intra-normalised, K = ``--k``) recall@1 of each on
+Corridor, codebook trained on the reference images only, mean over ``--seeds``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ssavlad_torch.codebook import train_codebook
+from ssavlad_torch.datasets import load_corridor
+from ssavlad_torch.encoders import VLAD
+from ssavlad_torch.features import read_image, to_gray_uint8
+from ssavlad_torch.features.dense import dense_sift
+from ssavlad_torch.features.dense_torch import dense_sift_torch
+from ssavlad_torch.retrieval import KeyframeDatabase, correct_by_frames, recall_at_k
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "corridor"
+
+
+def opencv_all(grays: list[np.ndarray], sizes: list[int], step: float) -> list[np.ndarray]:
+    out = []
+    for g in grays:
+        d, _ = dense_sift(g, sizes, step)
+        out.append(np.sqrt(d / np.maximum(d.sum(1, keepdims=True), 1e-12)))  # RootSIFT
+    return out
+
+
+def torch_all(batch: torch.Tensor, sizes: list[int], step: float, chunk: int, dev: torch.device) -> torch.Tensor:
+    res = [dense_sift_torch(batch[i:i + chunk].to(dev), sizes, step) for i in range(0, len(batch), chunk)]
+    if dev.type == "cuda":
+        torch.cuda.synchronize()
+    return torch.cat([r.cpu() for r in res])
+
+
+def recall(descs: list[np.ndarray], n_ref: int, ds, k: int, seeds: list[int]) -> list[float]:
+    """Hard VLAD (intra) R@1 per seed, codebook on the reference images only (map-only)."""
+    x = torch.from_numpy(np.stack(descs)).float()
+    out = []
+    for sd in seeds:
+        cb = train_codebook(np.concatenate(descs[:n_ref]), k, seed=sd, backend="faiss")
+        v = VLAD(cb, intra=True)(x, torch.ones(x.shape[:2], dtype=torch.bool))
+        _, idx = KeyframeDatabase(v[:n_ref]).search(v[n_ref:], 5)
+        out.append(recall_at_k(correct_by_frames(idx, ds.correspondences, 0), (1,))[1])
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, default=DATA)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--sizes", type=int, nargs="+", default=[8, 12, 16])
+    ap.add_argument("--step", type=float, default=0.5)
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--reps", type=int, default=2)
+    ap.add_argument("--k", type=int, default=64)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--no-recall", action="store_true")
+    args = ap.parse_args()
+    dev = torch.device(args.device)
+    ds = load_corridor(args.data)
+    db, q = ds.robots[0].frames.image, ds.robots[1].frames.image
+    grays = [to_gray_uint8(read_image(p), color_order="bgr") for p in [*db, *q]]
+    batch = torch.from_numpy(np.stack(grays)).float().div(255).unsqueeze(1)
+    print(f"device={dev} torch={torch.__version__} threads={torch.get_num_threads()} images={len(grays)} "
+          f"{grays[0].shape[1]}x{grays[0].shape[0]} sizes={args.sizes} step={args.step}")
+    t_cv, t_th = [], []
+    for _ in range(args.reps):  # interleaved, best of reps: the machine may be shared
+        t = time.perf_counter()
+        d_cv = opencv_all(grays, args.sizes, args.step)
+        t_cv.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        d_th = torch_all(batch, args.sizes, args.step, args.batch, dev)
+        t_th.append(time.perf_counter() - t)
+    ips_cv, ips_th = len(grays) / min(t_cv), len(grays) / min(t_th)
+    print(f"  opencv compute (grid keypoints, per image) {ips_cv:8.1f} img/s  ({d_cv[0].shape[0]} desc/img)")
+    print(f"  torch/kornia (batch {args.batch})            {ips_th:8.1f} img/s  ({d_th.shape[1]} desc/img)  "
+          f"{ips_th / ips_cv:.2f}x opencv")
+    if not args.no_recall:
+        n = len(db)
+        for name, descs in (("opencv", d_cv), ("torch/kornia", list(d_th.numpy()))):
+            r = recall(descs, n, ds, args.k, args.seeds)
+            print(f"  R@1 VLAD K={args.k} map-only, {name:12s}: {np.mean(r):.3f} (seeds {args.seeds}: "
+                  f"{', '.join(f'{v:.3f}' for v in r)})")
+
+
+if __name__ == "__main__":
+    main()
