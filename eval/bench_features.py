@@ -37,7 +37,8 @@ def opencv_all(grays: list[np.ndarray], sizes: list[int], step: float) -> list[n
     return out
 
 
-def torch_all(batch: torch.Tensor, sizes: list[int], step: float, chunk: int, dev: torch.device) -> torch.Tensor:
+def torch_all(batch: torch.Tensor, sizes: list[int], step: float, chunk: int,
+              dev: torch.device) -> torch.Tensor:
     res = [dense_sift_torch(batch[i:i + chunk].to(dev), sizes, step)
            for i in range(0, len(batch), chunk)]
     if dev.type == "cuda":
