@@ -18,4 +18,5 @@ seeds: [0, 1, 2]
 sift: {detector: dense, dense_sizes: [8, 12, 16], dense_step: 0.5, root_sift: true}
 encoder: {intra: true}
 codebook: {train_on: [db], backend: faiss}
+retrieval: {rerank_k: 10, seq_length: 10}   # top-10 verified (MAGSAC); SeqSLAM L = 10 (its published default)
 report: {table_sigma: 0.25}

@@ -12,10 +12,13 @@ from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
+import torch
 
 from .._io import stable_hash
 from ..datasets.types import Dataset
+from ..rerank import RerankConfig, inlier_count, local_features, order_by_inliers
 from ..retrieval import KeyframeDatabase, correct_by_frames, recall_at_k
+from ..sequence import sequence_scores
 from .kind_world_vision import full_dim, variants
 from .parts import Part, Unit
 from .results import Row
@@ -59,6 +62,13 @@ class CorridorRunner:
         self.descriptor_dim = int(self.train.shape[1])
         self.fingerprint = stable_hash(ds.name, [(n, s.features.files_hash()) for n, s in self.sets.items()])
         self.calibration: dict = {}
+        self._local: dict[str, list] = {}       # re-ranking: local features per set, extracted once
+        self._inliers: dict[tuple[int, int], int] = {}  # (query, db) -> inliers, shared by variants
+        if cfg.retrieval.rerank_k > 0:
+            t0 = time.perf_counter()
+            rc = RerankConfig(k=cfg.retrieval.rerank_k)
+            self._local = {n: [local_features(p, rc) for p in s.frames.image] for n, s in self.sets.items()}
+            timer.add("rerank features", t0)
         self._units = [Unit.make(spec.name, f"K{K}_seed{sd}", self.fingerprint, unit_config, K, sd,
                                  self.train_on, K=K, seed=sd) for K in cfg.ks for sd in cfg.seeds]
 
@@ -91,12 +101,36 @@ class CorridorRunner:
             sig = math.nan if v.sigma is None else v.sigma
             for kk, val in recall_at_k(correct, (1, 5)).items():
                 rows.append(Row(name, v.method, "retrieval", K, dim, sig, seed, f"recall@{kk}", val))
+            rows += [Row(name, v.method, "retrieval", K, dim, sig, seed, m, val)
+                     for m, val in self._extras(vv[q] @ vv[db].T, idx, db, q).items()]
             # frame error of the top match: frames between it and the nearest correct reference frame
             ferr = [min(abs(int(idx[i, 0]) - r) for r in refs)
                     for i, refs in enumerate(self.ds.correspondences) if refs]
             rows.append(Row(name, v.method, "retrieval", K, dim, sig, seed, "frame_err_mean",
                             float(np.mean(ferr))))
         return rows
+
+    def _extras(self, sim: torch.Tensor, idx: torch.Tensor, db: str, q: str) -> dict[str, float]:
+        """``recall@1_rerank`` (top-k spatially verified) and ``recall@1_seq_causal`` /
+        ``recall@1_seq_lag`` (SeqSLAM window ``seq_length``) when switched on."""
+        r, out = self.cfg.retrieval, {}
+        corr, tol = self.ds.correspondences, r.frame_tolerance
+        if r.rerank_k > 0:
+            k = min(r.rerank_k, sim.shape[1])
+            short = sim.topk(k, dim=1).indices.cpu().numpy()
+            missing = {(i, int(j)) for i in range(len(short)) for j in short[i]} - self._inliers.keys()
+            rc = RerankConfig(k=k)
+            for i, j in sorted(missing):
+                self._inliers[(i, j)] = inlier_count(self._local[q][i], self._local[db][j], rc)
+            inl = np.array([[self._inliers[(i, int(j))] for j in row] for i, row in enumerate(short)])
+            top = torch.from_numpy(order_by_inliers(short, inl)[:, :1].copy())
+            out["recall@1_rerank"] = recall_at_k(correct_by_frames(top, corr, tol), (1,))[1]
+        if r.seq_length > 0:
+            for mode in ("causal", "lag"):
+                sc = sequence_scores(sim, r.seq_length, mode, velocities=r.seq_velocities)
+                top = sc.argmax(1, keepdim=True)
+                out[f"recall@1_seq_{mode}"] = recall_at_k(correct_by_frames(top, corr, tol), (1,))[1]
+        return out
 
     def collect(self, parts: dict[Unit, Part]) -> tuple[list[Row], dict[str, np.ndarray]]:
         return [r for u in self._units for r in parts[u][0]], {}

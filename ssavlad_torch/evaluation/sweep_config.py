@@ -106,6 +106,9 @@ class RetrievalSpec:
     backend: Literal["exact", "faiss"] = "exact"
     thresholds: list[float] = field(default_factory=lambda: [0.5, 2.0])
     frame_tolerance: int = 0
+    rerank_k: int = 0             # corridor: spatially verify the top-k (0: off), ssavlad_torch.rerank
+    seq_length: int = 0           # corridor: SeqSLAM window L in frames (0: off), ssavlad_torch.sequence
+    seq_velocities: list[float] = field(default_factory=lambda: [0.8, 1.0, 1.25])
 
 
 @dataclass
