@@ -356,9 +356,12 @@ def test_map_only_protocol_never_trains_on_queries(corridor_dir: Path, tmp_path:
         p.write_text(yaml.safe_dump(cfg))
         return cli_main(["eval", "--config", str(p), "--out", str(tmp_path / out), "--no-progress"])
 
-    assert run({}, "map") == 0                                    # the default: the map (db) only
+    assert run({"retrieval": {"rerank_k": 3, "seq_length": 3}}, "map") == 0   # default: the map (db) only
     rows = {r.tobytes() for r in seen[-1]}
     assert rows == db and not rows & qu and len(seen[-1]) == len(db)
+    metrics = {r.metric: r.value for r in read_rows(tmp_path / "map" / "results.csv")}
+    assert {"recall@1", "recall@1_rerank", "recall@1_seq_causal", "recall@1_seq_lag"} <= set(metrics)
+    assert all(0.0 <= metrics[m] <= 1.0 for m in ("recall@1_rerank", "recall@1_seq_causal"))
     assert run({"codebook": {"train_on": ["db", "query"], "transductive": True}}, "trans") == 0
     assert {r.tobytes() for r in seen[-1]} == db | qu            # the named option does reach the queries
     capsys.readouterr()
