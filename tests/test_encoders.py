@@ -352,3 +352,19 @@ def test_encode_multi_shares_one_distance_pass(toy, monkeypatch) -> None:
     torch.testing.assert_close(outs[1].vlad, RNNVLAD(cb)(x, mask), **TOL)
     for s, o in zip(sigmas, outs[2:]):
         torch.testing.assert_close(o.vlad, SSAVLAD(cb, sigma=s)(x, mask), **TOL)
+
+
+def test_pca_whitening_eigenvalue_regularisation() -> None:
+    g = torch.Generator().manual_seed(0)
+    v = torch.randn(30, 12, generator=g, dtype=torch.float64)
+    v = v * torch.linspace(3, 0.01, 12, dtype=torch.float64)
+    mean, plain, ev = fit_pca(v, 5, whiten=False)
+    _, reg, ev2 = fit_pca(v, 5, whiten=True, reg=0.5)
+    assert torch.allclose(ev, ev2)
+    # each whitened row is the unit component over sqrt(eigenvalue + 0.5 * mean eigenvalue)
+    scale = (ev + 0.5 * ev.mean() + 1e-9).sqrt()
+    assert torch.allclose(reg * scale.unsqueeze(1), plain, atol=1e-10)
+    _, w0, _ = fit_pca(v, 5, whiten=True)
+    assert torch.allclose(w0 * (ev + 1e-9).sqrt().unsqueeze(1), plain, atol=1e-10)   # reg 0: plain
+    with pytest.raises(ValueError, match="reg"):
+        fit_pca(v, 5, reg=-1.0)

@@ -139,11 +139,12 @@ class _VLADBase(nn.Module):
         return self.fit_pca_vectors(enc.vlad[~enc.empty], dim, whiten=whiten)
 
     @torch.no_grad()
-    def fit_pca_vectors(self, v: torch.Tensor, dim: int, *, whiten: bool = True) -> torch.Tensor:
+    def fit_pca_vectors(self, v: torch.Tensor, dim: int, *, whiten: bool = True,
+                        reg: float = 0.0) -> torch.Tensor:
         """:meth:`fit_pca` from raw encodings ``v`` (n, K*D) of training images (zero rows, images
         without features, are left out). Returns the eigenvalues (dim,)."""
         v = v[v.abs().sum(-1) > 0]
-        mean, proj, evals = fit_pca(v, dim, whiten=whiten)
+        mean, proj, evals = fit_pca(v, dim, whiten=whiten, reg=reg)
         total = float(((v.double() - v.double().mean(0)) ** 2).sum()) / max(v.shape[0] - 1, 1)
         self.pca_explained = float(evals.sum()) / total if total > 0 else float("nan")
         self.pca_mean = mean.to(self.centers.dtype)

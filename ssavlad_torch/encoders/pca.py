@@ -12,7 +12,7 @@ __all__ = ["fit_pca"]
 
 
 def fit_pca(
-    vectors: torch.Tensor, dim: int, *, whiten: bool = True, eps: float = 1e-9
+    vectors: torch.Tensor, dim: int, *, whiten: bool = True, eps: float = 1e-9, reg: float = 0.0
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """PCA of training descriptors (rows of ``vectors``), computed in float64.
 
@@ -21,7 +21,9 @@ def fit_pca(
 
     Args:
         vectors: (n, F) training vectors; dim: output dimension, ``1 <= dim <= min(n - 1, F)``.
-        whiten: scale each component by ``1 / sqrt(eigenvalue + eps)``.
+        whiten: scale each component by ``1 / sqrt(eigenvalue + reg * mean eigenvalue + eps)``.
+        reg: eigenvalue regularisation of the whitening (few training images give small, noisy
+            trailing eigenvalues that plain whitening would blow up); 0 is plain whitening.
 
     Returns:
         mean (F,), projection (dim, F) (rows = components, whitening folded in), eigenvalues (dim,).
@@ -48,6 +50,8 @@ def fit_pca(
         evals, evecs = torch.linalg.eigh(c.T @ c / (n - 1))
         evals, comps = evals.flip(0)[:dim].clamp_min(0), evecs.flip(1)[:, :dim]
     proj = comps.T
+    if reg < 0:
+        raise ValueError(f"reg: expected >= 0, got {reg}")
     if whiten:
-        proj = proj / (evals + eps).sqrt().unsqueeze(1)
+        proj = proj / (evals + reg * evals.mean() + eps).sqrt().unsqueeze(1)
     return mean.to(vectors.dtype), proj.to(vectors.dtype), evals.to(vectors.dtype)

@@ -23,7 +23,7 @@ from .kind_world_vision import full_dim, variants
 from .parts import Part, Unit
 from .results import Row
 from .sweep_config import QUERY_TRAVERSAL, DatasetSpec, SweepConfig
-from .vision import cached_codebook, encode_variants, load_features, variant_encoders
+from .vision import cached_codebook, encode_variants, load_features, project_pca, variant_encoders
 
 __all__ = ["CorridorRunner", "map_traversals"]
 
@@ -83,7 +83,7 @@ class CorridorRunner:
             yield u, (rows, {})
 
     def _unit(self, K: int, seed: int) -> list[Row]:
-        cfg, sets, name = self.cfg, self.sets, self.spec.name
+        cfg, sets = self.cfg, self.sets
         cb = cached_codebook(self.train, K, seed, cfg.codebook, cache_dir=self.cache,
                              key={"dataset": self.fingerprint, "train_on": self.train_on,
                                   "sift": cfg.sift.as_dict()},
@@ -91,31 +91,47 @@ class CorridorRunner:
         db = next(n for n, s in sets.items() if "db" in set(s.frames.traversal))
         q = next(n for n, s in sets.items() if "query" in set(s.frames.traversal))
         vs = variants(cfg)
-        vecs = encode_variants(variant_encoders(cb, vs, cfg.encoder), {db: sets[db], q: sets[q]})
-        rows = []
-        kmax = max(5, cfg.retrieval.k)
-        dim = full_dim(K, cb.D)
-        for v, vv in zip(vs, vecs):
-            _, idx = KeyframeDatabase(vv[db], backend=cfg.retrieval.backend).search(vv[q], kmax)
-            correct = correct_by_frames(idx, self.ds.correspondences, cfg.retrieval.frame_tolerance)
-            sig = math.nan if v.sigma is None else v.sigma
-            for kk, val in recall_at_k(correct, (1, 5)).items():
-                rows.append(Row(name, v.method, "retrieval", K, dim, sig, seed, f"recall@{kk}", val))
-            rows += [Row(name, v.method, "retrieval", K, dim, sig, seed, m, val)
-                     for m, val in self._extras(vv[q] @ vv[db].T, idx, db, q).items()]
-            # frame error of the top match: frames between it and the nearest correct reference frame
-            ferr = [min(abs(int(idx[i, 0]) - r) for r in refs)
-                    for i, refs in enumerate(self.ds.correspondences) if refs]
-            rows.append(Row(name, v.method, "retrieval", K, dim, sig, seed, "frame_err_mean",
-                            float(np.mean(ferr))))
+        encs = variant_encoders(cb, vs, cfg.encoder)
+        vecs = encode_variants(encs, {db: sets[db], q: sets[q]})
+        rows: list[Row] = []
+        for v, enc, raw in zip(vs, encs, vecs):
+            for pdim in [None, *cfg.pca_dims]:
+                if pdim is not None and pdim >= len(sets[db].frames):
+                    continue  # PCA needs more map images than dimensions
+                # PCA (whitened) fitted on the map (db) vectors only: the map-only protocol
+                vv = raw if pdim is None else project_pca(enc, raw, [db], pdim, whiten=cfg.encoder.pca_whiten,
+                                                          reg=cfg.encoder.pca_reg)
+                dim = full_dim(K, cb.D) if pdim is None else pdim
+                rows += self._variant_rows(v, K, dim, seed, vv, db, q)
         return rows
 
-    def _extras(self, sim: torch.Tensor, idx: torch.Tensor, db: str, q: str) -> dict[str, float]:
+    def _variant_rows(self, v: Any, K: int, dim: int, seed: int, vv: dict[str, torch.Tensor], db: str,
+                      q: str) -> list[Row]:
+        """Recall@1/@5, the optional re-ranking and sequence recalls, and the top match's frame error
+        of one encoder variant's vectors ``vv``."""
+        cfg, name = self.cfg, self.spec.name
+        kmax = max(5, cfg.retrieval.k)
+        _, idx = KeyframeDatabase(vv[db], backend=cfg.retrieval.backend).search(vv[q], kmax)
+        correct = correct_by_frames(idx, self.ds.correspondences, cfg.retrieval.frame_tolerance)
+        sig = math.nan if v.sigma is None else v.sigma
+        rows = [Row(name, v.method, "retrieval", K, dim, sig, seed, f"recall@{kk}", val)
+                for kk, val in recall_at_k(correct, (1, 5)).items()]
+        rows += [Row(name, v.method, "retrieval", K, dim, sig, seed, m, val)
+                 for m, val in self._extras(vv[q] @ vv[db].T, db, q).items()]
+        # frame error of the top match: frames between it and the nearest correct reference frame
+        ferr = [min(abs(int(idx[i, 0]) - r) for r in refs)
+                for i, refs in enumerate(self.ds.correspondences) if refs]
+        rows.append(Row(name, v.method, "retrieval", K, dim, sig, seed, "frame_err_mean",
+                        float(np.mean(ferr))))
+        return rows
+
+    def _extras(self, sim: torch.Tensor, db: str, q: str) -> dict[str, float]:
         """``recall@1_rerank`` (top-k spatially verified) and ``recall@1_seq_causal`` /
         ``recall@1_seq_lag`` (SeqSLAM window ``seq_length``) when switched on."""
         r, out = self.cfg.retrieval, {}
         corr, tol = self.ds.correspondences, r.frame_tolerance
         if r.rerank_k > 0:
+            t0 = time.perf_counter()
             k = min(r.rerank_k, sim.shape[1])
             short = sim.topk(k, dim=1).indices.cpu().numpy()
             missing = {(i, int(j)) for i in range(len(short)) for j in short[i]} - self._inliers.keys()
@@ -125,6 +141,8 @@ class CorridorRunner:
             inl = np.array([[self._inliers[(i, int(j))] for j in row] for i, row in enumerate(short)])
             top = torch.from_numpy(order_by_inliers(short, inl)[:, :1].copy())
             out["recall@1_rerank"] = recall_at_k(correct_by_frames(top, corr, tol), (1,))[1]
+            self.timer.add("rerank (RANSAC)", t0)
+            self.n_verified = len(self._inliers)
         if r.seq_length > 0:
             for mode in ("causal", "lag"):
                 sc = sequence_scores(sim, r.seq_length, mode, velocities=r.seq_velocities)

@@ -107,7 +107,7 @@ def vision_unit(ctx: Any, cfg: SweepConfig, name: str, K: int, seed: int, cache:
                             n_train)
                 continue
             vv = vecs if dim is None else project_pca(enc, vecs, train_names, dim,
-                                                      whiten=cfg.encoder.pca_whiten)
+                                                      whiten=cfg.encoder.pca_whiten, reg=cfg.encoder.pca_reg)
             d = full_dim(K, cb.D) if dim is None else dim
             r, fixes[(v, d)] = _retrieval(ctx, cfg, name, K, seed, v, d, vv)
             rows += r

@@ -94,6 +94,7 @@ class EncoderSpec:
     radius: Literal["max"] | float = "max"
     no_sphere: Literal["drop", "nearest"] = "drop"
     pca_whiten: bool = True
+    pca_reg: float = 0.0          # whitening eigenvalue regularisation (encoders.fit_pca's reg)
 
 
 @dataclass

@@ -151,9 +151,9 @@ def encode_variants(
 
 
 def project_pca(encoder: _VLADBase, vectors: dict[str, torch.Tensor], train_names: list[str], dim: int, *,
-                whiten: bool = True) -> dict[str, torch.Tensor]:
+                whiten: bool = True, reg: float = 0.0) -> dict[str, torch.Tensor]:
     """Fit ``encoder``'s PCA (:meth:`~ssavlad_torch.encoders.VLAD.fit_pca_vectors`) on the training
     sets' raw vectors and project every set through it (:meth:`~ssavlad_torch.encoders.VLAD.project`);
     zero rows (images without features) stay zero. The encoder keeps the fitted PCA."""
-    encoder.fit_pca_vectors(torch.cat([vectors[n] for n in train_names]), dim, whiten=whiten)
+    encoder.fit_pca_vectors(torch.cat([vectors[n] for n in train_names]), dim, whiten=whiten, reg=reg)
     return {name: encoder.project(v) for name, v in vectors.items()}
