@@ -35,8 +35,8 @@ def main() -> None:
         for j in rng.choice(len(db), args.k, replace=False):
             inlier_count(fq[i], fd[j], rc)
     tr = (time.perf_counter() - t) / len(q)
-    print(f"local features {tf * 1e3:.1f} ms/image; verification of {args.k} candidates {tr * 1e3:.1f} ms/query; "
-          f"keypoints/image {np.mean([len(f.des) for f in fq]):.0f}")
+    print(f"local features {tf * 1e3:.1f} ms/image; verification of {args.k} candidates "
+          f"{tr * 1e3:.1f} ms/query; keypoints/image {np.mean([len(f.des) for f in fq]):.0f}")
 
 
 if __name__ == "__main__":
