@@ -371,3 +371,26 @@ def test_map_only_protocol_never_trains_on_queries(corridor_dir: Path, tmp_path:
     assert run({"datasets": [{"name": "corridor", "kind": "corridor", "path": str(root),
                               "train_on": ["query"]}]}, "leak2") == 2
     assert "datasets.0.train_on" in capsys.readouterr().err
+
+
+def test_corridor_query_without_features_is_a_miss_not_index_0(corridor_dir: Path, tmp_path: Path) -> None:
+    import cv2
+
+    root = _small_corridor(corridor_dir, tmp_path / "c")
+    first = sorted((root / "query").iterdir())[0]
+    first.unlink()
+    cv2.imwrite(str(first), np.full((120, 160, 3), 128, np.uint8))   # flat: no DoG keypoint
+    gt = np.empty((8, 2), dtype=object)
+    for i in range(8):
+        gt[i] = [i, list(range(8))]   # every answer is right: only "no answer" can be wrong
+    np.save(root / "ground_truth_new.npy", gt, allow_pickle=True)
+    cfg = {"name": "c", "datasets": [{"name": "corridor", "kind": "corridor", "path": str(root)}],
+           "ks": [4], "methods": ["VLAD"], "seeds": [0], "cache_dir": str(tmp_path / "cache"),
+           "retrieval": {"seq_length": 3}}
+    p = tmp_path / "c.yaml"
+    p.write_text(yaml.safe_dump(cfg))
+    assert cli_main(["eval", "--config", str(p), "--out", str(tmp_path / "run"), "--no-progress"]) == 0
+    m = {r.metric: r.value for r in read_rows(tmp_path / "run" / "results.csv")}
+    assert m["queries_without_features"] == 1.0
+    # any index counts as correct here, so an unguarded search would score the featureless query a hit
+    assert m["recall@5"] == m["recall@1"] == m["recall@1_seq_causal"] == 7 / 8

@@ -112,20 +112,25 @@ class CorridorRunner:
         cfg, name = self.cfg, self.spec.name
         kmax = max(5, cfg.retrieval.k)
         _, idx = KeyframeDatabase(vv[db], backend=cfg.retrieval.backend).search(vv[q], kmax)
+        # A query image without features has a zero vector: no answer (a miss), never "index 0".
+        valid = (vv[q].abs().sum(1) > 0).cpu()
         correct = correct_by_frames(idx, self.ds.correspondences, cfg.retrieval.frame_tolerance)
+        correct &= valid.unsqueeze(1)
         sig = math.nan if v.sigma is None else v.sigma
         rows = [Row(name, v.method, "retrieval", K, dim, sig, seed, f"recall@{kk}", val)
                 for kk, val in recall_at_k(correct, (1, 5)).items()]
         rows += [Row(name, v.method, "retrieval", K, dim, sig, seed, m, val)
-                 for m, val in self._extras(vv[q] @ vv[db].T, db, q).items()]
+                 for m, val in self._extras(vv[q] @ vv[db].T, db, q, valid).items()]
+        rows.append(Row(name, v.method, "retrieval", K, dim, sig, seed, "queries_without_features",
+                        float((~valid).sum())))
         # frame error of the top match: frames between it and the nearest correct reference frame
         ferr = [min(abs(int(idx[i, 0]) - r) for r in refs)
-                for i, refs in enumerate(self.ds.correspondences) if refs]
+                for i, refs in enumerate(self.ds.correspondences) if refs and valid[i]]
         rows.append(Row(name, v.method, "retrieval", K, dim, sig, seed, "frame_err_mean",
-                        float(np.mean(ferr))))
+                        float(np.mean(ferr)) if ferr else math.nan))
         return rows
 
-    def _extras(self, sim: torch.Tensor, db: str, q: str) -> dict[str, float]:
+    def _extras(self, sim: torch.Tensor, db: str, q: str, valid: torch.Tensor) -> dict[str, float]:
         """``recall@1_rerank`` (top-k spatially verified) and ``recall@1_seq_causal`` /
         ``recall@1_seq_lag`` (SeqSLAM window ``seq_length``) when switched on."""
         r, out = self.cfg.retrieval, {}
@@ -140,14 +145,16 @@ class CorridorRunner:
                 self._inliers[(i, j)] = inlier_count(self._local[q][i], self._local[db][j], rc)
             inl = np.array([[self._inliers[(i, int(j))] for j in row] for i, row in enumerate(short)])
             top = torch.from_numpy(order_by_inliers(short, inl)[:, :1].copy())
-            out["recall@1_rerank"] = recall_at_k(correct_by_frames(top, corr, tol), (1,))[1]
+            ok = correct_by_frames(top, corr, tol) & valid.unsqueeze(1)
+            out["recall@1_rerank"] = recall_at_k(ok, (1,))[1]
             self.timer.add("rerank (RANSAC)", t0)
             self.n_verified = len(self._inliers)
         if r.seq_length > 0:
             for mode in ("causal", "lag"):
                 sc = sequence_scores(sim, r.seq_length, mode, velocities=r.seq_velocities)
                 top = sc.argmax(1, keepdim=True)
-                out[f"recall@1_seq_{mode}"] = recall_at_k(correct_by_frames(top, corr, tol), (1,))[1]
+                ok = correct_by_frames(top, corr, tol) & valid.unsqueeze(1)
+                out[f"recall@1_seq_{mode}"] = recall_at_k(ok, (1,))[1]
         return out
 
     def collect(self, parts: dict[Unit, Part]) -> tuple[list[Row], dict[str, np.ndarray]]:
