@@ -152,7 +152,8 @@ def test_changed_config_does_not_reuse_stale_parts(tiny_sweep, tmp_path: Path) -
 
 def test_corridor_sweep_rows(corridor_dir: Path, tmp_path: Path) -> None:
     cfg = {"name": "c", "datasets": [{"name": "corridor", "kind": "corridor", "path": str(corridor_dir)}],
-           "ks": [16], "sigma_scales": [0.25], "seeds": [0], "codebook": {"train_on": ["db", "query"]},
+           "ks": [16], "sigma_scales": [0.25], "seeds": [0],
+           "codebook": {"train_on": ["db", "query"], "transductive": True},
            "cache_dir": str(tmp_path / "cache")}
     p = tmp_path / "c.yaml"
     p.write_text(yaml.safe_dump(cfg))
@@ -353,3 +354,79 @@ def test_an_interrupt_keeps_the_finished_filter_units(tiny_sweep, monkeypatch) -
     assert cli_main(["eval", "--config", str(p), "--out", str(out), "--no-progress"]) == 0
     m = json.loads((out / "manifest.json").read_text())
     assert m["units"] == {"done": 1, "resumed": 2}
+
+def _small_corridor(src: Path, dst: Path, n: int = 8) -> Path:
+    for sub in ("ref", "query"):
+        (dst / sub).mkdir(parents=True)
+        for p in sorted((src / sub).iterdir())[:n]:
+            (dst / sub / p.name).symlink_to(p)
+    gt = np.empty((n, 2), dtype=object)
+    for i in range(n):
+        gt[i] = [i, [j for j in (i - 1, i, i + 1) if 0 <= j < n]]
+    np.save(dst / "ground_truth_new.npy", gt, allow_pickle=True)
+    return dst
+
+
+def test_map_only_protocol_never_trains_on_queries(corridor_dir: Path, tmp_path: Path, monkeypatch,
+                                                   capsys) -> None:
+    """The codebook's training descriptors are exactly the map's; the queries' reach it only with
+    ``codebook.transductive`` (which shows this test can see a leak), and asking for them without
+    it is a one-line config error naming the key."""
+    import ssavlad_torch.evaluation.vision as vision
+    from ssavlad_torch.features import extract_folder
+
+    root = _small_corridor(corridor_dir, tmp_path / "c")
+    seen: list[np.ndarray] = []
+    real = vision.train_codebook
+    monkeypatch.setattr(vision, "train_codebook",
+                        lambda x, *a, **kw: (seen.append(x.copy()), real(x, *a, **kw))[1])
+    db = {r.tobytes() for r in extract_folder(root / "ref", num_workers=0, progress=False).stack()}
+    qu = {r.tobytes() for r in extract_folder(root / "query", num_workers=0, progress=False).stack()}
+    assert db and qu and not db & qu
+
+    def run(extra: dict, out: str) -> int:
+        cfg = {"name": "c", "datasets": [{"name": "corridor", "kind": "corridor", "path": str(root)}],
+               "ks": [4], "methods": ["VLAD"], "seeds": [0], "cache_dir": str(tmp_path / out / "cache"),
+               **extra}
+        p = tmp_path / f"{out}.yaml"
+        p.write_text(yaml.safe_dump(cfg))
+        return cli_main(["eval", "--config", str(p), "--out", str(tmp_path / out), "--no-progress"])
+
+    assert run({"retrieval": {"rerank_k": 3, "seq_length": 3}}, "map") == 0   # default: the map (db) only
+    rows = {r.tobytes() for r in seen[-1]}
+    assert rows == db and not rows & qu and len(seen[-1]) == len(db)
+    metrics = {r.metric: r.value for r in read_rows(tmp_path / "map" / "results.csv")}
+    assert {"recall@1", "recall@1_rerank", "recall@1_seq_causal", "recall@1_seq_lag"} <= set(metrics)
+    assert all(0.0 <= metrics[m] <= 1.0 for m in ("recall@1_rerank", "recall@1_seq_causal"))
+    assert run({"codebook": {"train_on": ["db", "query"], "transductive": True}}, "trans") == 0
+    assert {r.tobytes() for r in seen[-1]} == db | qu            # the named option does reach the queries
+    capsys.readouterr()
+    assert run({"codebook": {"train_on": ["db", "query"]}}, "leak") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "codebook.train_on" in err[0] and "transductive" in err[0], err
+    assert run({"datasets": [{"name": "corridor", "kind": "corridor", "path": str(root),
+                              "train_on": ["query"]}]}, "leak2") == 2
+    assert "datasets.0.train_on" in capsys.readouterr().err
+
+
+def test_corridor_query_without_features_is_a_miss_not_index_0(corridor_dir: Path, tmp_path: Path) -> None:
+    import cv2
+
+    root = _small_corridor(corridor_dir, tmp_path / "c")
+    first = sorted((root / "query").iterdir())[0]
+    first.unlink()
+    cv2.imwrite(str(first), np.full((120, 160, 3), 128, np.uint8))   # flat: no DoG keypoint
+    gt = np.empty((8, 2), dtype=object)
+    for i in range(8):
+        gt[i] = [i, list(range(8))]   # every answer is right: only "no answer" can be wrong
+    np.save(root / "ground_truth_new.npy", gt, allow_pickle=True)
+    cfg = {"name": "c", "datasets": [{"name": "corridor", "kind": "corridor", "path": str(root)}],
+           "ks": [4], "methods": ["VLAD"], "seeds": [0], "cache_dir": str(tmp_path / "cache"),
+           "retrieval": {"seq_length": 3}}
+    p = tmp_path / "c.yaml"
+    p.write_text(yaml.safe_dump(cfg))
+    assert cli_main(["eval", "--config", str(p), "--out", str(tmp_path / "run"), "--no-progress"]) == 0
+    m = {r.metric: r.value for r in read_rows(tmp_path / "run" / "results.csv")}
+    assert m["queries_without_features"] == 1.0
+    # any index counts as correct here, so an unguarded search would score the featureless query a hit
+    assert m["recall@5"] == m["recall@1"] == m["recall@1_seq_causal"] == 7 / 8

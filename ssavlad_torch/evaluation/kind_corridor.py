@@ -12,17 +12,34 @@ from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
+import torch
 
 from .._io import stable_hash
 from ..datasets.types import Dataset
+from ..rerank import RerankConfig, inlier_count, local_features, order_by_inliers
 from ..retrieval import KeyframeDatabase, correct_by_frames, recall_at_k
+from ..sequence import sequence_scores
 from .kind_world_vision import full_dim, variants
 from .parts import Part, Unit
 from .results import Row
-from .sweep_config import DatasetSpec, SweepConfig
-from .vision import cached_codebook, encode_variants, load_features, variant_encoders
+from .sweep_config import QUERY_TRAVERSAL, DatasetSpec, SweepConfig
+from .vision import cached_codebook, encode_variants, load_features, project_pca, variant_encoders
 
-__all__ = ["CorridorRunner"]
+__all__ = ["CorridorRunner", "map_traversals"]
+
+
+def map_traversals(spec: DatasetSpec, cfg: SweepConfig, present: set[str]) -> list[str]:
+    """The traversals that train the codebook (and any PCA): the dataset's ``train_on``, else
+    ``codebook.train_on``, else (the default ``[train]``, absent from Corridor) the map ``[db]``.
+    ``query`` only when ``codebook.transductive`` is set (checked again here, not only in the
+    config, so no path around it trains on the test queries)."""
+    train_on = list(spec.train_on or cfg.codebook.train_on)
+    if not spec.train_on and train_on == ["train"] and "train" not in present:
+        train_on = ["db"]
+    if QUERY_TRAVERSAL in train_on and not cfg.codebook.transductive:
+        raise ValueError(f"{spec.name}: train_on {train_on} holds the queries; map-only unless "
+                         f"codebook.transductive is true")
+    return train_on
 
 
 class CorridorRunner:
@@ -35,7 +52,7 @@ class CorridorRunner:
         t0 = time.perf_counter()
         self.sets = load_features(ds, cfg.sift, cache_dir=cache, workers=cfg.workers, progress=progress)
         timer.add("features (SIFT)", t0)
-        self.train_on = spec.train_on or cfg.codebook.train_on
+        self.train_on = map_traversals(spec, cfg, {t for s in self.sets.values() for t in s.frames.traversal})
         train = [d for s in self.sets.values() for d, tr in zip(s.features.descriptors, s.frames.traversal)
                  if tr in self.train_on]
         if not train:
@@ -45,6 +62,13 @@ class CorridorRunner:
         self.descriptor_dim = int(self.train.shape[1])
         self.fingerprint = stable_hash(ds.name, [(n, s.features.files_hash()) for n, s in self.sets.items()])
         self.calibration: dict = {}
+        self._local: dict[str, list] = {}       # re-ranking: local features per set, extracted once
+        self._inliers: dict[tuple[int, int], int] = {}  # (query, db) -> inliers, shared by variants
+        if cfg.retrieval.rerank_k > 0:
+            t0 = time.perf_counter()
+            rc = RerankConfig(k=cfg.retrieval.rerank_k)
+            self._local = {n: [local_features(p, rc) for p in s.frames.image] for n, s in self.sets.items()}
+            timer.add("rerank features", t0)
         self._units = [Unit.make(spec.name, f"K{K}_seed{sd}", self.fingerprint, unit_config, K, sd,
                                  self.train_on, K=K, seed=sd) for K in cfg.ks for sd in cfg.seeds]
 
@@ -59,7 +83,7 @@ class CorridorRunner:
             yield u, (rows, {})
 
     def _unit(self, K: int, seed: int) -> list[Row]:
-        cfg, sets, name = self.cfg, self.sets, self.spec.name
+        cfg, sets = self.cfg, self.sets
         cb = cached_codebook(self.train, K, seed, cfg.codebook, cache_dir=self.cache,
                              key={"dataset": self.fingerprint, "train_on": self.train_on,
                                   "sift": cfg.sift.as_dict()},
@@ -67,22 +91,71 @@ class CorridorRunner:
         db = next(n for n, s in sets.items() if "db" in set(s.frames.traversal))
         q = next(n for n, s in sets.items() if "query" in set(s.frames.traversal))
         vs = variants(cfg)
-        vecs = encode_variants(variant_encoders(cb, vs, cfg.encoder), {db: sets[db], q: sets[q]})
-        rows = []
-        kmax = max(5, cfg.retrieval.k)
-        dim = full_dim(K, cb.D)
-        for v, vv in zip(vs, vecs):
-            _, idx = KeyframeDatabase(vv[db], backend=cfg.retrieval.backend).search(vv[q], kmax)
-            correct = correct_by_frames(idx, self.ds.correspondences, cfg.retrieval.frame_tolerance)
-            sig = math.nan if v.sigma is None else v.sigma
-            for kk, val in recall_at_k(correct, (1, 5)).items():
-                rows.append(Row(name, v.method, "retrieval", K, dim, sig, seed, f"recall@{kk}", val))
-            # frame error of the top match: frames between it and the nearest correct reference frame
-            ferr = [min(abs(int(idx[i, 0]) - r) for r in refs)
-                    for i, refs in enumerate(self.ds.correspondences) if refs]
-            rows.append(Row(name, v.method, "retrieval", K, dim, sig, seed, "frame_err_mean",
-                            float(np.mean(ferr))))
+        encs = variant_encoders(cb, vs, cfg.encoder)
+        vecs = encode_variants(encs, {db: sets[db], q: sets[q]})
+        rows: list[Row] = []
+        for v, enc, raw in zip(vs, encs, vecs):
+            for pdim in [None, *cfg.pca_dims]:
+                if pdim is not None and pdim >= len(sets[db].frames):
+                    continue  # PCA needs more map images than dimensions
+                # PCA (whitened) fitted on the map (db) vectors only: the map-only protocol
+                vv = raw if pdim is None else project_pca(enc, raw, [db], pdim, whiten=cfg.encoder.pca_whiten,
+                                                          reg=cfg.encoder.pca_reg)
+                dim = full_dim(K, cb.D) if pdim is None else pdim
+                rows += self._variant_rows(v, K, dim, seed, vv, db, q)
         return rows
+
+    def _variant_rows(self, v: Any, K: int, dim: int, seed: int, vv: dict[str, torch.Tensor], db: str,
+                      q: str) -> list[Row]:
+        """Recall@1/@5, the optional re-ranking and sequence recalls, and the top match's frame error
+        of one encoder variant's vectors ``vv``."""
+        cfg, name = self.cfg, self.spec.name
+        kmax = max(5, cfg.retrieval.k)
+        _, idx = KeyframeDatabase(vv[db], backend=cfg.retrieval.backend).search(vv[q], kmax)
+        # A query image without features has a zero vector: no answer (a miss), never "index 0".
+        valid = (vv[q].abs().sum(1) > 0).cpu()
+        correct = correct_by_frames(idx, self.ds.correspondences, cfg.retrieval.frame_tolerance)
+        correct &= valid.unsqueeze(1)
+        sig = math.nan if v.sigma is None else v.sigma
+        rows = [Row(name, v.method, "retrieval", K, dim, sig, seed, f"recall@{kk}", val)
+                for kk, val in recall_at_k(correct, (1, 5)).items()]
+        rows += [Row(name, v.method, "retrieval", K, dim, sig, seed, m, val)
+                 for m, val in self._extras(vv[q] @ vv[db].T, db, q, valid).items()]
+        rows.append(Row(name, v.method, "retrieval", K, dim, sig, seed, "queries_without_features",
+                        float((~valid).sum())))
+        # frame error of the top match: frames between it and the nearest correct reference frame
+        ferr = [min(abs(int(idx[i, 0]) - r) for r in refs)
+                for i, refs in enumerate(self.ds.correspondences) if refs and valid[i]]
+        rows.append(Row(name, v.method, "retrieval", K, dim, sig, seed, "frame_err_mean",
+                        float(np.mean(ferr)) if ferr else math.nan))
+        return rows
+
+    def _extras(self, sim: torch.Tensor, db: str, q: str, valid: torch.Tensor) -> dict[str, float]:
+        """``recall@1_rerank`` (top-k spatially verified) and ``recall@1_seq_causal`` /
+        ``recall@1_seq_lag`` (SeqSLAM window ``seq_length``) when switched on."""
+        r, out = self.cfg.retrieval, {}
+        corr, tol = self.ds.correspondences, r.frame_tolerance
+        if r.rerank_k > 0:
+            t0 = time.perf_counter()
+            k = min(r.rerank_k, sim.shape[1])
+            short = sim.topk(k, dim=1).indices.cpu().numpy()
+            missing = {(i, int(j)) for i in range(len(short)) for j in short[i]} - self._inliers.keys()
+            rc = RerankConfig(k=k)
+            for i, j in sorted(missing):
+                self._inliers[(i, j)] = inlier_count(self._local[q][i], self._local[db][j], rc)
+            inl = np.array([[self._inliers[(i, int(j))] for j in row] for i, row in enumerate(short)])
+            top = torch.from_numpy(order_by_inliers(short, inl)[:, :1].copy())
+            ok = correct_by_frames(top, corr, tol) & valid.unsqueeze(1)
+            out["recall@1_rerank"] = recall_at_k(ok, (1,))[1]
+            self.timer.add("rerank (RANSAC)", t0)
+            self.n_verified = len(self._inliers)
+        if r.seq_length > 0:
+            for mode in ("causal", "lag"):
+                sc = sequence_scores(sim, r.seq_length, mode, velocities=r.seq_velocities)
+                top = sc.argmax(1, keepdim=True)
+                ok = correct_by_frames(top, corr, tol) & valid.unsqueeze(1)
+                out[f"recall@1_seq_{mode}"] = recall_at_k(ok, (1,))[1]
+        return out
 
     def collect(self, parts: dict[Unit, Part]) -> tuple[list[Row], dict[str, np.ndarray]]:
         return [r for u in self._units for r in parts[u][0]], {}
