@@ -22,6 +22,7 @@ runs), a checksum over every tensor, and shape checks.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 import os
@@ -302,6 +303,30 @@ class Codebook:
                 f"{p!r}: codebook has descriptor dimension D={cb.D}, expected D={expected_dim}"
             )
         return cb
+
+
+@dataclasses.dataclass
+class KMeansConfig:
+    """The k-means settings of :func:`train_codebook` as a config section (``kmeans`` of
+    ``ssavlad train-codebook``, ``codebook`` of ``ssavlad build-map``).
+
+    >>> KMeansConfig(k=16).options()["backend"]
+    'torch'
+    """
+
+    k: int = 64
+    seed: int = 0
+    backend: Literal["torch", "faiss"] = "torch"
+    n_iter: int = 50
+    tol: float = 1e-4
+    init_max_points: int | None = 100_000
+    faiss_max_points_per_centroid: int | None = None
+
+    def options(self) -> dict[str, Any]:
+        """The keyword arguments of :func:`train_codebook` besides ``k``."""
+        return {"seed": self.seed, "backend": self.backend, "n_iter": self.n_iter, "tol": self.tol,
+                "init_max_points": self.init_max_points,
+                "faiss_max_points_per_centroid": self.faiss_max_points_per_centroid}
 
 
 def train_codebook(

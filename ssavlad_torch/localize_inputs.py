@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .datasets._csv import Col, DatasetFormatError, Table, read_table
+from .datasets._csv import Col, DatasetFormatError, Table, image_paths, read_table
 from .datasets.types import Beacons, Odometry
 from .features import list_images
 from .geometry import wrap_angle_np
@@ -60,12 +60,7 @@ def read_frames(folder: str | os.PathLike, frames_csv: str | os.PathLike | None 
     if len(table) == 0:
         raise DatasetFormatError(f"{frames_csv}: no rows (expected one per query image)")
     _sorted(table)
-    paths = []
-    for i, name in enumerate(table.columns["image"]):
-        full = Path(name) if os.path.isabs(name) else folder / name
-        if not full.is_file():
-            raise FileNotFoundError(f"{table.where(i, 'image')}: image file not found: {full}")
-        paths.append(str(full))
+    paths = image_paths(table, folder)
     c = table.columns
     truth = np.stack([c["x"], c["y"], wrap_angle_np(c["theta"])], 1)
     return QueryFrames(paths, c["t"], truth)

@@ -26,9 +26,9 @@ import torch
 
 from . import __version__
 from ._io import atomic_open
-from .codebook import Codebook, train_codebook
+from .codebook import Codebook, KMeansConfig, train_codebook
 from .config import ConfigError
-from .datasets._csv import Col, DatasetFormatError, read_table
+from .datasets._csv import Col, DatasetFormatError, image_paths, read_table
 from .encoders import build_encoder
 from .encoders.modules import encoder_options
 from .features import FeatureSet, SIFTConfig, extract_folder, pad_descriptors
@@ -43,17 +43,6 @@ _POSES = (Col("image", "str"), Col("x", "float"), Col("y", "float"), Col("theta"
 
 class MapFileError(DatasetFormatError):
     """A map file is missing, damaged, of another format or version, or fails its checksum."""
-
-
-@dataclasses.dataclass
-class MapCodebook:
-    """The map-only codebook (:func:`~ssavlad_torch.codebook.train_codebook`)."""
-
-    k: int = 64
-    seed: int = 0
-    backend: Literal["torch", "faiss"] = "torch"
-    n_iter: int = 50
-    tol: float = 1e-4
 
 
 @dataclasses.dataclass
@@ -75,7 +64,7 @@ class MapConfig:
     """``--config`` of ``ssavlad build-map``: sections ``sift``, ``codebook``, ``encoder``."""
 
     sift: SIFTConfig = dataclasses.field(default_factory=SIFTConfig)
-    codebook: MapCodebook = dataclasses.field(default_factory=MapCodebook)
+    codebook: KMeansConfig = dataclasses.field(default_factory=KMeansConfig)
     encoder: MapEncoder = dataclasses.field(default_factory=MapEncoder)
 
     def validate(self) -> None:
@@ -198,12 +187,7 @@ def read_map_poses(images: str | os.PathLike, poses_csv: str | os.PathLike) -> t
     table = read_table(poses_csv, _POSES)
     if len(table) == 0:
         raise DatasetFormatError(f"{poses_csv}: no rows (the map needs at least one image with a pose)")
-    paths = []
-    for i, name in enumerate(table.columns["image"]):
-        full = Path(name) if os.path.isabs(name) else folder / name
-        if not full.is_file():
-            raise FileNotFoundError(f"{table.where(i, 'image')}: image file not found: {full}")
-        paths.append(str(full))
+    paths = image_paths(table, folder)
     c = table.columns
     return paths, np.stack([c["x"], c["y"], c["theta"]], 1)
 
@@ -249,8 +233,8 @@ def build_map(images: str | os.PathLike, poses_csv: str | os.PathLike, config: M
         raise ConfigError(f"codebook.k: {cfg.codebook.k} centers need at least as many descriptors; the "
                           f"{len(fs)} map images gave {x.shape[0]} ({fs.n_empty} without keypoints)")
     c = cfg.codebook
-    cb = train_codebook(x, c.k, seed=c.seed, backend=c.backend, n_iter=c.n_iter, tol=c.tol,
-                        feature_type=cfg.sift.feature_type, train_files_hash=fs.files_hash())
+    cb = train_codebook(x, c.k, **c.options(), feature_type=cfg.sift.feature_type,
+                        train_files_hash=fs.files_hash())
     e = cfg.encoder
     opts = encoder_options(e.method, power=e.power, intra=e.intra, mass=e.mass, rnn_r=e.rnn_r,
                            rnn_decay=e.rnn_decay, sigma_scale=e.sigma_scale, no_sphere=e.no_sphere)

@@ -6,27 +6,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import time
-from typing import Literal
 
 import torch
 
-from ..codebook import train_codebook
+from ..codebook import KMeansConfig, train_codebook
 from ..config import ConfigError, load_config
 from ..features import SIFTConfig, extract_folder
 from . import add_config_arguments, check_device, flag_overrides, show_progress
-
-
-@dataclasses.dataclass
-class KMeansSection:
-    """k-means settings (:func:`~ssavlad_torch.codebook.train_codebook`)."""
-
-    k: int = 64
-    seed: int = 0
-    backend: Literal["torch", "faiss"] = "torch"
-    n_iter: int = 50
-    tol: float = 1e-4
-    init_max_points: int | None = 100_000
-    faiss_max_points_per_centroid: int | None = None
 
 
 @dataclasses.dataclass
@@ -34,7 +20,7 @@ class TrainCodebookConfig:
     """``--config`` of ``ssavlad train-codebook``: the SIFT extraction and the k-means."""
 
     sift: SIFTConfig = dataclasses.field(default_factory=SIFTConfig)
-    kmeans: KMeansSection = dataclasses.field(default_factory=KMeansSection)
+    kmeans: KMeansConfig = dataclasses.field(default_factory=KMeansConfig)
 
 
 FLAGS = {"root_sift": "sift.root_sift", "max_keypoints": "sift.max_keypoints", "resize": "sift.resize",
@@ -93,10 +79,8 @@ def run(args: argparse.Namespace) -> int:
     x = fs.stack()
     _check_enough(fs, x.shape[0], km.k, args.image_dir)
     cb = train_codebook(
-        x, km.k, seed=km.seed, backend=km.backend, n_iter=km.n_iter, tol=km.tol,  # type: ignore[arg-type]
-        init_max_points=km.init_max_points, faiss_max_points_per_centroid=km.faiss_max_points_per_centroid,
-        device=args.device, feature_type=sift.feature_type, train_files_hash=fs.files_hash(),
-        progress=show_progress(args),
+        x, km.k, **km.options(), device=args.device, feature_type=sift.feature_type,
+        train_files_hash=fs.files_hash(), progress=show_progress(args),
     )
     cb.meta.update({"sift": sift.as_dict(), "n_images": len(fs), "image_dir": str(args.image_dir)})
     cb.save(args.out)

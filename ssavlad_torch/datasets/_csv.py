@@ -12,6 +12,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -20,7 +21,7 @@ import numpy as np
 
 from .._io import atomic_write_text
 
-__all__ = ["DatasetFormatError", "Col", "Table", "read_table", "write_table", "format_float"]
+__all__ = ["DatasetFormatError", "Col", "Table", "read_table", "write_table", "format_float", "image_paths"]
 
 
 class DatasetFormatError(ValueError):
@@ -221,3 +222,15 @@ def _is_int(s: str) -> bool:
     except ValueError:
         return False
     return True
+
+
+def image_paths(table: Table, folder: str | os.PathLike, column: str = "image") -> list[str]:
+    """The image files a table's ``column`` names, relative ones resolved against ``folder``; a
+    missing file is a :class:`FileNotFoundError` naming the table's file, line and column."""
+    out = []
+    for i, name in enumerate(table.columns[column]):
+        full = Path(name) if os.path.isabs(name) else Path(folder) / name
+        if not full.is_file():
+            raise FileNotFoundError(f"{table.where(i, column)}: image file not found: {full}")
+        out.append(str(full))
+    return out
