@@ -57,3 +57,28 @@ def test_fit_pca_cli_and_encoder_file(corridor_dir: Path, tmp_path: Path, capsys
     torch.testing.assert_close(v.norm(dim=1), torch.ones(5))
     with pytest.raises(ValueError, match="not this codebook"):
         load_encoder(tmp_path / "enc.pt", Codebook(torch.randn(16, 128)).fit_stats(torch.randn(500, 128)))
+
+
+def test_thread_policy_sets_every_pool_once(monkeypatch) -> None:
+    """One budget drives torch's intra-op pool (N - 1), OpenCV (1) and the SIFT workers (N)."""
+    import cv2
+    import torch
+
+    import ssavlad_torch.threads as threads
+
+    before = torch.get_num_threads(), cv2.getNumThreads()
+    try:
+        plan = threads.apply_thread_policy(3)
+        assert plan == threads.thread_plan(3)
+        assert torch.get_num_threads() == 2 and cv2.getNumThreads() == 1 and threads.cpu_budget() == 3
+    finally:
+        torch.set_num_threads(before[0])
+        cv2.setNumThreads(before[1])
+        monkeypatch.setattr(threads, "_budget", None)
+    monkeypatch.setenv(threads.ENV, "5")
+    assert threads.cpu_budget() == 5
+    monkeypatch.setenv(threads.ENV, "many")
+    with pytest.raises(ValueError, match="SSAVLAD_THREADS: expected a whole number of cores, got 'many'"):
+        threads.cpu_budget()
+    with pytest.raises(ValueError, match="threads: expected >= 1"):
+        threads.thread_plan(0)

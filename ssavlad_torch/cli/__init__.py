@@ -83,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("-v", "--verbose", action="count", default=0,
                    help="more logging, and a traceback with an error (-vv: debug; default: off)")
+    p.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="cores this run may use: torch N-1 threads, OpenCV 1, N SIFT workers "
+                        "(docs/benchmarks.md; default: $SSAVLAD_THREADS, else all cores)")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     for name, (_, help_) in COMMANDS.items():
         sub.add_parser(name, help=help_, add_help=False)
@@ -111,6 +114,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     glob = top.parse_args(argv[:cmd_at])
     name = argv[cmd_at]
+    try:  # the one thread policy, before any work (ssavlad_torch.threads)
+        from ..threads import apply_thread_policy
+
+        apply_thread_policy(glob.threads)
+    except ValueError as e:
+        print(f"ssavlad: error: {e}", file=sys.stderr)
+        return 2
     mod = importlib.import_module(f"ssavlad_torch.cli.{COMMANDS[name][0]}")
     sub = subcommand_parser(name, glob.verbose)
     args = sub.parse_args(argv[cmd_at + 1 :])

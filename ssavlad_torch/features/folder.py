@@ -30,6 +30,7 @@ from tqdm.auto import tqdm
 
 from .._checks import check_choice
 from .._io import stable_hash
+from ..threads import cpu_budget
 from .cache import FeatureCache
 from .sift import SIFT_DIM, ImageReadError, SIFTConfig, extract_sift
 
@@ -144,7 +145,7 @@ class _ImageFiles(Dataset):
         return i, des, False, None
 
 
-def _worker_init(_: int) -> None:
+def _worker_init(_: int) -> None:  # the worker part of the thread policy (ssavlad_torch.threads)
     # One torch thread per worker: the parallelism is across images. OpenCV's thread count is left
     # alone on purpose: cv2.setNumThreads() in a forked child deadlocks once the parent has used
     # OpenCV's thread pool (seen with opencv-python 5.1), and OpenCV re-creates its pool after fork.
@@ -172,7 +173,8 @@ def extract_folder(
     Args:
         images: a folder (its image files, sorted; see :func:`list_images`) or an iterable of paths.
         config: extraction parameters.
-        num_workers: DataLoader worker processes; default: the number of CPU cores (0 = extract in
+        num_workers: DataLoader worker processes; default: the thread policy's core budget
+            (:func:`~ssavlad_torch.threads.cpu_budget`) (0 = extract in
             this process).
         on_error: ``"raise"``: the first unreadable file raises :class:`ImageReadError` naming it.
             ``"skip"``: unreadable files are left out, counted and listed in ``skipped`` (and
@@ -194,7 +196,7 @@ def extract_folder(
         cache = FeatureCache(cache)
     if num_workers is None:
         # Forking workers costs more than it saves on a handful of images.
-        num_workers = 0 if len(paths) < 16 else len(os.sched_getaffinity(0))
+        num_workers = 0 if len(paths) < 16 else cpu_budget()
     loader = DataLoader(
         _ImageFiles(paths, config, cache), batch_size=4, shuffle=False,
         num_workers=num_workers, collate_fn=_collate,
