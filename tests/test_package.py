@@ -66,7 +66,7 @@ def test_thread_policy_sets_every_pool_once(monkeypatch) -> None:
 
     import ssavlad_torch.threads as threads
 
-    before = torch.get_num_threads(), cv2.getNumThreads()
+    before = torch.get_num_threads(), cv2.getNumThreads(), threads._budget
     try:
         plan = threads.apply_thread_policy(3)
         assert plan == threads.thread_plan(3)
@@ -74,7 +74,7 @@ def test_thread_policy_sets_every_pool_once(monkeypatch) -> None:
     finally:
         torch.set_num_threads(before[0])
         cv2.setNumThreads(before[1])
-        monkeypatch.setattr(threads, "_budget", None)
+        threads._budget = before[2]  # as it was (monkeypatch would restore the value set above)
     monkeypatch.setenv(threads.ENV, "5")
     assert threads.cpu_budget() == 5
     monkeypatch.setenv(threads.ENV, "many")
