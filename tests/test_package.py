@@ -75,6 +75,7 @@ def test_thread_policy_sets_every_pool_once(monkeypatch) -> None:
         torch.set_num_threads(before[0])
         cv2.setNumThreads(before[1])
         threads._budget = before[2]  # as it was (monkeypatch would restore the value set above)
+    monkeypatch.setattr(threads, "_budget", None)  # no policy applied yet: the environment decides
     monkeypatch.setenv(threads.ENV, "5")
     assert threads.cpu_budget() == 5
     monkeypatch.setenv(threads.ENV, "many")
