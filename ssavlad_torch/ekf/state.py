@@ -17,6 +17,22 @@ from .inputs import check_covariance
 __all__ = ["initial_state", "bias_columns", "markov_step"]
 
 
+def _batched_cov(M, name: str, B: int, m: int | None, dtype: torch.dtype, device: torch.device,
+                 validate: bool) -> torch.Tensor:
+    """An (m, m) covariance shared by the batch, or (B, m, m), as (B, m, m); ``m`` None: its own
+    size. With ``validate``, symmetric positive definite."""
+    M = as_tensor(M, name, dtype=dtype, device=device)
+    m = M.shape[-1] if m is None else m
+    if M.ndim == 2:
+        check_shape(M, name, (m, m))
+        M = M.expand(B, m, m)
+    else:
+        check_shape(M, name, (B, m, m))
+    if validate:
+        check_covariance(M, name)
+    return M
+
+
 def initial_state(x0, P0, num_landmarks: int, bias_cov, dtype: torch.dtype,
                   device: torch.device | str | None,
                   validate: bool = True) -> tuple[torch.Tensor, torch.Tensor, int]:
@@ -29,30 +45,17 @@ def initial_state(x0, P0, num_landmarks: int, bias_cov, dtype: torch.dtype,
     if x0.ndim != 2 or x0.shape[1] < POSE_DIM:
         raise ValueError(f"x0: expected shape (B, n>={POSE_DIM}), got {tuple(x0.shape)}")
     B, n0 = x0.shape
-    P0 = as_tensor(P0, "P0", dtype=dtype, device=device)
-    if P0.ndim == 2:
-        check_shape(P0, "P0", (n0, n0))
-        P0 = P0.expand(B, n0, n0)
-    else:
-        check_shape(P0, "P0", (B, n0, n0))
     if validate:
         check_finite(x0, "x0")
-        check_covariance(P0, "P0")
+    P0 = _batched_cov(P0, "P0", B, n0, dtype, device, validate)
     if int(num_landmarks) < 0:
         raise ValueError(f"num_landmarks: expected >= 0, got {num_landmarks}")
     if num_landmarks and n0 != POSE_DIM:
         raise ValueError(f"x0: in SLAM mode expected shape (B, {POSE_DIM}), got {tuple(x0.shape)}")
     E = 0
     if bias_cov is not None:
-        bias_cov = as_tensor(bias_cov, "bias_cov", dtype=dtype, device=device)
+        bias_cov = _batched_cov(bias_cov, "bias_cov", B, None, dtype, device, validate)
         E = bias_cov.shape[-1]
-        if bias_cov.ndim == 2:
-            check_shape(bias_cov, "bias_cov", (E, E))
-            bias_cov = bias_cov.expand(B, E, E)
-        else:
-            check_shape(bias_cov, "bias_cov", (B, E, E))
-        if validate:
-            check_covariance(bias_cov, "bias_cov")
     n = n0 + 2 * int(num_landmarks) + E
     x = torch.zeros(B, n, dtype=dtype, device=device)
     x[:, :n0] = x0
