@@ -338,15 +338,15 @@ def test_encode_multi_shares_one_distance_pass(toy, monkeypatch) -> None:
     x, mask, cb = toy
     sigmas = [0.5, 1.5, 4.0]
     calls, preps = [], []
-    real, real_prep = E.squared_distances, E.sphere_prepare
+    real, real_prep = aggregation._distances, E.sphere_prepare
     # patched where they are looked up: the driver (aggregation) and the Sphere rule (assignment)
-    monkeypatch.setattr(aggregation, "squared_distances", lambda *a: calls.append(1) or real(*a))
+    monkeypatch.setattr(aggregation, "_distances", lambda *a: calls.append(1) or real(*a))
     monkeypatch.setattr(assignment, "sphere_prepare", lambda *a: preps.append(1) or real_prep(*a))
     outs = E.encode_multi(x, mask, cb.centers,
                           [E.Hard(), E.Ranked(3)] + [E.Sphere(cb.radii, s) for s in sigmas])
     assert len(calls) == 1  # one chunk here: one distance matrix for all five encodings
     assert len(preps) == 1  # and one hypersphere attribution for the three sigmas
-    monkeypatch.setattr(aggregation, "squared_distances", real)
+    monkeypatch.setattr(aggregation, "_distances", real)
     monkeypatch.setattr(assignment, "sphere_prepare", real_prep)
     torch.testing.assert_close(outs[0].vlad, VLAD(cb)(x, mask), **TOL)
     torch.testing.assert_close(outs[1].vlad, RNNVLAD(cb)(x, mask), **TOL)

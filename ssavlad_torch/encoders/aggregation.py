@@ -58,11 +58,11 @@ class Encoding(NamedTuple):
     no_sphere: torch.Tensor
 
 
-def squared_distances(x: torch.Tensor, centers: torch.Tensor) -> torch.Tensor:
+def squared_distances(x: torch.Tensor, centers: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
     """d2[b, n, k] = |x_bn - c_k|^2 via one GEMM, clamped at 0.
 
     Args:
-        x: (B, N, D) descriptors; centers: (K, D).
+        x: (B, N, D) descriptors; centers: (K, D); out: optional (B*N, K) buffer for the result.
 
     Returns:
         (B, N, K) squared distances.
@@ -71,17 +71,24 @@ def squared_distances(x: torch.Tensor, centers: torch.Tensor) -> torch.Tensor:
     tensor([[[ 0.,  9.],
              [25., 16.]]])
     """
+    return _distances(x, centers, out).clamp_min_(0)
+
+
+def _distances(x: torch.Tensor, centers: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """:func:`squared_distances` without the clamp (what the driver uses: a tiny negative d2 from
+    rounding changes no weight). One write of |x|^2 + |c|^2 into ``out``, then the GEMM adds into it."""
     B, N, D = x.shape
-    c_sq = (centers * centers).sum(1)
-    d2 = torch.addmm(c_sq, x.reshape(B * N, D), centers.T, alpha=-2.0).view(B, N, -1)
-    return d2.add_((x * x).sum(-1, keepdim=True)).clamp_min_(0)
+    # |x|^2 by vector_norm: no (B, N, D) temporary (x * x measured 4x slower)
+    x_sq = torch.linalg.vector_norm(x.reshape(B * N, D), dim=-1, keepdim=True).square_()
+    d2 = torch.add(x_sq, (centers * centers).sum(1), out=out)
+    return d2.addmm_(x.reshape(B * N, D), centers.T, alpha=-2.0).view(B, N, -1)
 
 
-def _scores(x: torch.Tensor, centers: torch.Tensor) -> torch.Tensor:
+def _scores(x: torch.Tensor, centers: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
     """|c_k|^2/2 - x.c_k (B, N, K): orders centers like d2 for each descriptor, without the |x|^2 pass."""
     B, N, D = x.shape
     half = 0.5 * (centers * centers).sum(1)
-    return torch.addmm(half, x.reshape(B * N, D), centers.T, alpha=-1.0).view(B, N, -1)
+    return torch.addmm(half, x.reshape(B * N, D), centers.T, alpha=-1.0, out=out).view(B, N, -1)
 
 
 def aggregate(
@@ -120,18 +127,19 @@ def aggregate(
         V = torch.bmm(weights.transpose(1, 2), x)
         mass = weights.sum(1)
     else:
-        flat = (index + (torch.arange(B, device=x.device) * (K + 1)).view(B, 1, 1)).reshape(B * N, -1)
+        T, bins = len(weights), B * (K + 1)
+        flat = (index + (torch.arange(B, device=x.device) * (K + 1)).view(B, 1, 1)).reshape(B * N, T)
+        flat = flat.T.contiguous()  # (T, B*N): slot t's bins, contiguous for index_add_
         xf = x.reshape(B * N, D)
-        Vf = torch.zeros(B * (K + 1), D, dtype=x.dtype, device=x.device)
-        mass = torch.zeros(B * (K + 1), dtype=x.dtype, device=x.device)
-        for t, w in enumerate(weights):
-            # index_add_ with alpha != 1 takes a slow path on CPU: add unscaled, then scale the sums.
-            if w == 1.0:
-                Vf.index_add_(0, flat[:, t], xf)
-            else:
-                Vf.add_(torch.zeros_like(Vf).index_add_(0, flat[:, t], xf), alpha=w)
-            mass += w * torch.bincount(flat[:, t], minlength=B * (K + 1)).to(x.dtype)
-        V, mass = Vf.view(B, K + 1, D)[:, :K], mass.view(B, K + 1)[:, :K]
+        # index_add_ with alpha != 1 takes a slow path on CPU: each slot adds unscaled rows into its own
+        # bins, then one weighted sum over the slots.
+        Vt = x.new_zeros(T, bins, D)
+        for t in range(T):
+            Vt[t].index_add_(0, flat[t], xf)
+        w = torch.tensor(weights, dtype=x.dtype, device=x.device)
+        Vf = Vt[0] if weights == (1.0,) else torch.tensordot(w, Vt, 1)
+        mass = torch.bincount(flat.view(-1), weights=w.repeat_interleave(B * N), minlength=bins)
+        V, mass = Vf.view(B, K + 1, D)[:, :K], mass.to(x.dtype).view(B, K + 1)[:, :K]
     return V - mass.unsqueeze(-1) * centers, mass
 
 
@@ -199,6 +207,17 @@ def _finite_rows(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return finite
 
 
+def _plan(assignments: Sequence[Assignment]) -> tuple[list[int], list[object], object, dict[object, int]]:
+    """Run order and buffer ownership: rules that leave the distance block intact run first; the
+    block's last reader (a rule, or one hypersphere preparation shared by several sigmas) may
+    overwrite it, the others get a copy; the last sigma of a preparation writes W into its base."""
+    order = sorted(range(len(assignments)), key=lambda i: assignments[i].in_place)
+    keys: list[object] = [a.prep_key if isinstance(a, Sphere) else i for i, a in enumerate(assignments)]
+    last_of_key = {keys[i]: i for i in order}
+    readers = list(dict.fromkeys(keys[i] for i in order))  # in the order they first read the block
+    return order, keys, readers[-1] if readers else None, last_of_key
+
+
 def encode_multi(
     x: torch.Tensor,
     mask: torch.Tensor | None,
@@ -244,10 +263,11 @@ def encode_multi(
     if not check or not bool(_finite_rows(x, mask).all()):
         x = x.masked_fill(~mask.unsqueeze(-1), 0)
     full_d2 = any(a.needs_d2 for a in assignments)
-    # Assignments that overwrite the distance matrix run last; all but the very last get a copy.
-    order = sorted(range(len(assignments)), key=lambda i: assignments[i].in_place)
+    order, keys, last_reader, last_of_key = _plan(assignments)
     n_chunk = max(1, min(N, max_elems // K)) if N else 1
     b_chunk = max(1, max_elems // (max(N, 1) * K)) if n_chunk == N else 1
+    # Two (b, n, K) blocks reused by every chunk: the distances and a scratch (no allocation per chunk).
+    buf, spare = x.new_empty(2, min(b_chunk, B) * min(n_chunk, N) * K).unbind(0)
     outs: list[list[torch.Tensor]] = [[] for _ in assignments]
     misses: list[list[torch.Tensor]] = [[] for _ in assignments]
     for b0 in range(0, B, b_chunk):
@@ -256,18 +276,19 @@ def encode_multi(
                for _ in assignments]
         for n0 in range(0, N, n_chunk):
             xc, mc = x[b0 : b0 + b, n0 : n0 + n_chunk], mask[b0 : b0 + b, n0 : n0 + n_chunk]
-            s = squared_distances(xc, centers) if full_d2 else _scores(xc, centers)
+            size = xc.shape[0] * xc.shape[1] * K
+            block, scratch = buf[:size].view(-1, K), spare[:size].view(*xc.shape[:2], K)
+            s = _distances(xc, centers, block) if full_d2 else _scores(xc, centers, block)
             preps: dict[tuple, SpherePrep] = {}  # SSA-VLAD at several sigmas: attribution once
-            for n_done, i in enumerate(order):
-                a = assignments[i]
-                last = n_done == len(order) - 1
+            for i in order:
+                a, own = assignments[i], keys[i] == last_reader  # the last reader may overwrite s
                 if isinstance(a, Sphere):
-                    key = (id(a.radii), a.no_sphere)
-                    if key not in preps:
-                        preps[key] = a.prepare(s)
-                    w, idx, miss = a(s, mc, preps[key])
+                    if keys[i] not in preps:
+                        preps[keys[i]] = a.prepare(s, own, scratch)
+                    prep = preps[keys[i]]
+                    w, idx, miss = a(s, mc, prep, out=prep.base if last_of_key[keys[i]] == i else None)
                 else:
-                    w, idx, miss = a(s.clone() if a.in_place and not last else s, mc)
+                    w, idx, miss = a(s.clone() if a.in_place and not own else s, mc, scratch)
                 v, m = aggregate(xc, centers, w, idx)
                 V, M, ns = acc[i]
                 acc[i] = (V + v, M + m, ns + miss)

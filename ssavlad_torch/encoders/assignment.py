@@ -30,11 +30,12 @@ from dataclasses import dataclass
 from typing import ClassVar, Literal, NamedTuple, Union
 
 import torch
+import torch.nn.functional as F
 
 from .._checks import check_choice
 
 __all__ = ["Hard", "Ranked", "Sphere", "Assignment", "SpherePrep", "sphere_prepare", "sphere_weights",
-           "ssa_weights"]
+           "ssa_weights", "argmin_first"]
 
 # What a sparse rule returns: one weight per slot, the (B, N, T) centers of the slots, and (B,) misses.
 SparseSlots = tuple[tuple[float, ...], torch.Tensor, torch.Tensor]
@@ -48,6 +49,26 @@ def _discard_masked(idx: torch.Tensor, mask: torch.Tensor, K: int) -> torch.Tens
 def _zeros_per_image(mask: torch.Tensor) -> torch.Tensor:
     """(B,) int64 zeros on ``mask``'s device: the no-sphere count of rules without spheres."""
     return torch.zeros(mask.shape[0], dtype=torch.long, device=mask.device)
+
+
+def argmin_first(s: torch.Tensor, scratch: torch.Tensor | None = None) -> torch.Tensor:
+    """(..., 1) int64 index of the smallest entry along the last dim of ``s`` (the first one on ties,
+    as ``torch.min``), ``s`` finite or +inf; ``scratch`` an optional buffer of ``s``'s shape.
+
+    ``torch.min(dim)`` and ``argmin`` run a scalar index reduction on CPU (measured 3.4 ms for
+    32000 x 64 floats); this takes the vectorised ``amin``, marks the minima by
+    ``sign(s - min)`` (exactly 0 there, 1 elsewhere), and reads the first one as the ``amin`` of
+    ``k + K sign`` (integers, exact in floating point for K < 2^24): about 2 ms.
+
+    >>> argmin_first(torch.tensor([[3.0, 1.0, 2.0, 1.0], [0.0, 5.0, 0.0, 7.0]]))
+    tensor([[1],
+            [0]])
+    """
+    K = s.shape[-1]
+    m = s.amin(-1, keepdim=True)
+    marks = torch.sub(s, m, out=scratch).sign_()  # inf - inf (a row of inf) cannot occur: r <= K
+    k = torch.arange(K, dtype=s.dtype, device=s.device)
+    return torch.add(k, marks, alpha=K, out=marks).amin(-1, keepdim=True).long()
 
 
 @dataclass(frozen=True)
@@ -65,8 +86,8 @@ class Hard:
     needs_d2: ClassVar[bool] = False  # the ordering of |c|^2/2 - x.c is enough
     in_place: ClassVar[bool] = False  # leaves its input intact
 
-    def __call__(self, s: torch.Tensor, mask: torch.Tensor) -> SparseSlots:
-        idx = s.min(-1, keepdim=True).indices  # min() beats argmin() on CPU
+    def __call__(self, s: torch.Tensor, mask: torch.Tensor, scratch: torch.Tensor | None = None) -> SparseSlots:
+        idx = argmin_first(s, scratch)
         return (1.0,), _discard_masked(idx, mask, s.shape[-1]), _zeros_per_image(mask)
 
 
@@ -94,16 +115,21 @@ class Ranked:
         if not 0 < self.decay <= 1:
             raise ValueError(f"decay: expected 0 < decay <= 1, got {self.decay}")
 
-    def __call__(self, s: torch.Tensor, mask: torch.Tensor) -> SparseSlots:
+    def __call__(self, s: torch.Tensor, mask: torch.Tensor, scratch: torch.Tensor | None = None) -> SparseSlots:
         if self.r > s.shape[-1]:
             raise ValueError(f"r: expected 1 <= r <= K={s.shape[-1]}, got {self.r}")
-        # r passes of min() beat topk() on CPU for the small r used here (measured 1.6x at K=64).
+        # r passes of a first-argmin (argmin_first: amin and float passes, no index reduction; topk
+        # and min() are slower on CPU), each pass sending its winner to +inf through a flat index.
+        K = s.shape[-1]
+        flat = s.view(-1)
+        rows = torch.arange(0, flat.numel(), K, device=s.device).view(*s.shape[:-1], 1)
+        scratch = torch.empty_like(s) if scratch is None else scratch
         picks = []
         for j in range(self.r):
-            i = s.min(-1, keepdim=True).indices
+            i = argmin_first(s, scratch)
             picks.append(i)
             if j + 1 < self.r:
-                s.scatter_(-1, i, math.inf)
+                flat.index_fill_(0, (i + rows).view(-1), math.inf)
         idx = torch.cat(picks, -1)
         return self.slot_weights, _discard_masked(idx, mask, s.shape[-1]), _zeros_per_image(mask)
 
@@ -117,60 +143,75 @@ class Ranked:
 class SpherePrep(NamedTuple):
     """What every sigma of SSA-VLAD shares for one block of squared distances (:func:`sphere_prepare`)."""
 
-    base: torch.Tensor      # (B, N, K) d2 - m inside the spheres, about finfo.max / 4 outside
-    inside: torch.Tensor    # (B, N, K) 1.0 inside the descriptor's attributed spheres, 0.0 outside
+    base: torch.Tensor      # (B, N, K) d2 inside the spheres, d2 + about finfo.max / 4 outside
+    shift: torch.Tensor     # (B, N, 1) the smallest attributed d2 (0 for a descriptor in no sphere)
     covered: torch.Tensor   # (B, N, 1) bool: the descriptor lies in at least one sphere
     nearest: torch.Tensor | None  # (B, N, 1) nearest center (for no_sphere="nearest")
 
 
+def _big(dtype: torch.dtype) -> float:
+    """The penalty added outside the spheres: d2 + big stays finite and above every real d2."""
+    return torch.finfo(dtype).max / 4
+
+
 def sphere_prepare(
-    d2: torch.Tensor, radii: torch.Tensor, no_sphere: Literal["drop", "nearest"] = "drop"
+    d2: torch.Tensor, radii: torch.Tensor, no_sphere: Literal["drop", "nearest"] = "drop",
+    inplace: bool = False, scratch: torch.Tensor | None = None,
 ) -> SpherePrep:
     """The sigma-independent half of :func:`ssa_weights`: hypersphere attribution (Eq. 2) and the
-    shift ``m`` (the descriptor's smallest attributed ``d2``). ``d2`` (B, N, K) is left intact;
-    ``radii`` (K,).
+    shift (the descriptor's smallest attributed ``d2``). ``d2`` (B, N, K) is left intact unless
+    ``inplace`` (then it becomes ``base``); ``radii`` (K,); ``scratch``: an optional buffer of
+    ``d2``'s shape, overwritten.
 
-    Masks are float arithmetic, not boolean indexing: on CPU, ``masked_fill_`` and ``where`` with a
-    bool mask measured 10x slower than a multiply by a 0/1 float tensor.
+    Four passes over (B, N, K): the outside indicator as ``sign(d2 - limit)`` clamped at 0 (float
+    arithmetic: on CPU a bool mask with ``where``/``masked_fill_`` measured 10x slower), the
+    penalty added with ``alpha``, and ``amin``.
 
     >>> prep = sphere_prepare(torch.tensor([[[1.0, 4.0, 9.0]]]), torch.tensor([2.0, 2.0, 2.0]))
-    >>> prep.inside, prep.base[..., :2]          # inside spheres 0 and 1; d2 - 1 there
-    (tensor([[[1., 1., 0.]]]), tensor([[[0., 3.]]]))
+    >>> prep.base[..., :2], prep.shift           # inside spheres 0 and 1; the nearest d2 is 1
+    (tensor([[[1., 4.]]]), tensor([[[1.]]]))
     """
-    nearest = d2.min(-1, keepdim=True).indices if no_sphere == "nearest" else None
+    nearest = argmin_first(d2, scratch) if no_sphere == "nearest" else None
     # The training point that set a radius (Eq. 1) lies exactly on its sphere; the GEMM expansion of
     # d2 rounds (~1e-6 relative in float32), so without a little slack such points would fall out.
     limit = radii * radii * (1.0 + 32.0 * torch.finfo(d2.dtype).eps)
-    outside = (d2 - limit).sign_().clamp_min_(0.0)  # 1 where d2 > limit, else 0
-    big = torch.finfo(d2.dtype).max / 4  # d2 + big stays finite and above every real d2
-    base = torch.addcmul(d2, outside, torch.tensor(big, dtype=d2.dtype, device=d2.device))
+    outside = torch.sub(d2, limit, out=scratch).sign_().clamp_min_(0.0)  # 1 where d2 > limit, else 0
+    big = _big(d2.dtype)
+    base = d2.add_(outside, alpha=big) if inplace else torch.add(d2, outside, alpha=big)
     m = base.amin(-1, keepdim=True)  # smallest attributed d2
     covered = m < big / 2
-    # Outside the spheres base stays about big: -gamma * base clamps to the floor (or overflows to
-    # -inf, which the clamp also floors), and the inside multiply then zeroes those weights exactly.
-    base.sub_(m * covered.to(d2.dtype))
-    inside = outside.neg_().add_(1.0)
-    return SpherePrep(base, inside, covered, nearest)
+    return SpherePrep(base, m * covered.to(d2.dtype), covered, nearest)
+
+
+def _floor(dtype: torch.dtype) -> float:
+    """The exponent floor: exp() below it takes a slow path on CPU (~12x, denormals and underflow)."""
+    return math.log(torch.finfo(dtype).tiny) + 1.0
 
 
 def sphere_weights(
-    prep: SpherePrep, mask: torch.Tensor, sigma: torch.Tensor | float
+    prep: SpherePrep, mask: torch.Tensor, sigma: torch.Tensor | float, out: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The sigma-dependent half of :func:`ssa_weights` (Eqs. 3-4) from :func:`sphere_prepare`; any
     number of sigmas reuse one preparation.
 
     Args:
         prep: the attribution of (B, N, K) distances; mask: (B, N) bool; sigma: finite, > 0.
+        out: optional (B, N, K) buffer for W (``prep.base`` itself when nothing else needs it).
 
     Returns:
         W (B, N, K) and the per-image count (B,) of real descriptors inside no hypersphere.
+
+    Passes over (B, N, K): subtract the shift, scale, clamp, ``exp``, threshold, sum, normalise.
+    exp() of very negative arguments takes a slow path on CPU, so the exponent is clamped at the
+    floor ``log(tiny) + 1``. Every entry outside the spheres sits far below it, so its exp is exactly
+    ``exp(floor)``, and one ``threshold`` at twice that zeroes it exactly (and the attributed entries
+    with weight below ``2 exp(floor)``, ~6e-38 of the largest in float32: nothing measurable).
     """
-    gamma = 0.5 / torch.as_tensor(sigma, dtype=prep.base.dtype, device=prep.base.device) ** 2
-    # exp() of very negative arguments (and of -inf) takes a slow path on CPU (~25x); weights below
-    # the smallest normal float are zero for the sum anyway, so clamp first, then zero the entries
-    # outside the hyperspheres exactly (the mask multiply).
-    floor = math.log(torch.finfo(prep.base.dtype).tiny) + 1.0
-    W = (prep.base * -gamma).clamp_min_(floor).exp_().mul_(prep.inside)
+    base = prep.base
+    gamma = 0.5 / torch.as_tensor(sigma, dtype=base.dtype, device=base.device) ** 2
+    floor = _floor(base.dtype)
+    W = torch.sub(base, prep.shift, out=out).mul_(-gamma).clamp_min_(floor).exp_()
+    F.threshold_(W, 2.0 * math.exp(floor), 0.0)
     total = W.sum(-1, keepdim=True)
     W.mul_(mask.unsqueeze(-1).to(W.dtype) / total.clamp_min(torch.finfo(W.dtype).tiny))
     uncovered = mask.unsqueeze(-1) & ~prep.covered
@@ -226,23 +267,33 @@ class Sphere:
     sigma: float | torch.Tensor
     no_sphere: Literal["drop", "nearest"] = "drop"
     needs_d2: ClassVar[bool] = True  # attribution compares true distances with the radii
-    in_place: ClassVar[bool] = False  # leaves its input intact
+    in_place: ClassVar[bool] = True  # prepare(inplace=True) overwrites d2 (the driver decides)
 
     def __post_init__(self) -> None:
         check_choice(self.no_sphere, "no_sphere", ("drop", "nearest"))
         if isinstance(self.sigma, (int, float)) and not (0 < self.sigma < math.inf):
             raise ValueError(f"sigma: expected a finite value > 0, got {self.sigma}")
 
-    def prepare(self, d2: torch.Tensor) -> SpherePrep:
-        """:func:`sphere_prepare` of ``d2`` (B, N, K) with this rule's radii, shared by every sigma."""
+    @property
+    def prep_key(self) -> tuple[int, str]:
+        """Rules with the same key share one :class:`SpherePrep` (SSA-VLAD at several sigmas)."""
+        return id(self.radii), self.no_sphere
+
+    def prepare(self, d2: torch.Tensor, inplace: bool = False, scratch: torch.Tensor | None = None,
+                ) -> SpherePrep:
+        """:func:`sphere_prepare` of ``d2`` (B, N, K) with this rule's radii, shared by every sigma;
+        ``inplace``: ``d2`` becomes the preparation's ``base`` (no copy); ``scratch``: a buffer."""
         if self.radii.shape != d2.shape[-1:]:
             raise ValueError(f"radii: expected shape (K={d2.shape[-1]},), got {tuple(self.radii.shape)}")
-        return sphere_prepare(d2, self.radii.to(d2.dtype), self.no_sphere)
+        return sphere_prepare(d2, self.radii.to(d2.dtype), self.no_sphere, inplace, scratch)
 
     def __call__(
-        self, d2: torch.Tensor, mask: torch.Tensor, prep: SpherePrep | None = None
+        self, d2: torch.Tensor, mask: torch.Tensor, prep: SpherePrep | None = None,
+        out: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, None, torch.Tensor]:
-        W, miss = sphere_weights(self.prepare(d2) if prep is None else prep, mask, self.sigma)
+        """W from ``d2`` (left intact) or from a shared ``prep``; ``out``: W's buffer (may be
+        ``prep.base`` for the last sigma of a preparation)."""
+        W, miss = sphere_weights(self.prepare(d2) if prep is None else prep, mask, self.sigma, out)
         return W, None, miss
 
 
