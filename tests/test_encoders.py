@@ -368,3 +368,54 @@ def test_pca_whitening_eigenvalue_regularisation() -> None:
     assert torch.allclose(w0 * (ev + 1e-9).sqrt().unsqueeze(1), plain, atol=1e-10)   # reg 0: plain
     with pytest.raises(ValueError, match="reg"):
         fit_pca(v, 5, reg=-1.0)
+
+
+def test_argmin_first_is_min_with_ties_and_inf() -> None:
+    from ssavlad_torch.encoders.assignment import argmin_first
+
+    g = torch.Generator().manual_seed(5)
+    for dtype in (torch.float32, torch.float64):
+        s = torch.randint(0, 6, (7, 50, 9), generator=g).to(dtype)  # many exact ties
+        s[0, :, 0] = float("inf")
+        s[1, 3] = float("inf")
+        s[1, 3, 8] = 2.0
+        got = argmin_first(s, torch.empty_like(s))
+        assert torch.equal(got, s.min(-1, keepdim=True).indices)  # the first minimum, as torch.min
+        assert torch.equal(got, torch.from_numpy(np.argmin(s.numpy(), -1))[..., None])
+
+
+def test_rnn_and_vlad_ties_follow_the_stable_loop() -> None:
+    # Small integers: every GEMM sum is exact, so duplicated centers and lattice points give exact
+    # distance ties, broken towards the lower center index (np.argsort stable, np.argmin).
+    g = torch.Generator().manual_seed(6)
+    C = torch.randint(0, 4, (6, 5), generator=g).double()
+    C = torch.cat([C, C[:3]])
+    x = torch.randint(0, 4, (3, 30, 5), generator=g).double()
+    mask = torch.ones(3, 30, dtype=torch.bool)
+    cb, raw = Codebook(C), dict(power=None)  # no signed sqrt: it would magnify rounding of exact zeros
+    got = RNNVLAD(cb, r=3, **raw)(x, mask)
+    ref = ref_batch(x, mask, C, lambda v: ref_weights_rnn(v, C.numpy(), 3, 0.5), **raw)
+    torch.testing.assert_close(got, ref, **TOL)
+    ref = ref_batch(x, mask, C, lambda v: ref_weights_vlad(v, C.numpy()), **raw)
+    torch.testing.assert_close(VLAD(cb, **raw)(x, mask), ref, **TOL)
+
+
+def test_encode_multi_in_any_order_equals_each_encoder(toy) -> None:
+    # The driver lets the block's last reader overwrite it and shares one attribution per radii;
+    # rules that read the block after a hypersphere preparation must still see the distances.
+    from ssavlad_torch.encoders import Hard, Ranked, Sphere, encode_multi
+
+    x, mask, cb = toy
+    other = cb.radius(0.5)
+    rules = [Sphere(cb.radii, 1.5), Ranked(3), Sphere(other, 1.0), Hard(), Sphere(cb.radii, 0.7),
+             Sphere(cb.radii, 2.0, "nearest")]
+    for max_elems in (7, 1 << 21):  # chunked over descriptors, and one chunk
+        outs = encode_multi(x, mask, cb.centers, rules, max_elems=max_elems)
+        torch.testing.assert_close(outs[1].vlad, RNNVLAD(cb)(x, mask), **TOL)
+        torch.testing.assert_close(outs[3].vlad, VLAD(cb)(x, mask), **TOL)
+        for o, (radius, s, ns) in zip([outs[0], outs[2], outs[4], outs[5]],
+                                      [("max", 1.5, "drop"), (0.5, 1.0, "drop"), ("max", 0.7, "drop"),
+                                       ("max", 2.0, "nearest")]):
+            enc = SSAVLAD(cb, sigma=s, radius=radius, no_sphere=ns)
+            torch.testing.assert_close(o.vlad, enc(x, mask), **TOL)
+            assert torch.equal(o.no_sphere, enc.last.no_sphere)

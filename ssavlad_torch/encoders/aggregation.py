@@ -58,7 +58,8 @@ class Encoding(NamedTuple):
     no_sphere: torch.Tensor
 
 
-def squared_distances(x: torch.Tensor, centers: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+def squared_distances(x: torch.Tensor, centers: torch.Tensor,
+                      out: torch.Tensor | None = None) -> torch.Tensor:
     """d2[b, n, k] = |x_bn - c_k|^2 via one GEMM, clamped at 0.
 
     Args:

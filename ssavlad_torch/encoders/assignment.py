@@ -86,7 +86,8 @@ class Hard:
     needs_d2: ClassVar[bool] = False  # the ordering of |c|^2/2 - x.c is enough
     in_place: ClassVar[bool] = False  # leaves its input intact
 
-    def __call__(self, s: torch.Tensor, mask: torch.Tensor, scratch: torch.Tensor | None = None) -> SparseSlots:
+    def __call__(self, s: torch.Tensor, mask: torch.Tensor,
+                 scratch: torch.Tensor | None = None) -> SparseSlots:
         idx = argmin_first(s, scratch)
         return (1.0,), _discard_masked(idx, mask, s.shape[-1]), _zeros_per_image(mask)
 
@@ -115,7 +116,8 @@ class Ranked:
         if not 0 < self.decay <= 1:
             raise ValueError(f"decay: expected 0 < decay <= 1, got {self.decay}")
 
-    def __call__(self, s: torch.Tensor, mask: torch.Tensor, scratch: torch.Tensor | None = None) -> SparseSlots:
+    def __call__(self, s: torch.Tensor, mask: torch.Tensor,
+                 scratch: torch.Tensor | None = None) -> SparseSlots:
         if self.r > s.shape[-1]:
             raise ValueError(f"r: expected 1 <= r <= K={s.shape[-1]}, got {self.r}")
         # r passes of a first-argmin (argmin_first: amin and float passes, no index reduction; topk
