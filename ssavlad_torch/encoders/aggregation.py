@@ -267,8 +267,10 @@ def encode_multi(
     order, keys, last_reader, last_of_key = _plan(assignments)
     n_chunk = max(1, min(N, max_elems // K)) if N else 1
     b_chunk = max(1, max_elems // (max(N, 1) * K)) if n_chunk == N else 1
-    # Two (b, n, K) blocks reused by every chunk: the distances and a scratch (no allocation per chunk).
-    buf, spare = x.new_empty(2, min(b_chunk, B) * min(n_chunk, N) * K).unbind(0)
+    # Eager: two (b, n, K) blocks reused by every chunk, the distances and a scratch (no allocation
+    # per chunk). Compiled: none, inductor plans the memory (writes into views of a buffer fused worse).
+    reuse = not torch.compiler.is_compiling()
+    buf, spare = x.new_empty(2, min(b_chunk, B) * min(n_chunk, N) * K if reuse else 0).unbind(0)
     outs: list[list[torch.Tensor]] = [[] for _ in assignments]
     misses: list[list[torch.Tensor]] = [[] for _ in assignments]
     for b0 in range(0, B, b_chunk):
@@ -278,7 +280,8 @@ def encode_multi(
         for n0 in range(0, N, n_chunk):
             xc, mc = x[b0 : b0 + b, n0 : n0 + n_chunk], mask[b0 : b0 + b, n0 : n0 + n_chunk]
             size = xc.shape[0] * xc.shape[1] * K
-            block, scratch = buf[:size].view(-1, K), spare[:size].view(*xc.shape[:2], K)
+            block, scratch = ((buf[:size].view(-1, K), spare[:size].view(*xc.shape[:2], K)) if reuse
+                              else (None, None))
             s = _distances(xc, centers, block) if full_d2 else _scores(xc, centers, block)
             preps: dict[tuple, SpherePrep] = {}  # SSA-VLAD at several sigmas: attribution once
             for i in order:
