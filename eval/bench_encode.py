@@ -5,7 +5,7 @@
 
 Prints images/s of each encoder, its speed-up over the baseline measured in the same run, and its share
 of the FLOP bound (4*N*K*D FLOPs per image: the distance GEMM plus a dense aggregation GEMM, at the
-matmul peak measured in the same run).
+matmul peak measured in the same run on one encoder chunk's GEMM shape).
 
 ``--real DIR``: instead of the synthetic SIFT-like batch, real SIFT descriptors of a Corridor-style
 folder (``DIR/ref`` trains the codebook, Eq. 1 radii included; ``DIR/query`` is encoded as one padded
@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from ssavlad_torch.codebook import Codebook, train_codebook
-from ssavlad_torch.encoders import RNNVLAD, SSAVLAD, VLAD
+from ssavlad_torch.encoders import DEFAULT_MAX_ELEMS, RNNVLAD, SSAVLAD, VLAD
 
 
 def baseline_vlad(x: np.ndarray, centers: np.ndarray, index) -> np.ndarray:
@@ -140,10 +140,12 @@ def bench_k(x: torch.Tensor, mask: torch.Tensor, cb: Codebook, args, dev: torch.
     K = cb.K
     centers = cb.centers
     xs, ms = x.to(dev), mask.to(dev)
-    # matmul peak for the FLOP bound, same shapes as the distance GEMM
-    a, ct = xs.reshape(B * N, D), centers.to(dev).T.contiguous()
+    # matmul peak for the FLOP bound, at the shape of one chunk's distance GEMM (the encoders' chunks
+    # keep their output in cache; the whole (B*N, K) product measured up to 2x slower at K = 256)
+    rows = min(B, max(1, DEFAULT_MAX_ELEMS // (N * K))) * N
+    a, ct = xs.reshape(B * N, D)[:rows].contiguous(), centers.to(dev).T.contiguous()
     t_mm = timeit(lambda: a @ ct, args.reps, dev, clock)
-    peak = 2 * B * N * K * D / t_mm
+    peak = 2 * rows * K * D / t_mm
     n_mean = float(mask.sum(1).float().mean())
     bound = peak / (4 * n_mean * K * D)
     # baseline: one image at a time, numpy + faiss, on each image's real descriptors
