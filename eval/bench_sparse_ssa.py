@@ -22,7 +22,11 @@ import time
 from pathlib import Path
 
 import torch
-from bench_encode import load_real, synthetic  # eval/ is this script's first import path
+
+try:
+    from bench_encode import load_real, synthetic  # run as a script: eval/ is the first import path
+except ImportError:
+    from eval.bench_encode import load_real, synthetic  # python -m eval.bench_sparse_ssa
 
 from ssavlad_torch.codebook import Codebook, train_codebook
 from ssavlad_torch.encoders import SSAVLAD, normalize_vlad
