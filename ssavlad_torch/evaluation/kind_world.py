@@ -2,7 +2,8 @@
 sightings and WSN beacons. What does not depend on K or the seed is prepared once
 (:func:`prepare_world`: features, the time grid, ground truth, the WSN and landmark streams and
 their calibration); then one unit per (K, seed) (:mod:`.kind_world_vision`, then a shared batched
-filter run, :mod:`.kind_world_filter`) and one for the baselines.
+filter run, :mod:`.kind_world_filter`) and one for the baselines. The landmark sightings (Eq. 20):
+:mod:`.kind_world_landmarks`.
 """
 
 from __future__ import annotations
@@ -21,9 +22,10 @@ from .._io import stable_hash
 from ..datasets.types import Dataset, RobotLog
 from ..fusion import AdaptiveNoise, GaussMarkov, Stream, TimeGrid, make_grid, odometry_offsets
 from ..motion import DiffDrive
-from ..observation import PositionFix, RangeBearing
+from ..observation import PositionFix
 from ..wsn import CentroidLocalizer, calibrate_fix_covariance
 from .kind_world_filter import SCENARIOS, filter_units
+from .kind_world_landmarks import landmark_stream
 from .kind_world_vision import Fixes, vision_unit
 from .parts import Part, Unit
 from .results import Row
@@ -174,18 +176,15 @@ def prepare_world(ds: Dataset, cfg: SweepConfig, cache: Path, progress: bool, ti
     adaptive = AdaptiveNoise(window=f.adaptive_window) if f.adaptive_window else None
     cal = [r for r in _robots_with(ds, "cal") if r.ground_truth is not None]
     wsn, wsn_cal = _wsn_stream(queries, cal or dbs, ds, cfg, adaptive)
-    lm_stream = None
-    if f.landmarks.enabled and len(ds.landmarks):
-        lm = f.landmarks
-        lm_stream = Stream.from_sightings("landmarks", [q.sightings for q in queries], RangeBearing(None),
-                                          np.diag([lm.sigma_range**2, lm.sigma_bearing**2]), gate=lm.gate)
+    lm_stream, lm_cal = landmark_stream(queries, cal or dbs, ds, f.landmarks)
     span = lambda q: (float(q.odometry.t[0]), float(q.odometry.t[-1]))  # noqa: E731
     t_mid = [a + cfg.robustness.silent_after * (b - a) for a, b in map(span, queries)]
     fp = stable_hash(ds.name, ds.meta,
                      [(r.name, len(r.frames) if r.frames is not None else 0) for r in ds.robots])
     return WorldContext(ds, sets, dbs[0].name, [q.name for q in queries], train, int(train.shape[1]), grid,
                         truth, tvalid, truth[:, 0].clone(), P0, DiffDrive(wheel_base, **noise), wsn,
-                        lm_stream, torch.as_tensor(ds.landmarks.xy), adaptive, t_mid, fp, {"wsn": wsn_cal},
+                        lm_stream, torch.as_tensor(ds.landmarks.xy), adaptive, t_mid, fp,
+                        {"wsn": wsn_cal, "landmarks": lm_cal},
                         [r.name for r in cal], list(train_on))
 
 

@@ -199,12 +199,18 @@ class WsnFilterSpec:
 
 @dataclass
 class LandmarkFilterSpec:
-    """Range-bearing landmark sightings in EKF-SLAM (landmarks unknown, initialised on first
-    sighting)."""
+    """Landmark sightings in EKF-SLAM (landmarks unknown, initialised on first sighting).
+
+    ``model``: ``pose`` (the paper's Eq. 20: position in the robot frame and relative orientation),
+    ``range_bearing``, or ``auto`` (Eq. 20 where the data gives relative orientations, else
+    range-bearing). Each sigma (range m, bearing rad, relative orientation rad) left null is
+    calibrated on the calibration traversals (:mod:`.kind_world_landmarks`)."""
 
     enabled: bool = True
-    sigma_range: float = 0.1     # m
-    sigma_bearing: float = 0.03  # rad
+    model: Literal["auto", "pose", "range_bearing"] = "auto"
+    sigma_range: float | None = None
+    sigma_bearing: float | None = None
+    sigma_rel_theta: float | None = None
     gate: float | None = 0.999
 
 
