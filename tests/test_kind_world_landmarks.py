@@ -36,11 +36,13 @@ def _cal_run(n: int, rng, sr=0.15, sb=0.03, st=0.05) -> RobotLog:
     t = np.arange(n) * 0.1
     pose = np.stack([1.0 + 0.5 * np.sin(t / 7), 1.5 + 0.3 * np.cos(t / 5), 0.3 * np.sin(t / 3)], 1)
     gt = PoseTrack(t=t, x=pose[:, 0], y=pose[:, 1], theta=pose[:, 2])
-    return RobotLog("cal0", ground_truth=gt, sightings=_sightings_from(pose, np.arange(n) % 2, rng, sr, sb, st))
+    sights = _sightings_from(pose, np.arange(n) % 2, rng, sr, sb, st)
+    return RobotLog("cal0", ground_truth=gt, sightings=sights)
 
 
 def _dataset(robots: list[RobotLog], theta=LM_THETA) -> Dataset:
-    return Dataset(name="hand", root=None, robots=robots, landmarks=PointSet(ids=[1, 2], xy=LM_XY, theta=theta))
+    lms = PointSet(ids=[1, 2], xy=LM_XY, theta=theta)
+    return Dataset(name="hand", root=None, robots=robots, landmarks=lms)
 
 
 def test_calibration_recovers_the_sighting_noise() -> None:
