@@ -266,6 +266,8 @@ def test_results_csv_stats_match_the_saved_errors(tiny_sweep) -> None:
         labels = json.loads((sdir / "index.json").read_text())
         for i, label in enumerate(labels):
             e = np.load(sdir / f"{i}.npy").astype(np.float64)
+            if label.startswith("feat:"):  # feature errors, one per landmark (bootstrap intervals)
+                continue
             if "|" in label:  # "<variant label>|<scenario>|K<K>|seed<seed>": fused / vision-only, full dim
                 vlabel, scenario, k, sd = label.split("|")
                 K, seed = int(k[1:]), int(sd[4:])

@@ -25,8 +25,9 @@ from ..motion import DiffDrive
 from ..observation import PositionFix
 from ..wsn import CentroidLocalizer, calibrate_fix_covariance
 from .kind_world_filter import SCENARIOS, filter_units
+from .kind_world_intervals import interval_rows
 from .kind_world_landmarks import landmark_stream
-from .kind_world_vision import Fixes, vision_unit
+from .kind_world_vision import Fixes, vision_unit, world_variants
 from .parts import Part, Unit
 from .results import Row
 from .sweep_config import DatasetSpec, SweepConfig
@@ -244,14 +245,19 @@ class WorldRunner:
         return groups
 
     def collect(self, parts: dict[Unit, Part]) -> tuple[list[Row], dict[str, np.ndarray]]:
-        """All rows (baselines first) and the CDF curves at K = ``report.cdf_k`` (default: the
+        """All rows (baselines first, then the units', then the bootstrap intervals:
+        :mod:`.kind_world_intervals`) and the CDF curves at K = ``report.cdf_k`` (default: the
         largest K), pooled over seeds."""
         rows, base_samples = parts[self.baselines]
         rows = list(rows)
         for u in self.vision:
             rows += parts[u][0]
+        unit_samples = [parts[u][1] for u in self.vision]
+        tk = self.cfg.report.table_k or max(self.cfg.ks)
+        rows += interval_rows(self.spec.name, self.cfg, world_variants(self.cfg),
+                              tk * self.ctx.descriptor_dim, base_samples, unit_samples)
         ck = self.cfg.report.cdf_k or max(self.cfg.ks)
-        return rows, cdf_curves(base_samples, [parts[u][1] for u in self.vision], ck)
+        return rows, cdf_curves(base_samples, unit_samples, ck)
 
 
 _CDF_SCENARIOS = {"fused": "fused", "vision-only": "vision-only"}
@@ -269,9 +275,11 @@ def cdf_curves(base: dict[str, np.ndarray], units: list[dict[str, np.ndarray]],
     ...                                       "VLAD|outliers|K8|seed0": e, "VLAD|fused|K4|seed0": e}], 8))
     ['VLAD fused, K=8', 'VLAD vision-only, K=8', 'WSN-only']
     """
-    cdf = dict(base)
+    cdf = {k: v for k, v in base.items() if not k.startswith("feat:")}  # feature errors: no CDF
     for samples in units:
         for key, e in samples.items():
+            if key.startswith("feat:"):
+                continue
             f = key.split("|")
             if f"K{K}" not in f[1:]:
                 continue

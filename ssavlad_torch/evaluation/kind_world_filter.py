@@ -80,7 +80,7 @@ def _vision_jobs(ctx: Any, cfg: SweepConfig, units: dict[tuple[int, int], Fixes]
             for sc in _scenarios(cfg):
                 for r, fx in enumerate(per_robot):
                     job_seed = int(stable_hash(seed, K, v.label, dim, sc, r, n=8), 16)
-                    jobs.append(Job(v.method, r, K, seed, v.label, dim, v.sigma, sc))
+                    jobs.append(Job(v.name, r, K, seed, v.label, dim, v.sigma, sc))
                     fixes.append(fx)
                     out_v = Perturbation(outlier_rate=rb.outlier_rate, outlier_std=rb.outlier_std,
                                          seed=job_seed)
@@ -165,6 +165,8 @@ def _baseline_part(ctx: Any, cfg: SweepConfig, name: str, pos: dict, feat: dict,
                 rows.append(Row(name, m, "-", 0, 0, math.nan, s, k, v))
     for m, g in groups.items():
         samples[m] = pos[g]
+        if g in feat:
+            samples[f"feat:{m}"] = feat[g]
     return rows, samples
 
 
@@ -202,4 +204,6 @@ def filter_units(ctx: Any, cfg: SweepConfig, name: str, units: dict[tuple[int, i
             rows.append(Row(name, job.method, job.scenario, job.K, job.dim, sig, job.seed, kk, val))
         if job.scenario in ("fused", "vision-only") and job.dim == full_dim(job.K, ctx.descriptor_dim):
             samples[f"{job.label}|{job.scenario}|K{job.K}|seed{job.seed}"] = pos[g]
+            if g in feat:  # the feature errors (one per landmark), for the bootstrap intervals
+                samples[f"feat:{job.label}|{job.scenario}|K{job.K}|seed{job.seed}"] = feat[g]
     return out, (_baseline_part(ctx, cfg, name, pos, feat, head) if baselines else None)

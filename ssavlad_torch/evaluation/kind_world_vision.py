@@ -19,7 +19,7 @@ from .results import Row
 from .sweep_config import SweepConfig
 from .vision import Variant, cached_codebook, encode_variants, project_pca, variant_encoders
 
-__all__ = ["Fixes", "variants", "full_dim", "vision_unit"]
+__all__ = ["Fixes", "variants", "world_variants", "full_dim", "uncovered_fraction", "vision_unit"]
 
 log = logging.getLogger(__name__)
 
@@ -35,9 +35,30 @@ def variants(cfg: SweepConfig) -> list[Variant]:
     return out
 
 
+def world_variants(cfg: SweepConfig) -> list[Variant]:
+    """:func:`variants` plus each extra RNN-VLAD reading (``encoder.rnn_readings``) other than the
+    section's own (``rnn_r``, ``rnn_decay``)."""
+    e = cfg.encoder
+    own = (e.rnn_r, float(e.rnn_decay))
+    extra = dict.fromkeys((rd.r, float(rd.decay)) for rd in e.rnn_readings if (rd.r, float(rd.decay)) != own)
+    return variants(cfg) + [Variant("RNN-VLAD", rnn=rd) for rd in extra]
+
+
 def full_dim(K: int, D: int) -> int:
     """The descriptor dimension without PCA: K centers of D-dimensional local features."""
     return K * D
+
+
+def uncovered_fraction(coverage: dict[str, tuple[int, int]], names: list[str]) -> float:
+    """The share of the local descriptors of the sets ``names`` (the query traversals) that lie
+    inside no hypersphere (Eq. 2): SSA-VLAD drops them (``no_sphere: drop``).
+
+    >>> uncovered_fraction({"query0": (3, 100), "query1": (1, 100), "db": (0, 50)}, ["query0", "query1"])
+    0.02
+    """
+    miss = sum(coverage[n][0] for n in names)
+    total = sum(coverage[n][1] for n in names)
+    return miss / total if total else math.nan
 
 
 def _fix_scale(db: KeyframeDatabase, vecs: dict[str, torch.Tensor], ctx: Any, cfg: SweepConfig) -> float:
@@ -71,7 +92,7 @@ def _retrieval(ctx: Any, cfg: SweepConfig, name: str, K: int, seed: int, v: Vari
         fix_err.append(np.where(ok, np.linalg.norm(fix.xy.numpy() - fr.pose[:, :2], axis=1), np.nan))
     idx, true = torch.cat(idx_all), torch.cat(true_all)
     sig = math.nan if v.sigma is None else v.sigma
-    row = lambda metric, val: Row(name, v.method, "retrieval", K, dim, sig, seed, metric, val)  # noqa: E731
+    row = lambda metric, val: Row(name, v.name, "retrieval", K, dim, sig, seed, metric, val)  # noqa: E731
     rows = []
     for th in r.thresholds:
         rec = recall_at_k(correct_by_distance(idx, db_pose, true, th), (1, min(5, r.k)))
@@ -91,16 +112,20 @@ def vision_unit(ctx: Any, cfg: SweepConfig, name: str, K: int, seed: int, cache:
                          feature_type=cfg.sift.feature_type)
     timer.add("codebook", t0)
     t0 = time.perf_counter()
-    vs = variants(cfg)
+    vs = world_variants(cfg)
     encoders = variant_encoders(cb, vs, cfg.encoder)
-    raw = encode_variants(encoders, ctx.sets)
+    coverage: list[dict[str, tuple[int, int]]] = []
+    raw = encode_variants(encoders, ctx.sets, coverage=coverage)
     timer.add("encode", t0)
     t0 = time.perf_counter()
     train_names = [n for n, s in ctx.sets.items() if set(s.frames.traversal) & set(ctx.train_on)]
     n_train = sum(len(ctx.sets[n].frames) for n in train_names)
     rows: list[Row] = []
     fixes: Fixes = {}
-    for v, enc, vecs in zip(vs, encoders, raw):
+    for v, enc, vecs, cov in zip(vs, encoders, raw, coverage):
+        if v.method == "SSA-VLAD":
+            rows.append(Row(name, v.name, "retrieval", K, full_dim(K, cb.D), v.sigma, seed,
+                            "uncovered_fraction", uncovered_fraction(cov, ctx.queries)))
         for dim in [None, *cfg.pca_dims]:
             if dim is not None and dim >= n_train:
                 log.warning("%s: PCA dimension %d needs more than %d training images; skipped", name, dim,

@@ -81,8 +81,36 @@ def _table1_world(rows: Sequence[Row], dataset: str, methods: list[str], K: int,
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     lines += ["", "Std: of the error's magnitude about its own mean, as Table 1 (it does not reward "
               "accuracy by itself: a constant error has std 0); RMSE: about zero.", "",
-              *_verdicts(r, methods, K, sig), ""]
+              *_verdicts(r, methods, K, sig), "", *_intervals_world(r, entries, K, sig)]
     return lines
+
+
+def _ci(r: Sequence[Row], method: str, scenario: str, K: int, sigma: float | None, metric: str) -> str:
+    """``[lo, hi]`` in cm of a bootstrap interval row pair (:mod:`.kind_world_intervals`), or ''."""
+    sel = select(r, method=method, scenario=scenario, seed=-1, sigma=sigma)
+    if scenario != "-":
+        sel = select(sel, K=K)
+    lo = [x.value for x in sel if x.metric == f"{metric}_ci95_lo"]
+    hi = [x.value for x in sel if x.metric == f"{metric}_ci95_hi"]
+    return f"[{100 * lo[0]:.1f}, {100 * hi[0]:.1f}]" if lo and hi else ""
+
+
+def _intervals_world(r: Sequence[Row], entries: list[tuple[str, str, str]], K: int, sig: float) -> list[str]:
+    """95 % bootstrap intervals (seeds and blocks of time steps resampled) of Table 1's cells, and of
+    the fused filter minus each single source (paired); empty without interval rows."""
+    if not any(x.seed == -1 for x in r):
+        return []
+    lines = ["95 % bootstrap intervals (codebook seeds and 10 s blocks of time steps resampled; "
+             "evaluation/bootstrap.py), cm:", "",
+             "| Method | mean position error | std of position error | position RMSE | std of feature error "
+             "| fused - vision only (mean) | fused - WSN only (mean) |", "|---|---|---|---|---|---|---|"]
+    for label, m, sc in entries:
+        s_ = _sigma_of(m, sig)
+        cells = [_ci(r, m, sc, K, s_, met) for met in ("pos_mean", "pos_std", "pos_rmse", "feat_std")]
+        cells += [_ci(r, m, sc, K, s_, f"pos_mean_minus_{w}") if sc == "fused" else ""
+                  for w in ("vision", "wsn")]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return lines + [""]
 
 
 FUSION_METRICS = (("pos_std", "std of position error (Table 1)"), ("pos_mean", "mean position error"),
@@ -394,6 +422,8 @@ def write_report(
     ``kinds`` maps dataset name -> kind (world / format / corridor / mrclam); ``cdf_samples`` maps
     dataset -> curve label -> per-step position errors (m). ``progress``: a bar over the files.
     """
+    from .report_worlds import across_worlds_section, rnn_readings_section  # it imports this module
+
     out = Path(out_dir)
     written = _Written(progress)
     world = [d for d, k in kinds.items() if k in ("world", "format")]
@@ -421,6 +451,9 @@ def write_report(
             written.append(p)
     if len(world) > 1:
         md += _fusion_summary(rows, world, methods, table_k, table_sigma)
+        md += across_worlds_section(rows, world, methods, table_k, table_sigma)
+    if world:
+        md += rnn_readings_section(rows, world, methods, table_k, table_sigma)
     for d, k in kinds.items():
         if k == "corridor":
             md += _table_corridor(rows, d, methods, table_sigma)

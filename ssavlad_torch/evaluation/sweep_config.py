@@ -98,14 +98,31 @@ class CodebookSpec:
 
 
 @dataclass
+class RnnReading:
+    """One reading of the paper's RNN-VLAD: the ``r`` nearest centers with weights ``decay**rank``
+    (``decay: 1``: equal weights, the hard-assignment reading)."""
+
+    r: int
+    decay: float
+
+    def __post_init__(self) -> None:
+        if self.r < 1 or not 0 < self.decay <= 1:
+            raise ValueError(f"rnn_readings: expected r >= 1 and 0 < decay <= 1, got r={self.r}, "
+                             f"decay={self.decay}")
+
+
+@dataclass
 class EncoderSpec:
-    """Encoder options shared by every method (see :mod:`ssavlad_torch.encoders`)."""
+    """Encoder options shared by every method (see :mod:`ssavlad_torch.encoders`).
+    ``rnn_readings``: extra RNN-VLAD readings run beside ``rnn_r`` / ``rnn_decay`` on the world
+    datasets; their rows' method is e.g. ``RNN-VLAD r=2 decay=0.5``."""
 
     power: float | None = 0.5
     intra: bool = False
     mass: bool = False
     rnn_r: int = 3
     rnn_decay: float = 0.5
+    rnn_readings: list[RnnReading] = field(default_factory=list)
     radius: Literal["max"] | float = "max"
     no_sphere: Literal["drop", "nearest"] = "drop"
     pca_whiten: bool = True
@@ -250,11 +267,14 @@ class RobustnessSpec:
 @dataclass
 class ReportSpec:
     """Which point of the sweep Table 1 shows: codebook size ``table_k`` (default: the largest K)
-    and SSA-VLAD sigma scale ``table_sigma`` (default: the first of ``sigma_scales``)."""
+    and SSA-VLAD sigma scale ``table_sigma`` (default: the first of ``sigma_scales``); the bootstrap
+    intervals at that point (:mod:`.kind_world_intervals`)."""
 
     table_k: int | None = None
     table_sigma: float | None = None
     cdf_k: int | None = None
+    bootstrap: int = 1000          # bootstrap replicates of the intervals (0: none), .kind_world_intervals
+    bootstrap_block: int = 100     # grid steps per resampled block of the position errors
 
 
 @dataclass

@@ -28,14 +28,21 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class Variant:
-    """One encoder setting of the sweep: ``method`` with, for SSA-VLAD, its ``sigma`` scale."""
+    """One encoder setting of the sweep: ``method`` with, for SSA-VLAD, its ``sigma`` scale, and for
+    an extra RNN-VLAD reading its ``rnn`` = (r, decay) (None: the encoder section's own)."""
 
     method: str
     sigma: float | None = None
+    rnn: tuple[int, float] | None = None
+
+    @property
+    def name(self) -> str:
+        """The ``method`` of its rows: the encoder, or ``RNN-VLAD r=2 decay=0.5`` for an extra reading."""
+        return self.method if self.rnn is None else f"{self.method} r={self.rnn[0]} decay={self.rnn[1]:g}"
 
     @property
     def label(self) -> str:
-        return self.method if self.sigma is None else f"{self.method} (sigma {self.sigma:g}x)"
+        return self.name if self.sigma is None else f"{self.method} (sigma {self.sigma:g}x)"
 
 
 @dataclass
@@ -116,12 +123,15 @@ def variant_encoders(codebook: Codebook, variants: list[Variant], spec: EncoderS
     """The public ``nn.Module`` encoder of every variant (:func:`~ssavlad_torch.encoders.build_encoder`)."""
     common = {"power": spec.power, "intra": spec.intra, "mass": spec.mass, "rnn_r": spec.rnn_r,
               "rnn_decay": spec.rnn_decay, "radius": spec.radius, "no_sphere": spec.no_sphere}
-    return [build_encoder(v.method, codebook, **encoder_options(v.method, sigma_scale=v.sigma, **common))
+    reading = lambda v: {} if v.rnn is None else {"rnn_r": v.rnn[0], "rnn_decay": v.rnn[1]}  # noqa: E731
+    return [build_encoder(v.method, codebook,
+                          **encoder_options(v.method, sigma_scale=v.sigma, **(common | reading(v))))
             for v in variants]
 
 
 def encode_variants(
-    encoders: list[_VLADBase], sets: dict[str, ImageSet], *, bucket: int = 32
+    encoders: list[_VLADBase], sets: dict[str, ImageSet], *, bucket: int = 32,
+    coverage: list[dict[str, tuple[int, int]]] | None = None,
 ) -> list[dict[str, torch.Tensor]]:
     """Encode every image set with every encoder, their assignment rules applied to ONE distance
     pass per chunk (each SSA-VLAD sigma only reweights): the same vectors as each encoder's
@@ -129,6 +139,8 @@ def encode_variants(
 
     Returns:
         per encoder, set name -> (B, K*D) descriptors (zero rows for images without features).
+        A ``coverage`` list given is filled, per encoder, with set name -> (descriptors inside no
+        hypersphere, descriptors): SSA-VLAD's coverage (0 misses for the other encoders).
     """
     first = encoders[0]
     rules = [e.assignment() for e in encoders]
@@ -140,11 +152,19 @@ def encode_variants(
         # Images differ a lot in keypoint count: encode them in groups of similar counts, each
         # padded to its own longest, instead of padding all to the global longest.
         res = [first.centers.new_zeros(len(s.frames), first.K * first.D) for _ in encoders]
+        miss, n_desc = [0] * len(encoders), 0
         for idx, x, mask in s.buckets(bucket):
             if x.shape[-1] != first.D:
                 raise ValueError(f"{name}: descriptors have D={x.shape[-1]}, the codebook D={first.D}")
-            for r, e in zip(res, encode_multi(x, mask, first.centers, rules, **norm)):
+            for j, (r, e) in enumerate(zip(res, encode_multi(x, mask, first.centers, rules, **norm))):
                 r[idx] = e.vlad
+                miss[j] += int(e.no_sphere.sum())
+            n_desc += int(mask.sum())
+        if coverage is not None:
+            while len(coverage) < len(encoders):
+                coverage.append({})
+            for c, m in zip(coverage, miss):
+                c[name] = (m, n_desc)
         for o, r in zip(out, res):
             o[name] = r
     return out
