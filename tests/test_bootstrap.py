@@ -47,9 +47,9 @@ def test_intervals_cover_the_truth_and_pair_the_draws() -> None:
 
 
 def test_sweep_interval_rows_name_their_group_and_pair_fused_with_each_source() -> None:
-    cfg = sweep_config_from_dict({"name": "t", "datasets": [{"name": "w", "kind": "world", "config": "x.yaml"}],
-                                  "methods": ["VLAD"], "ks": [8], "seeds": [0, 1],
-                                  "report": {"bootstrap": 200, "bootstrap_block": 10}})
+    world = {"name": "w", "kind": "world", "config": "x.yaml"}
+    cfg = sweep_config_from_dict({"name": "t", "datasets": [world], "methods": ["VLAD"], "ks": [8],
+                                  "seeds": [0, 1], "report": {"bootstrap": 200, "bootstrap_block": 10}})
     rng = np.random.default_rng(0)
     wsn = rng.random(300)
     base = {"WSN-only": wsn, "odometry-only": wsn + 0.5, "feat:WSN-only": rng.random(6)}
