@@ -19,3 +19,16 @@ codebook: {train_on: [train]}
 retrieval: {k: 5, temperature: 0.02, sigma0: 0.5}
 robustness: {enabled: false}
 report: {table_sigma: 0.25}
+# RNN-VLAD's readings (issue 13): r = 1..4 nearest centers, weights decay**rank; decay 1 is the
+# hard-assignment reading (equal weights). The default reading (r 3, decay 0.5) is the RNN-VLAD rows.
+encoder:
+  rnn_readings:
+    - {r: 1, decay: 1.0}
+    - {r: 2, decay: 0.25}
+    - {r: 2, decay: 0.5}
+    - {r: 2, decay: 1.0}
+    - {r: 3, decay: 0.25}
+    - {r: 3, decay: 1.0}
+    - {r: 4, decay: 0.25}
+    - {r: 4, decay: 0.5}
+    - {r: 4, decay: 1.0}

@@ -118,3 +118,14 @@ def test_eq20_update_in_the_sweep_equals_a_hand_built_one() -> None:
     r0, b0 = 3.1, -0.70
     want = x_r[:2] + r0 * np.array([math.cos(x_r[2] + b0), math.sin(x_r[2] + b0)])
     np.testing.assert_allclose(x[3:5], want, rtol=0, atol=1e-12)
+
+
+def test_too_few_calibration_sightings_add_the_database_traversal_or_fail_naming_the_key() -> None:
+    rng = np.random.default_rng(4)
+    cal, db = _cal_run(5, rng), _cal_run(300, rng)
+    db.name = "db"
+    ds = _dataset([cal, db])
+    got = calibrate_sighting_noise([cal], ds, LandmarkFilterSpec(), fallback=[db])
+    assert got["sigma_range_n"] == 305 and "'db'" in got["sigma_range_source"]
+    with pytest.raises(ValueError, match="filter.landmarks.sigma_range is null"):
+        calibrate_sighting_noise([cal], ds, LandmarkFilterSpec())

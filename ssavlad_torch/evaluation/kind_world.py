@@ -177,7 +177,7 @@ def prepare_world(ds: Dataset, cfg: SweepConfig, cache: Path, progress: bool, ti
     adaptive = AdaptiveNoise(window=f.adaptive_window) if f.adaptive_window else None
     cal = [r for r in _robots_with(ds, "cal") if r.ground_truth is not None]
     wsn, wsn_cal = _wsn_stream(queries, cal or dbs, ds, cfg, adaptive)
-    lm_stream, lm_cal = landmark_stream(queries, cal or dbs, ds, f.landmarks)
+    lm_stream, lm_cal = landmark_stream(queries, cal or dbs, ds, f.landmarks, fallback=dbs)
     span = lambda q: (float(q.odometry.t[0]), float(q.odometry.t[-1]))  # noqa: E731
     t_mid = [a + cfg.robustness.silent_after * (b - a) for a, b in map(span, queries)]
     fp = stable_hash(ds.name, ds.meta,

@@ -85,13 +85,17 @@ def sighting_residuals(run: RobotLog, landmarks_xy: np.ndarray, landmarks_theta:
                      wrap_angle_np(s.rel_theta[ok] - th_true)], 1)
 
 
-def calibrate_sighting_noise(runs: list[RobotLog], ds: Dataset, spec: LandmarkFilterSpec) -> dict:
+def calibrate_sighting_noise(runs: list[RobotLog], ds: Dataset, spec: LandmarkFilterSpec,
+                             fallback: list[RobotLog] | None = None) -> dict:
     """The sighting noise: each of ``sigma_range``, ``sigma_bearing``, ``sigma_rel_theta`` as set in
     ``spec``, or, when null, the root mean square of its residual (:func:`sighting_residuals`) over
-    ``runs`` (the calibration traversals). Returns the three sigmas, their sources and the number
-    of residuals each came from."""
-    res = [sighting_residuals(r, ds.landmarks.xy, ds.landmarks.theta) for r in runs]
-    e = np.concatenate(res) if res else np.zeros((0, 3))
+    ``runs`` (the calibration traversals). When these hold fewer than 10 sightings, the
+    ``fallback`` runs (the database traversal, with ground truth) are added, and the source says
+    so. Returns the three sigmas, their sources and the number of residuals each came from."""
+    e = _residuals(runs, ds)
+    if fallback and len(e) < _MIN_CAL:
+        runs = [*runs, *(r for r in fallback if r not in runs)]
+        e = _residuals(runs, ds)
     out: dict = {}
     for j, key in enumerate(("sigma_range", "sigma_bearing", "sigma_rel_theta")):
         given = getattr(spec, key)
@@ -110,6 +114,11 @@ def calibrate_sighting_noise(runs: list[RobotLog], ds: Dataset, spec: LandmarkFi
         out[f"{key}_source"] = f"calibrated on {[r.name for r in runs]}"
         out[f"{key}_n"] = int(col.size)
     return out
+
+
+def _residuals(runs: list[RobotLog], ds: Dataset) -> np.ndarray:
+    res = [sighting_residuals(r, ds.landmarks.xy, ds.landmarks.theta) for r in runs]
+    return np.concatenate(res) if res else np.zeros((0, 3))
 
 
 def sighting_covariances(s: Sightings, kind: str, sigma_range: float, sigma_bearing: float,
@@ -135,15 +144,16 @@ def sighting_covariances(s: Sightings, kind: str, sigma_range: float, sigma_bear
     return R
 
 
-def landmark_stream(queries: list[RobotLog], cal: list[RobotLog], ds: Dataset, spec: LandmarkFilterSpec
-                    ) -> tuple[Stream | None, dict]:
+def landmark_stream(queries: list[RobotLog], cal: list[RobotLog], ds: Dataset, spec: LandmarkFilterSpec,
+                    fallback: list[RobotLog] | None = None) -> tuple[Stream | None, dict]:
     """The query traversals' landmark stream for EKF-SLAM (Eq. 20 or range-bearing, see the module
-    docstring) with its calibrated per-sighting R, and what was chosen (model, sigmas, sources).
+    docstring) with its per-sighting R calibrated on ``cal`` (plus ``fallback``, the database
+    traversal, when ``cal`` has too few sightings), and what was chosen (model, sigmas, sources).
     None when landmarks are off or the dataset has none."""
     if not spec.enabled or not len(ds.landmarks):
         return None, {"model": "off"}
     kind = landmark_model_kind(ds, spec)
-    noise = calibrate_sighting_noise(cal, ds, spec)
+    noise = calibrate_sighting_noise(cal, ds, spec, fallback)
     if kind == "pose" and not math.isfinite(noise["sigma_rel_theta"]):
         raise ValueError("filter.landmarks: Eq. 20 needs sigma_rel_theta; the calibration traversals give "
                          "no relative orientation (set it)")
