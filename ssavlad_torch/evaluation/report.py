@@ -59,7 +59,7 @@ def _sigma_of(method: str, table_sigma: float) -> float | None:
 
 def _table1_world(rows: Sequence[Row], dataset: str, methods: list[str], K: int, sig: float) -> list[str]:
     r = select(rows, dataset=dataset)
-    seeds = sorted({x.seed for x in r})
+    seeds = sorted({x.seed for x in r if x.seed >= 0})  # -1: the pooled bootstrap interval rows
     lines = [
         f"### {dataset}: K = {K} (dimension {_full(r, K)}), "
         f"SSA-VLAD sigma = {sig:g} x median nearest-center distance",
