@@ -74,6 +74,10 @@ def test_sweep_writes_every_output(tiny_sweep) -> None:
     bm = wsn["bias_model"]  # a share of the calibrated error variance, in the state
     c0 = (wsn["cov"][0][0] + wsn["cov"][1][1]) / 2
     assert bm["tau"] == 8.0 and math.isclose(bm["sigma"] ** 2, 0.5 * c0) and bm["white_share"] == 1.0
+    lm = next(iter(m["calibration"].values()))["landmarks"]  # Eq. 20, noise calibrated on the world's
+    assert lm["model"] == "pose" and "calibrated" in lm["sigma_range_source"]
+    for key, world in (("sigma_range", 0.05), ("sigma_bearing", 0.02), ("sigma_rel_theta", 0.05)):
+        assert world / 2 < lm[key] < 2 * world, (key, lm[key])  # the sim's SightingConfig defaults
     t1 = (out / "table1.md").read_text()
     for label in ("odometry-only", "WSN-only", "VLAD (vision only)", "SSA-VLAD-R (vision + WSN)",
                   "robustness", "dead reckoning"):
