@@ -24,10 +24,23 @@ def _world_means(rows: Sequence[Row], worlds: list[str], method: str, scenario: 
 
 def across_worlds_section(rows: Sequence[Row], worlds: list[str], methods: list[str], K: int,
                    sig: float) -> list[str]:
-    """Methods compared across worlds: per pair, the mean over worlds of the per-world difference of
-    seed means, with a 95 % interval over worlds (:func:`.bootstrap.across_worlds`), and in how
-    many worlds the first is lower; and fusion's margin over the better single source."""
-    lines = [f"## Methods across {len(worlds)} worlds (K = {K}): per-world differences of seed means, "
+    """Table 1 over the worlds (each cell the mean over worlds of its seed means, with a 95 %
+    interval, the worlds resampled: :func:`.bootstrap.across_worlds`); then methods compared across
+    worlds: per pair, the mean over worlds of the per-world difference of seed means with its
+    interval, and in how many worlds the first is lower; and fusion's margin over the better
+    single source."""
+    lines = [f"## Table 1 over {len(worlds)} worlds (K = {K}): mean over worlds of the seed means "
+             "[95 % interval, worlds resampled], cm", "",
+             "| Method | std of position error | std of feature error | mean position error | position RMSE |",
+             "|---|---|---|---|---|"]
+    entries = [(b, b, "-") for b in ("odometry-only", "WSN-only")]
+    entries += [(f"{m} (vision only)", m, "vision-only") for m in methods]
+    entries += [(f"{FUSED_LABEL[m]} (vision + WSN)", m, "fused") for m in methods]
+    for label, m, sc in entries:
+        cells = [_world_ci(_world_means(rows, worlds, m, sc, K, _sigma_of(m, sig), met), signed=False)
+                 for met in ("pos_std", "feat_std", "pos_mean", "pos_rmse")]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines += ["", f"## Methods across {len(worlds)} worlds (K = {K}): per-world differences of seed means, "
              "mean over worlds [95 % interval, worlds resampled], cm", "",
              "| comparison | scenario | std of position error | mean position error | std of feature error "
              "| lower in (std / mean) |", "|---|---|---|---|---|---|"]
@@ -51,9 +64,10 @@ def across_worlds_section(rows: Sequence[Row], worlds: list[str], methods: list[
     return lines + [""]
 
 
-def _world_ci(d: np.ndarray) -> str:
+def _world_ci(d: np.ndarray, signed: bool = True) -> str:
     mean, lo, hi = across_worlds(d)
-    return "N/A" if math.isnan(mean) else f"{100 * mean:+.2f} [{100 * lo:+.2f}, {100 * hi:+.2f}]"
+    f = "+.2f" if signed else ".1f"
+    return "N/A" if math.isnan(mean) else f"{100 * mean:{f}} [{100 * lo:{f}}, {100 * hi:{f}}]"
 
 
 def _readings(rows: Sequence[Row]) -> list[str]:
