@@ -31,8 +31,8 @@ def across_worlds_section(rows: Sequence[Row], worlds: list[str], methods: list[
     single source."""
     lines = [f"## Table 1 over {len(worlds)} worlds (K = {K}): mean over worlds of the seed means "
              "[95 % interval, worlds resampled], cm", "",
-             "| Method | std of position error | std of feature error | mean position error | position RMSE |",
-             "|---|---|---|---|---|"]
+             "| Method | std of position error | std of feature error | mean position error "
+             "| position RMSE |", "|---|---|---|---|---|"]
     entries = [(b, b, "-") for b in ("odometry-only", "WSN-only")]
     entries += [(f"{m} (vision only)", m, "vision-only") for m in methods]
     entries += [(f"{FUSED_LABEL[m]} (vision + WSN)", m, "fused") for m in methods]
