@@ -1,7 +1,9 @@
-# Does fusing vision and WSN beat either source alone? The quick sweep's world (configs/world_small.yaml)
-# generated with six seeds: six floor textures, poster placements, anchor shadowing and odometry noise
-# draws, at K = 64 only. table1.md ends with a table of fused / vision-only / WSN-only errors per world
-# and counts the (world, method) pairs where the fused filter is below both. About 2 minutes on 2 cores.
+# The TUNING WORLDS: the quick sweep's world (configs/world_small.yaml) generated with six seeds (six
+# floor textures, poster placements, anchor shadowing and odometry noise draws), at K = 64 only. These
+# worlds chose the filter and retrieval settings (docs/results.md), so they are not evidence for the
+# fusion claims: configs/fusion_fresh.yaml (seeds 100-105) is. table1.md ends with a table of fused /
+# vision-only / WSN-only errors per world and counts the (world, method) pairs where the fused filter
+# is below both. About 2 minutes on 2 cores.
 #   ssavlad eval --config configs/fusion_worlds.yaml --out runs/fusion_worlds
 name: fusion_worlds
 datasets:
