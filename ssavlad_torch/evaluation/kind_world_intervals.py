@@ -34,8 +34,13 @@ FEAT_STATS = ("mean", "std")
 
 
 def _per_seed(samples: Sequence[dict[str, np.ndarray]], key: str) -> list[np.ndarray]:
-    """Each unit's array under ``key`` (one per seed, in unit order), skipping units without it."""
-    return [s[key] for s in samples if key in s]
+    """Each unit's array under ``key`` (one per seed, in unit order), skipping units without it;
+    rounded to float32 as the parts store them, so a resumed run gives the same intervals."""
+    return [_stored(s[key]) for s in samples if key in s]
+
+
+def _stored(a: np.ndarray) -> np.ndarray:
+    return np.asarray(a, dtype=np.float32).astype(np.float64)
 
 
 def _collect(variants: list[Variant], cfg: SweepConfig, K: int, sig: float,
@@ -44,7 +49,7 @@ def _collect(variants: list[Variant], cfg: SweepConfig, K: int, sig: float,
     groups: dict[tuple, dict] = {}
     for m in BASELINES:
         if m in base:
-            groups[(m, "-", math.nan)] = {"pos": [base[m]], "feat": [base[f"feat:{m}"]]
+            groups[(m, "-", math.nan)] = {"pos": [_stored(base[m])], "feat": [_stored(base[f"feat:{m}"])]
                                          if f"feat:{m}" in base else []}
     at_k = [u for u in units if any(f"|K{K}|" in k for k in u)]
     for v in variants:
