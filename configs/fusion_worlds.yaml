@@ -18,6 +18,6 @@ ks: [64]
 sigma_scales: [0.25]
 seeds: [0, 1, 2]
 codebook: {train_on: [train]}
-retrieval: {k: 5, temperature: 0.02, sigma0: 0.5}
+retrieval: {k: 5, temperature: 0.02, sigma0: 0.25}
 robustness: {enabled: false}
 report: {table_sigma: 0.25}

@@ -10,5 +10,5 @@ ks: [16, 32, 64]              # the "dimension length" axis: K x 128
 sigma_scales: [0.25, 0.5, 1.0]      # SSA-VLAD sigma, in units of the median nearest-center distance
 seeds: [0, 1, 2]              # codebook and perturbation seeds
 codebook: {train_on: [train]}
-retrieval: {k: 5, temperature: 0.02, sigma0: 0.5}
+retrieval: {k: 5, temperature: 0.02, sigma0: 0.25}
 report: {table_sigma: 0.25}

@@ -135,7 +135,7 @@ class RetrievalSpec:
 
     k: int = 5
     temperature: float = 0.02
-    sigma0: float = 0.5
+    sigma0: float = 0.25          # chosen on the tuning worlds by docs/results.md's written rule (was 0.5)
     backend: Literal["exact", "faiss"] = "exact"
     thresholds: list[float] = field(default_factory=lambda: [0.5, 2.0])
     frame_tolerance: int = 0
@@ -158,7 +158,7 @@ class MotionSpec:
     ``noise_scale`` (a filter is usually tuned a little pessimistic), or explicit ``noise`` values
     (keyword arguments of :class:`~ssavlad_torch.motion.DiffDrive`)."""
 
-    noise_scale: float = 4.0
+    noise_scale: float = 2.0      # chosen on the tuning worlds by docs/results.md's written rule (was 4)
     noise: dict[str, float] | None = None
 
 
