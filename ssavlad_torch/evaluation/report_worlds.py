@@ -61,7 +61,33 @@ def across_worlds_section(rows: Sequence[Row], worlds: list[str], methods: list[
         wins = "/".join(f"{int((d[met] < 0).sum())}" for met in ("pos_std", "pos_mean"))
         lines.append(f"| {FUSED_LABEL[m]} - better single source | fused | "
                      + " | ".join(_world_ci(d[met]) for met in mets) + f" | {wins} of {len(worlds)} |")
-    return lines + [""]
+    return lines + ["", *_beyond_noise(rows, worlds, methods, K, sig), ""]
+
+
+def _beyond_noise(rows: Sequence[Row], worlds: list[str], methods: list[str], K: int,
+                  sig: float) -> list[str]:
+    """The (world, method) pairs where the fused filter is below BOTH sources beyond the resampling
+    noise: both paired 95 % intervals (fused - vision only, fused - WSN only) wholly below 0."""
+    counts, n = {}, 0
+    for w in worlds:
+        r = select(rows, dataset=w, scenario="fused", seed=-1, K=K)
+        if not r:
+            continue
+        for m in methods:
+            rm = select(r, method=m, sigma=_sigma_of(m, sig))
+            hi = {x.metric: x.value for x in rm if x.metric.endswith("_ci95_hi")}
+            n += 1
+            for st in ("std", "mean", "rmse"):
+                below = all(hi.get(f"pos_{st}_minus_{src}_ci95_hi", math.inf) < 0
+                            for src in ("vision", "wsn"))
+                counts[st] = counts.get(st, 0) + below
+    if not n:
+        return []
+    return ["By the paired 95 % bootstrap intervals, the fused filter is below both sources beyond the "
+            "resampling noise in " + "; ".join(f"{counts[st]} of {n} (world, method) pairs by the {what}"
+                                               for st, what in (("std", "std of position error"),
+                                                                ("mean", "mean position error"),
+                                                                ("rmse", "position RMSE"))) + "."]
 
 
 def _world_ci(d: np.ndarray, signed: bool = True) -> str:
