@@ -53,3 +53,13 @@ def test_methods_across_worlds_are_per_world_differences() -> None:
     assert row.endswith("0/2 of 2 |")  # VLAD is lower by the std in 0 worlds, by the mean in 2
     fused = next(ln for ln in lines if ln.startswith("| SSA-VLAD-R - better single source"))
     assert fused.split(" | ")[2].startswith("+0.00")  # fused = vision only in these rows
+
+
+def test_pairs_below_both_beyond_the_noise_need_both_paired_intervals_below_zero() -> None:
+    rows = _rows()
+    for w, his in (("w0", (-0.01, -0.02)), ("w1", (-0.01, 0.003))):  # w1: not below WSN beyond noise
+        for src, hi in zip(("vision", "wsn"), his):
+            rows.append(Row(w, "VLAD", "fused", 8, 1024, math.nan, -1, f"pos_mean_minus_{src}_ci95_hi", hi))
+    line = across_worlds_section(rows, list(CELLS), ["VLAD"], 8, 0.25)[-2]
+    assert "1 of 2 (world, method) pairs by the mean position error" in line
+    assert "0 of 2 (world, method) pairs by the std of position error" in line
