@@ -98,14 +98,31 @@ class CodebookSpec:
 
 
 @dataclass
+class RnnReading:
+    """One reading of the paper's RNN-VLAD: the ``r`` nearest centers with weights ``decay**rank``
+    (``decay: 1``: equal weights, the hard-assignment reading)."""
+
+    r: int
+    decay: float
+
+    def __post_init__(self) -> None:
+        if self.r < 1 or not 0 < self.decay <= 1:
+            raise ValueError(f"rnn_readings: expected r >= 1 and 0 < decay <= 1, got r={self.r}, "
+                             f"decay={self.decay}")
+
+
+@dataclass
 class EncoderSpec:
-    """Encoder options shared by every method (see :mod:`ssavlad_torch.encoders`)."""
+    """Encoder options shared by every method (see :mod:`ssavlad_torch.encoders`).
+    ``rnn_readings``: extra RNN-VLAD readings run beside ``rnn_r`` / ``rnn_decay`` on the world
+    datasets; their rows' method is e.g. ``RNN-VLAD r=2 decay=0.5``."""
 
     power: float | None = 0.5
     intra: bool = False
     mass: bool = False
     rnn_r: int = 3
     rnn_decay: float = 0.5
+    rnn_readings: list[RnnReading] = field(default_factory=list)
     radius: Literal["max"] | float = "max"
     no_sphere: Literal["drop", "nearest"] = "drop"
     pca_whiten: bool = True
@@ -118,7 +135,7 @@ class RetrievalSpec:
 
     k: int = 5
     temperature: float = 0.02
-    sigma0: float = 0.5
+    sigma0: float = 0.25          # chosen on the tuning worlds by docs/results.md's written rule (was 0.5)
     backend: Literal["exact", "faiss"] = "exact"
     thresholds: list[float] = field(default_factory=lambda: [0.5, 2.0])
     frame_tolerance: int = 0
@@ -141,7 +158,7 @@ class MotionSpec:
     ``noise_scale`` (a filter is usually tuned a little pessimistic), or explicit ``noise`` values
     (keyword arguments of :class:`~ssavlad_torch.motion.DiffDrive`)."""
 
-    noise_scale: float = 4.0
+    noise_scale: float = 2.0      # chosen on the tuning worlds by docs/results.md's written rule (was 4)
     noise: dict[str, float] | None = None
 
 
@@ -199,12 +216,18 @@ class WsnFilterSpec:
 
 @dataclass
 class LandmarkFilterSpec:
-    """Range-bearing landmark sightings in EKF-SLAM (landmarks unknown, initialised on first
-    sighting)."""
+    """Landmark sightings in EKF-SLAM (landmarks unknown, initialised on first sighting).
+
+    ``model``: ``pose`` (the paper's Eq. 20: position in the robot frame and relative orientation),
+    ``range_bearing``, or ``auto`` (Eq. 20 where the data gives relative orientations, else
+    range-bearing). Each sigma (range m, bearing rad, relative orientation rad) left null is
+    calibrated on the calibration traversals (:mod:`.kind_world_landmarks`)."""
 
     enabled: bool = True
-    sigma_range: float = 0.1     # m
-    sigma_bearing: float = 0.03  # rad
+    model: Literal["auto", "pose", "range_bearing"] = "auto"
+    sigma_range: float | None = None
+    sigma_bearing: float | None = None
+    sigma_rel_theta: float | None = None
     gate: float | None = 0.999
 
 
@@ -244,11 +267,14 @@ class RobustnessSpec:
 @dataclass
 class ReportSpec:
     """Which point of the sweep Table 1 shows: codebook size ``table_k`` (default: the largest K)
-    and SSA-VLAD sigma scale ``table_sigma`` (default: the first of ``sigma_scales``)."""
+    and SSA-VLAD sigma scale ``table_sigma`` (default: the first of ``sigma_scales``); the bootstrap
+    intervals at that point (:mod:`.kind_world_intervals`)."""
 
     table_k: int | None = None
     table_sigma: float | None = None
     cdf_k: int | None = None
+    bootstrap: int = 1000          # bootstrap replicates of the intervals (0: none), .kind_world_intervals
+    bootstrap_block: int = 100     # grid steps per resampled block of the position errors
 
 
 @dataclass
