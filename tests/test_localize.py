@@ -19,6 +19,7 @@ from ssavlad_torch import mapping
 from ssavlad_torch.cli import main as cli_main
 from ssavlad_torch.config import load_config
 from ssavlad_torch.evaluation.metrics import error_stats
+from ssavlad_torch.evaluation.sweep_config import MotionSpec
 from ssavlad_torch.localization import LocalizeConfig, localize
 from ssavlad_torch.mapping import LocalizationMap
 from ssavlad_torch.sim import generate_world
@@ -166,10 +167,11 @@ def world_inputs(tmp_path_factory):
         ]
     )
     assert rc == 0
-    # the robot's constants: its wheel base, and Eq. 19's noise as the sweep sets it (4 x the
-    # generator's, filter.motion.noise_scale's documented default), not fitted to this run
+    # the robot's constants: its wheel base, and Eq. 19's noise as the sweep sets it (the
+    # generator's times filter.motion.noise_scale's default), not fitted to this run
+    scale = MotionSpec().noise_scale
     sets = [f"motion.wheel_base={ds.meta['wheel_base']}"]
-    sets += [f"motion.{k}={4 * v}" for k, v in ds.meta["noise"]["odometry"]["eq19"].items()]
+    sets += [f"motion.{k}={scale * v}" for k, v in ds.meta["noise"]["odometry"]["eq19"].items()]
     return d, sets, len(qf)
 
 
