@@ -19,7 +19,20 @@ from ._csv import DatasetFormatError, where
 from ._lines import check_anchor_xy, number, read_lines
 from .types import Beacons, Dataset, PointSet, PoseTrack, RobotLog
 
-__all__ = ["load_ble_flat", "read_ble_anchors"]
+__all__ = ["load_ble_flat", "read_ble_anchors", "read_layout"]
+
+
+def read_layout(path: str | os.PathLike) -> np.ndarray:
+    """``layout.csv`` (header ``x, y``): the flat's outline, (K, 2) polygon vertices (m); a cell that
+    is not a finite number is an error naming the line and column."""
+    path = Path(path)
+    rows = _csv_rows(path)
+    if not rows or rows[0][1][:2] != ["x", "y"]:
+        raise DatasetFormatError(f"{where(path, rows[0][0] if rows else 1)}: expected the header x,y")
+    xy = [[number(rec[c], path, ln, c + 1, k) for c, k in ((0, "x"), (1, "y"))] for ln, rec in rows[1:]]
+    if len(xy) < 3:
+        raise DatasetFormatError(f"{path}: a layout needs at least 3 vertices, got {len(xy)}")
+    return np.asarray(xy, dtype=np.float64)
 
 
 def read_ble_anchors(path: str | os.PathLike) -> PointSet:
@@ -81,7 +94,9 @@ def load_ble_flat(csv_path: str | os.PathLike, anchors_path: str | os.PathLike |
         A :class:`Dataset` with one robot: ``ground_truth`` (t [s] from ``ts`` [ns], x, y, theta =
         ``heading`` wrapped to (-pi, pi]) and ``beacons`` (one per received cell: t, anchor index,
         rssi [dBm]); ``anchors``; ``stats["empty_rssi_cells"]`` (cells not received) and
-        ``stats["slots_without_anchor"]`` (slots where no anchor was heard: no fix there).
+        ``stats["slots_without_anchor"]`` (slots where no anchor was heard: no fix there);
+        ``meta["layout"]``: the flat's outline (K, 2) from ``layout.csv`` beside ``csv_path`` (None
+        without one).
 
     Raises:
         DatasetFormatError: a missing file, a column missing from the header, an ``rssi_K`` column
@@ -134,5 +149,8 @@ def load_ble_flat(csv_path: str | os.PathLike, anchors_path: str | os.PathLike |
         beacons=Beacons(t=t[slot], anchor=a_idx[col], rssi=rssi[slot, col]),
     )
     stats = {"empty_rssi_cells": int((~heard).sum()), "slots_without_anchor": int((~heard.any(1)).sum())}
-    return Dataset(name=name or path.stem, root=path.parent, robots=[robot], anchors=anchors,
-                   meta={"source": "ble_flat", "slot_times": "ground_truth.t"}, stats=stats)
+    lay = path.parent / "layout.csv"
+    meta = {"source": "ble_flat", "slot_times": "ground_truth.t",
+            "layout": read_layout(lay) if lay.is_file() else None}
+    return Dataset(name=name or path.stem, root=path.parent, robots=[robot], anchors=anchors, meta=meta,
+                   stats=stats)

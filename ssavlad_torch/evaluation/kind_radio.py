@@ -26,12 +26,14 @@ from ..config import ConfigError, load_config, to_plain
 from ..datasets import Dataset, load_ble_flat, load_ble_tracks, load_librsf
 from .metrics import stat_values
 from .parts import Part, Unit
-from .radio_ble import RadioConfig, Segment, fit_methods, run_methods
+from ..wsn.rss_grid import area_grid
+from .radio_ble import RadioConfig, Segment, run_methods
+from .radio_fit import fit_methods
 from .radio_uwb import UwbConfig, UwbSegment, fit_uwb, run_uwb
 from .results import Row
 from .sweep_config import DatasetSpec, SweepConfig
 
-__all__ = ["RadioRunner", "RadioSpec", "load_radio", "ble_segment", "uwb_segment"]
+__all__ = ["RadioRunner", "RadioSpec", "load_radio", "ble_segment", "ble_area", "uwb_segment"]
 
 METRICS = ("mean", "rmse", "median", "p95", "n")
 
@@ -61,7 +63,8 @@ def _part_mask(n: int, part: str, split: float) -> np.ndarray:
 
 def ble_segment(ds: Dataset, robot: int, fmt: str, part: str, split: float, rate_hz: float) -> Segment:
     """A BLE run (or its head / tail) as a :class:`Segment`: ble_flat's fixes are its RSS slots,
-    ble_tracks' fixes are every ``1 / rate_hz`` s."""
+    ble_tracks' fixes are every ``1 / rate_hz`` s. ble_flat's heading column (the robot's heading from
+    its own localisation) goes with the fixes, as an input of the filter's heading model."""
     r = ds.robots[robot]
     b, g = r.beacons, r.ground_truth
     tq = g.t if fmt == "ble_flat" else np.arange(b.t[0], b.t[-1], 1.0 / rate_hz)
@@ -72,8 +75,18 @@ def ble_segment(ds: Dataset, robot: int, fmt: str, part: str, split: float, rate
     pose, ok = g.interp(tq, max_gap=0.5)
     mb = (b.t > lo) & (b.t <= hi)
     T = torch.as_tensor
+    heading = T(np.nan_to_num(pose[:, 2])) if fmt == "ble_flat" else None
     return Segment(f"{ds.name}/{r.name}:{part}", T(b.t[mb]), T(b.anchor[mb]), T(b.rssi[mb]), T(tq),
-                   T(pose[:, :2]), T(ok))
+                   T(pose[:, :2]), T(ok), heading)
+
+
+def ble_area(ds: Dataset, cfg: RadioConfig) -> torch.Tensor:
+    """The rss-posterior's grid: inside the recording's floor plan (``meta["layout"]``), else over
+    the anchors' bounding box grown by ``grid_margin``."""
+    lay = ds.meta.get("layout")
+    if lay is not None:
+        return area_grid(cfg.grid_step, polygon=lay)
+    return area_grid(cfg.grid_step, anchor_xy=ds.anchors.xy, margin=cfg.grid_margin)
 
 
 def uwb_segment(ds: Dataset, part: str, split: float) -> UwbSegment:
@@ -161,14 +174,17 @@ class RadioRunner:
                             for i in range(len(d.robots))]
         cal_s = [s for d, p in cal for s in seg(d, p)]
         ev_s = [s for d, p in ev for s in seg(d, p)]
-        fit = fit_methods(cal_s, axy, c)
-        res = run_methods(ev_s, axy, fit, c)
-        info = {k: v for k, v in fit.items() if isinstance(v, dict) and k not in ("R", "q")}
-        info["q"] = fit["q"]
-        info["R"] = {k: v.tolist() for k, v in fit["R"].items()}
-        pl = fit["pathloss"]
-        info["pathloss"] = {"p0": pl.p0.tolist(), "n": pl.n.tolist(), "sigma": pl.sigma.tolist(),
-                            "height": pl.height}
+        area = ble_area(cal[0][0], c)
+        fit = fit_methods(cal_s, axy, c, area)
+        res = run_methods(ev_s, axy, fit, c, area)
+        info: dict = {"settings": fit["settings"], "cv_mean": fit["cv_mean"],
+                      "track": {m: {k: (v.tolist() if torch.is_tensor(v) else v) for k, v in tk.items()}
+                                for m, tk in fit["track"].items()}}
+        for m in ("multilateration", "rss-posterior"):
+            pl = fit["trained"][m]
+            info[f"pathloss:{m}"] = {"p0": pl.p0.tolist(), "n": pl.n.tolist(), "sigma": pl.sigma.tolist(),
+                                     "height": pl.height}
+        info["grid_points"] = len(area)
         info["calibrate"] = [s.name for s in cal_s]
         info["evaluate"] = [s.name for s in ev_s]
         info["_gt"] = ev_s[0].gt.numpy()
@@ -192,7 +208,8 @@ class RadioRunner:
                 r["no_fix"] += int((~torch.isfinite(xy).all(-1)).sum())
         for r in res.values():
             r["err"] = torch.cat(r["err"])
-        info = {"bias": fit["bias"].tolist(), "sigma": fit["sigma"], "noise_scale": fit["noise_scale"],
+        info = {"bias": fit["bias"].tolist(), "sigma": torch.as_tensor(fit["sigma"]).tolist(),
+                "sigma_model": fit["sigma_model"], "noise_scale": fit["noise_scale"],
                 "cal_rmse": fit["cal_rmse"], "_gt": gt0}
         return res, info
 

@@ -1,44 +1,52 @@
-"""The BLE radio experiment: every setting fitted on the calibration segments by the rules below,
-then every method run on the evaluation segments (never the other way round).
+"""The BLE radio experiment's methods: the per-fix estimators (:data:`FIXES`) and their filtering
+over time (``EKF-<fix>``), each run with the settings and trained parts fitted on the calibration
+segments by :mod:`.radio_fit` (never on the evaluation segments).
 
-Fitting rules (all on calibration data with ground truth; ``RadioConfig`` holds the candidate grids):
-
-- ``centroid`` (Eq. 7): window W and connectivity threshold: the (W, threshold) pair with the
-  smallest mean calibration error among those giving a fix at >= ``min_coverage`` of the fixes.
-- ``weighted-centroid``: (W, k strongest, exponent p of P_mW^p): the smallest mean calibration error.
-- ``multilateration``: the path loss fitted per anchor (``pathloss_fit``) on the calibration RSS at
-  the weighted centroid's window against the true distances; LM from the weighted centroid.
-- ``fingerprint``: the radio map is the calibration fixes (window as the weighted centroid);
-  k: the map of the first half of the calibration fixes, k with the smallest mean error on the
-  second half; the final map holds all calibration fixes.
-- every fix's R: ``calibrate_fix_covariance`` of its calibration errors (tau x cov); for the
-  fingerprint, of its errors on the second calibration half (the map's own points would be exact).
-- ``EKF-<fix>``: the Kalman filter (``track_filter``) with R as above; its process noise q: the
-  grid value with the smallest mean calibration error (all q at once, batched).
+- ``centroid``: Eq. 7 over the anchors connected in the window (mean RSS >= threshold);
+- ``weighted-centroid``: the ``k`` strongest anchors heard, weights ``P_mW^p``;
+- ``multilateration``: LM on the ranges from the path loss fitted on calibration data (per anchor
+  or global), least squares or Huber loss, started at the weighted centroid;
+- ``rss-posterior`` (beyond the issue's list): the posterior mean of the position on a grid over
+  the area (the floor plan where the recording has one) under the same fitted path loss
+  (:mod:`~ssavlad_torch.wsn.rss_grid`): the RSS likelihood itself, without ranges or a start point;
+- ``fingerprint``: kNN on the radio map of the calibration fixes;
+- ``EKF-<fix>``: the Kalman filter of :mod:`~ssavlad_torch.wsn.track_filter` over the fix, with
+  ``R = r_scale x tau x cov`` (the fix's calibrated covariance, :func:`calibrate_fix_covariance`
+  of its out-of-fold calibration errors) and a motion model: random walk, constant velocity, or
+  (ble_flat, whose recordings carry the robot's heading) motion along the measured heading.
+  The filter restarts after a gap of more than ``gap_s`` in the fix times.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from typing import Any
 
 import torch
 
-from ..wsn.calibration import calibrate_fix_covariance
-from ..wsn.fingerprint import build_radio_map, fingerprint_knn
+from ..wsn.fingerprint import RadioMap, build_radio_map, fingerprint_knn
 from ..wsn.multilateration import multilaterate
 from ..wsn.pathloss_fit import fit_path_loss
 from ..wsn.rss_centroid import centroid, connected, weighted_centroid
+from ..wsn.rss_grid import rss_posterior
 from ..wsn.rss_window import window_rss
 from ..wsn.track_filter import kalman_track
 
-__all__ = ["RadioConfig", "Segment", "fit_methods", "run_methods", "FIXES"]
+__all__ = ["RadioConfig", "Segment", "FIXES", "train", "fixes", "track", "run_methods"]
 
-FIXES = ("centroid", "weighted-centroid", "multilateration", "fingerprint")
+FIXES = ("centroid", "weighted-centroid", "multilateration", "rss-posterior", "fingerprint")
 
 
 @dataclass
 class RadioConfig:
-    """Candidate grids and fixed settings of the radio experiment (see the module docstring)."""
+    """Candidate grids and fixed settings of the BLE experiment (rules: :mod:`.radio_fit`).
+
+    ``robust``: the losses tried for multilateration / rss-posterior, ``0`` = least squares (Gaussian),
+    ``c > 0`` = Huber at ``c`` (1.345: the usual 95 %-efficiency constant). ``cv_folds``: contiguous
+    blocks in time of a single calibration run (several runs: one fold per run). ``grid_step``: the
+    rss-posterior grid (m); ``grid_margin``: around the anchors where there is no floor plan.
+    ``models``: the filter's motion models tried (``heading`` only where the recording has one).
+    """
 
     rate_hz: float = 2.0
     gap_s: float = 5.0
@@ -49,15 +57,21 @@ class RadioConfig:
     wc_k: list[int] = field(default_factory=lambda: [1, 2, 3, 4, 5, 6, 8, 12])
     wc_power: list[float] = field(default_factory=lambda: [0.25, 0.5, 1.0, 2.0, 4.0])
     heights: list[float] = field(default_factory=lambda: [0.0, 0.5, 1.0, 1.5, 2.0, 2.5])
+    robust: list[float] = field(default_factory=lambda: [0.0, 1.345])
     fp_k: list[int] = field(default_factory=lambda: [1, 2, 5, 10, 20, 50])
-    q: list[float] = field(default_factory=lambda: [1e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0])
-    model: str = "cv"
+    cv_folds: int = 4
+    grid_step: float = 0.2
+    grid_margin: float = 1.0
+    q: list[float] = field(default_factory=lambda: [0.0, 1e-6, 1e-5, 1e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0])
+    r_scale: list[float] = field(default_factory=lambda: [0.0625, 0.25, 1.0, 4.0])
+    q_pos: list[float] = field(default_factory=lambda: [0.0, 1e-3, 1e-2, 3e-2, 0.1])
+    models: list[str] = field(default_factory=lambda: ["rw", "cv", "heading"])
 
 
 @dataclass
 class Segment:
     """A continuous stretch of one run: beacons (t, anchor, rssi (N,)), fix times tq (T,), true
-    positions gt (T, 2) and gt_ok (T,)."""
+    positions gt (T, 2), gt_ok (T,), and the robot's heading (T,) where the recording has one."""
 
     name: str
     t: torch.Tensor
@@ -66,9 +80,82 @@ class Segment:
     tq: torch.Tensor
     gt: torch.Tensor
     gt_ok: torch.Tensor
+    heading: torch.Tensor | None = None
+    _rss: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def rss(self, window: float, n_anchors: int) -> torch.Tensor:
-        return window_rss(self.t, self.anchor, self.rssi, self.tq, window, n_anchors)[0]
+        """(T, A) mean RSS per anchor in the window before each fix (cached per window)."""
+        key = (window, n_anchors)
+        if key not in self._rss:
+            self._rss[key] = window_rss(self.t, self.anchor, self.rssi, self.tq, window, n_anchors)[0]
+        return self._rss[key]
+
+    def take(self, sel: slice) -> "Segment":
+        """The fixes ``sel`` (a block in time) with all beacons (a window looks back in time only)."""
+        return replace(self, name=f"{self.name}[{sel.start}:{sel.stop}]", tq=self.tq[sel], gt=self.gt[sel],
+                       gt_ok=self.gt_ok[sel], heading=None if self.heading is None else self.heading[sel])
+
+
+def train(method: str, st: dict, segs: list[Segment], axy: torch.Tensor, cfg: RadioConfig) -> Any:
+    """The part of ``method`` learnt from data with ground truth (``segs``) at settings ``st``: the
+    path loss (:func:`fit_path_loss`, anchor height by its residual rule) for multilateration and
+    rss-posterior, the radio map for the fingerprint, nothing for the centroids."""
+    A = len(axy)
+    if method in ("multilateration", "rss-posterior"):
+        d, r, a = [], [], []
+        for s in segs:
+            rss = s.rss(st["window"], A)
+            i = torch.nonzero(torch.isfinite(rss) & s.gt_ok[:, None], as_tuple=True)
+            d.append((s.gt[:, None] - axy[None]).norm(dim=-1)[i])
+            r.append(rss[i])
+            a.append(i[1])
+        return fit_path_loss(torch.cat(d), torch.cat(r), torch.cat(a), A, per_anchor=st["per_anchor"],
+                             heights=cfg.heights)
+    if method == "fingerprint":
+        return build_radio_map(torch.cat([s.rss(st["window"], A) for s in segs]),
+                               torch.cat([s.gt for s in segs]), torch.cat([s.gt_ok for s in segs]))
+    return None
+
+
+def fixes(method: str, st: dict, trained: Any, seg: Segment, axy: torch.Tensor,
+          area: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(xy (T, 2), valid (T,))`` of ``method`` on ``seg``; invalid: no anchor heard (or fewer
+    than 3 ranges for multilateration)."""
+    A = len(axy)
+    rss = seg.rss(st["window"], A)
+    if method == "centroid":
+        return centroid(axy, connected(rss, st["threshold"]))
+    if method == "weighted-centroid":
+        return weighted_centroid(axy, rss, connected(rss, -1e9), k=st["k"], power=st["power"])
+    huber = st.get("robust") or None
+    if method == "multilateration":
+        wc = st["start"]
+        x0, _ = weighted_centroid(axy, seg.rss(wc["window"], A), connected(seg.rss(wc["window"], A), -1e9),
+                                  k=wc["k"], power=wc["power"])
+        rng, sd = trained.ranges(rss)
+        xy, _, ok = multilaterate(axy, rng, sd, x0, huber=huber)
+        return xy, ok
+    if method == "rss-posterior":
+        xy, _, ok = rss_posterior(area, axy, rss, trained, huber=huber)
+        return xy, ok
+    if method == "fingerprint":
+        assert isinstance(trained, RadioMap)
+        xy, _, ok = fingerprint_knn(trained, rss, st["k"])
+        return xy, ok
+    raise ValueError(f"method: expected one of {FIXES}, got {method!r}")
+
+
+def track(xy: torch.Tensor, ok: torch.Tensor, seg: Segment, R0: torch.Tensor, model: str,
+          params: list[tuple[float, float, float]], cfg: RadioConfig) -> torch.Tensor:
+    """The Kalman filter over one segment's fixes for every ``(q, r_scale, q_pos)`` in ``params``
+    at once (batched): (B, T, 2); R = r_scale x R0."""
+    B, T = len(params), len(seg.tq)
+    p = torch.tensor(params, dtype=xy.dtype)
+    R = (p[:, 1, None, None] * R0.to(xy.dtype))[:, None].expand(B, T, 2, 2)
+    reset = torch.diff(seg.tq, prepend=seg.tq[:1]) > cfg.gap_s
+    out, _ = kalman_track(seg.tq, xy.expand(B, T, 2), R, ok.expand(B, T), p[:, 0], model=model, reset=reset,
+                          heading=seg.heading if model == "heading" else None, q_pos=p[:, 2])
+    return out
 
 
 def _err(xy: torch.Tensor, seg: Segment) -> torch.Tensor:
@@ -76,120 +163,18 @@ def _err(xy: torch.Tensor, seg: Segment) -> torch.Tensor:
     return torch.where(seg.gt_ok, e, torch.full_like(e, float("nan")))
 
 
-def _score(fixes: list[tuple[torch.Tensor, torch.Tensor]], segs: list[Segment]) -> tuple[float, float]:
-    e = torch.cat([_err(xy, s)[ok] for (xy, ok), s in zip(fixes, segs)])
-    n = sum(int(s.gt_ok.sum()) for s in segs)
-    e = e[torch.isfinite(e)]
-    return (float(e.mean()) if len(e) else float("inf")), len(e) / max(n, 1)
-
-
-def _fit_centroids(segs: list[Segment], axy: torch.Tensor, cfg: RadioConfig) -> dict:
-    A = len(axy)
-    best_c, best_w = (float("inf"),), (float("inf"),)
-    for W in cfg.windows:  # small grids of settings; each evaluates all fixes batched
-        rss = [s.rss(W, A) for s in segs]
-        for thr in cfg.thresholds:
-            sc, cov = _score([centroid(axy, connected(r, thr)) for r in rss], segs)
-            if cov >= cfg.min_coverage and sc < best_c[0]:
-                best_c = (sc, W, thr)
-        for k in cfg.wc_k:
-            for p in cfg.wc_power:
-                fx = [weighted_centroid(axy, r, connected(r, -1e9), k=k, power=p) for r in rss]
-                sc, _ = _score(fx, segs)
-                if sc < best_w[0]:
-                    best_w = (sc, W, k, p)
-    if len(best_c) == 1:
-        raise ValueError("centroid: no (window, threshold) on the grid reaches min_coverage on the "
-                         "calibration data")
-    return {"centroid": {"window": best_c[1], "threshold": best_c[2], "cal_mean": best_c[0]},
-            "weighted-centroid": {"window": best_w[1], "k": best_w[2], "power": best_w[3],
-                                  "cal_mean": best_w[0]}}
-
-
-def _fixes(method: str, seg: Segment, axy: torch.Tensor, fit: dict) -> tuple[torch.Tensor, torch.Tensor]:
-    A = len(axy)
-    if method == "centroid":
-        p = fit["centroid"]
-        return centroid(axy, connected(seg.rss(p["window"], A), p["threshold"]))
-    w = fit["weighted-centroid"]
-    rss = seg.rss(w["window"], A)
-    wc = weighted_centroid(axy, rss, connected(rss, -1e9), k=w["k"], power=w["power"])
-    if method == "weighted-centroid":
-        return wc
-    if method == "multilateration":
-        rng, sd = fit["pathloss"].ranges(rss)
-        xy, _, ok = multilaterate(axy, rng, sd, wc[0])
-        return xy, ok
-    xy, _, ok = fingerprint_knn(fit["radio_map"], rss, fit["fingerprint"]["k"])
-    return xy, ok
-
-
-def fit_methods(cal: list[Segment], axy: torch.Tensor, cfg: RadioConfig) -> dict:
-    """Every setting from the calibration segments (the module docstring's rules)."""
-    fit = _fit_centroids(cal, axy, cfg)
-    A, W = len(axy), fit["weighted-centroid"]["window"]
-    rss = [s.rss(W, A) for s in cal]
-    d = [(s.gt[:, None] - axy[None]).norm(dim=-1) for s in cal]
-    sel = [torch.isfinite(r) & s.gt_ok[:, None] for r, s in zip(rss, cal)]
-    idx = [torch.nonzero(m, as_tuple=True) for m in sel]
-    fit["pathloss"] = fit_path_loss(torch.cat([di[i] for di, i in zip(d, idx)]),
-                                    torch.cat([r[i] for r, i in zip(rss, idx)]),
-                                    torch.cat([i[1] for i in idx]), A, heights=cfg.heights)
-    R_all = torch.cat(rss)
-    G_all = torch.cat([s.gt for s in cal])
-    ok_all = torch.cat([s.gt_ok for s in cal])
-    h = len(R_all) // 2
-    half = build_radio_map(R_all[:h], G_all[:h], ok_all[:h])
-    errs = {}
-    for k in cfg.fp_k:
-        xy, _, v = fingerprint_knn(half, R_all[h:], k)
-        e = (xy - G_all[h:]).norm(dim=-1)[v & ok_all[h:]]
-        errs[k] = float(e.mean())
-    k = min(errs, key=errs.get)
-    fit["fingerprint"] = {"window": W, "k": k, "cal_mean_second_half": errs[k]}
-    xy_h, _, v_h = fingerprint_knn(half, R_all[h:], k)
-    fit["radio_map"] = build_radio_map(R_all, G_all, ok_all)
-    fit["R"] = {}
-    for m in FIXES:
-        if m == "fingerprint":
-            e = [(xy_h - G_all[h:])[v_h & ok_all[h:]]]
-        else:
-            e = [(xy - s.gt)[ok & s.gt_ok] for s in cal for xy, ok in [_fixes(m, s, axy, fit)]]
-            e = [x for x in e if len(x) >= 3]
-        fit["R"][m] = calibrate_fix_covariance(e)[0]
-    fit["q"] = {m: _fit_q(m, cal, axy, fit, cfg) for m in FIXES}
-    return fit
-
-
-def _track(method: str, seg: Segment, axy: torch.Tensor, fit: dict, q: list[float], cfg: RadioConfig):
-    xy, ok = _fixes(method, seg, axy, fit)
-    B, T = len(q), len(seg.tq)
-    z = xy.expand(B, T, 2)
-    R = fit["R"][method].to(xy.dtype).expand(B, T, 2, 2)
-    reset = torch.diff(seg.tq, prepend=seg.tq[:1]) > cfg.gap_s
-    out, _ = kalman_track(seg.tq, z, R, ok.expand(B, T), torch.tensor(q, dtype=xy.dtype),
-                          model=cfg.model, reset=reset)
-    return out
-
-
-def _fit_q(method: str, cal: list[Segment], axy: torch.Tensor, fit: dict, cfg: RadioConfig) -> float:
-    tot = torch.zeros(len(cfg.q), dtype=torch.float64)
-    n = 0
-    for s in cal:
-        e = _err(_track(method, s, axy, fit, cfg.q, cfg), s)
-        tot += torch.nan_to_num(e).sum(-1)
-        n += int(torch.isfinite(e[0]).sum())
-    return float(cfg.q[int(torch.argmin(tot))])
-
-
-def run_methods(segs: list[Segment], axy: torch.Tensor, fit: dict, cfg: RadioConfig) -> dict:
-    """Per method: ``{"err": (sum T,) errors (NaN: no fix), "xy": [per segment (T, 2)]}`` for the
-    four fixes and their ``EKF-<fix>``."""
+def run_methods(segs: list[Segment], axy: torch.Tensor, fit: dict, cfg: RadioConfig,
+                area: torch.Tensor) -> dict:
+    """Per method: ``{"err": (sum T,) errors (NaN: no fix), "xy": [per segment (T, 2)], "no_fix"}``
+    for the fixes and their ``EKF-<fix>``, with the fitted settings ``fit`` (:func:`.radio_fit.fit_methods`)."""
     out: dict = {}
     for m in FIXES:
-        fx = [_fixes(m, s, axy, fit) for s in segs]
+        st, tr, tk = fit["settings"][m], fit["trained"][m], fit["track"][m]
+        fx = [fixes(m, st, tr, s, axy, area) for s in segs]
         out[m] = {"xy": [xy for xy, _ in fx], "err": torch.cat([_err(xy, s) for (xy, _), s in zip(fx, segs)]),
                   "no_fix": int(sum(int((~ok).sum()) for _, ok in fx))}
-        tr = [_track(m, s, axy, fit, [fit["q"][m]], cfg)[0] for s in segs]
-        out[f"EKF-{m}"] = {"xy": tr, "err": torch.cat([_err(xy, s) for xy, s in zip(tr, segs)]), "no_fix": 0}
+        prm = [(tk["q"], tk["r_scale"], tk["q_pos"])]
+        tr_xy = [track(xy, ok, s, tk["R0"], tk["model"], prm, cfg)[0] for (xy, ok), s in zip(fx, segs)]
+        out[f"EKF-{m}"] = {"xy": tr_xy, "err": torch.cat([_err(xy, s) for xy, s in zip(tr_xy, segs)]),
+                           "no_fix": 0}
     return out

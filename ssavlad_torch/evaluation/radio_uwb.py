@@ -3,11 +3,12 @@
 dead reckoning and per-epoch multilateration.
 
 Rules fitted on the calibration segment (ground truth there only):
-- range bias and standard deviation per anchor: mean and std of ``range - true distance``; the
-  ranges are corrected by the bias everywhere, R = the pooled variance;
+- range bias per anchor: the mean of ``range - true distance``; the ranges are corrected by it
+  everywhere; the range standard deviation: pooled over the anchors or per anchor (chosen with the
+  noise scale below), R of a range = its anchor's variance;
 - the odometry noise scale s (the wheel-velocity variances of the file times s, as the travel
   variance ``s var dt^2`` per step, plus Eq. 19 terms ``k = s * 1e-4``): the grid value with the
-  smallest calibration RMSE of the EKF.
+  smallest calibration RMSE of the EKF (jointly with the pooled / per-anchor range sigma).
 
 The EKF starts at each segment's first multilateration fix (position covariance from LM) with a bank
 of ``n_headings`` heading hypotheses evenly spread, all run at once (batched); its output at each
@@ -66,11 +67,18 @@ def last_ranges(r: torch.Tensor, anchor: torch.Tensor, n_anchors: int) -> torch.
     return torch.where(last >= 0, r[last.clamp_min(0)], torch.full(last.shape, float("nan"), dtype=r.dtype))
 
 
-def per_epoch_multilateration(seg: UwbSegment, axy: torch.Tensor, sd: float):
-    """Per-epoch LM fix from the last range to each anchor (no odometry): (xy (T, 2), cov, valid)."""
+def _sigma(fit: dict, n_anchors: int) -> torch.Tensor:
+    """(A,) range standard deviation per anchor (``fit["sigma"]``: one pooled value or per anchor)."""
+    return torch.as_tensor(fit["sigma"], dtype=torch.float64).reshape(-1).expand(n_anchors)
+
+
+def per_epoch_multilateration(seg: UwbSegment, axy: torch.Tensor, sd: float | torch.Tensor):
+    """Per-epoch LM fix from the last range to each anchor (no odometry): (xy (T, 2), cov, valid);
+    ``sd``: the range standard deviation, pooled or (A,) per anchor."""
     R = last_ranges(seg.r, seg.anchor, len(axy))
     x0 = axy.mean(0).expand(len(seg.t), 2)
-    return multilaterate(axy, R, torch.full_like(R, sd), x0, min_anchors=len(axy))
+    sdv = torch.as_tensor(sd, dtype=R.dtype).reshape(-1).expand(len(axy))
+    return multilaterate(axy, R, sdv.expand_as(R), x0, min_anchors=len(axy))
 
 
 def fit_uwb(cal: UwbSegment, axy: torch.Tensor, cfg: UwbConfig) -> dict:
@@ -81,16 +89,21 @@ def fit_uwb(cal: UwbSegment, axy: torch.Tensor, cfg: UwbConfig) -> dict:
     a = cal.anchor[ok]
     n = torch.zeros(A, dtype=res.dtype).index_add_(0, a, torch.ones_like(res))
     bias = torch.zeros(A, dtype=res.dtype).index_add_(0, a, res) / n.clamp_min(1)
-    var = float(((res - bias[a]) ** 2).sum() / max(len(res) - A, 1))
-    fit = {"bias": bias, "sigma": math.sqrt(var)}
-    rmse = []
-    for s in cfg.noise_scale:
-        est = ekf_uwb(cal, axy, fit, s, cfg)
-        e = (est - cal.gt).norm(dim=-1)[cal.gt_ok]
-        rmse.append(float(torch.sqrt(torch.nanmean(e**2))))
-    fit["noise_scale"] = cfg.noise_scale[min(range(len(rmse)), key=rmse.__getitem__)]
-    fit["cal_rmse"] = min(rmse)
-    return fit
+    r2 = (res - bias[a]) ** 2
+    pooled = math.sqrt(float(r2.sum() / max(len(res) - A, 1)))
+    per = torch.sqrt(torch.zeros(A, dtype=res.dtype).index_add_(0, a, r2) / (n - 1).clamp_min(1))
+    per = torch.where(n >= 3, per, torch.full_like(per, pooled))  # too few ranges: the pooled value
+    best: tuple = (math.inf,)
+    for sigma in (pooled, per):
+        for s in cfg.noise_scale:
+            fit = {"bias": bias, "sigma": sigma}
+            est = ekf_uwb(cal, axy, fit, s, cfg)
+            e = (est - cal.gt).norm(dim=-1)[cal.gt_ok]
+            rmse = float(torch.sqrt(torch.nanmean(e**2)))
+            if rmse < best[0]:
+                best = (rmse, sigma, s)
+    return {"bias": bias, "sigma": best[1], "noise_scale": best[2], "cal_rmse": best[0],
+            "sigma_model": "pooled" if isinstance(best[1], float) else "per anchor"}
 
 
 def _corrected(seg: UwbSegment, fit: dict) -> torch.Tensor:
@@ -131,7 +144,7 @@ def ekf_bank(seg: UwbSegment, axy: torch.Tensor, fit: dict, scale: float, headin
     P[:, :2, :2] = cov[start] + 1e-4 * torch.eye(2, dtype=r.dtype)
     P[:, 2, 2] = heading_sd**2
     ll = torch.zeros(H, dtype=r.dtype)
-    R = fit["sigma"] ** 2
+    R_a = _sigma(fit, len(axy)).to(r.dtype) ** 2
     out[start] = xy[start]
     for k in range(start + 1, T):  # the filter's time recursion over epochs; all hypotheses at once
         dt = float(seg.t[k] - seg.t[k - 1])
@@ -144,6 +157,7 @@ def ekf_bank(seg: UwbSegment, axy: torch.Tensor, fit: dict, scale: float, headin
             lm = seg.anchor[k].expand(H)
             Hk = obs.jacobian(x, lm)
             y = r[k] - obs.h(x, lm)[:, 0]
+            R = R_a[seg.anchor[k]]
             S = (Hk @ P @ Hk.transpose(1, 2))[:, 0, 0] + R
             K = (P @ Hk.transpose(1, 2))[:, :, 0] / S[:, None]
             x = x + K * y[:, None]

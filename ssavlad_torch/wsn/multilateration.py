@@ -3,7 +3,10 @@
 Per fix ``q``: minimise ``sum_a w_qa (||x_q - p_a|| - r_qa)^2`` over the anchors ``a`` with a range
 (``w = 1 / sigma_r^2``), all fixes at once: ``J`` (Q, A, 2), the 2x2 normal equations solved in
 closed form, a per-fix damping ``lambda`` (divided by 10 on an accepted step, multiplied by 10 on a
-rejected one). The fix covariance is the Gauss-Newton ``(J^T W J)^{-1}`` at the solution (ranges
+rejected one). With ``huber=c`` the squared residuals become Huber's loss of the normalised residual
+``z = sqrt(w) res`` (quadratic up to ``|z| = c``, linear beyond: an anchor behind a wall pulls less),
+solved by iteratively reweighted least squares inside the same LM steps (weight ``min(1, c / |z|)``).
+The fix covariance is the Gauss-Newton ``(J^T W J)^{-1}`` at the solution (ranges
 assumed independent), the R the EKF takes (times a calibrated factor, see ``radio_calibration``).
 """
 
@@ -14,12 +17,17 @@ import torch
 __all__ = ["multilaterate"]
 
 
-def _normal(x, anchor_xy, r, w):
+def _normal(x, anchor_xy, r, w, huber=None):
     diff = x[:, None, :] - anchor_xy[None]  # (Q, A, 2)
     dist = diff.norm(dim=-1).clamp_min(1e-9)
     J = diff / dist[..., None]
     res = dist - r
-    cost = (w * res**2).sum(-1)
+    if huber is None:
+        cost = (w * res**2).sum(-1)
+    else:
+        a = (w.sqrt() * res).abs()
+        cost = 2 * torch.where(a <= huber, 0.5 * a**2, huber * a - 0.5 * huber**2).sum(-1)
+        w = w * (huber / a.clamp_min(1e-12)).clamp_max(1.0)  # IRLS weight
     JtJ = torch.einsum("qa,qai,qaj->qij", w, J, J)
     Jtr = torch.einsum("qa,qai,qa->qi", w, J, res)
     return cost, JtJ, Jtr
@@ -34,7 +42,7 @@ def _solve2(M: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 def multilaterate(
     anchor_xy: torch.Tensor, ranges: torch.Tensor, sd: torch.Tensor, x0: torch.Tensor, *,
-    min_anchors: int = 3, n_iter: int = 30, lam0: float = 1e-3,
+    min_anchors: int = 3, n_iter: int = 30, lam0: float = 1e-3, huber: float | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Multilaterate every fix.
 
@@ -45,6 +53,7 @@ def multilaterate(
         x0: (Q, 2) starting points (e.g. the weighted centroid).
         min_anchors: fixes with fewer ranges are not solved (``valid`` False).
         n_iter: LM iterations; lam0: the initial damping.
+        huber: Huber's threshold on the normalised residual, or None (least squares).
 
     Returns:
         ``(xy (Q, 2), cov (Q, 2, 2), valid (Q,))``.
@@ -66,12 +75,12 @@ def multilaterate(
     x = torch.nan_to_num(x0.to(ranges.dtype), nan=0.0).clone()
     lam = torch.full((x.shape[0],), lam0, dtype=x.dtype, device=x.device)
     eye = torch.eye(2, dtype=x.dtype, device=x.device)
-    cost, JtJ, Jtr = _normal(x, anchor_xy, r, w)
+    cost, JtJ, Jtr = _normal(x, anchor_xy, r, w, huber)
     for _ in range(n_iter):  # iterations of the solver; every fix in each
         diag = torch.diagonal(JtJ, dim1=-2, dim2=-1)
         M = JtJ + lam[:, None, None] * (eye * diag[:, None, :] + 1e-12 * eye)
         x_new = x - _solve2(M, Jtr)
-        c_new, JtJ_n, Jtr_n = _normal(x_new, anchor_xy, r, w)
+        c_new, JtJ_n, Jtr_n = _normal(x_new, anchor_xy, r, w, huber)
         acc = torch.isfinite(c_new) & (c_new <= cost)
         x = torch.where(acc[:, None], x_new, x)
         cost = torch.where(acc, c_new, cost)
