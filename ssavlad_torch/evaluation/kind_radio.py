@@ -24,9 +24,9 @@ import torch
 from .. import __version__
 from ..config import ConfigError, load_config, to_plain
 from ..datasets import Dataset, load_ble_flat, load_ble_tracks, load_librsf
+from ..wsn.rss_grid import area_grid
 from .metrics import stat_values
 from .parts import Part, Unit
-from ..wsn.rss_grid import area_grid
 from .radio_ble import RadioConfig, Segment, run_methods
 from .radio_fit import fit_methods
 from .radio_uwb import UwbConfig, UwbSegment, fit_uwb, run_uwb

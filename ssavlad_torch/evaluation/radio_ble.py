@@ -62,8 +62,9 @@ class RadioConfig:
     cv_folds: int = 4
     grid_step: float = 0.2
     grid_margin: float = 1.0
-    q: list[float] = field(default_factory=lambda: [0.0, 1e-6, 1e-5, 1e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0])
-    r_scale: list[float] = field(default_factory=lambda: [0.0625, 0.25, 1.0, 4.0])
+    q: list[float] = field(default_factory=lambda: [0.0, 1e-6, 1e-5, 1e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3,
+                                                    1.0])
+    r_scale: list[float] = field(default_factory=lambda: [0.00390625, 0.015625, 0.0625, 0.25, 1.0, 4.0])
     q_pos: list[float] = field(default_factory=lambda: [0.0, 1e-3, 1e-2, 3e-2, 0.1])
     models: list[str] = field(default_factory=lambda: ["rw", "cv", "heading"])
 
@@ -166,7 +167,7 @@ def _err(xy: torch.Tensor, seg: Segment) -> torch.Tensor:
 def run_methods(segs: list[Segment], axy: torch.Tensor, fit: dict, cfg: RadioConfig,
                 area: torch.Tensor) -> dict:
     """Per method: ``{"err": (sum T,) errors (NaN: no fix), "xy": [per segment (T, 2)], "no_fix"}``
-    for the fixes and their ``EKF-<fix>``, with the fitted settings ``fit`` (:func:`.radio_fit.fit_methods`)."""
+    for the fixes and their ``EKF-<fix>``, with the settings ``fit`` of :func:`.radio_fit.fit_methods`."""
     out: dict = {}
     for m in FIXES:
         st, tr, tk = fit["settings"][m], fit["trained"][m], fit["track"][m]
@@ -176,5 +177,5 @@ def run_methods(segs: list[Segment], axy: torch.Tensor, fit: dict, cfg: RadioCon
         prm = [(tk["q"], tk["r_scale"], tk["q_pos"])]
         tr_xy = [track(xy, ok, s, tk["R0"], tk["model"], prm, cfg)[0] for (xy, ok), s in zip(fx, segs)]
         out[f"EKF-{m}"] = {"xy": tr_xy, "err": torch.cat([_err(xy, s) for xy, s in zip(tr_xy, segs)]),
-                           "no_fix": 0}
+                           "no_fix": int(sum(int((~torch.isfinite(xy).all(-1)).sum()) for xy in tr_xy))}
     return out

@@ -30,7 +30,9 @@ Modules, one job each:
   :func:`correlation_time`, :func:`calibrate_fix_covariance`).
 - real radio recordings, batched over fixes: :mod:`.rss_window` (windowed RSS per anchor),
   :mod:`.rss_centroid` (RSS connectivity, Eq. 7, weighted centroid), :mod:`.pathloss_fit`,
-  :mod:`.multilateration`, :mod:`.fingerprint`, :mod:`.track_filter` (Kalman tracking of fixes),
+  :mod:`.multilateration` (LM, least squares or Huber), :mod:`.rss_grid` (the RSS-likelihood
+  posterior on a grid over the area), :mod:`.fingerprint`, :mod:`.track_filter` (Kalman tracking of
+  fixes: random walk, constant velocity, motion along a measured heading),
   :mod:`.range_model` (range-only observation).
 
 Example (two anchors 4 m apart, both heard in the window: the fix is their midpoint):

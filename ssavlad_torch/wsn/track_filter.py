@@ -24,7 +24,8 @@ __all__ = ["kalman_track", "MODELS"]
 MODELS = ("cv", "rw", "heading")
 
 
-def _transition(model: str, dt: float, u: torch.Tensor | None, dtype, dev) -> tuple[torch.Tensor, torch.Tensor]:
+def _transition(model: str, dt: float, u: torch.Tensor | None, dtype,
+                dev) -> tuple[torch.Tensor, torch.Tensor]:
     """(F (n, n), Q per unit q (n, n)) of one step."""
     I2 = torch.eye(2, dtype=dtype, device=dev)
     if model == "rw":
