@@ -98,9 +98,9 @@ def rss_posterior(
                          f"{anchor_xy[bad[0]].tolist()}")
     if torch.isinf(rss).any():
         raise ValueError("rss: infinite RSS (an unheard anchor is NaN)")
-    grid = grid.to(rss.dtype)
-    mu = pathloss.mean_rss((grid[:, None] - anchor_xy[None].to(rss.dtype)).norm(dim=-1))  # (M, A)
-    sig = pathloss.sigma.to(rss.dtype)
+    grid = grid.to(rss)  # the fixes' device and dtype
+    mu = pathloss.mean_rss((grid[:, None] - anchor_xy[None].to(rss)).norm(dim=-1)).to(rss)  # (M, A)
+    sig = pathloss.sigma.to(rss)
     heard = torch.isfinite(rss)
     r = torch.nan_to_num(rss, nan=0.0)
     iv = heard.to(rss.dtype) / sig**2  # (Q, A): 1 / sigma^2 where heard, else 0
