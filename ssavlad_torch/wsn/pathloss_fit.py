@@ -35,12 +35,13 @@ class PathLossFit:
     def mean_rss(self, d_xy: torch.Tensor) -> torch.Tensor:
         """Expected RSS (dBm) (Q, A) at horizontal distances ``d_xy`` (Q, A)."""
         d = torch.sqrt(d_xy**2 + self.height**2).clamp_min(0.1)
-        return self.p0 - 10 * self.n * torch.log10(d)
+        return self.p0.to(d) - 10 * self.n.to(d) * torch.log10(d)
 
     def ranges(self, rss: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Horizontal ranges (m) and their standard deviations from RSS (Q, A) (NaN stays NaN)."""
-        d = 10 ** ((self.p0 - rss) / (10 * self.n))
-        sd = d * math.log(10) * self.sigma / (10 * self.n)
+        p0, n, sigma = self.p0.to(rss), self.n.to(rss), self.sigma.to(rss)
+        d = 10 ** ((p0 - rss) / (10 * n))
+        sd = d * math.log(10) * sigma / (10 * n)
         d_xy = torch.sqrt((d**2 - self.height**2).clamp_min(0.0))
         return d_xy, sd * d / d_xy.clamp_min(0.25)
 
