@@ -319,13 +319,14 @@ class KMeansConfig:
     backend: Literal["torch", "faiss"] = "torch"
     n_iter: int = 50
     tol: float = 1e-4
+    init: Literal["k-means||", "k-means++", "random"] = "k-means++"
     init_max_points: int | None = 100_000
     faiss_max_points_per_centroid: int | None = None
 
     def options(self) -> dict[str, Any]:
         """The keyword arguments of :func:`train_codebook` besides ``k``."""
         return {"seed": self.seed, "backend": self.backend, "n_iter": self.n_iter, "tol": self.tol,
-                "init_max_points": self.init_max_points,
+                "init": self.init, "init_max_points": self.init_max_points,
                 "faiss_max_points_per_centroid": self.faiss_max_points_per_centroid}
 
 
@@ -337,7 +338,7 @@ def train_codebook(
     backend: Literal["torch", "faiss"] = "torch",
     n_iter: int = 50,
     tol: float = 1e-4,
-    init: Literal["k-means++", "random"] | torch.Tensor = "k-means++",
+    init: Literal["k-means||", "k-means++", "random"] | torch.Tensor = "k-means++",
     init_max_points: int | None = 100_000,
     faiss_max_points_per_centroid: int | None = None,
     quantiles: Sequence[float] = DEFAULT_QUANTILES,
@@ -359,11 +360,12 @@ def train_codebook(
         n_iter: maximum Lloyd iterations.
         tol: stop when the objective decreases by less than this fraction in one iteration (torch
             backend; faiss always runs ``n_iter``). ``0`` runs every iteration.
-        init: ``"k-means++"`` (greedy), ``"random"`` (k distinct points), or a (k, D) tensor of
-            initial centers (given to either backend).
-        init_max_points: k-means++ seeds from a seeded random subset of at most this many points
-            (``None``: all). Seeding costs ``k`` passes over its points, so on large sets it would
-            cost more than the clustering; Lloyd itself always uses every point.
+        init: ``"k-means||"`` (a few sampling rounds, reclustered: the fast seeding for large N,
+            and the one the sharded trainer uses), ``"k-means++"`` (greedy), ``"random"`` (k
+            distinct points), or a (k, D) tensor of initial centers (given to either backend).
+        init_max_points: the seeding uses a seeded random subset of at most (k-means||: about)
+            this many points (``None``: all). Greedy k-means++ costs ``k`` passes over its points,
+            k-means|| ``rounds + 1``; Lloyd itself always uses every point.
         faiss_max_points_per_centroid: faiss trains on at most this many points per center (its
             default is 256); ``None`` trains on all points. A warning says when it subsamples.
         quantiles: radius quantile levels to store.
@@ -384,7 +386,8 @@ def train_codebook(
         raise ValueError("descriptors: hold NaN or inf")
     t0 = time.perf_counter()
     gen = torch.Generator(device=x.device).manual_seed(seed)
-    c0, init_name = initial_centers(x, k, init, generator=gen, init_max_points=init_max_points)
+    c0, init_name = initial_centers(x, k, init, generator=gen, init_max_points=init_max_points, seed=seed,
+                                    chunk_elems=chunk_elems)
     if backend == "torch":
         centers, info = lloyd(x, c0, n_iter=n_iter, tol=tol, chunk_elems=chunk_elems, progress=progress)
     else:

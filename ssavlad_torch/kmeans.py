@@ -3,12 +3,14 @@
 The clustering behind :func:`~ssavlad_torch.codebook.train_codebook`, on plain (N, D) tensors (no
 codebook object here):
 
-- :func:`initial_centers`: ``"k-means++"`` (greedy, :func:`kmeans_plusplus`, on a seeded subset of at
-  most ``init_max_points`` points), ``"random"`` (k distinct points) or given centers;
+- :func:`initial_centers`: ``"k-means||"`` (:func:`kmeans_parallel`, a few sampling rounds),
+  ``"k-means++"`` (greedy, :func:`kmeans_plusplus`), each on a seeded subset of about
+  ``init_max_points`` points, ``"random"`` (k distinct points) or given centers (both seedings are
+  in :mod:`ssavlad_torch.kmeans_seeding`);
 - :func:`lloyd` (``backend="torch"``): batched Lloyd iterations on CPU or GPU, distances computed in
   chunks so memory stays bounded (``chunk_elems`` floats), empty clusters re-seeded at the points
   farthest from their centers, deterministic for a seed, stopped when the relative decrease of the
-  objective falls below ``tol``;
+  objective falls below ``tol``; sharded over ranks with ``comm`` (:mod:`ssavlad_torch.distributed`);
 - :func:`_faiss_kmeans` (``backend="faiss"``): ``faiss.Kmeans``. faiss silently trains on at most
   ``max_points_per_centroid * k`` points; here that cap is explicit (default: no cap) and a warning
   says when it subsamples.
@@ -23,7 +25,6 @@ codebook object here):
 from __future__ import annotations
 
 import logging
-import math
 import warnings
 from typing import Any, Literal
 
@@ -32,8 +33,10 @@ import torch
 from tqdm.auto import tqdm
 
 from ._checks import check_shape
+from .distributed.comm import LOCAL, Comm
+from .kmeans_seeding import kmeans_parallel, kmeans_plusplus
 
-__all__ = ["initial_centers", "kmeans_plusplus", "lloyd"]
+__all__ = ["initial_centers", "kmeans_plusplus", "kmeans_parallel", "lloyd"]
 
 log = logging.getLogger(__name__)
 
@@ -67,50 +70,6 @@ def _nearest(
 
 
 @torch.no_grad()
-def kmeans_plusplus(
-    x: torch.Tensor, k: int, *, generator: torch.Generator, n_trials: int | None = None
-) -> torch.Tensor:
-    """Greedy k-means++ seeding (Arthur & Vassilvitskii 2007; greedy variant as in scikit-learn).
-
-    Each new center is the best, by the resulting potential, of ``n_trials`` candidates sampled with
-    probability proportional to the squared distance to the nearest center so far.
-
-    Args:
-        x: (N, D) points.
-        k: number of centers, ``k <= N``.
-        generator: the random source (on x's device), which makes the result deterministic.
-        n_trials: candidates per step; default ``2 + floor(log k)``.
-
-    Returns:
-        (k, D) initial centers (rows of ``x``).
-
-    >>> x = torch.tensor([[0.0], [0.2], [10.0], [10.2]])
-    >>> kmeans_plusplus(x, 2, generator=torch.Generator().manual_seed(0)).shape
-    torch.Size([2, 1])
-    """
-    n = x.shape[0]
-    if k > n:
-        raise ValueError(f"kmeans_plusplus: k={k} centers need at least k points, got {n}")
-    n_trials = n_trials or 2 + int(math.log(k))
-    first = int(torch.randint(n, (1,), generator=generator, device=generator.device))
-    idx = [first]
-    x_sq = (x * x).sum(1)
-    closest = (x_sq - 2 * x @ x[first] + x_sq[first]).clamp_min_(0)
-    for _ in range(1, k):
-        total = closest.sum()
-        if total <= 0:  # fewer distinct points than k: any point will do
-            cand = torch.randint(n, (n_trials,), generator=generator, device=generator.device)
-        else:
-            cand = torch.multinomial(closest / total, n_trials, replacement=True, generator=generator)
-        d = (x_sq[:, None] - 2 * x @ x[cand].T + x_sq[cand][None]).clamp_min_(0)  # (N, trials)
-        d = torch.minimum(d, closest[:, None])
-        best = int(d.sum(0).argmin())
-        idx.append(int(cand[best]))
-        closest = d[:, best].contiguous()
-    return x[torch.tensor(idx, device=x.device)].clone()
-
-
-@torch.no_grad()
 def lloyd(
     x: torch.Tensor,
     init: torch.Tensor,
@@ -119,18 +78,22 @@ def lloyd(
     tol: float = 1e-4,
     chunk_elems: int = 1 << 22,
     progress: bool = False,
+    comm: Comm = LOCAL,
 ) -> tuple[torch.Tensor, dict[str, Any]]:
-    """Batched Lloyd iterations from given initial centers.
+    """Batched Lloyd iterations from given initial centers, on one process or sharded over ranks.
 
     Each iteration assigns every point to its nearest center (one GEMM per chunk of rows, then a
-    row-wise min) and moves each center to the mean of its points (``index_add_``). A center left with
-    no points is re-seeded at the point currently farthest from its center (distinct points for
-    several empty clusters), so K centers always carry data. Iterations stop after ``n_iter`` or when
-    the objective decreased by less than ``tol`` (relative) in one iteration; ``tol=0`` runs all.
+    row-wise min) and moves each center to the mean of its points (``index_add_``, accumulated in
+    float64). Sharded (``comm``), each rank holds rows of the data and the ranks all-reduce one
+    float64 buffer per iteration: [K x D sums, K counts, objective]. A center left with no points is
+    re-seeded at the point farthest from its center (:func:`_farthest`: the same points for any
+    sharding), so K centers always carry data. Iterations stop after ``n_iter`` or when the
+    objective decreased by less than ``tol`` (relative) in one iteration; ``tol=0`` runs all.
 
     Args:
-        x: (N, D) points, float32 or float64, any device.
-        init: (K, D) initial centers.
+        x: (N, D) points (this rank's rows), float32 or float64, any device.
+        init: (K, D) initial centers (the same on every rank).
+        comm: the ranks (:data:`~ssavlad_torch.distributed.comm.LOCAL`: one process).
 
     Returns:
         centers (K, D) and info: ``objective`` (per iteration, at assignment, float64 sums),
@@ -140,33 +103,37 @@ def lloyd(
     k = init.shape[0]
     check_shape(init, "init", ("K", "D"), D=d)
     c = init.to(dtype=x.dtype, device=x.device).clone()
+    start, _ = comm.offsets(n)
     rows = _chunk_rows(k, chunk_elems)
     x_sq = (x * x).sum(1)
     min_d2 = torch.empty(n, dtype=x.dtype, device=x.device)
     buf = torch.empty(min(rows, n), k, dtype=x.dtype, device=x.device)
-    assign = torch.empty(n, dtype=torch.long, device=x.device)
+    part = torch.empty(k, d, dtype=x.dtype, device=x.device)
     objective: list[float] = []
     n_reseeded, converged, it = 0, False, 0
-    bar = tqdm(total=n_iter, desc="k-means", unit="it", disable=not progress, leave=False)
+    bar = tqdm(total=n_iter, desc="k-means", unit="it", disable=not progress or comm.rank != 0, leave=False)
     for it in range(1, n_iter + 1):
         cT = c.T.contiguous()
         half = 0.5 * (c * c).sum(1)
-        sums = torch.zeros(k, d, dtype=x.dtype, device=x.device)
+        red = torch.zeros(k * d + k + 1, dtype=torch.float64, device=x.device)  # [sums, counts, obj]
+        sums = red[: k * d].view(k, d)
         for s in range(0, n, rows):
             xc = x[s : s + rows]
             out = buf if xc.shape[0] == buf.shape[0] else None
             mn, i = torch.addmm(half, xc, cT, alpha=-1, out=out).min(1)
             # |x - c|^2 = |x|^2 + 2 (|c|^2/2 - x.c)
             min_d2[s : s + rows] = (x_sq[s : s + rows] + 2 * mn).clamp_min_(0)
-            sums.index_add_(0, i, xc)
-            assign[s : s + rows] = i
-        counts = torch.bincount(assign, minlength=k)
-        objective.append(float(min_d2.sum(dtype=torch.float64)))
-        c = sums / counts.clamp_min(1).unsqueeze(1).to(x.dtype)
+            sums += part.zero_().index_add_(0, i, xc)  # a chunk in x's dtype, the total in float64
+            red[k * d : k * d + k] += torch.bincount(i, minlength=k)
+        red[-1] = min_d2.sum(dtype=torch.float64)
+        comm.all_reduce_sum(red)
+        counts = red[k * d : k * d + k]
+        objective.append(float(red[-1]))
+        c = (sums / counts.clamp_min(1).unsqueeze(1)).to(x.dtype)
         empty = torch.nonzero(counts == 0).flatten()
         if empty.numel():
-            far = torch.topk(min_d2, min(int(empty.numel()), n)).indices
-            c[empty[: far.numel()]] = x[far]
+            far = _farthest(x, min_d2, int(empty.numel()), start, comm)
+            c[empty[: far.shape[0]]] = far
             n_reseeded += int(empty.numel())
         bar.update(1)
         bar.set_postfix(obj=f"{objective[-1]:.4g}")
@@ -179,23 +146,39 @@ def lloyd(
     return c, {"objective": objective, "n_iter": it, "converged": converged, "n_reseeded": n_reseeded}
 
 
+def _farthest(x: torch.Tensor, d2: torch.Tensor, e: int, start: int, comm: Comm) -> torch.Tensor:
+    """The (<= e, D) points with the largest ``d2`` over all ranks, farthest first, ties to the lower
+    global row: each rank offers its own top e, the ranks gather them and every rank picks the same."""
+    top = torch.topk(d2, min(e, d2.shape[0])).indices
+    val = comm.all_gather_rows(d2[top].to(torch.float64))
+    row = comm.all_gather_rows(top + start)
+    pts = comm.all_gather_rows(x[top])
+    order = torch.sort(row, stable=True).indices  # by row, then (stable) by distance descending
+    order = order[torch.sort(val[order], descending=True, stable=True).indices]
+    return pts[order[:e]]
+
+
 def initial_centers(
     x: torch.Tensor,
     k: int,
-    init: Literal["k-means++", "random"] | torch.Tensor,
+    init: Literal["k-means||", "k-means++", "random"] | torch.Tensor,
     *,
     generator: torch.Generator,
     init_max_points: int | None = 100_000,
+    seed: int = 0,
+    chunk_elems: int = 1 << 22,
 ) -> tuple[torch.Tensor, str]:
     """The (k, D) starting centers of ``x`` (N, D) and the name of the rule that chose them.
 
     Args:
-        init: ``"k-means++"`` (greedy, from a seeded random subset of at most ``init_max_points``
-            points; ``None``: all), ``"random"`` (k distinct points), or a (k, D) tensor.
-        generator: the random source (on x's device).
+        init: ``"k-means||"`` (:func:`~ssavlad_torch.kmeans_seeding.kmeans_parallel`, from ``seed``
+            and a Bernoulli subsample of about ``init_max_points`` points), ``"k-means++"``
+            (greedy, from a seeded random subset of at most ``init_max_points`` points; ``None``:
+            all), ``"random"`` (k distinct points), or a (k, D) tensor.
+        generator: the random source (on x's device) of ``"k-means++"`` and ``"random"``.
 
     Returns:
-        centers (k, D) and ``"k-means++"``, ``"random"`` or ``"given"``.
+        centers (k, D) and ``"k-means||"``, ``"k-means++"``, ``"random"`` or ``"given"``.
     """
     n, d = x.shape
     if isinstance(init, torch.Tensor):
@@ -204,13 +187,15 @@ def initial_centers(
         return c0, "given"
     if init == "random":
         return x[torch.randperm(n, generator=generator, device=x.device)[:k]].clone(), "random"
+    if init == "k-means||":
+        return kmeans_parallel(x, k, seed=seed, max_points=init_max_points, chunk_elems=chunk_elems), init
     if init == "k-means++":
         pool = x
         if init_max_points is not None and n > init_max_points:
             pool = x[torch.randperm(n, generator=generator, device=x.device)[:init_max_points]]
             log.info("k-means++ seeds from %d of %d points (init_max_points)", init_max_points, n)
         return kmeans_plusplus(pool, k, generator=generator), "k-means++"
-    raise ValueError(f"init: expected 'k-means++', 'random' or a (k, D) tensor, got {init!r}")
+    raise ValueError(f"init: expected 'k-means||', 'k-means++', 'random' or a (k, D) tensor, got {init!r}")
 
 
 def _faiss_kmeans(
