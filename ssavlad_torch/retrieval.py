@@ -3,7 +3,8 @@ r"""Image retrieval against a keyframe database, and the vision position fix it 
 A :class:`KeyframeDatabase` holds the L2-normalised descriptors of the database traversal (VLAD,
 RNN-VLAD or SSA-VLAD vectors) with the keyframes' poses. A query is matched by cosine similarity
 (inner product of unit vectors): exactly, by a chunked matmul plus ``topk``, or through a faiss
-``IndexFlatIP``.
+``IndexFlatIP``, or approximately for large maps through a faiss IVF index
+(:class:`~ssavlad_torch.index.IVFIndex`, ``backend="ivf"``).
 
 **The vision fix.** From the top-k keyframes :math:`p_1..p_k` with similarities :math:`s_1 \ge .. \ge s_k`
 the position estimate is a similarity-weighted mean with softmax weights of temperature :math:`\tau`,
@@ -75,8 +76,11 @@ class KeyframeDatabase:
     Args:
         descriptors: (M, F) database image descriptors (L2-normalised; zero rows never match).
         poses: (M, 2) positions or (M, 3) poses (x, y, theta); ``None`` if only search is needed.
-        backend: ``"exact"`` (chunked matmul + topk, any device) or ``"faiss"`` (``IndexFlatIP``, CPU).
+        backend: ``"exact"`` (chunked matmul + topk, any device), ``"faiss"`` (``IndexFlatIP``, CPU)
+            or ``"ivf"`` (approximate: :class:`~ssavlad_torch.index.IVFIndex`, CPU, for 1e6+
+            keyframes; recall against exact search in docs/benchmarks.md).
         chunk: queries per matmul chunk (bounds memory at ``chunk * M`` similarities).
+        nlist, nprobe: the ``"ivf"`` index's cells and cells scanned per query.
 
     Example::
 
@@ -92,10 +96,12 @@ class KeyframeDatabase:
         descriptors: torch.Tensor,
         poses: torch.Tensor | np.ndarray | None = None,
         *,
-        backend: Literal["exact", "faiss"] = "exact",
+        backend: Literal["exact", "faiss", "ivf"] = "exact",
         chunk: int = 4096,
+        nlist: int | None = None,
+        nprobe: int = 16,
     ) -> None:
-        check_choice(backend, "backend", ("exact", "faiss"))
+        check_choice(backend, "backend", ("exact", "faiss", "ivf"))
         d = torch.as_tensor(descriptors)
         sizes = check_shape(d, "descriptors", ("M", "F"))
         if not bool(torch.isfinite(d).all()):
@@ -114,6 +120,10 @@ class KeyframeDatabase:
 
             self._index = faiss.IndexFlatIP(sizes["F"])
             self._index.add(np.ascontiguousarray(d.detach().cpu().numpy(), dtype=np.float32))
+        elif backend == "ivf":
+            from .index import IVFIndex
+
+            self._index = IVFIndex(d, nlist=nlist, nprobe=nprobe)
 
     def __len__(self) -> int:
         return int(self.descriptors.shape[0])
@@ -141,6 +151,10 @@ class KeyframeDatabase:
                              f"({int(bad.sum())} of {q.shape[0]} queries)")
         if not 1 <= k <= len(self):
             raise ValueError(f"k: expected 1 <= k <= M={len(self)}, got {k}")
+        if self.backend == "ivf":
+            s, i = self._index.search(q, k)  # -1: fewer than k in the scanned cells; never matches
+            s = torch.where(i < 0, -math.inf, s)
+            return s.to(q.device, q.dtype), i.clamp_min(0).to(q.device)
         if self._index is not None:
             s, i = self._index.search(np.ascontiguousarray(q.detach().cpu().numpy(), dtype=np.float32), k)
             return torch.from_numpy(s).to(q.device, q.dtype), torch.from_numpy(i).to(q.device)

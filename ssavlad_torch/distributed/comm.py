@@ -50,27 +50,28 @@ class Comm:
 
 
 class TorchComm(Comm):
-    """Collectives over the default ``torch.distributed`` process group (gloo or nccl).
+    """Collectives over a ``torch.distributed`` process group (gloo or nccl): the default one, or
+    ``group`` (from ``dist.new_group``; this process must belong to it).
 
     Tensors stay on their device; with nccl they must be on this rank's GPU.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, group: object | None = None) -> None:
         import torch.distributed as dist
 
         if not dist.is_initialized():
             raise RuntimeError("TorchComm: torch.distributed is not initialised (use init_from_env)")
-        self._dist = dist
-        self.rank, self.world_size = dist.get_rank(), dist.get_world_size()
+        self._dist, self._group = dist, group
+        self.rank, self.world_size = dist.get_rank(group), dist.get_world_size(group)
         nccl = dist.get_backend() == "nccl"  # nccl moves only GPU tensors
         self._dev = torch.device("cuda", torch.cuda.current_device()) if nccl else torch.device("cpu")
 
     def all_reduce_sum(self, t: torch.Tensor) -> torch.Tensor:
-        self._dist.all_reduce(t, op=self._dist.ReduceOp.SUM)
+        self._dist.all_reduce(t, op=self._dist.ReduceOp.SUM, group=self._group)
         return t
 
     def all_reduce_max(self, t: torch.Tensor) -> torch.Tensor:
-        self._dist.all_reduce(t, op=self._dist.ReduceOp.MAX)
+        self._dist.all_reduce(t, op=self._dist.ReduceOp.MAX, group=self._group)
         return t
 
     def _counts(self, n: int, device: torch.device) -> list[int]:
@@ -79,6 +80,8 @@ class TorchComm(Comm):
         return [int(v) for v in self.all_reduce_sum(c).tolist()]
 
     def all_gather_rows(self, t: torch.Tensor) -> torch.Tensor:
+        if t.dtype == torch.bool:  # not every backend moves bool
+            return self.all_gather_rows(t.to(torch.uint8)).bool()
         counts = self._counts(t.shape[0], t.device)
         most = max(counts)
         if most == 0:
@@ -86,7 +89,7 @@ class TorchComm(Comm):
         buf = t.new_zeros((most, *t.shape[1:]))
         buf[: t.shape[0]] = t
         parts = [torch.empty_like(buf) for _ in range(self.world_size)]
-        self._dist.all_gather(parts, buf.contiguous())  # padded to the longest shard: one call
+        self._dist.all_gather(parts, buf.contiguous(), group=self._group)  # padded to the longest shard: one call
         return torch.cat([p[:c] for p, c in zip(parts, counts)])
 
     def offsets(self, n_local: int) -> tuple[int, int]:
@@ -94,7 +97,7 @@ class TorchComm(Comm):
         return sum(counts[: self.rank]), sum(counts)
 
     def barrier(self) -> None:
-        self._dist.barrier()
+        self._dist.barrier(group=self._group)
 
 
 LOCAL = Comm()
