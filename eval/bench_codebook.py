@@ -62,7 +62,8 @@ def main() -> None:
         x = clustered(n, d, 200, seed=n)
         xn, xd = x.numpy(), x.to(args.device)
         for k in args.ks:
-            km = faiss.Kmeans(d, k, niter=args.iters, seed=1, max_points_per_centroid=n, min_points_per_centroid=1)
+            km = faiss.Kmeans(d, k, niter=args.iters, seed=1, max_points_per_centroid=n,
+                              min_points_per_centroid=1)
             t = time.perf_counter()
             km.train(xn)
             t_faiss = time.perf_counter() - t
@@ -70,15 +71,17 @@ def main() -> None:
             for init in args.inits:
                 _sync(args.device)
                 t = time.perf_counter()
-                c0, _ = initial_centers(xd, k, init, generator=torch.Generator(args.device).manual_seed(1), seed=1)
+                gen = torch.Generator(args.device).manual_seed(1)
+                c0, _ = initial_centers(xd, k, init, generator=gen, seed=1)
                 _sync(args.device)
                 t_seed = time.perf_counter() - t
                 c_torch, _ = lloyd(xd, c0, n_iter=args.iters, tol=0)
                 _sync(args.device)
                 t_all = time.perf_counter() - t
                 obj_t = Codebook(c_torch.cpu()).fit_stats(x).stats["objective"]
-                print(f"{n:>9} {k:>4} {init:>9} | {t_seed:7.2f} {t_all - t_seed:7.2f} {t_all:7.2f} | {t_faiss:7.2f} "
-                      f"{t_all / t_faiss:6.2f} | {obj_t:12.5e} {obj_f:12.5e} {100 * (obj_t - obj_f) / obj_f:+7.3f}%",
+                print(f"{n:>9} {k:>4} {init:>9} | {t_seed:7.2f} {t_all - t_seed:7.2f} {t_all:7.2f} | "
+                      f"{t_faiss:7.2f} {t_all / t_faiss:6.2f} | {obj_t:12.5e} {obj_f:12.5e} "
+                      f"{100 * (obj_t - obj_f) / obj_f:+7.3f}%",
                       flush=True)
 
 

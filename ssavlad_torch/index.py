@@ -7,7 +7,8 @@ scans only the ``nprobe`` cells whose centroids are nearest, so a search costs a
 (recall against exact search vs nprobe: ``eval/bench_index.py``, docs/benchmarks.md).
 
 >>> import torch
->>> x = torch.nn.functional.normalize(torch.randn(2000, 16, generator=torch.Generator().manual_seed(0)), dim=1)
+>>> g = torch.Generator().manual_seed(0)
+>>> x = torch.nn.functional.normalize(torch.randn(2000, 16, generator=g), dim=1)
 >>> ivf = IVFIndex(x, nprobe=8)
 >>> s, i = ivf.search(x[:5], 1)
 >>> i.flatten().tolist()

@@ -155,7 +155,19 @@ def kmeans_parallel(
         (k, D) centers, rows of the data, the same on every rank. When the candidates are fewer than
         k (fewer distinct points than k), they repeat; Lloyd then re-seeds the empty clusters.
     """
-    dev, d = x.device, x.shape[1]
+    c, w = _candidates(x, k, seed, rounds, oversampling, max_points, chunk_elems, comm)
+    m = c.shape[0]
+    if m < k:
+        return c[torch.arange(k, device=c.device) % m].clone()
+    gen = torch.Generator(device=c.device).manual_seed(_mix(seed, "recluster", 0))
+    return kmeans_plusplus(c, k, generator=gen, n_trials=n_trials, weights=w.clamp_min(1e-12))
+
+
+def _candidates(x: torch.Tensor, k: int, seed: int, rounds: int, oversampling: float, max_points: int | None,
+                chunk_elems: int, comm: Comm) -> tuple[torch.Tensor, torch.Tensor]:
+    """k-means||'s sampling rounds: the (m, D) candidates (global row order within each round) and
+    their (m,) float64 weights (the number of pool points nearest to each)."""
+    dev = x.device
     start, n_all = comm.offsets(x.shape[0])
     if n_all < k:
         raise ValueError(f"kmeans_parallel: k={k} centers need at least k points, got {n_all}")
@@ -175,14 +187,10 @@ def kmeans_parallel(
         phi = float(comm.all_reduce_sum(closest.sum(dtype=torch.float64).reshape(1)))
         if phi <= 0:  # every point is a candidate already
             break
-        u = counter_uniforms(seed, f"round{r}", start, n, dev)
+        u = counter_uniforms(seed, f"round{r}", start, n, dev)  # kept with probability min(1, l d^2 / phi)
         new = comm.all_gather_rows(x[u * phi < oversampling * k * closest.to(torch.float64)])
         _update_nearest(x, x_sq, new, m, closest, nearest, chunk_elems)
         cands.append(new)
         m += new.shape[0]
-    c = torch.cat(cands)
     w = comm.all_reduce_sum(torch.bincount(nearest, minlength=m).to(torch.float64))
-    if m < k:
-        return c[torch.arange(k, device=dev) % m].clone()
-    gen = torch.Generator(device=dev).manual_seed(_mix(seed, "recluster", 0))
-    return kmeans_plusplus(c, k, generator=gen, n_trials=n_trials, weights=w.clamp_min(1e-12))
+    return torch.cat(cands), w

@@ -28,7 +28,8 @@ def test_distributed_ekf_equals_one_process(runs, world) -> None:
         torch.testing.assert_close(e["P"], ref.P, rtol=1e-12, atol=1e-12, equal_nan=True)
         torch.testing.assert_close(e["nis"], ref.nis["fix"], rtol=1e-12, atol=1e-12, equal_nan=True)
         assert torch.equal(e["accepted"], ref.accepted["fix"])
-        assert {k: v.tolist() for k, v in e["counts"].items()} == {k: v.tolist() for k, v in ref.counts["fix"].items()}
+        got, want = ({k: v.tolist() for k, v in c.items()} for c in (e["counts"], ref.counts["fix"]))
+        assert got == want
 
 
 def test_distributed_ekf_refuses_unseeded_random_perturbations() -> None:

@@ -89,7 +89,8 @@ class TorchComm(Comm):
         buf = t.new_zeros((most, *t.shape[1:]))
         buf[: t.shape[0]] = t
         parts = [torch.empty_like(buf) for _ in range(self.world_size)]
-        self._dist.all_gather(parts, buf.contiguous(), group=self._group)  # padded to the longest shard: one call
+        # padded to the longest shard: one call
+        self._dist.all_gather(parts, buf.contiguous(), group=self._group)
         return torch.cat([p[:c] for p, c in zip(parts, counts)])
 
     def offsets(self, n_local: int) -> tuple[int, int]:

@@ -50,7 +50,8 @@ def train_codebook_sharded(
         raise ValueError("descriptors: hold NaN or inf (on some rank)")
     t0 = time.perf_counter()
     c0 = kmeans_parallel(x, k, seed=seed, max_points=init_max_points, chunk_elems=chunk_elems, comm=comm)
-    centers, info = lloyd(x, c0, n_iter=n_iter, tol=tol, chunk_elems=chunk_elems, progress=progress, comm=comm)
+    centers, info = lloyd(x, c0, n_iter=n_iter, tol=tol, chunk_elems=chunk_elems, progress=progress,
+                          comm=comm)
     _, n_all = comm.offsets(x.shape[0])
     cb = Codebook(centers, meta={
         **meta, "seed": seed, "backend": "torch", "init": "k-means||", "n_iter": info["n_iter"],
@@ -98,7 +99,8 @@ def fit_stats_sharded(cb: Codebook, x: torch.Tensor, *, comm: Comm = LOCAL,
     n = int(counts.sum())
     rk = radii / bins
     b = (dist / rk[idx].clamp_min(1e-300)).floor().long().clamp(0, bins - 1)
-    hist = comm.all_reduce_sum(torch.bincount(idx * bins + b, minlength=K * bins).to(torch.float64)).view(K, bins)
+    hist = torch.bincount(idx * bins + b, minlength=K * bins).to(torch.float64)
+    hist = comm.all_reduce_sum(hist).view(K, bins)
     q = torch.as_tensor(list(quantiles), dtype=torch.float64, device=x.device)
     pos = (counts - 1).clamp_min(0)[:, None] * q[None]  # (K, Q)
     rq = _hist_quantile(hist, rk, pos).minimum(radii[:, None]).T  # (Q, K)
