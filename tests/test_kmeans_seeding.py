@@ -16,7 +16,8 @@ def _d2(a: list[float], b: list[float]) -> float:
     return sum((u - v) ** 2 for u, v in zip(a, b))
 
 
-def _greedy_loop(x: torch.Tensor, k: int, gen: torch.Generator, trials: int, w: list[float] | None) -> list[int]:
+def _greedy_loop(x: torch.Tensor, k: int, gen: torch.Generator, trials: int,
+                 w: list[float] | None) -> list[int]:
     """Greedy k-means++ point by point, drawing from ``gen`` exactly as the batched version does."""
     pts, n = x.tolist(), x.shape[0]
     wt = w or [1.0] * n

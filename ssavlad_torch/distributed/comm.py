@@ -48,6 +48,9 @@ class Comm:
     def barrier(self) -> None:
         """Wait for every rank."""
 
+    def close(self) -> None:
+        """Release the process group (a no-op here)."""
+
 
 class TorchComm(Comm):
     """Collectives over a ``torch.distributed`` process group (gloo or nccl): the default one, or
@@ -99,6 +102,10 @@ class TorchComm(Comm):
 
     def barrier(self) -> None:
         self._dist.barrier(group=self._group)
+
+    def close(self) -> None:
+        if self._group is None and self._dist.is_initialized():
+            self._dist.destroy_process_group()
 
 
 LOCAL = Comm()
