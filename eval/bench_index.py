@@ -2,12 +2,14 @@
 search, recall and speed.
 
     python eval/bench_index.py [--m 200000] [--dim 256] [--queries 2000] [--nprobe 1 4 16 64]
+        [--noise 0.15]
 
 Synthetic map: M unit descriptors along a random walk on the sphere (consecutive keyframes look
-alike, as along a robot's path) in 64 separate corridors; queries are keyframes plus Gaussian
-noise of norm about ``--noise``, renormalised. ``recall@1``: the fraction of queries whose IVF top-1 is the exact top-1;
-``recall@10``: the mean overlap of the IVF and exact top-10 lists. Times are per query batch,
-the exact search by :class:`~ssavlad_torch.retrieval.KeyframeDatabase` (chunked matmul + topk).
+alike, as along a robot's path) in 64 separate corridors; queries are keyframes plus Gaussian noise
+of norm about ``--noise``, renormalised. ``recall@1``: the fraction of queries whose IVF top-1 is
+the exact top-1; ``recall@10``: the mean overlap of the IVF and exact top-10 lists. Times are per
+query batch, the exact search by :class:`~ssavlad_torch.retrieval.KeyframeDatabase` (chunked matmul
++ topk).
 """
 
 from __future__ import annotations
@@ -53,7 +55,8 @@ def main() -> None:
     print(f"M={m} F={args.dim} Q={args.queries} nlist={default_nlist(m)} (built in {t_build:.1f} s); "
           f"exact search {t_exact:.2f} s ({args.queries / t_exact:.0f} queries/s), {torch.get_num_threads()} "
           "threads")
-    print(f"{'nprobe':>6} | {'recall@1':>8} {'recall@10':>9} | {'search s':>8} {'queries/s':>9} {'x exact':>7}")
+    print(f"{'nprobe':>6} | {'recall@1':>8} {'recall@10':>9} | {'search s':>8} {'queries/s':>9} "
+          f"{'x exact':>7}")
     for nprobe in args.nprobe:
         ivf._index.nprobe = nprobe
         t = time.perf_counter()
