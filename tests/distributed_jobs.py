@@ -120,15 +120,22 @@ def free_port() -> int:
 
 @functools.lru_cache(maxsize=None)
 def launch(image_paths: tuple[str, ...], codebook_file: str) -> dict[int, list[dict]]:
-    """Run :func:`run_jobs` on 3 forked gloo processes, as world sizes 1, 2 and 3 (process
+    """Run :func:`run_jobs` on 3 gloo processes, as world sizes 1, 2 and 3 (process
     groups); per world size, every rank's outputs."""
+    import multiprocessing
+
     import torch.multiprocessing as mp
 
     folder = tempfile.mkdtemp(prefix="ssavlad_dist_")
-    # fork, not spawn: three fresh interpreters importing torch cost most of the test's time; each
-    # child sets one thread before any parallel region
+    # forkserver: one fresh, single-threaded server imports torch once and forks the 3 ranks (three
+    # spawned interpreters importing torch cost most of the time; a fork of this test process could
+    # inherit a thread pool's locks)
+    multiprocessing.set_forkserver_preload(["torch", "torch.distributed", "distributed_jobs",
+                                            "ssavlad_torch.distributed.ekf",
+                                            "ssavlad_torch.distributed.encode",
+                                            "ssavlad_torch.distributed.kmeans"])
     mp.start_processes(_worker, args=(free_port(), folder, list(image_paths), codebook_file),
-                       nprocs=3, start_method="fork")
+                       nprocs=3, start_method="forkserver")
     return {w: [torch.load(Path(folder) / f"world{w}_rank{r}.pt", weights_only=False) for r in range(w)]
             for w in (1, 2, 3)}
 
