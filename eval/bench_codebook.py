@@ -7,9 +7,11 @@ Each torch row: a seeding (``k-means||`` or greedy ``k-means++``, on a seeded su
 points, as ``train_codebook``'s default ``init_max_points``), then ``--iters`` Lloyd iterations on
 every point (the tolerance stop off). faiss: ``faiss.Kmeans`` with its own seeding (a random sample
 of k points) and the same number of iterations on every point (``max_points_per_centroid = N``).
-``total`` is seeding plus iterations; ``ratio`` is torch total / faiss total, timed in the same run.
-The objective is the sum of squared distances of every point to its nearest final center, computed
-the same way for both.
+``total`` is seeding plus iterations; ``ratio`` is torch total / faiss total, timed in the same run,
+in wall seconds and (brackets) this process's CPU seconds, which a shared machine's load distorts
+least with one thread. The objective is the sum of squared distances of every point to its nearest
+final center, computed the same way for both; ``to faiss obj``: after how many torch iterations the
+centers reach faiss's final objective, and the CPU time that takes (seeding + that share of Lloyd).
 """
 
 from __future__ import annotations
@@ -39,6 +41,16 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
+def _timed(fn, *args, device: str = "cpu", **kw):
+    """fn's result, wall seconds and this process's CPU seconds (with one thread, CPU time is what a
+    shared machine's load distorts least)."""
+    _sync(device)
+    t, c = time.perf_counter(), time.process_time()
+    out = fn(*args, **kw)
+    _sync(device)
+    return out, time.perf_counter() - t, time.process_time() - c
+
+
 def main() -> None:
     import faiss
 
@@ -55,34 +67,33 @@ def main() -> None:
         faiss.omp_set_num_threads(args.threads)
     d = 128
     print(f"torch {torch.__version__} ({torch.get_num_threads()} threads), faiss {faiss.__version__} "
-          f"({faiss.omp_get_max_threads()} threads), D={d}, {args.iters} Lloyd iterations, no subsampling")
-    print(f"{'N':>9} {'K':>4} {'seeding':>9} | {'seed s':>7} {'lloyd s':>7} {'total s':>7} | {'faiss s':>7} "
-          f"{'ratio':>6} | {'torch obj':>12} {'faiss obj':>12} {'obj diff':>8}")
+          f"({faiss.omp_get_max_threads()} threads), D={d}, {args.iters} Lloyd iterations, no subsampling; "
+          "wall s (CPU s)")
+    print(f"{'N':>9} {'K':>4} {'seeding':>9} | {'seed':>12} {'lloyd':>13} {'total':>13} | {'faiss':>13} "
+          f"{'ratio':>11} | {'obj diff':>8} | to faiss obj")
     for n in args.sizes:
         x = clustered(n, d, 200, seed=n)
         xn, xd = x.numpy(), x.to(args.device)
         for k in args.ks:
             km = faiss.Kmeans(d, k, niter=args.iters, seed=1, max_points_per_centroid=n,
                               min_points_per_centroid=1)
-            t = time.perf_counter()
-            km.train(xn)
-            t_faiss = time.perf_counter() - t
+            _, f_w, f_c = _timed(km.train, xn)
             obj_f = Codebook(torch.from_numpy(np.array(km.centroids))).fit_stats(x).stats["objective"]
             for init in args.inits:
-                _sync(args.device)
-                t = time.perf_counter()
                 gen = torch.Generator(args.device).manual_seed(1)
-                c0, _ = initial_centers(xd, k, init, generator=gen, seed=1)
-                _sync(args.device)
-                t_seed = time.perf_counter() - t
-                c_torch, _ = lloyd(xd, c0, n_iter=args.iters, tol=0)
-                _sync(args.device)
-                t_all = time.perf_counter() - t
-                obj_t = Codebook(c_torch.cpu()).fit_stats(x).stats["objective"]
-                print(f"{n:>9} {k:>4} {init:>9} | {t_seed:7.2f} {t_all - t_seed:7.2f} {t_all:7.2f} | "
-                      f"{t_faiss:7.2f} {t_all / t_faiss:6.2f} | {obj_t:12.5e} {obj_f:12.5e} "
-                      f"{100 * (obj_t - obj_f) / obj_f:+7.3f}%",
-                      flush=True)
+                (c0, _), s_w, s_c = _timed(initial_centers, xd, k, init, generator=gen, seed=1,
+                                           device=args.device)
+                (c_t, info), l_w, l_c = _timed(lloyd, xd, c0, n_iter=args.iters, tol=0, device=args.device)
+                obj_t = Codebook(c_t.cpu()).fit_stats(x).stats["objective"]
+                # centers after i updates reach faiss's final objective (measured at assignment i + 1)
+                hist = info["objective"][1:] + [obj_t]
+                i = next((j + 1 for j, v in enumerate(hist) if v <= obj_f), None)
+                reach = "-" if i is None else (f"{i} it, {s_c + l_c * i / args.iters:.2f} CPU s "
+                                               f"({(s_c + l_c * i / args.iters) / f_c:.2f}x)")
+                print(f"{n:>9} {k:>4} {init:>9} | {s_w:5.2f} ({s_c:5.2f}) {l_w:6.2f} ({l_c:5.2f}) "
+                      f"{s_w + l_w:6.2f} ({s_c + l_c:5.2f}) | {f_w:6.2f} ({f_c:5.2f}) "
+                      f"{(s_w + l_w) / f_w:4.2f} ({(s_c + l_c) / f_c:4.2f}) | "
+                      f"{100 * (obj_t - obj_f) / obj_f:+7.3f}% | {reach}", flush=True)
 
 
 if __name__ == "__main__":
