@@ -83,8 +83,8 @@ def lloyd(
     """Batched Lloyd iterations from given initial centers, on one process or sharded over ranks.
 
     Each iteration assigns every point to its nearest center (one GEMM per chunk of rows, then a
-    row-wise min) and moves each center to the mean of its points (``index_add_``, accumulated in
-    float64). Sharded (``comm``), each rank holds rows of the data and the ranks all-reduce one
+    row-wise min) and moves each center to the mean of its points (``index_add_``; the mean divided
+    in float64 and rounded to x's dtype, which equals the division in x's dtype). Sharded (``comm``), each rank holds rows of the data and the ranks all-reduce one
     float64 buffer per iteration: [K x D sums, K counts, objective]. A center left with no points is
     re-seeded at the point farthest from its center (:func:`_farthest`: the same points for any
     sharding), so K centers always carry data. Iterations stop after ``n_iter`` or when the
@@ -108,7 +108,6 @@ def lloyd(
     x_sq = (x * x).sum(1)
     min_d2 = torch.empty(n, dtype=x.dtype, device=x.device)
     buf = torch.empty(min(rows, n), k, dtype=x.dtype, device=x.device)
-    part = torch.empty(k, d, dtype=x.dtype, device=x.device)
     assign = torch.zeros(n, dtype=torch.long, device=x.device)
     keep_fast = x.device.type == "cpu"  # CPU: min-with-index costs a third of the GEMM; see _row_argmin
     objective: list[float] = []
@@ -118,7 +117,7 @@ def lloyd(
         cT = c.T.contiguous()
         half = 0.5 * (c * c).sum(1)
         red = torch.zeros(k * d + k + 1, dtype=torch.float64, device=x.device)  # [sums, counts, obj]
-        sums = red[: k * d].view(k, d)
+        local = torch.zeros(k, d, dtype=x.dtype, device=x.device)
         for s in range(0, n, rows):
             xc = x[s : s + rows]
             out = buf if xc.shape[0] == buf.shape[0] else None
@@ -127,10 +126,13 @@ def lloyd(
             assign[s : s + rows] = i
             # |x - c|^2 = |x|^2 + 2 (|c|^2/2 - x.c)
             min_d2[s : s + rows] = (x_sq[s : s + rows] + 2 * mn).clamp_min_(0)
-            sums += part.zero_().index_add_(0, i, xc)  # a chunk in x's dtype, the total in float64
+            local.index_add_(0, i, xc)
             red[k * d : k * d + k] += torch.bincount(i, minlength=k)
+        # this rank's sums in x's dtype, as one process has always summed; the ranks' in float64
+        red[: k * d] = local.flatten()
         red[-1] = min_d2.sum(dtype=torch.float64)
         comm.all_reduce_sum(red)
+        sums = red[: k * d].view(k, d)
         counts = red[k * d : k * d + k]
         objective.append(float(red[-1]))
         c = (sums / counts.clamp_min(1).unsqueeze(1)).to(x.dtype)
