@@ -84,8 +84,9 @@ def lloyd(
 
     Each iteration assigns every point to its nearest center (one GEMM per chunk of rows, then a
     row-wise min) and moves each center to the mean of its points (``index_add_``; the mean divided
-    in float64 and rounded to x's dtype, which equals the division in x's dtype). Sharded (``comm``), each rank holds rows of the data and the ranks all-reduce one
-    float64 buffer per iteration: [K x D sums, K counts, objective]. A center left with no points is
+    in float64 and rounded to x's dtype, which equals the division in x's dtype). Sharded
+    (``comm``), each rank holds rows of the data and the ranks all-reduce one float64 buffer per
+    iteration: [K x D sums, K counts, objective]. A center left with no points is
     re-seeded at the point farthest from its center (:func:`_farthest`: the same points for any
     sharding), so K centers always carry data. Iterations stop after ``n_iter`` or when the
     objective decreased by less than ``tol`` (relative) in one iteration; ``tol=0`` runs all.
@@ -108,8 +109,6 @@ def lloyd(
     x_sq = (x * x).sum(1)
     min_d2 = torch.empty(n, dtype=x.dtype, device=x.device)
     buf = torch.empty(min(rows, n), k, dtype=x.dtype, device=x.device)
-    assign = torch.zeros(n, dtype=torch.long, device=x.device)
-    keep_fast = x.device.type == "cpu"  # CPU: min-with-index costs a third of the GEMM; see _row_argmin
     objective: list[float] = []
     n_reseeded, converged, it = 0, False, 0
     bar = tqdm(total=n_iter, desc="k-means", unit="it", disable=not progress or comm.rank != 0, leave=False)
@@ -121,9 +120,7 @@ def lloyd(
         for s in range(0, n, rows):
             xc = x[s : s + rows]
             out = buf if xc.shape[0] == buf.shape[0] else None
-            block = torch.addmm(half, xc, cT, alpha=-1, out=out)
-            mn, i = _row_argmin(block, assign[s : s + rows] if it > 1 and keep_fast else None)
-            assign[s : s + rows] = i
+            mn, i = torch.addmm(half, xc, cT, alpha=-1, out=out).min(1)
             # |x - c|^2 = |x|^2 + 2 (|c|^2/2 - x.c)
             min_d2[s : s + rows] = (x_sq[s : s + rows] + 2 * mn).clamp_min_(0)
             local.index_add_(0, i, xc)
@@ -150,23 +147,6 @@ def lloyd(
                 break
     bar.close()
     return c, {"objective": objective, "n_iter": it, "converged": converged, "n_reseeded": n_reseeded}
-
-
-def _row_argmin(block: torch.Tensor, prev: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Row minima (rows,) and their columns (rows,) of ``block`` (rows, K).
-
-    With ``prev`` (the previous assignment), a row keeps it when that center attains the row's
-    minimum (``amin``, a fast vectorised pass), and only the other rows run the slower
-    min-with-index: after the first iterations few points move. Ties keep the current center.
-    """
-    if prev is None:
-        return block.min(1)
-    mn = block.amin(1)
-    moved = (block.gather(1, prev.unsqueeze(1)).squeeze(1) != mn).nonzero().squeeze(1)
-    i = prev.clone()
-    if moved.numel():
-        i[moved] = block[moved].argmin(1)
-    return mn, i
 
 
 def _farthest(x: torch.Tensor, d2: torch.Tensor, e: int, start: int, comm: Comm) -> torch.Tensor:
