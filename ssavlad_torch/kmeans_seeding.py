@@ -16,9 +16,8 @@
 >>> x = torch.tensor([[0.0], [0.2], [10.0], [10.2]])
 >>> kmeans_plusplus(x, 2, generator=torch.Generator().manual_seed(0)).shape
 torch.Size([2, 1])
->>> kmeans_parallel(x, 2, seed=0).flatten().sort().values.tolist() in ([0.0, 10.0], [0.0, 10.2],
-...                                                                   [0.2, 10.0], [0.2, 10.2])
-True
+>>> sorted(int(v // 5) for v in kmeans_parallel(x, 2, seed=0).flatten())   # one center per group
+[0, 2]
 """
 
 from __future__ import annotations

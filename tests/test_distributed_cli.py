@@ -8,10 +8,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import pytest
 import torch
 from distributed_jobs import free_port
 
+from ssavlad_torch import threads
 from ssavlad_torch.cli import flag_overrides, main
 from ssavlad_torch.cli.train_codebook import FLAGS, TrainCodebookConfig, _run_sharded
 from ssavlad_torch.codebook import Codebook
@@ -37,7 +39,13 @@ def test_distributed_train_codebook_cli_under_torchrun(corridor_dir, tmp_path) -
     r = _torchrun(["train-codebook", *common, "-o", str(tmp_path / "two.pt")])
     assert r.returncode == 0, r.stdout + r.stderr
     assert r.stdout.count("wrote") == 1 and "ranks        2" in r.stdout  # rank 0 reports
-    assert main(["--threads", "1", "train-codebook", *common, "-o", str(tmp_path / "one.pt")]) == 0
+    before = torch.get_num_threads(), cv2.getNumThreads(), threads._budget
+    try:
+        assert main(["--threads", "1", "train-codebook", *common, "-o", str(tmp_path / "one.pt")]) == 0
+    finally:  # the thread policy as it was
+        torch.set_num_threads(before[0])
+        cv2.setNumThreads(before[1])
+        threads._budget = before[2]
     two, one = Codebook.load(tmp_path / "two.pt"), Codebook.load(tmp_path / "one.pt")
     torch.testing.assert_close(two.centers, one.centers, rtol=1e-6, atol=1e-5)
     torch.testing.assert_close(two.radii, one.radii, rtol=1e-6, atol=1e-5)
