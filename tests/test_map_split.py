@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -43,3 +45,32 @@ def test_map_split_recall_sees_place_structure() -> None:
 def test_pick_prefers_the_earlier_within_the_tie() -> None:
     assert pick({"a": 0.90, "b": 0.95}) == "b"
     assert pick({"a": 0.94, "b": 0.95}, tie=0.02) == "a"
+
+
+def test_pick_near_prior_leaves_the_default_only_on_evidence() -> None:
+    from ssavlad_torch.evaluation.map_split import pick_near_prior
+
+    assert pick_near_prior({0.1: 0.90, 0.25: 0.897, 1.0: 0.5}) == 0.25      # a tie: the prior
+    assert pick_near_prior({0.1: 0.93, 0.25: 0.897, 1.0: 0.5}) == 0.1       # clearly better
+    assert pick_near_prior({0.1: 0.5, 0.5: 0.8, 1.0: 0.8}) == 0.5           # nearest the prior of the tie
+
+
+def _runs(top: np.ndarray, z: np.ndarray, q: np.ndarray) -> list:
+    return [(4, np.arange(0, 40, 4), q, [(top, z)])]
+
+
+def test_map_split_rerank_fits_the_weight_on_pseudo_queries() -> None:
+    from ssavlad_torch.evaluation.map_split import RERANK_WEIGHTS, map_split_rerank
+
+    q = np.arange(2, 38, 4)                       # pseudo-queries; right answers: q - 2 and q + 2
+    right, wrong = q - 2, (q + 10) % 40
+    top = np.stack([wrong, right], 1)             # retrieval ranks a wrong frame first
+    z = np.tile([2.0, 1.5], (len(q), 1))
+    informative = lambda a, b: 40 if abs(a - b) == 2 else 0          # noqa: E731
+    w, scores = map_split_rerank(_runs(top, z, q), 0, informative)
+    assert scores[0.0] == 0.0 and scores[math.inf] == 1.0
+    assert w == min(v for v in RERANK_WEIGHTS if scores[v] == 1.0) > 0    # the smallest that fixes them
+    # inliers that favour wrong frames: re-ranking never helps, so the weight stays 0 (no re-ranking)
+    top2 = np.stack([right, wrong], 1)
+    w2, scores2 = map_split_rerank(_runs(top2, z, q), 0, lambda a, b: 40 if abs(a - b) != 2 else 0)
+    assert w2 == 0.0 and scores2[0.0] == 1.0 and scores2[math.inf] == 0.0

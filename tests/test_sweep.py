@@ -430,3 +430,31 @@ def test_corridor_query_without_features_is_a_miss_not_index_0(corridor_dir: Pat
     assert m["queries_without_features"] == 1.0
     # any index counts as correct here, so an unguarded search would score the featureless query a hit
     assert m["recall@5"] == m["recall@1"] == m["recall@1_seq_causal"] == 7 / 8
+
+
+def test_corridor_map_split_rules_report_their_picks(corridor_dir: Path, tmp_path: Path) -> None:
+    """``encoder.sigma_rule: map-split`` and ``retrieval.rerank_fusion: map-split``: the picks come
+    from the map traversal alone and the headline SSA-VLAD rows repeat the retrieval rows at the pick."""
+    from ssavlad_torch.evaluation.map_split import RERANK_WEIGHTS
+
+    root = _small_corridor(corridor_dir, tmp_path / "c", n=12)
+    cfg = {"name": "c", "datasets": [{"name": "corridor", "kind": "corridor", "path": str(root)}],
+           "ks": [4], "methods": ["VLAD", "SSA-VLAD"], "sigma_scales": [0.1, 1.0], "seeds": [0],
+           "cache_dir": str(tmp_path / "cache"), "encoder": {"sigma_rule": "map-split"},
+           "retrieval": {"rerank_k": 3, "rerank_fusion": "map-split", "rerank_model": "homography",
+                         "rerank_threshold": 3.0}}
+    p = tmp_path / "c.yaml"
+    p.write_text(yaml.safe_dump(cfg))
+    assert cli_main(["eval", "--config", str(p), "--out", str(tmp_path / "run"), "--no-progress"]) == 0
+    rows = read_rows(tmp_path / "run" / "results.csv")
+    split = {r.sigma: r.value for r in rows if r.scenario == "map-split" and r.metric == "recall@1"}
+    assert set(split) == {0.1, 1.0} and all(0.0 <= v <= 1.0 for v in split.values())
+    (pick,) = [r.value for r in rows if r.metric == "sigma_map_split_factor"]
+    assert pick in split
+    head = {r.metric: r.value for r in rows if r.scenario == "retrieval-sigma-map"}
+    same = {r.metric: r.value for r in rows if r.scenario == "retrieval" and r.method == "SSA-VLAD"
+            and r.sigma == pick}
+    assert head == same and "recall@1_rerank_inliers" in head
+    ws = {r.value for r in rows if r.metric == "rerank_map_split_factor"}
+    assert ws and ws <= set(RERANK_WEIGHTS)
+    assert "| SSA-VLAD (sigma by the map split: " in (tmp_path / "run" / "table1.md").read_text()

@@ -6,6 +6,7 @@ frame error of the top match. No filter rows.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from pathlib import Path
@@ -16,10 +17,11 @@ import torch
 
 from .._io import stable_hash
 from ..datasets.types import Dataset
-from ..rerank import RerankConfig, inlier_count, local_features, order_by_inliers
+from ..rerank import RerankConfig, fuse_order, inlier_count, local_features, order_by_inliers
 from ..retrieval import KeyframeDatabase, correct_by_frames, recall_at_k
-from ..sequence import sequence_scores
+from ..sequence import normalize_rows, sequence_scores
 from .kind_world_vision import full_dim, variants
+from .map_split import SIGMA_GAPS, map_split_rerank, pick_near_prior, runs_recall, split_shortlists
 from .parts import Part, Unit
 from .results import Row
 from .sweep_config import QUERY_TRAVERSAL, DatasetSpec, SweepConfig
@@ -64,9 +66,13 @@ class CorridorRunner:
         self.calibration: dict = {}
         self._local: dict[str, list] = {}       # re-ranking: local features per set, extracted once
         self._inliers: dict[tuple[int, int], int] = {}  # (query, db) -> inliers, shared by variants
+        self._map_inliers: dict[tuple[int, int], int] = {}  # (db, db) -> inliers, for the map split
+        r = cfg.retrieval
+        self.rerank_cfg = RerankConfig(k=r.rerank_k, model=r.rerank_model, threshold=r.rerank_threshold,
+                                       mutual=r.rerank_mutual)
         if cfg.retrieval.rerank_k > 0:
             t0 = time.perf_counter()
-            rc = RerankConfig(k=cfg.retrieval.rerank_k)
+            rc = self.rerank_cfg
             self._local = {n: [local_features(p, rc) for p in s.frames.image] for n, s in self.sets.items()}
             timer.add("rerank features", t0)
         self._units = [Unit.make(spec.name, f"K{K}_seed{sd}", self.fingerprint, unit_config, K, sd,
@@ -93,8 +99,10 @@ class CorridorRunner:
         vs = variants(cfg)
         encs = variant_encoders(cb, vs, cfg.encoder)
         vecs = encode_variants(encs, {db: sets[db], q: sets[q]})
+        self._split = self._map_split(vs, K, seed, db)
         rows: list[Row] = []
-        for v, enc, raw in zip(vs, encs, vecs):
+        for n, (v, enc, raw) in enumerate(zip(vs, encs, vecs)):
+            self._variant = n
             for pdim in [None, *cfg.pca_dims]:
                 if pdim is not None and pdim >= len(sets[db].frames):
                     continue  # PCA needs more map images than dimensions
@@ -103,7 +111,39 @@ class CorridorRunner:
                                                           reg=cfg.encoder.pca_reg)
                 dim = full_dim(K, cb.D) if pdim is None else pdim
                 rows += self._variant_rows(v, K, dim, seed, vv, db, q)
+        if cfg.encoder.sigma_rule == "map-split" and "SSA-VLAD" in cfg.methods:
+            rows += self._sigma_map_rows(rows, vs, K, seed)
         return rows
+
+    def _map_split(self, vs: list, K: int, seed: int, db: str) -> list | None:
+        """The map traversal's split retrieval (:func:`~.map_split.split_shortlists`) of every variant,
+        when a map-split rule needs it (``encoder.sigma_rule``, ``retrieval.rerank_fusion``)."""
+        cfg, e = self.cfg, self.cfg.encoder
+        if e.sigma_rule != "map-split" and not (cfg.retrieval.rerank_fusion == "map-split"
+                                                 and cfg.retrieval.rerank_k > 0):
+            return None
+        opts = {"power": e.power, "intra": e.intra, "mass": e.mass, "rnn_r": e.rnn_r,
+                "rnn_decay": e.rnn_decay,
+                "radius": e.radius, "no_sphere": e.no_sphere}
+        return split_shortlists(self.sets[db].features.descriptors, [(v.method, v.sigma) for v in vs], k=K,
+                                seed=seed, encoder=opts, backend=cfg.codebook.backend, gap=list(SIGMA_GAPS),
+                                shifts=True, shortlist=max(1, cfg.retrieval.rerank_k))
+
+    def _sigma_map_rows(self, rows: list[Row], vs: list, K: int, seed: int) -> list[Row]:
+        """The map-split sigma rule (:func:`~.map_split.map_split_sigma`, here on this unit's K and
+        seed): its pseudo-query recall of every candidate (scenario ``map-split``), the pick
+        (``sigma_map_split_factor``), and the pick's test rows again as scenario
+        ``retrieval-sigma-map`` (the headline SSA-VLAD row)."""
+        name, dim = self.spec.name, full_dim(K, self.descriptor_dim)
+        scores = {v.sigma: runs_recall(self._split, n) for n, v in enumerate(vs) if v.method == "SSA-VLAD"}
+        chosen = pick_near_prior(scores)
+        row = lambda s, m, val: Row(name, "SSA-VLAD", "map-split", K, dim, s, seed, m, val)  # noqa: E731
+        out = [row(s, "recall@1", val) for s, val in scores.items()]
+        out.append(row(math.nan, "sigma_map_split_factor", chosen))
+        out += [dataclasses.replace(r, scenario="retrieval-sigma-map") for r in rows
+                if r.method == "SSA-VLAD" and r.scenario == "retrieval" and r.dim == dim
+                and math.isclose(r.sigma, chosen)]
+        return out
 
     def _variant_rows(self, v: Any, K: int, dim: int, seed: int, vv: dict[str, torch.Tensor], db: str,
                       q: str) -> list[Row]:
@@ -140,13 +180,22 @@ class CorridorRunner:
             k = min(r.rerank_k, sim.shape[1])
             short = sim.topk(k, dim=1).indices.cpu().numpy()
             missing = {(i, int(j)) for i in range(len(short)) for j in short[i]} - self._inliers.keys()
-            rc = RerankConfig(k=k)
+            rc = self.rerank_cfg
             for i, j in sorted(missing):
                 self._inliers[(i, j)] = inlier_count(self._local[q][i], self._local[db][j], rc)
             inl = np.array([[self._inliers[(i, int(j))] for j in row] for i, row in enumerate(short)])
-            top = torch.from_numpy(order_by_inliers(short, inl)[:, :1].copy())
-            ok = correct_by_frames(top, corr, tol) & valid.unsqueeze(1)
-            out["recall@1_rerank"] = recall_at_k(ok, (1,))[1]
+            orders = {"recall@1_rerank_inliers": order_by_inliers(short, inl)}
+            if r.rerank_fusion == "map-split":
+                w, _ = map_split_rerank(self._split, self._variant, lambda a, b: self._map_pair(db, a, b))
+                z = torch.gather(normalize_rows(sim.double()), 1, torch.from_numpy(short)).cpu().numpy()
+                orders["recall@1_rerank"] = order_by_inliers(short, inl) if math.isinf(w) else \
+                    fuse_order(short, z, inl, w)
+                out["rerank_map_split_factor"] = w
+            else:
+                orders["recall@1_rerank"] = orders.pop("recall@1_rerank_inliers")
+            for m, o in orders.items():
+                ok = correct_by_frames(torch.from_numpy(o[:, :1].copy()), corr, tol) & valid.unsqueeze(1)
+                out[m] = recall_at_k(ok, (1,))[1]
             self.timer.add("rerank (RANSAC)", t0)
             self.n_verified = len(self._inliers)
         if r.seq_length > 0:
@@ -156,6 +205,12 @@ class CorridorRunner:
                 ok = correct_by_frames(top, corr, tol) & valid.unsqueeze(1)
                 out[f"recall@1_seq_{mode}"] = recall_at_k(ok, (1,))[1]
         return out
+
+    def _map_pair(self, db: str, a: int, b: int) -> int:
+        """Inliers between map frames ``a`` and ``b`` (cached; the map split's pseudo-queries)."""
+        if (a, b) not in self._map_inliers:
+            self._map_inliers[(a, b)] = inlier_count(self._local[db][a], self._local[db][b], self.rerank_cfg)
+        return self._map_inliers[(a, b)]
 
     def collect(self, parts: dict[Unit, Part]) -> tuple[list[Row], dict[str, np.ndarray]]:
         return [r for u in self._units for r in parts[u][0]], {}

@@ -330,7 +330,21 @@ def _table_corridor(rows: Sequence[Row], dataset: str, methods: list[str], sig: 
                 if r1[2]:
                     lines.append(f"| {name} | {K} | {r1[0]:.3f} ± {r1[1]:.3f} | "
                                  f"{r5[0]:.3f} ± {r5[1]:.3f} | {fe[0]:.1f} |")
+        lines += _corridor_sigma_map(rows, dataset, K)
     return lines + [""]
+
+
+def _corridor_sigma_map(rows: Sequence[Row], dataset: str, K: int) -> list[str]:
+    """The SSA-VLAD line at the sigma the map-split rule picked per seed (``encoder.sigma_rule``)."""
+    r = select(rows, dataset=dataset, scenario="retrieval-sigma-map", K=K)
+    picks = [x.value for x in select(rows, dataset=dataset, scenario="map-split", K=K,
+                                     metric="sigma_map_split_factor")]
+    if not r or not picks:
+        return []
+    at = lambda metric: seed_stats(select(r, metric=metric))  # noqa: E731
+    r1, r5, fe = at("recall@1"), at("recall@5"), at("frame_err_mean")
+    return [f"| SSA-VLAD (sigma by the map split: {', '.join(f'{p:g}x' for p in picks)}) | {K} | "
+            f"{r1[0]:.3f} ± {r1[1]:.3f} | {r5[0]:.3f} ± {r5[1]:.3f} | {fe[0]:.1f} |"]
 
 
 def _table_mrclam(rows: Sequence[Row], dataset: str) -> list[str]:

@@ -110,6 +110,9 @@ class EncoderSpec:
     no_sphere: Literal["drop", "nearest"] = "drop"
     pca_whiten: bool = True
     pca_reg: float = 0.0          # whitening eigenvalue regularisation (encoders.fit_pca's reg)
+    # corridor: "map-split" also reports SSA-VLAD at the sigma scale of sigma_scales that the map
+    # traversal alone picks (evaluation.map_split.map_split_sigma), as scenario retrieval-sigma-map
+    sigma_rule: Literal["fixed", "map-split"] = "fixed"
 
 
 @dataclass
@@ -125,6 +128,13 @@ class RetrievalSpec:
     rerank_k: int = 0             # corridor: spatially verify the top-k (0: off), ssavlad_torch.rerank
     seq_length: int = 0           # corridor: SeqSLAM window L in frames (0: off), ssavlad_torch.sequence
     seq_velocities: list[float] = field(default_factory=lambda: [0.8, 1.0, 1.25])
+    # corridor re-ranking (ssavlad_torch.rerank.RerankConfig): the model and its RANSAC threshold (px),
+    # mutual nearest neighbours, and the re-sort: "inliers" alone, or "map-split" (retrieval score
+    # fused with the inliers, the weight fitted on map pseudo-queries, evaluation.map_split)
+    rerank_model: Literal["fundamental", "homography", "similarity"] = "fundamental"
+    rerank_threshold: float = 1.0
+    rerank_mutual: bool = False
+    rerank_fusion: Literal["inliers", "map-split"] = "inliers"
 
 
 @dataclass
