@@ -36,3 +36,23 @@ def test_no_features_means_no_verification() -> None:
     flat = local_features(np.zeros((120, 160), np.uint8))
     assert len(flat.des) == 0 and inlier_count(flat, local_features(_texture(0))) == 0
     assert order_by_inliers(np.array([[4, 5, 6]]), np.zeros((1, 3))).tolist() == [[4, 5, 6]]
+
+
+@pytest.mark.parametrize("model,threshold", [("homography", 3.0), ("similarity", 3.0)])
+@pytest.mark.parametrize("mutual", [False, True])
+def test_other_models_verify_the_right_image(model: str, threshold: float, mutual: bool) -> None:
+    db_imgs = [_texture(s) for s in range(3)]
+    A = np.array([[1.02, 0.0, -3.0], [0.0, 1.02, 2.0], [0.0, 0.0, 1.0]])   # a small zoom and shift
+    query = cv2.warpPerspective(db_imgs[1], A, (160, 120), borderMode=cv2.BORDER_REFLECT)
+    cfg = RerankConfig(k=3, model=model, threshold=threshold, mutual=mutual)
+    db = [local_features(im, cfg) for im in db_imgs]
+    q = local_features(query, cfg)
+    counts = [inlier_count(q, d, cfg) for d in db]
+    assert counts[1] >= 20 and counts[0] == counts[2] == 0, counts
+    z = np.array([[2.0, 1.0, 0.5]])
+    out, _ = rerank(np.array([[0, 1, 2]]), [q], db, RerankConfig(k=3, model=model, weight=0.5), z=z)
+    assert out[0].tolist() == [1, 0, 2]
+    with pytest.raises(ValueError, match="z: weight=0.5 fuses scores and needs z of shape"):
+        rerank(np.array([[0, 1, 2]]), [q], db, RerankConfig(k=3, weight=0.5))
+    with pytest.raises(ValueError, match="model: expected"):
+        inlier_count(q, db[1], RerankConfig(model="affine"))  # type: ignore[arg-type]

@@ -458,3 +458,5 @@ def test_corridor_map_split_rules_report_their_picks(corridor_dir: Path, tmp_pat
     ws = {r.value for r in rows if r.metric == "rerank_map_split_factor"}
     assert ws and ws <= set(RERANK_WEIGHTS)
     assert "| SSA-VLAD (sigma by the map split: " in (tmp_path / "run" / "table1.md").read_text()
+    assert (tmp_path / "run" / "recall_at_n_corridor.png").stat().st_size > 0     # the report's figures
+    assert (tmp_path / "run" / "strip_corridor.png").stat().st_size > 0

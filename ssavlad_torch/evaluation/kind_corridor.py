@@ -84,9 +84,10 @@ class CorridorRunner:
     def run(self, pending: list[Unit]) -> Iterator[tuple[Unit, Part]]:
         for u in pending:
             t0 = time.perf_counter()
+            self._samples: dict[str, np.ndarray] = {}
             rows = self._unit(u.K, u.seed)
             self.timer.add("corridor", t0)
-            yield u, (rows, {})
+            yield u, (rows, self._samples)
 
     def _unit(self, K: int, seed: int) -> list[Row]:
         cfg, sets = self.cfg, self.sets
@@ -110,7 +111,10 @@ class CorridorRunner:
                 vv = raw if pdim is None else project_pca(enc, raw, [db], pdim, whiten=cfg.encoder.pca_whiten,
                                                           reg=cfg.encoder.pca_reg)
                 dim = full_dim(K, cb.D) if pdim is None else pdim
+                self._strip_now = pdim is None and n == 0 and seed == cfg.seeds[0]
                 rows += self._variant_rows(v, K, dim, seed, vv, db, q)
+                if pdim is None:
+                    self._samples[f"rank:K{K}:{v.label}"] = self._ranks(vv[q] @ vv[db].T, vv[q])
         if cfg.encoder.sigma_rule == "map-split" and "SSA-VLAD" in cfg.methods:
             rows += self._sigma_map_rows(rows, vs, K, seed)
         return rows
@@ -193,9 +197,15 @@ class CorridorRunner:
                 out["rerank_map_split_factor"] = w
             else:
                 orders["recall@1_rerank"] = orders.pop("recall@1_rerank_inliers")
-            for m, o in orders.items():
+            oks = {}
+            for m, o in [("top", short), *orders.items()]:
                 ok = correct_by_frames(torch.from_numpy(o[:, :1].copy()), corr, tol) & valid.unsqueeze(1)
-                out[m] = recall_at_k(ok, (1,))[1]
+                oks[m] = ok[:, 0].numpy()
+                if m != "top":
+                    out[m] = recall_at_k(ok, (1,))[1]
+            if getattr(self, "_strip_now", False):
+                self._strip(short[:, 0], orders["recall@1_rerank"][:, 0],
+                            np.stack([oks["top"], oks["recall@1_rerank"]], 1), db, q)
             self.timer.add("rerank (RANSAC)", t0)
             self.n_verified = len(self._inliers)
         if r.seq_length > 0:
@@ -206,6 +216,31 @@ class CorridorRunner:
                 out[f"recall@1_seq_{mode}"] = recall_at_k(ok, (1,))[1]
         return out
 
+    def _ranks(self, sim: torch.Tensor, vq: torch.Tensor) -> np.ndarray:
+        """(Q,) rank (1-based) of each query's first correct map frame; ``inf`` without features."""
+        order = sim.argsort(1, descending=True).cpu()
+        ok = correct_by_frames(order, self.ds.correspondences, self.cfg.retrieval.frame_tolerance)
+        rank = np.where(ok.any(1).numpy(), ok.float().argmax(1).numpy() + 1.0, np.inf)
+        rank[~(vq.abs().sum(1) > 0).cpu().numpy()] = np.inf
+        return rank
+
+    def _strip(self, top: np.ndarray, verified: np.ndarray, ok: np.ndarray, db: str, q: str) -> None:
+        """The example strip's samples (:mod:`.corridor_figures`): evenly spaced queries, their top
+        and verified matches as gray images."""
+        from ..features import read_image, to_gray_uint8
+        from .corridor_figures import STRIP_QUERIES
+
+        gray = lambda p: to_gray_uint8(read_image(p), color_order="bgr").astype(np.float32)  # noqa: E731
+        qi = np.linspace(0, len(top) - 1, STRIP_QUERIES).round().astype(int)
+        imgs = {"query": [self.sets[q].frames.image[i] for i in qi],
+                "top": [self.sets[db].frames.image[int(top[i])] for i in qi],
+                "verified": [self.sets[db].frames.image[int(verified[i])] for i in qi]}
+        for k, paths in imgs.items():
+            ims = [gray(p) for p in paths]
+            if len({im.shape for im in ims}) == 1:
+                self._samples[f"strip:{k}"] = np.stack(ims)
+        self._samples["strip:ok"] = ok[qi].astype(np.float32)
+
     def _map_pair(self, db: str, a: int, b: int) -> int:
         """Inliers between map frames ``a`` and ``b`` (cached; the map split's pseudo-queries)."""
         if (a, b) not in self._map_inliers:
@@ -213,4 +248,13 @@ class CorridorRunner:
         return self._map_inliers[(a, b)]
 
     def collect(self, parts: dict[Unit, Part]) -> tuple[list[Row], dict[str, np.ndarray]]:
-        return [r for u in self._units for r in parts[u][0]], {}
+        """Every unit's rows; the figures' samples: ranks pooled over the units (seeds), the strip
+        of the first unit that has one."""
+        samples: dict[str, np.ndarray] = {}
+        for u in self._units:
+            for k, v in parts[u][1].items():
+                if k.startswith("rank:"):
+                    samples[k] = np.concatenate([samples[k], v]) if k in samples else v
+                elif k not in samples:
+                    samples[k] = v
+        return [r for u in self._units for r in parts[u][0]], samples

@@ -441,6 +441,9 @@ def write_report(
             p = out / f"sigma_recall_{d}.png"
             if _plot_sigma(rows, d, "recall@1", "recall@1 (%)", p):
                 written.append(p)
+            from .corridor_figures import write_corridor_figures
+
+            written += write_corridor_figures(cdf_samples.get(d, {}), d, out, table_k)
         elif k == "mrclam":
             md += _table_mrclam(rows, d)
         elif k == "radio":
