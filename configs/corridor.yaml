@@ -16,7 +16,12 @@ ks: [16, 32, 64, 128]
 sigma_scales: [0.1, 0.15, 0.25, 0.5, 1.0]
 seeds: [0, 1, 2]
 sift: {detector: dense, dense_sizes: [8, 12, 16], dense_step: 0.5, root_sift: true}
-encoder: {intra: true}
+# SSA-VLAD's sigma: the map-split rule (evaluation/map_split.py: pseudo-queries from the map traversal
+# alone, gaps 4/6/8 frames, ties to the default 0.25) picks one of sigma_scales per K and seed; its rows
+# are scenario retrieval-sigma-map (the headline). Every sigma's rows are kept (scenario retrieval).
+encoder: {intra: true, sigma_rule: map-split}
 codebook: {train_on: [db], backend: faiss}
-retrieval: {rerank_k: 10, seq_length: 10}   # top-10 verified (MAGSAC); SeqSLAM L = 10 (its published default)
+# top-10 verified (MAGSAC fundamental matrix), the re-sort fusing the retrieval score with the inliers
+# by a weight fitted on the same map split; SeqSLAM L = 10 (its published default)
+retrieval: {rerank_k: 10, rerank_fusion: map-split, seq_length: 10}
 report: {table_sigma: 0.25}

@@ -174,14 +174,19 @@ class KeyframeDatabase:
             raise ValueError(f"temperature must be > 0 and sigma0 >= 0, got {temperature}, {sigma0}")
         q = torch.as_tensor(queries)
         sim, idx = self.search(q, k)
+        return self.fix_from(sim, idx, q.abs().sum(1) > 0, temperature=temperature, sigma0=sigma0)
+
+    def fix_from(self, sim: torch.Tensor, idx: torch.Tensor, valid: torch.Tensor, *, temperature: float,
+                 sigma0: float) -> VisionFix:
+        """The fix of :meth:`localize` from given candidates: ``sim``, ``idx`` (Q, k), best first;
+        ``valid`` (Q,) bool (used by :mod:`~ssavlad_torch.retrieval_gate` on gated candidates)."""
         s = sim.to(torch.float64)
         w = torch.softmax((s - s[:, :1]) / temperature, dim=1)  # (Q, k)
-        p = self.poses[:, :2].to(q.device)[idx]  # (Q, k, 2)
+        p = self.poses[:, :2].to(sim.device)[idx]  # (Q, k, 2)
         mean = (w.unsqueeze(-1) * p).sum(1)
         r = p - mean.unsqueeze(1)
         cov = torch.einsum("qk,qki,qkj->qij", w, r, r)
         cov = cov + (sigma0**2) * torch.eye(2, dtype=cov.dtype, device=cov.device)
-        valid = q.abs().sum(1) > 0
         return VisionFix(mean, cov, idx, sim, w, valid)
 
 
