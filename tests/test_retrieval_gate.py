@@ -38,7 +38,8 @@ def test_the_gate_removes_an_aliased_match_and_falls_back_when_empty() -> None:
     cov = 0.25 * torch.eye(2, dtype=torch.float64)[None]
     fix, fb = gated_localize(db, q, torch.tensor([[2.2, 0.0]]), cov, k=3, sigma0=0.5)
     assert fix.index[0, 0] == 2 and not fb[0] and bool(fix.valid[0])
-    inside = mahalanobis_d2(db.poses[:, :2], torch.tensor([[2.2, 0.0]]), cov, 0.5)[0] <= chi2_quantile(0.99, 2)
+    d2 = mahalanobis_d2(db.poses[:, :2], torch.tensor([[2.2, 0.0]]), cov, 0.5)[0]
+    inside = d2 <= chi2_quantile(0.99, 2)
     assert set(fix.index[0][fix.weights[0] > 0].tolist()) <= set(np.flatnonzero(inside.numpy()))
     far, fb2 = gated_localize(db, q, torch.tensor([[500.0, 0.0]]), cov, k=3)      # nothing inside: no gate
     ref = db.localize(q, k=3)
