@@ -67,6 +67,9 @@ class CorridorRunner:
         self._local: dict[str, list] = {}       # re-ranking: local features per set, extracted once
         self._inliers: dict[tuple[int, int], int] = {}  # (query, db) -> inliers, shared by variants
         self._map_inliers: dict[tuple[int, int], int] = {}  # (db, db) -> inliers, for the map split
+        self._samples: dict[str, np.ndarray] = {}  # the current unit's figure samples
+        self._split: list | None = None            # the current unit's map split (_map_split)
+        self._variant, self._strip_now = 0, False
         r = cfg.retrieval
         self.rerank_cfg = RerankConfig(k=r.rerank_k, model=r.rerank_model, threshold=r.rerank_threshold,
                                        mutual=r.rerank_mutual)
@@ -175,8 +178,9 @@ class CorridorRunner:
         return rows
 
     def _extras(self, sim: torch.Tensor, db: str, q: str, valid: torch.Tensor) -> dict[str, float]:
-        """``recall@1_rerank`` (top-k spatially verified) and ``recall@1_seq_causal`` /
-        ``recall@1_seq_lag`` (SeqSLAM window ``seq_length``) when switched on."""
+        """``recall@1_rerank`` (top-k spatially verified; with ``rerank_fusion: map-split`` the fused
+        order, its weight ``rerank_map_split_factor`` and ``recall@1_rerank_inliers`` beside it) and
+        ``recall@1_seq_causal`` / ``recall@1_seq_lag`` (SeqSLAM window ``seq_length``) when switched on."""
         r, out = self.cfg.retrieval, {}
         corr, tol = self.ds.correspondences, r.frame_tolerance
         if r.rerank_k > 0:
@@ -203,7 +207,7 @@ class CorridorRunner:
                 oks[m] = ok[:, 0].numpy()
                 if m != "top":
                     out[m] = recall_at_k(ok, (1,))[1]
-            if getattr(self, "_strip_now", False):
+            if self._strip_now:
                 self._strip(short[:, 0], orders["recall@1_rerank"][:, 0],
                             np.stack([oks["top"], oks["recall@1_rerank"]], 1), db, q)
             self.timer.add("rerank (RANSAC)", t0)
