@@ -2,98 +2,82 @@
 
 One step = a differential-drive predict (Eqs. 14-19) and a position-fix update (Joseph form) for a
 3-state pose. FilterPy runs the same filter one trajectory at a time (its ExtendedKalmanFilter with
-the motion model written in NumPy); BatchedEKF runs B trajectories at once, eagerly and with
-``compile=True`` (torch.compile of its pose-only kernels). Both in the same process; the ratio is
-printed.
+the motion model written in NumPy); BatchedEKF runs B trajectories at once. Modes: ``eager``;
+``compile`` (``compile=True``, one fused kernel per step via ``predict_update``); ``compile-separate``
+(``compile=True``, ``predict`` then ``update``: two kernels). FilterPy is timed again before each
+row (the machine's load changes), and each row's ratio uses its own FilterPy figure.
 
-    python eval/bench_ekf.py                       # CPU, B = 1, 1e3, 1e5
+    python eval/bench_ekf.py                       # CPU, B = 1, 1e3, 1e5, eager + compile, float64
     python eval/bench_ekf.py --device cuda
-    python eval/bench_ekf.py --batch-sizes 1,1000 --no-compile --json out.json
+    python eval/bench_ekf.py --dtypes float64,float32       # + float32 rows and its accuracy cost
+    python eval/bench_ekf.py --orders              # B = 1e5 alone vs after B = 1, 1e3 (two processes)
+    python eval/bench_ekf.py --kernel-variants     # static / fused / dynamic-shape / padded kernels
     python eval/bench_ekf.py --validation-cost     # eager, checks on vs validate=False, side by side
 """
 
 from __future__ import annotations
 
 import argparse
-import math
+import json
+import os
 import platform
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
+from eval.bench_ekf_parts import (
+    R_POS,
+    WHEEL_BASE,
+    K,
+    filterpy_steps_per_s,
+    float32_accuracy,
+    kernel_variants,
+    make_inputs,
+)
 from ssavlad_torch._io import atomic_write_json
 from ssavlad_torch.ekf import BatchedEKF
 from ssavlad_torch.motion import DiffDrive
 from ssavlad_torch.observation import PositionFix
 
-WHEEL_BASE = 0.26
-K = dict(k_x=1e-3, k_y=1e-3, k_s_theta=1e-3, k_theta_theta=1e-3)
-R_POS = 0.04 * np.eye(2)
+MODES = ("eager", "compile", "compile-separate")
 
 
-def filterpy_steps_per_s(steps: int, seed: int = 0) -> float:
-    """The FilterPy baseline: one trajectory, ``steps`` predict+update pairs."""
-    from filterpy.kalman import ExtendedKalmanFilter
-
-    rng = np.random.default_rng(seed)
-    u = np.stack([0.01 + 0.002 * rng.standard_normal(steps), 0.012 + 0.002 * rng.standard_normal(steps)], 1)
-    z = 0.2 * rng.standard_normal((steps, 2, 1))
-    H = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-
-    class DiffDriveEKF(ExtendedKalmanFilter):
-        def predict_x(self, u=0):
-            self.x = self._next
-
-    ekf = DiffDriveEKF(dim_x=3, dim_z=2)
-    ekf.x = np.zeros((3, 1))
-    ekf.P = 0.01 * np.eye(3)
-    hj, hx = (lambda x: H), (lambda x: x[:2])
-    t0 = time.perf_counter()
-    for k in range(steps):
-        sl, sr = u[k]
-        s, dth, th = 0.5 * (sl + sr), (sr - sl) / WHEEL_BASE, ekf.x[2, 0]
-        phi = th + 0.5 * dth
-        d = s * (math.sin(0.5 * dth) / (0.5 * dth) if dth != 0 else 1.0)
-        ekf._next = np.array([[ekf.x[0, 0] + d * math.cos(phi)], [ekf.x[1, 0] + d * math.sin(phi)],
-                              [math.atan2(math.sin(th + dth), math.cos(th + dth))]])
-        ekf.F = np.array([[1.0, 0.0, -d * math.sin(phi)], [0.0, 1.0, d * math.cos(phi)], [0.0, 0.0, 1.0]])
-        ekf.Q = np.diag([K["k_x"] * abs(s * math.cos(th)), K["k_y"] * abs(s * math.sin(th)),
-                         K["k_s_theta"] * abs(s) + K["k_theta_theta"] * abs(dth)])
-        ekf.predict()
-        ekf.update(z[k], hj, hx, R=R_POS)
-    return steps / (time.perf_counter() - t0)
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
 
 
-def torch_steps_per_s(B: int, steps: int, device: torch.device, compile: bool,
-                      warmup: int, validate: bool = True) -> tuple[float, float]:
+def torch_steps_per_s(B: int, steps: int, device: torch.device, mode: str, warmup: int,
+                      validate: bool = True, dtype: torch.dtype = torch.float64) -> tuple[float, float]:
     """BatchedEKF: B trajectories, ``steps`` timed predict+update pairs; returns (steps/s, warm-up s)."""
-    gen = torch.Generator(device="cpu").manual_seed(0)
-    n_in = 8  # a few input sets, cycled (all distinct per trajectory)
-    u = [torch.stack([0.01 + 0.002 * torch.randn(B, generator=gen, dtype=torch.float64),
-                      0.012 + 0.002 * torch.randn(B, generator=gen, dtype=torch.float64)], 1).to(device)
-         for _ in range(n_in)]
-    z = [(0.2 * torch.randn(B, 2, generator=gen, dtype=torch.float64)).to(device) for _ in range(n_in)]
-    R = torch.as_tensor(R_POS, device=device)
+    u, z = make_inputs(B, device, dtype)
+    R = torch.as_tensor(R_POS, device=device, dtype=dtype)
     motion, pos = DiffDrive(WHEEL_BASE, **K), PositionFix()
-    ekf = BatchedEKF(torch.zeros(B, 3), 0.01 * torch.eye(3), device=device, compile=compile,
+    compile = mode != "eager"
+    ekf = BatchedEKF(torch.zeros(B, 3), 0.01 * torch.eye(3), device=device, dtype=dtype, compile=compile,
                      layout="batch_last" if compile else "auto", validate=validate)
 
-    def sync() -> None:
-        if device.type == "cuda":
-            torch.cuda.synchronize()
+    def one(k: int) -> None:
+        if mode == "compile":
+            ekf.predict_update(motion, u[k % len(u)], z[k % len(z)], pos, R)
+        else:
+            ekf.predict(motion, u[k % len(u)])
+            ekf.update(z[k % len(z)], pos, R)
 
     t0 = time.perf_counter()
     for k in range(warmup):
-        ekf.predict(motion, u[k % n_in])
-        ekf.update(z[k % n_in], pos, R)
-    sync()
+        one(k)
+    sync(device)
     t_warm = time.perf_counter() - t0
     t0 = time.perf_counter()
     for k in range(steps):
-        ekf.predict(motion, u[k % n_in])
-        ekf.update(z[k % n_in], pos, R)
-    sync()
+        one(k)
+    sync(device)
     return B * steps / (time.perf_counter() - t0), t_warm
 
 
@@ -106,7 +90,7 @@ def validation_cost(sizes: list[int], args: argparse.Namespace, device: torch.de
         rates: dict[bool, list[float]] = {True: [], False: []}
         for _ in range(args.repeats):
             for v in (True, False):
-                rates[v].append(torch_steps_per_s(B, steps, device, False, warmup=3, validate=v)[0])
+                rates[v].append(torch_steps_per_s(B, steps, device, "eager", warmup=3, validate=v)[0])
         on, off = (float(np.median(rates[v])) for v in (True, False))
         rows.append({"B": B, "steps": steps, "validate_on": on, "validate_off": off, "cost": off / on - 1})
     print(f"BatchedEKF eager on {device}, predict+update per step, median of {args.repeats} rounds:")
@@ -117,48 +101,114 @@ def validation_cost(sizes: list[int], args: argparse.Namespace, device: torch.de
         atomic_write_json(args.json, {"validation_cost": rows, "device": str(device)})
 
 
+def environment(device: torch.device) -> dict:
+    return {"device": str(device), "torch": torch.__version__, "threads": torch.get_num_threads(),
+            "cpu": platform.processor() or platform.machine(), "load_avg_1min": os.getloadavg()[0],
+            "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None}
+
+
+def sweep(args: argparse.Namespace, device: torch.device, sizes: list[int]) -> dict:
+    """Every (dtype, mode, B) in this process, in that order; each row with its own FilterPy rate."""
+    rows = []
+    for dt_name in args.dtypes.split(","):
+        dtype = getattr(torch, dt_name)
+        for mode in args.modes.split(","):
+            for B in sizes:
+                fp = filterpy_steps_per_s(args.filterpy_steps)
+                steps = min(args.max_steps, max(20, int(args.traj_steps / B)))
+                rate, warm = torch_steps_per_s(B, steps, device, mode, warmup=3 if mode == "eager" else 5,
+                                               dtype=dtype)
+                rows.append({"B": B, "mode": mode, "dtype": dt_name, "steps": steps, "steps_per_s": rate,
+                             "filterpy_steps_per_s": fp, "ratio": rate / fp, "warmup_s": warm})
+    env = environment(device)
+    print(f"BatchedEKF on {device} ({env['threads']} threads{', ' + env['gpu'] if env['gpu'] else ''}, "
+          f"load average {env['load_avg_1min']:.1f}); FilterPy timed before each row:")
+    print(f"{'B':>8} {'dtype':>8} {'mode':>17} {'traj-steps/s':>14} {'FilterPy/s':>11} {'x FilterPy':>11}"
+          f" {'warm-up s':>10}")
+    for r in rows:
+        print(f"{r['B']:>8} {r['dtype']:>8} {r['mode']:>17} {r['steps_per_s']:>14,.0f} "
+              f"{r['filterpy_steps_per_s']:>11,.0f} {r['ratio']:>10.1f}x {r['warmup_s']:>10.1f}")
+    out = {"rows": rows, "env": env}
+    if "float32" in args.dtypes.split(","):
+        acc = float32_accuracy(args.accuracy_batch, args.accuracy_steps, device,
+                               compile="compile" in args.modes)
+        print(f"float32 vs float64, same inputs, B = {acc['B']}, {acc['steps']} steps: max |dx, dy| "
+              f"{acc['max_pos_err_m']:.2e} m, max |dtheta| {acc['max_heading_err_rad']:.2e} rad, "
+              f"max relative P error {acc['max_rel_P_err']:.2e}")
+        out["float32_accuracy"] = acc
+    return out
+
+
+def orders(args: argparse.Namespace) -> None:
+    """The largest batch size compiled in a fresh process alone, and in a fresh process after the
+    smaller sizes: two child processes of this script, printed side by side."""
+    sizes = [int(float(b)) for b in args.batch_sizes.split(",")]
+    runs = {}
+    for name, bs in (("alone", sizes[-1:]), ("after " + ", ".join(map(str, sizes[:-1])), sizes)):
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / "o.json"
+            cmd = [sys.executable, "-m", "eval.bench_ekf", "--device", args.device, "--modes", "compile",
+                   "--dtypes", args.dtypes, "--batch-sizes", ",".join(map(str, bs)), "--json", str(out),
+                   "--traj-steps", str(args.traj_steps), "--max-steps", str(args.max_steps)]
+            if args.threads:
+                cmd += ["--threads", str(args.threads)]
+            root = str(Path(__file__).resolve().parent.parent)
+            env = {**os.environ, "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])}
+            subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, cwd=root, env=env)
+            runs[name] = json.loads(out.read_text())
+    print(f"B = {sizes[-1]}, compile=True (predict_update), each order in a fresh process "
+          f"(load average {os.getloadavg()[0]:.1f}):")
+    print(f"{'order':>22} {'dtype':>8} {'traj-steps/s':>14} {'x FilterPy':>11} {'warm-up s':>10}")
+    for name, run in runs.items():
+        for r in run["rows"]:
+            if r["B"] == sizes[-1]:
+                print(f"{name:>22} {r['dtype']:>8} {r['steps_per_s']:>14,.0f} {r['ratio']:>10.1f}x "
+                      f"{r['warmup_s']:>10.1f}")
+    if args.json:
+        atomic_write_json(args.json, {"orders": runs})
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--device", default="cpu")
     p.add_argument("--batch-sizes", default="1,1000,100000")
+    p.add_argument("--modes", default="eager,compile", help=f"comma-separated, of {', '.join(MODES)}")
+    p.add_argument("--dtypes", default="float64", help="comma-separated: float64, float32")
     p.add_argument("--filterpy-steps", type=int, default=3000)
     p.add_argument("--traj-steps", type=float, default=5e6,
                    help="timed trajectory-steps per batch size (20 to --max-steps filter steps)")
     p.add_argument("--max-steps", type=int, default=2000, help="most timed filter steps per batch size")
-    p.add_argument("--no-compile", action="store_true", help="skip the torch.compile runs")
+    p.add_argument("--accuracy-batch", type=int, default=10000, help="B of the float32 accuracy run")
+    p.add_argument("--accuracy-steps", type=int, default=1000, help="steps of the float32 accuracy run")
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     p.add_argument("--json", help="also write the figures here")
+    p.add_argument("--orders", action="store_true",
+                   help="instead: the last batch size compiled alone vs after the others (fresh processes)")
+    p.add_argument("--kernel-variants", action="store_true",
+                   help="instead: static, fused, dynamic-shape and padded-bucket kernels at the last batch "
+                        "size, interleaved")
     p.add_argument("--validation-cost", action="store_true",
                    help="instead: eager steps/s with the input checks on and off (validate=False), "
                         "interleaved over --repeats rounds")
-    p.add_argument("--repeats", type=int, default=3, help="rounds of --validation-cost (default 3)")
+    p.add_argument("--repeats", type=int, default=3, help="rounds of --validation-cost / --kernel-variants")
     args = p.parse_args()
+    for m in args.modes.split(","):
+        if m not in MODES:
+            p.error(f"--modes: unknown mode {m!r} (choose from {', '.join(MODES)})")
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     sizes = [int(float(b)) for b in args.batch_sizes.split(",")]
     if args.validation_cost:
-        validation_cost(sizes, args, device)
-        return
-    fp = filterpy_steps_per_s(args.filterpy_steps)
-    rows = []
-    for compile in ([False] if args.no_compile else [False, True]):
-        for B in sizes:
-            steps = min(args.max_steps, max(20, int(args.traj_steps / B)))
-            rate, warm = torch_steps_per_s(B, steps, device, compile, warmup=3 if not compile else 5)
-            rows.append({"B": B, "compile": compile, "steps": steps, "steps_per_s": rate, "ratio": rate / fp,
-                         "warmup_s": warm})
-    env = {"device": str(device), "torch": torch.__version__, "threads": torch.get_num_threads(),
-           "cpu": platform.processor() or platform.machine(),
-           "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None}
-    print(f"FilterPy ExtendedKalmanFilter loop: {fp:,.0f} trajectory-steps/s")
-    print(f"BatchedEKF on {device} ({env['threads']} threads{', ' + env['gpu'] if env['gpu'] else ''}):")
-    print(f"{'B':>8} {'mode':>8} {'traj-steps/s':>14} {'x FilterPy':>11}")
-    for r in rows:
-        mode = "compile" if r["compile"] else "eager"
-        print(f"{r['B']:>8} {mode:>8} {r['steps_per_s']:>14,.0f} {r['ratio']:>10.1f}x")
+        return validation_cost(sizes, args, device)
+    if args.orders:
+        return orders(args)
+    if args.kernel_variants:
+        out = kernel_variants(sizes[-1], device, getattr(torch, args.dtypes.split(",")[0]), args.repeats)
+    else:
+        out = sweep(args, device, sizes)
     if args.json:
-        atomic_write_json(args.json, {"filterpy_steps_per_s": fp, "rows": rows, "env": env})
+        atomic_write_json(args.json, out)
 
 
 if __name__ == "__main__":

@@ -18,7 +18,7 @@ from ..geometry import POSE_DIM, wrap_angle
 from . import _smallmat as sm
 from .motion_adapter import transition_grids
 
-__all__ = ["to_batch_last", "predict", "update", "fused_update"]
+__all__ = ["to_batch_last", "predict", "update", "fused_update", "predict_fused_update"]
 
 
 def to_batch_last(a: torch.Tensor) -> torch.Tensor:
@@ -169,3 +169,14 @@ def fused_update(model, aux, x, P, z, R, mask, thr, nan_count, want_factors: boo
     if not want_factors:  # without diagnostics only the state leaves the kernel (less memory traffic)
         return x_new, P_new, nan_count + n_nan
     return x_new, P_new, nan_count + n_nan, y, nis, ok, present, accepted, n_nan, S, L
+
+
+def predict_fused_update(motion, u, Q_add, model, aux, x, P, z, R, mask, thr, nan_count, want_factors: bool):
+    """:func:`predict` (no trajectory mask) then :func:`fused_update`, as one function: compiled,
+    both fuse into one loop over the batch, so the predicted state never goes through memory.
+
+    Returns:
+        What :func:`fused_update` returns.
+    """
+    x, P = predict(motion, x, P, u, Q_add, None)
+    return fused_update(model, aux, x, P, z, R, mask, thr, nan_count, want_factors)

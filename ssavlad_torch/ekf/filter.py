@@ -125,6 +125,16 @@ class BatchedEKF(StateStorage):
             Q_add: (B, 3, 3) or (3, 3) extra process noise on the pose (e.g. inflation after a
                 heading loss).
         """
+        u, mask, Q_add = self._predict_inputs(u, mask, Q_add)
+        if self._batch_last:
+            # Batch-last inputs keep every load of a compiled loop contiguous (and so vectorised).
+            self._x, self._P = self._kernel(batch_last.predict)(
+                motion, self._x, self._P, batch_last.to_batch_last(u) if self.compile else u, Q_add, mask)
+            return
+        self._commit(*batch_first.predict(motion, self._x, self._P, u, Q_add), mask)
+
+    def _predict_inputs(self, u, mask, Q_add):
+        """:meth:`predict`'s inputs converted and (with ``validate``) checked; counts the step."""
         B = self.batch_size
         u = inputs.motion_input(u, B=B, steps=False, dtype=self.dtype, device=self.device)
         mask = None if mask is None else inputs.batch_mask(mask, B, self.device)
@@ -136,12 +146,7 @@ class BatchedEKF(StateStorage):
             if Q_add is not None:
                 inputs.check_covariance_once(Q_arg, Q_add, "Q_add", self._checked, definite=False)
         self.predict_count += 1
-        if self._batch_last:
-            # Batch-last inputs keep every load of a compiled loop contiguous (and so vectorised).
-            self._x, self._P = self._kernel(batch_last.predict)(
-                motion, self._x, self._P, batch_last.to_batch_last(u) if self.compile else u, Q_add, mask)
-            return
-        self._commit(*batch_first.predict(motion, self._x, self._P, u, Q_add), mask)
+        return u, mask, Q_add
 
     def predict_steps(self, motion, u: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """W time updates at once (no measurements between them), exactly equal to W calls of
@@ -222,16 +227,8 @@ class BatchedEKF(StateStorage):
             The diagnostics if asked, else None.
         """
         B, m, dt, dev = self.batch_size, model.dim, self.dtype, self.device
-        R_arg = R
-        z, R, mask = inputs.measurement(z, R, mask, gate, B=B, m=m, dtype=dt, device=dev)
-        if self.validate:
-            inputs.check_covariance_once(R_arg, R, "R", self._checked)
-            inputs.check_finite_at(z, "z", "non-finite measurement", "update", self.update_count, mask,
-                                   allow_nan=True)
-        self.update_count += 1
-        thr = None if gate is None else gate_thresholds(float(gate), m, dt, dev)
-        aux = inputs.model_input(model, landmark, event, B=B, dtype=dt, device=dev)
-        if self._batch_last and self.compile and not model.uses_landmark:
+        z, R, mask, thr, aux = self._update_inputs(z, model, R, mask, gate, landmark, event)
+        if self._fuses(model):
             return self._fused_update(model, aux, z, R, mask, thr, diagnostics)
         finite = ~torch.isnan(z)
         act = finite if mask is None else finite & mask
@@ -257,16 +254,54 @@ class BatchedEKF(StateStorage):
             self._initialize(model, z, R if R.ndim == 3 else R.expand(B, m, m), aux, init)
         return diagnose(y, nis, ok, act, accepted, n_nan, S, L, init) if diagnostics else None
 
-    def _fused_update(self, model, aux, z, R, mask, thr, diagnostics: bool) -> UpdateDiagnostics | None:
-        """The compiled update: presence, NaN counting and selection inside one kernel."""
+    def _fused_update(self, model, aux, z, R, mask, thr, diagnostics: bool, motion=None,
+                      u: torch.Tensor | None = None) -> UpdateDiagnostics | None:
+        """The compiled update: presence, NaN counting and selection inside one kernel; with
+        ``motion`` and batch-last ``u``, after a time update in the same kernel."""
         to_bl = batch_last.to_batch_last
         if aux is not None and aux.ndim == 2:
             aux = to_bl(aux)  # contiguous per-component loads, as for z
         mask = None if mask is None else to_bl(mask)
-        out = compiled(batch_last.fused_update)(model, aux, self._x, self._P, to_bl(z), R, mask, thr,
-                                                self.nan_components, diagnostics)
+        args = (model, aux, self._x, self._P, to_bl(z), R, mask, thr, self.nan_components, diagnostics)
+        if motion is None:
+            out = compiled(batch_last.fused_update)(*args)
+        else:
+            out = compiled(batch_last.predict_fused_update)(motion, u, None, *args)
         self._x, self._P, self.nan_components = out[:3]
         return diagnose(*out[3:], None) if diagnostics else None
+
+    def _update_inputs(self, z, model, R, mask, gate, landmark, event):
+        """:meth:`update`'s inputs converted and (with ``validate``) checked; counts the update.
+        Returns ``z, R, mask, gate thresholds (or None), the model's per-event input``."""
+        B, m, dt, dev = self.batch_size, model.dim, self.dtype, self.device
+        R_arg = R
+        z, R, mask = inputs.measurement(z, R, mask, gate, B=B, m=m, dtype=dt, device=dev)
+        if self.validate:
+            inputs.check_covariance_once(R_arg, R, "R", self._checked)
+            inputs.check_finite_at(z, "z", "non-finite measurement", "update", self.update_count, mask,
+                                   allow_nan=True)
+        self.update_count += 1
+        thr = None if gate is None else gate_thresholds(float(gate), m, dt, dev)
+        return z, R, mask, thr, inputs.model_input(model, landmark, event, B=B, dtype=dt, device=dev)
+
+    def _fuses(self, model: ObservationModel) -> bool:
+        """Whether updates with ``model`` run as one compiled kernel (:func:`.batch_last.fused_update`)."""
+        return self._batch_last and self.compile and not model.uses_landmark
+
+    def predict_update(self, motion, u: torch.Tensor, z: torch.Tensor, model: ObservationModel,
+                       R: torch.Tensor, mask: torch.Tensor | None = None, *, gate: float | None = None,
+                       event: torch.Tensor | None = None, diagnostics: bool = False
+                       ) -> UpdateDiagnostics | None:
+        """:meth:`predict` (every trajectory) then :meth:`update`, with the same arguments and
+        results. With ``compile=True`` on batch-last storage and a model that is not a landmark
+        model, both run as one compiled kernel (:func:`.batch_last.predict_fused_update`): the
+        predicted state is not written out and read back (cost: ``eval/bench_ekf.py``)."""
+        if not self._fuses(model):
+            self.predict(motion, u)
+            return self.update(z, model, R, mask, gate=gate, event=event, diagnostics=diagnostics)
+        u = batch_last.to_batch_last(self._predict_inputs(u, None, None)[0])
+        z, R, mask, thr, aux = self._update_inputs(z, model, R, mask, gate, None, event)
+        return self._fused_update(model, aux, z, R, mask, thr, diagnostics, motion, u)
 
     # -- EKF-SLAM -----------------------------------------------------------------------------------
     def _initialize(self, model: ObservationModel, z: torch.Tensor, R: torch.Tensor, landmark: torch.Tensor,
