@@ -119,6 +119,10 @@ def _fused_bucket(motion, model, x, P, u, z, R, nc):
     return batch_last.predict_fused_update(motion, u, None, model, None, x, P, z, R, None, None, nc, False)
 
 
+def _fused_auto(motion, model, x, P, u, z, R, nc):
+    return batch_last.predict_fused_update(motion, u, None, model, None, x, P, z, R, None, None, nc, False)
+
+
 def kernel_variants(B: int, device: torch.device, dtype: torch.dtype, repeats: int, steps: int = 20) -> dict:
     """Trajectory-steps/s of one predict + position-fix update at batch size B, per kernel variant,
     interleaved over ``repeats`` rounds (median and best):
@@ -126,6 +130,9 @@ def kernel_variants(B: int, device: torch.device, dtype: torch.dtype, repeats: i
     - ``separate, static``: two kernels (predict, update) compiled for B (``compiled.py`` today);
     - ``fused, static``: one kernel for both (``predict_update``);
     - ``fused, mark_dynamic``: one kernel with the batch dimension marked dynamic;
+    - ``fused, torch default after 1, 1000``: ``torch.compile``'s default shapes (``dynamic=None``:
+      static first, recompiled with a symbolic size once a second size is met), called at B = 1
+      and 1000 before B (what ``compiled.py`` did before);
     - ``fused, bucket``: one static kernel for B padded to the next power of two, the state kept
       padded between steps and each step's inputs copied into padded buffers (the copy the filter
       makes anyway to store them batch-last).
@@ -162,10 +169,16 @@ def kernel_variants(B: int, device: torch.device, dtype: torch.dtype, repeats: i
     variants = {"separate, static": (torch.compile(_pair, dynamic=False), B, False),
                 "fused, static": (torch.compile(_fused_static, dynamic=False), B, False),
                 "fused, mark_dynamic": (torch.compile(_fused_marked), B, False),
+                "fused, torch default after 1, 1000": (torch.compile(_fused_auto), B, False),
                 f"fused, bucket {Bp}": (torch.compile(_fused_bucket, dynamic=False), Bp, True)}
     compile_s, rates = {}, {k: [] for k in variants}
     for name, (fn, n, pad) in variants.items():
         t0 = time.perf_counter()
+        if fn is variants["fused, torch default after 1, 1000"][0]:
+            for small in (1, 1000):
+                x, P, nc = state(small)
+                ub, zb = batch_last.to_batch_last(us[0][:small]), batch_last.to_batch_last(zs[0][:small])
+                fn(motion, pos, x, P, ub, zb, R, nc)
         loop(fn, n, pad)
         compile_s[name] = time.perf_counter() - t0
     for _ in range(repeats):

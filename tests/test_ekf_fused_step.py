@@ -61,15 +61,16 @@ def test_predict_update_equals_predict_then_update(layout: str, compile: bool, m
     assert bool(calls and all(c.get("dynamic") is False for c in calls)) == compile
 
 
-def test_float32_stays_close_to_float64() -> None:
-    """The float32 filter on the same inputs: the documented accuracy cost (docs/benchmarks.md,
-    ``eval/bench_ekf.py --dtypes float64,float32``) holds on this run too."""
+def test_float32_stays_close_to_float64(device: torch.device) -> None:
+    """The float32 filter on the same inputs (on ``--device``): the documented accuracy cost
+    (docs/benchmarks.md, ``eval/bench_ekf.py --dtypes float64,float32``) holds on this run too."""
     B, T = 64, 60
     u, z, mask, x0 = _inputs(B, T, seed=4)
     P0 = 0.05 * torch.eye(3, dtype=torch.float64)
-    f64 = _run(BatchedEKF(x0, P0, layout="batch_last"), u, z, mask, fused=True)
-    f32 = _run(BatchedEKF(x0, P0, layout="batch_last", dtype=torch.float32), u, z, mask, fused=True,
-               dtype=torch.float32)
+    f64 = [t.cpu() for t in _run(BatchedEKF(x0, P0, layout="batch_last"), u, z, mask, fused=True)]
+    ekf32 = BatchedEKF(x0, P0, layout="batch_last", dtype=torch.float32, device=device)
+    f32 = [t.cpu() for t in _run(ekf32, u.to(device), z.to(device), mask.to(device), fused=True,
+                                 dtype=torch.float32)]
     for t in range(T):
         x64, x32 = f64[5 * t], f32[5 * t].double()
         P64, P32 = f64[5 * t + 1], f32[5 * t + 1].double()
