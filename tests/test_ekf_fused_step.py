@@ -39,7 +39,8 @@ def _run(ekf: BatchedEKF, u, z, mask, fused: bool, dtype=torch.float64) -> list[
     return out
 
 
-@pytest.mark.parametrize("layout,compile", [("batch_first", False), ("batch_last", False), ("batch_last", True)])
+@pytest.mark.parametrize("layout,compile",
+                         [("batch_first", False), ("batch_last", False), ("batch_last", True)])
 def test_predict_update_equals_predict_then_update(layout: str, compile: bool, monkeypatch) -> None:
     """Bit for bit the same as ``predict`` then ``update`` on every path (the compiled one runs its
     fused kernel eagerly here), and equal to the batch-first float64 reference to rounding; the
