@@ -4,10 +4,12 @@
 
 Three runs of the sweep, under the CLI's thread policy (``ssavlad_torch.threads``):
 
-1. fresh (world rendering and SIFT included): each stage's seconds and share;
-2. the world and features cached, every unit recomputed (``--force``): the stage times used below;
-3. run 2 again inside :class:`eval.op_counter.OpCounter`, which counts each stage's GEMM FLOPs and
-   the bytes its torch operations read and write (the counting slows it; its times are not used).
+1. fresh (world rendering and SIFT included): each stage's seconds and share, the times used below;
+2. the world, features and codebooks cached, every unit recomputed (``--force``; skip it with
+   ``--no-forced``);
+3. fresh again, in another folder, inside :class:`eval.op_counter.OpCounter`, which counts each
+   stage's GEMM FLOPs and the bytes its torch operations read and write (the counting slows it;
+   its times are not used).
 
 The machine's peaks are measured in the same process (:func:`eval.bench_roofline.measure_peaks`).
 Per stage: achieved GFLOP/s against the float32 GEMM peak, achieved GB/s against the memory
@@ -41,8 +43,8 @@ def show(title: str, manifest: dict, wall: float) -> None:
 
 
 def counted_run(cfg, out: Path) -> dict[str, dict[str, int]]:
-    """A forced run inside an :class:`OpCounter`; each stage gets the work counted since the previous
-    stage ended (the sweep's stages run one after another, each closed by its timer)."""
+    """A fresh run into ``out`` inside an :class:`OpCounter`; each stage gets the work counted since
+    the previous stage ended (the sweep's stages run one after another, each closed by its timer)."""
     counts: dict[str, dict[str, int]] = {}
     counter = OpCounter()
     last = {"flops": 0, "bytes": 0}
@@ -58,7 +60,7 @@ def counted_run(cfg, out: Path) -> dict[str, dict[str, int]]:
     sweep_mod._Timer.add = add
     try:
         with counter:
-            run_sweep(cfg, out, progress=False, force=True)
+            run_sweep(cfg, out, progress=False)
     finally:
         sweep_mod._Timer.add = original
     return counts
@@ -84,6 +86,7 @@ def main() -> None:
     ap.add_argument("--out", default="/tmp/profile_quick")
     ap.add_argument("--threads", type=int, default=None, help="the thread budget (as ssavlad --threads)")
     ap.add_argument("--json", help="also write the figures here")
+    ap.add_argument("--no-forced", action="store_true", help="skip run 2 (cached features, units recomputed)")
     args = ap.parse_args()
     plan = apply_thread_policy(args.threads)
     out = Path(args.out)
@@ -92,12 +95,16 @@ def main() -> None:
     t = time.perf_counter()
     fresh = run_sweep(cfg, out, progress=False)
     show("fresh (renders the world, extracts SIFT)", fresh, time.perf_counter() - t)
-    t = time.perf_counter()
-    forced = run_sweep(cfg, out, progress=False, force=True)
-    show("features cached, every unit recomputed", forced, time.perf_counter() - t)
-    counts = counted_run(cfg, out)
+    forced = None
+    if not args.no_forced:
+        t = time.perf_counter()
+        forced = run_sweep(cfg, out, progress=False, force=True)
+        show("features cached, every unit recomputed", forced, time.perf_counter() - t)
+    counted_out = out.with_name(out.name + "_counted")
+    shutil.rmtree(counted_out, ignore_errors=True)
+    counts = counted_run(cfg, counted_out)
     peaks = measure_peaks("cpu")
-    rows = efficiency(forced["timings_s"], counts, peaks)
+    rows = efficiency(fresh["timings_s"], counts, peaks)
     print(f"\nroofline ({plan['torch_threads']} torch threads, load average {peaks['load_avg_1min']:.1f}): "
           f"GEMM float32 {peaks['gemm_flops_float32'] / 1e9:.1f} GFLOP/s, "
           f"memory {peaks['bandwidth_bytes_per_s'] / 1e9:.1f} GB/s")
@@ -108,7 +115,7 @@ def main() -> None:
         print(f"  {r['stage']:26s} {r['seconds']:6.2f} {r['gflop']:7.2f} {r['gbytes']:7.2f} "
               f"{pct(r['flop_frac'])} {pct(r['bw_frac'])}  {pct(r['roofline_eff'])}")
     if args.json:
-        atomic_write_json(args.json, {"fresh": fresh["timings_s"], "forced": forced["timings_s"],
+        atomic_write_json(args.json, {"fresh": fresh["timings_s"], "forced": forced and forced["timings_s"],
                                       "counts": counts, "peaks": peaks, "stages": rows, "threads": plan})
 
 

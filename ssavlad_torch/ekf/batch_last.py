@@ -31,6 +31,28 @@ def _symmetric(up: sm.Grid, n: int, like: torch.Tensor) -> torch.Tensor:
     return sm.batch_matrix([[up[min(i, j)][max(i, j)] for j in range(n)] for i in range(n)], like)
 
 
+def _grid(P: torch.Tensor | sm.Grid) -> sm.Grid:
+    """The entries of a batch-last (n, n, B) covariance (a grid is passed through)."""
+    return P if isinstance(P, list) else [list(r.unbind(0)) for r in P.unbind(0)]
+
+
+def _predict_grids(motion, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor, Q_add: torch.Tensor | None,
+                   mask: torch.Tensor | None) -> tuple[list, sm.Grid]:
+    """:func:`predict`'s new pose (three (B,) entries) and the upper triangle of its new covariance."""
+    pose, Fe, Qe = transition_grids(motion, x.T, u)
+    if Q_add is not None:
+        Qa = sm.entries(Q_add)
+        Qe = [[sm.add(Qe[i][j], Qa[i][j]) for j in range(POSE_DIM)] for i in range(POSE_DIM)]
+    Pe = _grid(P)
+    FPFt = sm.mm_sym(sm.mm(Fe, Pe), sm.transpose(Fe))
+    up = [[sm.add(FPFt[i][j], Qe[i][j]) for j in range(POSE_DIM)] for i in range(POSE_DIM)]
+    if mask is not None:
+        pose = [torch.where(mask, p, x[j]) for j, p in enumerate(pose)]
+        up = [[torch.where(mask, up[i][j], Pe[i][j]) if j >= i else 0.0 for j in range(POSE_DIM)]
+              for i in range(POSE_DIM)]
+    return pose, up
+
+
 def predict(motion, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor, Q_add: torch.Tensor | None,
             mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
     """Time update (Eq. 12): x (3, B), P (3, 3, B), u (B, k) -> new x (3, B), P (3, 3, B) with
@@ -40,18 +62,20 @@ def predict(motion, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor, Q_add: to
         Q_add: (3, 3) or (B, 3, 3) extra process noise, or None.
         mask: (B,) bool; trajectories where it is False keep their entries.
     """
-    pose, Fe, Qe = transition_grids(motion, x.T, u)
-    if Q_add is not None:
-        Qa = sm.entries(Q_add)
-        Qe = [[sm.add(Qe[i][j], Qa[i][j]) for j in range(POSE_DIM)] for i in range(POSE_DIM)]
-    Pe = [list(r.unbind(0)) for r in P.unbind(0)]
-    FPFt = sm.mm_sym(sm.mm(Fe, Pe), sm.transpose(Fe))
-    up = [[sm.add(FPFt[i][j], Qe[i][j]) for j in range(POSE_DIM)] for i in range(POSE_DIM)]
-    if mask is not None:
-        pose = [torch.where(mask, p, x[j]) for j, p in enumerate(pose)]
-        up = [[torch.where(mask, up[i][j], Pe[i][j]) if j >= i else 0.0 for j in range(POSE_DIM)]
-              for i in range(POSE_DIM)]
+    pose, up = _predict_grids(motion, x, P, u, Q_add, mask)
     return torch.stack(pose), _symmetric(up, POSE_DIM, x[0]).permute(1, 2, 0)
+
+
+def _reduce(cols, op):
+    acc = cols[0]
+    for c in cols[1:]:
+        acc = op(acc, c)
+    return acc
+
+
+def _count(cols) -> torch.Tensor:
+    """The number of True flags per trajectory (int64), summed column by column."""
+    return _reduce([c.long() for c in cols], torch.add)
 
 
 def _residual(model, aux, xv: torch.Tensor, z: torch.Tensor, present: torch.Tensor, dense: bool):
@@ -111,7 +135,8 @@ def update(model, aux, x: torch.Tensor, P: torch.Tensor, z: torch.Tensor, R: tor
 
     Args:
         model, aux: the observation model and the second argument of its ``h`` / ``jacobian``.
-        x, P: (n, B), (n, n, B) state. z: (B, m). R: (m, m) or (B, m, m).
+        x, P: (n, B), (n, n, B) state (``P`` may be given as its grid of entries). z: (B, m).
+        R: (m, m) or (B, m, m).
         present: (B, m) bool, the components to use; ``dense`` asserts they all are (the masking
             products are skipped).
         thr: gate thresholds indexed by the number of present components, or None.
@@ -128,7 +153,7 @@ def update(model, aux, x: torch.Tensor, P: torch.Tensor, z: torch.Tensor, R: tor
     y, a = _residual(model, aux, xv, z, present, dense)
     ye = list(y.T.unbind(0))
     Re = _masked_R(R, a, m)
-    Pe = [list(r.unbind(0)) for r in P.unbind(0)]
+    Pe = _grid(P)
     HP, HPHt, He = _project(model, aux, xv, Pe, a)
     S = [[sm.add(HPHt[min(i, j)][max(i, j)], Re[min(i, j)][max(i, j)]) for j in range(m)] for i in range(m)]
     L, inv, ok = sm.cholesky(S)
@@ -137,9 +162,10 @@ def update(model, aux, x: torch.Tensor, P: torch.Tensor, z: torch.Tensor, R: tor
     nis = w[0][0] * w[0][0]
     for r in range(1, m):
         nis = torch.addcmul(nis, w[r][0], w[r][0])
-    accepted = present.any(-1) & ok
+    cols = present.unbind(-1)  # per-component (B,) flags: no reduction loop in a compiled kernel
+    accepted = _reduce(cols, torch.bitwise_or) & ok
     if thr is not None:
-        accepted = accepted & (nis <= thr[present.sum(-1)])
+        accepted = accepted & (nis <= thr[_count(cols)])
     x_new = [sm.sub_dot(x[j], [Kt[r][j] for r in range(m)], [-v for v in ye]) for j in range(n)]
     x_new[2] = wrap_angle(x_new[2])
     up = _joseph(model, Pe, HP, He, Kt, Re, a)
@@ -163,7 +189,7 @@ def fused_update(model, aux, x, P, z, R, mask, thr, nan_count, want_factors: boo
     """
     finite = ~torch.isnan(z)
     present = finite if mask is None else finite & mask
-    n_nan = (~finite if mask is None else ~finite & mask).sum(-1)
+    n_nan = _count((~finite if mask is None else ~finite & mask).unbind(-1))
     x_new, P_new, y, nis, ok, accepted, S, L = update(model, aux, x, P, z, R, present, False, thr, True,
                                                       want_factors)
     if not want_factors:  # without diagnostics only the state leaves the kernel (less memory traffic)
@@ -178,5 +204,9 @@ def predict_fused_update(motion, u, Q_add, model, aux, x, P, z, R, mask, thr, na
     Returns:
         What :func:`fused_update` returns.
     """
-    x, P = predict(motion, x, P, u, Q_add, None)
-    return fused_update(model, aux, x, P, z, R, mask, thr, nan_count, want_factors)
+    pose, up = _predict_grids(motion, x, P, u, Q_add, None)
+    # P's entries go to the update as they are: stacking them into a tensor first would make
+    # inductor write the predicted covariance out and read it back (a concatenation of 9 inputs)
+    Pe = [[up[min(i, j)][max(i, j)] for j in range(POSE_DIM)] for i in range(POSE_DIM)]
+    return fused_update(model, aux, torch.stack(pose), Pe, z, R, mask, thr, nan_count,
+                        want_factors)
