@@ -4,8 +4,8 @@
 
 - GEMM: ``torch.mm`` of two n x n matrices (n = 2048 on CPU, 8192 on CUDA), 2 n^3 FLOP, float32
   and float64; best of ``--reps``.
-- Bandwidth: ``copy_`` between two 256 MB buffers (read + write: 2 x 256 MB per copy) and
-  ``torch.add(a, b, out=c)`` (3 x 256 MB); best of ``--reps``. Both far exceed the caches.
+- Bandwidth: ``copy_`` between two 256 MB buffers (``--mb``; read + write: 2 x 256 MB per copy)
+  and ``torch.add(a, b, out=c)`` (3 x 256 MB); best of ``--reps``. Both far exceed the caches.
 
 Best-of figures: the attainable peaks that :mod:`eval.profile_sweep` divides by. On a shared
 machine they are lower than the hardware's (the same load slows the stages measured against them).
@@ -68,11 +68,12 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--mb", type=int, default=256, help="size of each bandwidth buffer, MB")
     ap.add_argument("--json")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    p = measure_peaks(args.device, args.reps)
+    p = measure_peaks(args.device, args.reps, args.mb)
     print(f"{p['device']}, {p['threads']} torch threads, load average {p['load_avg_1min']:.1f}:")
     print(f"  GEMM float32 {p['gemm_flops_float32'] / 1e9:8.1f} GFLOP/s   float64 "
           f"{p['gemm_flops_float64'] / 1e9:8.1f} GFLOP/s   (n = {p['gemm_n']})")

@@ -77,7 +77,7 @@ if [ "$DEVICE" = cuda ]; then
   step bench_codebook 60 "$PY" -m eval.bench_codebook --device cuda --sizes 100000 1000000 --ks 64 256
 else  # dry mode: every command, tiny sizes
   step tests 240 "$PY" -m pytest -q -m on_device --device cpu -p no:cacheprovider tests
-  step roofline 60 "$PY" -m eval.bench_roofline --device cpu --reps 1
+  step roofline 120 "$PY" -m eval.bench_roofline --device cpu --reps 1 --mb 32
   step bench_encode 120 "$PY" -m eval.bench_encode --device cpu --ks 16 --n 100 --batch 8 --reps 1
   step bench_ekf 120 "$PY" -m eval.bench_ekf --device cpu --batch-sizes 1000 --modes eager \
     --dtypes float64,float32 --max-steps 20 --traj-steps 1e4 --filterpy-steps 200 \
