@@ -199,7 +199,7 @@ def fused_update(model, aux, x, P, z, R, mask, thr, nan_count, want_factors: boo
 
 def predict_fused_update(motion, u, Q_add, model, aux, x, P, z, R, mask, thr, nan_count, want_factors: bool):
     """:func:`predict` (no trajectory mask) then :func:`fused_update`, as one function: compiled,
-    both fuse into one loop over the batch, so the predicted state never goes through memory.
+    one kernel for both (inductor may still store the predicted entries it reads many times).
 
     Returns:
         What :func:`fused_update` returns.

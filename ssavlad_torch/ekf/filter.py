@@ -294,8 +294,8 @@ class BatchedEKF(StateStorage):
                        ) -> UpdateDiagnostics | None:
         """:meth:`predict` (every trajectory) then :meth:`update`, with the same arguments and
         results. With ``compile=True`` on batch-last storage and a model that is not a landmark
-        model, both run as one compiled kernel (:func:`.batch_last.predict_fused_update`): the
-        predicted state is not written out and read back (cost: ``eval/bench_ekf.py``)."""
+        model, both run as one compiled kernel (:func:`.batch_last.predict_fused_update`) instead
+        of two (speed: ``eval/bench_ekf.py``, docs/benchmarks.md)."""
         if not self._fuses(model):
             self.predict(motion, u)
             return self.update(z, model, R, mask, gate=gate, event=event, diagnostics=diagnostics)
