@@ -38,6 +38,7 @@ __all__ = [
     "CentroidConfig",
     "ReacquireConfig",
     "VARIANTS",
+    "SLAM_VARIANTS",
     "MrclamSetup",
     "prepare_mrclam",
     "run_variant",
@@ -205,6 +206,11 @@ def prepare_mrclam(dataset: Dataset, cfg: MrclamConfig) -> MrclamSetup:
     )
 
 
+# EKF-SLAM variants (landmarks unknown, initialised on first sighting): evaluation/mrclam_slam.py.
+SLAM_VARIANTS = ("ekf_slam", "ekf_slam_fused", "ekf_slam_shared")
+VARIANTS = VARIANTS + SLAM_VARIANTS
+
+
 def _range_bearing_stream(setup: MrclamSetup) -> Stream:
     c = setup.cfg.range_bearing
     valid = setup.s_valid.clone()
@@ -263,6 +269,9 @@ def run_variant(
     """
     if variant not in VARIANTS:
         raise ValueError(f"variant: expected one of {list(VARIANTS)}, got {variant!r}")
+    if variant in SLAM_VARIANTS:
+        from .mrclam_slam import run_slam_variant
+        return run_slam_variant(setup, variant, progress=progress)
     gated = setup.cfg.centroid.gated_max_range if variant.endswith("_range_gated") else None
     base = variant.removesuffix("_range_gated")
     truth = setup.truth[..., :2]
@@ -340,6 +349,9 @@ def evaluate_mrclam(
                 s: {k: [int(c) for c in val] for k, val in cnt.items()} for s, cnt in res.counts.items()
             }
             entry["filter"]["reacquisitions"] = [int(c) for c in res.reacquisitions]
+        if v in SLAM_VARIANTS:
+            from .mrclam_slam import slam_landmarks_entry
+            entry["landmarks"] = slam_landmarks_entry(setup, res, names)
         out["variants"][v] = entry
         logger.info("%s: %s RMSE %.3f m", dataset.name, v, entry["overall"]["rmse"])
     return out
