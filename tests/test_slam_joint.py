@@ -10,10 +10,10 @@ import pytest
 import torch
 from torch.autograd.functional import jacobian
 
+from ssavlad_torch.datasets.types import Odometry
 from ssavlad_torch.ekf.slam_joint import JointSLAM
 from ssavlad_torch.fusion import Reacquire, Stream, make_grid, run_filter
 from ssavlad_torch.fusion.joint_slam import run_joint_slam
-from ssavlad_torch.datasets.types import Odometry
 from ssavlad_torch.motion import DiffDrive
 from ssavlad_torch.observation import RangeBearing
 
@@ -63,7 +63,7 @@ def test_initialisation_is_the_inverse_observation_with_its_jacobians_from_autog
         c = 3 * R + 2 * int(lm[g])
         r3 = slice(3 * int(robot[g]), 3 * int(robot[g]) + 3)
 
-        def augmented(x: torch.Tensor, zz: torch.Tensor, g: int = g, c: int = c, r3: slice = r3) -> torch.Tensor:
+        def augmented(x: torch.Tensor, zz: torch.Tensor, c: int = c, r3: slice = r3) -> torch.Tensor:
             out = x.clone()
             out[c:c + 2] = model.inverse(x[None, r3], zz[None])[0]
             return out
@@ -101,8 +101,8 @@ def test_update_equals_a_dense_ekf_update_with_autograd_h() -> None:
         S = H @ P0[g] @ H.T + Rz[g]
         K = P0[g] @ H.T @ torch.linalg.inv(S)
         x = x0[g] + K @ y
-        I = torch.eye(s.n, dtype=f64)
-        P = (I - K @ H) @ P0[g] @ (I - K @ H).T + K @ Rz[g] @ K.T
+        IKH = torch.eye(s.n, dtype=f64) - K @ H
+        P = IKH @ P0[g] @ IKH.T + K @ Rz[g] @ K.T
         torch.testing.assert_close(d["nis"][g], y @ torch.linalg.inv(S) @ y)
         torch.testing.assert_close(s.x[g, :3 * R:3], x[:3 * R:3])
         torch.testing.assert_close(s.x[g, 3 * R:], x[3 * R:])

@@ -139,7 +139,7 @@ class JointSLAM:
             ``initialized`` (G,) (first sightings), ``active`` (G,) (updates tried), ``accepted``
             (G,), ``nis`` (G,) (NaN where no update was tried).
         """
-        G, n, dev = self.G, self.n, self.device
+        dev = self.device
         robot, landmark = robot.to(dev).long(), landmark.to(dev).long()
         present = present.to(dev).bool()
         z = torch.where(present[:, None], z.to(self.P), torch.zeros((), dtype=self.dtype, device=dev))

@@ -68,8 +68,8 @@ def fuse_maps(xy: torch.Tensor, cov: torch.Tensor,
     info = torch.linalg.inv(torch.where(initialized[..., None, None], cov, eye)) * w  # (B, L, 2, 2)
     vec = info @ torch.nan_to_num(xy)[..., None]
     ok = initialized.any(0)
-    I = info.sum(0) + torch.where(ok, 0.0, 1.0).to(xy.dtype)[:, None, None] * eye
-    P = torch.linalg.inv(I)
+    total = info.sum(0) + torch.where(ok, 0.0, 1.0).to(xy.dtype)[:, None, None] * eye
+    P = torch.linalg.inv(total)
     m = (P @ vec.sum(0))[..., 0]
     nan = torch.full((), float("nan"), dtype=xy.dtype, device=xy.device)
     return torch.where(ok[:, None], m, nan), torch.where(ok[:, None, None], P, nan), ok
@@ -89,7 +89,7 @@ def rigid_align_2d(est: torch.Tensor, true: torch.Tensor) -> tuple[torch.Tensor,
 
 def _stats(err: np.ndarray) -> dict[str, float | int]:
     if err.size == 0:
-        return {"mean": float("nan"), "rmse": float("nan"), "median": float("nan"), "max": float("nan"), "n": 0}
+        return {**dict.fromkeys(("mean", "rmse", "median", "max"), float("nan")), "n": 0}
     return {"mean": float(err.mean()), "rmse": float(np.sqrt((err ** 2).mean())),
             "median": float(np.median(err)), "max": float(err.max()), "n": int(err.size)}
 
@@ -101,7 +101,8 @@ def landmark_report(xy: torch.Tensor, initialized: torch.Tensor, true: np.ndarra
     Returns:
         ``mean, rmse, median, max, n`` (unaligned), ``initialized`` / ``landmarks`` (counts),
         ``per_landmark`` (subject id -> error, the mean over maps where M > 1), ``aligned_se2``
-        (the same stats after each map's rigid SE(2) alignment), and ``per_map`` where M > 1.
+        (the same stats after each map's rigid SE(2) alignment), ``mean_offset`` (the mean error
+        vector (dx, dy), m: a common shift of the map), and ``per_map`` where M > 1.
     """
     truth = torch.as_tensor(true, dtype=xy.dtype)
     err = (xy - truth).norm(dim=-1)  # (M, L), NaN where not initialised
@@ -115,14 +116,17 @@ def landmark_report(xy: torch.Tensor, initialized: torch.Tensor, true: np.ndarra
     per_lm = np.where(ini.any(0), np.nanmean(np.where(ini, e, np.nan), 0) if ini.any() else np.nan, np.nan)
     out: dict[str, Any] = {**_stats(e[ini]), "initialized": int(ini.sum()), "landmarks": int(ini.size),
                            "per_landmark": {str(int(i)): float(v) for i, v in zip(ids, per_lm)},
-                           "aligned_se2": _stats(a[ini & np.isfinite(a)])}
+                           "aligned_se2": _stats(a[ini & np.isfinite(a)]),
+                           "mean_offset": [float(v) for v in np.nanmean(
+                               np.where(ini[..., None], (xy - truth).numpy(), np.nan), (0, 1))]}
     if map_names is not None and len(map_names) > 1:
         out["per_map"] = {n: _stats(e[m][ini[m]]) for m, n in enumerate(map_names)}
     return out
 
 
-def run_slam_variant(setup: MrclamSetup, variant: str, *, progress: bool = False
-                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, FilterResult | JointSLAMResult, None]:
+def run_slam_variant(
+    setup: MrclamSetup, variant: str, *, progress: bool = False
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, FilterResult | JointSLAMResult, None]:
     """Run one SLAM variant for all robots; the same return as :func:`.mrclam.run_variant`, whose
     result carries the map(s): ``landmarks`` (M, L, 2), ``landmark_cov``, ``landmark_initialized``
     with M = B (``ekf_slam``) or 1 (fused, shared)."""

@@ -1,4 +1,5 @@
-"""The shared-map EKF-SLAM run: every robot of a group in ONE state (:class:`~ssavlad_torch.ekf.slam_joint.JointSLAM`).
+"""The shared-map EKF-SLAM run: every robot of a group in ONE state
+(:class:`~ssavlad_torch.ekf.slam_joint.JointSLAM`).
 
 :func:`run_joint_slam` is :func:`~ssavlad_torch.fusion.run_filter` for a range-bearing SLAM stream
 whose trajectories are grouped: trajectory ``b = g R + r`` is robot ``r`` of group ``g``, and the
