@@ -116,3 +116,17 @@ def test_slam_variants_json_keys_and_landmark_errors_on_dataset6(slice6) -> None
     assert set(out["variants"]["ekf_slam"]["landmarks"]["per_map"]) == set(out["robots"])
     assert out["variants"]["ekf_slam_fused"]["overall"] == out["variants"]["ekf_slam"]["overall"]
     assert out["variants"]["ekf_slam_shared"]["landmarks"]["landmarks"] == len(true)
+
+
+@pytest.mark.slow
+def test_real_data_dataset6_slam_maps(mrclam_dir) -> None:
+    """The full Dataset6 run (minutes; docs/results.md, "EKF-SLAM on MRCLAM"): the shared map and
+    the fused per-robot maps reach the issue's goal (mean landmark error <= 0.30 m, unaligned), the
+    per-robot maps are far worse, and the shared map helps the robots too."""
+    out = evaluate_mrclam(mrclam_dir, MrclamConfig(), variants=SLAM_VARIANTS)
+    v = out["variants"]
+    lm = {name: v[name]["landmarks"] for name in SLAM_VARIANTS}
+    assert lm["ekf_slam_shared"]["n"] == 15 and lm["ekf_slam_fused"]["n"] == 15
+    assert lm["ekf_slam_shared"]["mean"] <= 0.30 and lm["ekf_slam_fused"]["mean"] <= 0.30, lm
+    assert lm["ekf_slam"]["mean"] > lm["ekf_slam_fused"]["mean"]
+    assert v["ekf_slam_shared"]["overall"]["rmse"] < v["ekf_slam"]["overall"]["rmse"]
