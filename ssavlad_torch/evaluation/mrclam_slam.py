@@ -113,12 +113,13 @@ def landmark_report(xy: torch.Tensor, initialized: torch.Tensor, true: np.ndarra
             Rot, t = rigid_align_2d(xy[m, ok], truth[ok])
             aligned[m, ok] = (xy[m, ok] @ Rot.T + t - truth[ok]).norm(dim=-1)
     e, a, ini = err.numpy(), aligned.numpy(), initialized.numpy()
-    per_lm = np.where(ini.any(0), np.nanmean(np.where(ini, e, np.nan), 0) if ini.any() else np.nan, np.nan)
+    seen = ini.sum(0)
+    per_lm = np.where(seen > 0, np.where(ini, e, 0.0).sum(0) / np.maximum(seen, 1), np.nan)
+    d = np.where(ini[..., None], (xy - truth).numpy(), 0.0).sum((0, 1)) / max(int(ini.sum()), 1)
     out: dict[str, Any] = {**_stats(e[ini]), "initialized": int(ini.sum()), "landmarks": int(ini.size),
                            "per_landmark": {str(int(i)): float(v) for i, v in zip(ids, per_lm)},
                            "aligned_se2": _stats(a[ini & np.isfinite(a)]),
-                           "mean_offset": [float(v) for v in np.nanmean(
-                               np.where(ini[..., None], (xy - truth).numpy(), np.nan), (0, 1))]}
+                           "mean_offset": [float(v) if ini.any() else float("nan") for v in d]}
     if map_names is not None and len(map_names) > 1:
         out["per_map"] = {n: _stats(e[m][ini[m]]) for m, n in enumerate(map_names)}
     return out
