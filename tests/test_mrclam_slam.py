@@ -87,8 +87,8 @@ def test_landmark_report_by_hand() -> None:
     rep = landmark_report(xy, ini, true, np.array([6, 7, 8]), ["A", "B"])
     e = np.array([0.5, 0.0, 0.0, 1.0, 0.0])
     assert rep["n"] == 5 and rep["initialized"] == 5 and rep["landmarks"] == 6
-    np.testing.assert_allclose([rep["mean"], rep["rmse"], rep["max"]],
-                               [e.mean(), np.sqrt((e ** 2).mean()), 1.0])
+    np.testing.assert_allclose([rep["mean"], rep["rmse"], rep["max"], rep["std"]],
+                               [e.mean(), np.sqrt((e ** 2).mean()), 1.0, e.std(ddof=1)])
     assert rep["per_landmark"] == pytest.approx({"6": 0.25, "7": 0.5, "8": 0.0})
     assert rep["per_map"]["A"]["n"] == 2 and rep["per_map"]["B"]["mean"] == pytest.approx(1 / 3)
     np.testing.assert_allclose(rep["mean_offset"], [(0.3 + 0.0 + 0.0 + 0.0) / 5, (0.4 + 1.0) / 5])
@@ -106,7 +106,7 @@ def test_slam_variants_json_keys_and_landmark_errors_on_dataset6(slice6) -> None
         e = out["variants"][v]
         assert {"rmse", "mean", "median", "std", "max", "n"} <= set(e["overall"])
         lm = e["landmarks"]
-        assert {"mean", "rmse", "max", "median", "n", "per_landmark", "aligned_se2"} <= set(lm)
+        assert {"mean", "rmse", "max", "median", "std", "n", "per_landmark", "aligned_se2"} <= set(lm)
         assert set(lm["per_landmark"]) == {str(i) for i in slice6.landmarks.ids}
         assert lm["n"] > 0 and lm["max"] < 5.0, (v, lm)  # a 25 s slice: some landmarks seen once, far
         _, _, _, res, _ = run_variant(setup, v)
@@ -130,3 +130,33 @@ def test_real_data_dataset6_slam_maps(mrclam_dir) -> None:
     assert lm["ekf_slam_shared"]["mean"] <= 0.30 and lm["ekf_slam_fused"]["mean"] <= 0.30, lm
     assert lm["ekf_slam"]["mean"] > lm["ekf_slam_fused"]["mean"]
     assert v["ekf_slam_shared"]["overall"]["rmse"] < v["ekf_slam"]["overall"]["rmse"]
+
+
+def test_sweep_rows_carry_the_feature_error_of_slam_variants(monkeypatch, mrclam_dir) -> None:
+    """The sweep's MRCLAM unit writes ``feat_*`` rows (Table 1's feature error) for SLAM variants
+    only, from their ``landmarks`` entry."""
+    from ssavlad_torch.evaluation import kind_mrclam
+    from ssavlad_torch.evaluation.sweep_config import DatasetSpec
+
+    lm = {"mean": 0.2, "rmse": 0.25, "median": 0.18, "std": 0.05, "max": 0.4, "n": 15}
+    fake = {"variants": {"ekf_range_bearing": {"overall": {"rmse": 0.2, "n": 10}},
+                         "ekf_slam_shared": {"overall": {"rmse": 0.3, "n": 10}, "landmarks": lm}}}
+    monkeypatch.setattr(kind_mrclam, "evaluate_mrclam", lambda *a, **k: fake)
+
+    class Cfg:
+        seeds = [0]
+
+    class Timer:
+        def add(self, key: str, t0: float) -> None:
+            pass
+
+    spec = DatasetSpec(name="Dataset6", kind="mrclam", path=str(mrclam_dir))
+    runner = kind_mrclam.MrclamRunner.__new__(kind_mrclam.MrclamRunner)
+    runner.spec, runner.cfg, runner.timer, runner.progress = spec, Cfg(), Timer(), False
+    runner.mrclam, runner.unit = MrclamConfig(), "unit"
+    (_, (rows, _)), = list(runner.run(["unit"]))
+    got = {(r.method, r.metric): r.value for r in rows}
+    assert got[("EKF-SLAM, one shared map", "feat_mean")] == 0.2
+    assert got[("EKF-SLAM, one shared map", "feat_std")] == 0.05
+    assert not any(m.startswith("feat") for (meth, m) in got if meth.startswith("EKF range"))
+    assert got[("EKF range-bearing (landmarks)", "pos_rmse")] == 0.2

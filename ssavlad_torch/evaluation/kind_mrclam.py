@@ -26,6 +26,8 @@ VARIANT_LABELS = {
     "centroid": "WSN centroid alone", "ekf_centroid": "WSN-only (EKF + centroid)",
     "ekf_both": "EKF range-bearing + centroid", "centroid_range_gated": "WSN centroid alone, range-gated",
     "ekf_centroid_range_gated": "WSN-only, range-gated", "ekf_both_range_gated": "EKF both, range-gated",
+    "ekf_slam": "EKF-SLAM, a map per robot", "ekf_slam_fused": "EKF-SLAM, per-robot maps fused",
+    "ekf_slam_shared": "EKF-SLAM, one shared map",
 }
 
 
@@ -56,6 +58,10 @@ class MrclamRunner:
                 if k != "n":
                     rows.append(Row(self.spec.name, VARIANT_LABELS.get(v, v), "-", 0, 0, math.nan,
                                     self.cfg.seeds[0], f"pos_{k}", float(val)))
+            for k, val in entry.get("landmarks", {}).items():  # EKF-SLAM: Table 1's feature error
+                if k in ("mean", "rmse", "median", "std", "max"):
+                    rows.append(Row(self.spec.name, VARIANT_LABELS.get(v, v), "-", 0, 0, math.nan,
+                                    self.cfg.seeds[0], f"feat_{k}", float(val)))
         self.timer.add("mrclam", t0)
         yield self.unit, (rows, {})
 

@@ -89,9 +89,10 @@ def rigid_align_2d(est: torch.Tensor, true: torch.Tensor) -> tuple[torch.Tensor,
 
 def _stats(err: np.ndarray) -> dict[str, float | int]:
     if err.size == 0:
-        return {**dict.fromkeys(("mean", "rmse", "median", "max"), float("nan")), "n": 0}
+        return {**dict.fromkeys(("mean", "rmse", "median", "std", "max"), float("nan")), "n": 0}
     return {"mean": float(err.mean()), "rmse": float(np.sqrt((err ** 2).mean())),
-            "median": float(np.median(err)), "max": float(err.max()), "n": int(err.size)}
+            "median": float(np.median(err)), "std": float(err.std(ddof=1)) if err.size > 1 else float("nan"),
+            "max": float(err.max()), "n": int(err.size)}
 
 
 def landmark_report(xy: torch.Tensor, initialized: torch.Tensor, true: np.ndarray, ids: np.ndarray,
@@ -99,7 +100,8 @@ def landmark_report(xy: torch.Tensor, initialized: torch.Tensor, true: np.ndarra
     """Final landmark errors (m) of M maps (M, L, 2) against the truth (L, 2), pooled over the maps.
 
     Returns:
-        ``mean, rmse, median, max, n`` (unaligned), ``initialized`` / ``landmarks`` (counts),
+        ``mean, rmse, median, std (ddof = 1, Table 1's), max, n`` (unaligned), ``initialized`` /
+        ``landmarks`` (counts),
         ``per_landmark`` (subject id -> error, the mean over maps where M > 1), ``aligned_se2``
         (the same stats after each map's rigid SE(2) alignment), ``mean_offset`` (the mean error
         vector (dx, dy), m: a common shift of the map), and ``per_map`` where M > 1.
