@@ -201,6 +201,11 @@ def test_one_robot_per_group_equals_batched_ekf_slam() -> None:
     torch.testing.assert_close(a.landmark_cov, b.landmark_cov)
     torch.testing.assert_close(a.filter.P, b.filter.P)
     assert a.counts["landmarks"]["accepted"].tolist() == b.counts["landmarks"]["accepted"].tolist()
+    for i in range(3):  # batched equals robot by robot
+        one = run_filter(grid.take([i]), MOTION, x0[i:i + 1], P0, [stream.take([i])], num_landmarks=len(lm),
+                         reacquire=re, record_cov=False)
+        torch.testing.assert_close(one.x[0], a.x[i])
+        torch.testing.assert_close(one.landmarks[0], a.landmarks[i])
 
 
 def test_bad_groups_and_shapes_are_named() -> None:
