@@ -60,7 +60,8 @@ def _step_events(has: torch.Tensor, G: int, R: int) -> tuple[torch.Tensor, torch
 
 def run_joint_slam(grid: TimeGrid, motion: DiffDrive, x0: torch.Tensor, P0: torch.Tensor, stream: Stream, *,
                    num_landmarks: int, groups: int = 1, reacquire: Reacquire | None = None,
-                   dtype: torch.dtype = torch.float64, progress: bool = False) -> JointSLAMResult:
+                   dtype: torch.dtype = torch.float64, device: torch.device | str | None = None,
+                   progress: bool = False) -> JointSLAMResult:
     """Shared-map EKF-SLAM over ``grid``'s B trajectories, in ``groups`` groups of B / groups robots.
 
     Args:
@@ -72,6 +73,7 @@ def run_joint_slam(grid: TimeGrid, motion: DiffDrive, x0: torch.Tensor, P0: torc
         num_landmarks: L, landmarks per group.
         groups: G; B must be a multiple.
         reacquire: heading-loss handling per robot (None: off).
+        dtype, device: of the filter (device: the grid's by default).
 
     Returns:
         :class:`JointSLAMResult`.
@@ -82,18 +84,20 @@ def run_joint_slam(grid: TimeGrid, motion: DiffDrive, x0: torch.Tensor, P0: torc
     if stream.landmark is None:
         raise ValueError(f"stream {stream.name!r}: a SLAM stream needs landmark indices")
     G, R = groups, B // groups
-    b = _bin(grid, stream, None, torch.Generator().manual_seed(0))
-    P0 = torch.as_tensor(P0, dtype=dtype).expand(B, POSE_DIM, POSE_DIM).reshape(G, R, POSE_DIM, POSE_DIM)
-    slam = JointSLAM(torch.as_tensor(x0, dtype=dtype).reshape(G, R, POSE_DIM), P0, num_landmarks, dtype=dtype)
-    u, valid = grid.u.to(dtype).reshape(G, R, T, 2), grid.valid.reshape(G, R, T)
-    Rb = b.R.to(dtype) if b.stream.per_event_R else b.R.to(dtype).expand(B, T, max(b.z.shape[2], 1), 2, 2)
-    z = b.z.to(dtype)
+    dev = torch.device(device) if device is not None else grid.t.device
+    b = _bin(grid, stream, None, torch.Generator().manual_seed(0)).to(dev, dtype)
+    P0 = torch.as_tensor(P0, dtype=dtype, device=dev).expand(B, POSE_DIM, POSE_DIM)
+    x0 = torch.as_tensor(x0, dtype=dtype, device=dev).reshape(G, R, POSE_DIM)
+    slam = JointSLAM(x0, P0.reshape(G, R, POSE_DIM, POSE_DIM), num_landmarks, dtype=dtype, device=dev)
+    u, valid = grid.u.to(dev, dtype).reshape(G, R, T, 2), grid.valid.to(dev).reshape(G, R, T)
+    Rb = b.R if b.stream.per_event_R else b.R.expand(B, T, max(b.z.shape[2], 1), 2, 2)
     Qre = None if reacquire is None else torch.diag(
-        torch.tensor([reacquire.var_xy, reacquire.var_xy, reacquire.var_theta], dtype=dtype))
-    run = torch.zeros(G, R, dtype=torch.long)
-    cnt = {k: torch.zeros(G, R, dtype=torch.long) for k in ("initialized", "accepted", "rejected", "reacq")}
+        torch.tensor([reacquire.var_xy, reacquire.var_xy, reacquire.var_theta], dtype=dtype, device=dev))
+    run = torch.zeros(G, R, dtype=torch.long, device=dev)
+    cnt = {k: torch.zeros(G, R, dtype=torch.long, device=dev)
+           for k in ("initialized", "accepted", "rejected", "reacq")}
     xs: list[torch.Tensor] = []
-    gi = torch.arange(G)
+    gi = torch.arange(G, device=dev)
     bar = tqdm(total=T, disable=not progress, desc="joint slam", unit="step")
     for step in _schedule([b.n_slots], B, T, False):
         k = step.k
@@ -111,7 +115,7 @@ def run_joint_slam(grid: TimeGrid, motion: DiffDrive, x0: torch.Tensor, P0: torc
             for j in range(int(count.max())):
                 r, s = order[:, j] % R, order[:, j] // R
                 bb = gi * R + r
-                d = slam.sight(r, b.landmark[bb, k, s], z[bb, k, s], Rb[bb, k, s], j < count,
+                d = slam.sight(r, b.landmark[bb, k, s], b.z[bb, k, s], Rb[bb, k, s], j < count,
                                gate=stream.gate)
                 one = torch.nn.functional.one_hot(r, R).bool()
                 rej = d["active"] & ~d["accepted"]
