@@ -317,7 +317,8 @@ def evaluate_mrclam(
     Returns:
         A JSON-serialisable dict: ``dataset``, ``robots``, ``config``, ``loader_stats``,
         ``variants[name] = {"overall": stats, "per_robot": {robot: stats}, ...}`` where stats are
-        ``rmse, mean, median, std, max, n`` (m), plus filter counts and timings.
+        ``rmse, mean, median, std, max, n`` (m), plus filter counts and timings; the SLAM variants
+        add ``landmarks`` (:func:`.mrclam_slam.landmark_report`).
     """
     cfg = cfg or MrclamConfig()
     if not isinstance(dataset, Dataset):
