@@ -1,5 +1,10 @@
 """CLI subcommand ``ssavlad mrclam DATASET_DIR --out OUT.json``: the five localization variants (plus
-range-gated connectivity) on one MRCLAM dataset folder, all robots batched; per-robot and overall errors."""
+range-gated connectivity) on one MRCLAM dataset folder, all robots batched; per-robot and overall errors.
+
+``ssavlad mrclam tune DATASET_DIR --out tuned.yaml`` fits the motion and range-bearing noise on the
+dataset (:mod:`ssavlad_torch.evaluation.mrclam_tune`) and writes the config with the fitted values,
+loadable with ``--config tuned.yaml``. ``--robots`` and ``--time-fraction`` restrict either mode to
+part of the dataset (tune on one part, evaluate on another)."""
 
 from __future__ import annotations
 
@@ -12,17 +17,35 @@ from pathlib import Path
 import yaml
 
 from .. import __version__
-from .._io import atomic_write_json
+from .._io import atomic_write_json, atomic_write_text
 from ..config import ConfigError, load_config, to_plain
+from ..datasets.mrclam import load_mrclam
 from ..evaluation.mrclam import VARIANTS, MrclamConfig, evaluate_mrclam
+from ..evaluation.mrclam_tune import PARAMETERS, subset_dataset, tune_mrclam
 from . import add_config_arguments, show_progress
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dataset_dir", nargs="?",
                    help="an MRCLAM dataset folder (Barcodes.dat, RobotN_*.dat, ...; "
-                        "required unless --print-config)")
-    p.add_argument("--out", help="output JSON file (default: print only)")
+                        "required unless --print-config); or 'tune' followed by the folder")
+    p.add_argument("tune_dir", nargs="?", help=argparse.SUPPRESS)
+    p.add_argument("--out", help="output JSON file (tune: the YAML config to write; required)")
+    p.add_argument("--robots", default=None,
+                   help="comma-separated robot names to use, e.g. Robot1,Robot2 (default: all)")
+    p.add_argument("--time-fraction", default="0,1", metavar="A,B",
+                   help="use only the fraction A..B of each robot's run in time, e.g. 0,0.5 "
+                        "(default: 0,1, all)")
+    t = p.add_argument_group("tune (ssavlad mrclam tune DATASET_DIR --out tuned.yaml)")
+    t.add_argument("--params", default=",".join(PARAMETERS),
+                   help=f"parameters to fit, comma-separated from {','.join(PARAMETERS)} (default: all)")
+    t.add_argument("--objective", choices=("nll", "rmse"), default="nll",
+                   help="innovation negative log-likelihood (no ground truth used) or position RMSE "
+                        "against ground truth (default: nll)")
+    t.add_argument("--rounds", type=int, default=4, help="search rounds, one batched filter run each (default: 4)")
+    t.add_argument("--candidates", type=int, default=64, help="settings scored per round (default: 64)")
+    t.add_argument("--factor", type=float, default=3.0,
+                   help="first round's search box half-width as a factor (default: 3)")
     add_config_arguments(p, what="MRCLAM experiment (sections as --print-config writes; every key optional)")
     p.add_argument("--print-config", action="store_true",
                    help="print the config in effect (the Dataset6-tuned defaults with --config/--set "
@@ -54,6 +77,10 @@ def run(args: argparse.Namespace) -> int:
     if args.print_config:
         yaml.safe_dump(to_plain(cfg), sys.stdout, sort_keys=False)
         return 0
+    if args.dataset_dir == "tune" and args.tune_dir:
+        return _run_tune(args, cfg)
+    if args.tune_dir:
+        raise ConfigError(f"unexpected argument {args.tune_dir!r} (tuning is 'ssavlad mrclam tune DATASET_DIR')")
     if not args.dataset_dir or not args.out:
         raise ConfigError("give DATASET_DIR and --out (or --print-config)")
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
@@ -61,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
     if bad:
         raise ConfigError(f"--variants: unknown {bad}; choose from {list(VARIANTS)}")
     t0 = time.perf_counter()
-    result = evaluate_mrclam(args.dataset_dir, cfg, variants=variants, compile=args.compile,
+    result = evaluate_mrclam(_dataset(args, args.dataset_dir), cfg, variants=variants, compile=args.compile,
                              progress=show_progress(args))
     result["manifest"] = {"version": __version__, "git_revision": _git_revision(),
                           "seconds": round(time.perf_counter() - t0, 2), "config_file": args.config,
@@ -74,5 +101,50 @@ def run(args: argparse.Namespace) -> int:
         o = result["variants"][v]["overall"]
         print(f"{v:<{width}}  {o['rmse']:7.3f} {o['mean']:7.3f} {o['median']:7.3f} {o['std']:7.3f} "
               f"{o['max']:7.3f} {o['n']:7d}")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _dataset(args: argparse.Namespace, folder: str):
+    """The dataset folder, restricted to ``--robots`` and ``--time-fraction``."""
+    try:
+        a, b = (float(v) for v in args.time_fraction.split(","))
+    except ValueError:
+        raise ConfigError(f"--time-fraction: expected A,B (two numbers), got {args.time_fraction!r}") from None
+    robots = [r.strip() for r in args.robots.split(",") if r.strip()] if args.robots else None
+    ds = load_mrclam(folder)
+    try:
+        return subset_dataset(ds, robots, (a, b))
+    except (KeyError, ValueError) as e:
+        raise ConfigError(f"--robots / --time-fraction: {e.args[0]}") from None
+
+
+def _run_tune(args: argparse.Namespace, cfg: MrclamConfig) -> int:
+    """``ssavlad mrclam tune DATASET_DIR --out tuned.yaml``: fit, then write the config as YAML."""
+    if not args.out:
+        raise ConfigError("tune: give --out tuned.yaml")
+    params = [p.strip() for p in args.params.split(",") if p.strip()]
+    bad = sorted(set(params) - set(PARAMETERS))
+    if bad or not params:
+        raise ConfigError(f"--params: unknown {bad}; choose from {list(PARAMETERS)}")
+    ds = _dataset(args, args.tune_dir)
+    try:
+        res = tune_mrclam(ds, cfg, params=params, objective=args.objective, rounds=args.rounds,
+                          factor=args.factor, candidates=args.candidates)
+    except ValueError as e:
+        raise ConfigError(f"tune: {e}") from None
+    head = [f"MRCLAM filter config fitted by: ssavlad mrclam tune {args.tune_dir}"
+            + (f" --robots {args.robots}" if args.robots else "")
+            + (f" --time-fraction {args.time_fraction}" if args.time_fraction != "0,1" else "")
+            + f" --objective {args.objective} --rounds {args.rounds} --candidates {args.candidates}",
+            f"ssavlad_torch {__version__}, git {_git_revision()}; dataset {ds.name}, robots "
+            + ", ".join(r.name for r in ds.robots),
+            f"fitted: {', '.join(f'{k}={v:.4g}' for k, v in res.values.items())}",
+            f"{args.objective}: {res.start_score:.5f} at the start -> {res.score:.5f} "
+            f"({res.evaluations} settings in {res.seconds:.0f} s)",
+            "Load with: ssavlad mrclam DATASET_DIR --config THIS_FILE --out OUT.json"]
+    text = "".join(f"# {h}\n" for h in head) + yaml.safe_dump(to_plain(res.config), sort_keys=False)
+    atomic_write_text(args.out, text)
+    print("\n".join(head[2:4]))
     print(f"wrote {args.out}")
     return 0

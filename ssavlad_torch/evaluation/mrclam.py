@@ -23,6 +23,7 @@ import torch
 
 from ..datasets.mrclam import load_mrclam
 from ..datasets.types import Dataset
+from ..ekf.smoother import smooth_poses
 from ..fusion import FilterResult, Reacquire, Stream, TimeGrid, dead_reckoning, make_grid, run_filter
 from ..motion import DiffDrive
 from ..observation import PositionFix, RangeBearing
@@ -55,6 +56,7 @@ VARIANTS = (
     "centroid_range_gated",
     "ekf_centroid_range_gated",
     "ekf_both_range_gated",
+    "ekf_range_bearing_smoothed",
 )
 
 
@@ -264,7 +266,8 @@ def run_variant(
     if variant not in VARIANTS:
         raise ValueError(f"variant: expected one of {list(VARIANTS)}, got {variant!r}")
     gated = setup.cfg.centroid.gated_max_range if variant.endswith("_range_gated") else None
-    base = variant.removesuffix("_range_gated")
+    smoothed = variant.endswith("_smoothed")  # the RTS smoother over the filter's run (ekf.smoother)
+    base = variant.removesuffix("_range_gated").removesuffix("_smoothed")
     truth = setup.truth[..., :2]
     if base == "dead_reckoning":
         x = dead_reckoning(setup.grid, setup.motion, setup.x0)
@@ -282,8 +285,12 @@ def run_variant(
         streams.append(_centroid_stream(setup, gated))
     rc = setup.cfg.reacquire
     reacq = Reacquire(after=rc.after, var_xy=rc.var_xy, var_theta=rc.var_theta) if rc.enabled else None
-    res = run_filter(setup.grid, setup.motion, setup.x0, setup.P0, streams, reacquire=reacq, record_cov=False,
-                     layout="batch_last" if compile else "auto", compile=compile, progress=progress)
+    res = run_filter(setup.grid, setup.motion, setup.x0, setup.P0, streams, reacquire=reacq,
+                     record_cov=smoothed, layout="batch_last" if compile else "auto", compile=compile,
+                     progress=progress)
+    if smoothed:
+        xs, _ = smooth_poses(setup.motion, res.x, res.P, setup.grid.u, setup.grid.valid)
+        return xs[..., :2], truth, setup.truth_valid, res, None
     return res.x[..., :2], truth, setup.truth_valid, res, None
 
 

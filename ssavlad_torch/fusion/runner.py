@@ -44,6 +44,8 @@ class FilterResult:
         x: (B, T, 3) pose estimates after the updates of each step.
         P: (B, T, 3, 3) pose covariances (None unless ``record_cov``).
         nis: per stream, (B, T, S) NIS of each slot (NaN where none).
+        log_likelihood: per stream, (B, T, S) the innovation log-likelihood of each slot
+            (:class:`~ssavlad_torch.ekf.UpdateDiagnostics`; NaN where none), gated or not.
         accepted: per stream, (B, T, S) bool.
         counts: per stream, a dict of (B,) long tensors: ``events`` (given), ``off`` (source
             switched off), ``silenced`` (after ``silent_after``), ``dropped`` (perturbation),
@@ -62,6 +64,7 @@ class FilterResult:
     x: torch.Tensor
     P: torch.Tensor | None
     nis: dict[str, torch.Tensor]
+    log_likelihood: dict[str, torch.Tensor]
     accepted: dict[str, torch.Tensor]
     counts: dict[str, dict[str, torch.Tensor]]
     reacquisitions: torch.Tensor
@@ -129,6 +132,7 @@ class _StreamRun:
         self.model = model if bias_column is None else Biased(model, bias_column)
         dev = binned.z.device
         self.nis = torch.full(binned.has.shape, float("nan"), dtype=binned.z.dtype, device=dev)
+        self.log_likelihood = torch.full_like(self.nis, float("nan"))
         self.accepted = torch.zeros(binned.has.shape, dtype=torch.bool, device=dev)
 
     @property
@@ -151,6 +155,7 @@ class _StreamRun:
             apply = functools.partial(h.update, ekf, apply=apply)
         d = apply(R)
         self.nis[:, k, s] = d.nis
+        self.log_likelihood[:, k, s] = d.log_likelihood
         self.accepted[:, k, s] = d.accepted
 
     def counts(self) -> dict[str, torch.Tensor]:
@@ -313,7 +318,8 @@ def run_filter(
         linit = ekf.initialized.clone()
     return FilterResult(
         t=grid.t.to(dev), valid=valid, x=torch.stack(xs, 1), P=torch.stack(Ps, 1) if record_cov else None,
-        nis={r.name: r.nis for r in runs}, accepted={r.name: r.accepted for r in runs},
+        nis={r.name: r.nis for r in runs}, log_likelihood={r.name: r.log_likelihood for r in runs},
+        accepted={r.name: r.accepted for r in runs},
         counts={r.name: r.counts() for r in runs},
         reacquisitions=re_hook.count if re_hook is not None else torch.zeros(B, dtype=torch.long, device=dev),
         landmarks=lms, landmark_cov=lcov, landmark_initialized=linit, filter=ekf,

@@ -1,0 +1,324 @@
+"""Fit the MRCLAM filter's noise on one dataset: motion noise (Eq. 19) and range-bearing noise, by
+the innovation likelihood, many candidate settings in one batched filter call.
+
+The objective (``objective="nll"``, the default) is the negative log-likelihood of the
+measurements under the filter, by the prediction-error decomposition: each sighting's innovation
+``y = z - h(x_k|k-1)`` is Gaussian with covariance ``S = H P H^T + R`` if the model is right, so
+
+    NLL = sum over sightings of 0.5 (min(NIS, g) + log det S + m log 2 pi),    NIS = y^T S^-1 y,
+
+where ``g`` is the chi-square gate (:attr:`~.mrclam.RangeBearingConfig.gate`, a fixed quantile,
+not tuned): a sighting the gate rejects (a misread barcode, a reflection) contributes the
+likelihood at the gate's edge, so one outlier cannot inflate the fitted noise. Both parts of the
+noise enter ``S`` (the motion noise through ``P``), so both are identified; the objective needs no
+ground truth. ``objective="rmse"`` instead minimises the position RMSE against ground truth
+(:func:`~.metrics.error_stats`), for comparison.
+
+The search (:func:`tune_mrclam`) works in log space over a few physically meaningful parameters
+(:data:`PARAMETERS`): a batched response-surface search. Each round scores 64 settings around the
+current centre (the axial points and scrambled Sobol points of a box) times B robots in one
+:func:`~ssavlad_torch.fusion.run_filter` call, fits a full quadratic to the scores, moves to its
+minimum and halves the box in log space. The answer is the best setting scored in any round.
+
+Everything else of the config (grid, gate, initial covariance, re-acquisition) is taken as given.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Literal, Sequence
+
+import numpy as np
+import torch
+
+from ..datasets.types import Dataset, Odometry, PoseTrack, RobotLog, Sightings
+from ..ekf import chi2_quantile
+from ..fusion import Reacquire, run_filter
+from ..motion import DiffDrive
+from .metrics import error_stats, position_errors
+from .mrclam import MrclamConfig, MrclamSetup, _range_bearing_stream, prepare_mrclam
+
+__all__ = ["PARAMETERS", "TuneResult", "RowwiseDiffDrive", "subset_dataset", "evaluate_settings",
+           "tune_mrclam"]
+
+logger = logging.getLogger(__name__)
+
+# name -> (config section, keys set to its value). k_x = k_y: translation noise has no preferred axis.
+PARAMETERS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "k_xy": ("motion", ("k_x", "k_y")),
+    "k_s_theta": ("motion", ("k_s_theta",)),
+    "k_theta_theta": ("motion", ("k_theta_theta",)),
+    "sigma_range": ("range_bearing", ("sigma_range",)),
+    "sigma_range_per_m": ("range_bearing", ("sigma_range_per_m",)),
+    "sigma_bearing": ("range_bearing", ("sigma_bearing",)),
+}
+
+
+class RowwiseDiffDrive(DiffDrive):
+    """:class:`~ssavlad_torch.motion.DiffDrive` with its four Eq. 19 coefficients given per
+    trajectory (each a (N,) tensor): N filter rows with N noise settings in one batched run.
+
+    ``propagate`` evaluates ``step_terms`` on (N W) rows, trajectory-major; the coefficients are
+    repeated to match. Input (wheel-travel) noise is not supported (it stays 0).
+    """
+
+    def __init__(self, wheel_base: float, k_x: torch.Tensor, k_y: torch.Tensor, k_s_theta: torch.Tensor,
+                 k_theta_theta: torch.Tensor) -> None:
+        super().__init__(wheel_base, k_x=1.0, k_y=1.0, k_s_theta=1.0, k_theta_theta=0.0)
+        self.coeffs = torch.stack([torch.as_tensor(k, dtype=torch.float64) for k in
+                                   (k_x, k_y, k_s_theta, k_theta_theta)])  # (4, N)
+        if bool((self.coeffs < 0).any()) or not bool(torch.isfinite(self.coeffs).all()):
+            raise ValueError("RowwiseDiffDrive: coefficients must be finite and >= 0")
+
+    def step_terms(self, x: torch.Tensor, u: torch.Tensor, *, need_G: bool = False):
+        t = super().step_terms(x, u, need_G=need_G)  # unit k_x, k_y, k_s_theta; k_theta_theta 0
+        N = self.coeffs.shape[1]
+        if x.shape[0] % N:
+            raise ValueError(f"RowwiseDiffDrive: {x.shape[0]} rows for {N} coefficient rows")
+        k = self.coeffs.to(device=x.device, dtype=x.dtype).repeat_interleave(x.shape[0] // N, dim=1)
+        dth = ((u[:, 1] - u[:, 0]) * (1.0 / self.wheel_base)).abs()
+        q = (k[0] * t.q[0], k[1] * t.q[1], k[2] * t.q[2] + k[3] * dth)
+        return t._replace(q=q)
+
+
+@dataclass
+class TuneResult:
+    """What :func:`tune_mrclam` chose and how.
+
+    Attributes:
+        config: the input config with the fitted values set.
+        values: the fitted parameters, by :data:`PARAMETERS` name.
+        objective: ``"nll"`` or ``"rmse"``; score: its value at ``values`` (NLL per sighting, or m).
+        start_score: its value at the input config.
+        history: per round, the centre, the step factor and the best score so far.
+        evaluations: settings evaluated; seconds: wall time.
+    """
+
+    config: MrclamConfig
+    values: dict[str, float]
+    objective: str
+    score: float
+    start_score: float
+    history: list[dict[str, Any]]
+    evaluations: int
+    seconds: float
+
+
+def _cut(a: np.ndarray, t: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    return a[(t >= lo) & (t <= hi)]
+
+
+def subset_dataset(dataset: Dataset, robots: Sequence[str] | None = None,
+                   time_fraction: tuple[float, float] = (0.0, 1.0)) -> Dataset:
+    """A copy of ``dataset`` with only ``robots`` (names, e.g. ``["Robot1", "Robot2"]``; None: all)
+    and only the fraction ``time_fraction = (a, b)`` of each robot's run in time (its overlap of
+    odometry and ground truth, e.g. ``(0, 0.5)`` the first half): for tuning on one part and
+    evaluating on another.
+
+    Raises:
+        KeyError: an unknown robot name. ValueError: a bad fraction.
+    """
+    a, b = (float(v) for v in time_fraction)
+    if not 0.0 <= a < b <= 1.0:
+        raise ValueError(f"time_fraction: expected 0 <= a < b <= 1, got {time_fraction}")
+    logs = [dataset.robot(n) for n in robots] if robots is not None else list(dataset.robots)
+    out = []
+    for r in logs:
+        if r.odometry is None or r.ground_truth is None or (a, b) == (0.0, 1.0):
+            out.append(r)
+            continue
+        t0 = max(r.odometry.t[0], r.ground_truth.t[0])
+        t1 = min(r.odometry.t[-1], r.ground_truth.t[-1])
+        lo, hi = t0 + a * (t1 - t0), t0 + b * (t1 - t0)
+        od, gt, s = r.odometry, r.ground_truth, r.sightings
+        out.append(dataclasses.replace(
+            r, odometry=Odometry(*(_cut(v, od.t, lo, hi) for v in (od.t, od.v, od.omega))),
+            ground_truth=PoseTrack(*(_cut(v, gt.t, lo, hi) for v in (gt.t, gt.x, gt.y, gt.theta))),
+            sightings=None if s is None else Sightings(
+                *(_cut(v, s.t, lo, hi) for v in (s.t, s.landmark, s.range, s.bearing, s.rel_theta)))))
+    suffix = "" if (a, b) == (0.0, 1.0) else f"[t {a:g}-{b:g}]"
+    names = "" if robots is None else "[" + ",".join(robots) + "]"
+    return dataclasses.replace(dataset, name=dataset.name + names + suffix, robots=out)
+
+
+def _settings_tensor(cfg: MrclamConfig, settings: Sequence[dict[str, float]]) -> dict[str, torch.Tensor]:
+    """(C,) per parameter: each setting's value, the config's where a setting does not name it."""
+    out = {}
+    for name, (section, keys) in PARAMETERS.items():
+        base = float(getattr(getattr(cfg, section), keys[0]))
+        out[name] = torch.tensor([float(s.get(name, base)) for s in settings], dtype=torch.float64)
+    return out
+
+
+def evaluate_settings(setup: MrclamSetup, settings: Sequence[dict[str, float]],
+                      objective: Literal["nll", "rmse"] = "nll") -> torch.Tensor:
+    """Score C noise settings on every robot of ``setup`` in one batched filter run (C B rows).
+
+    Args:
+        setup: :func:`~.mrclam.prepare_mrclam`'s batched inputs (its config supplies everything a
+            setting does not name, and the gate).
+        settings: C dicts of :data:`PARAMETERS` values.
+        objective: ``"nll"``: the gated innovation NLL per sighting (module docstring);
+            ``"rmse"``: the pooled position RMSE over the robots (m).
+
+    Returns:
+        (C,) scores, lower is better.
+    """
+    cfg, B, C = setup.cfg, setup.grid.batch_size, len(settings)
+    v = _settings_tensor(cfg, settings)
+    rows = torch.arange(B).repeat(C)  # setting-major: row c B + b is robot b under setting c
+    per_row = {k: t.repeat_interleave(B) for k, t in v.items()}
+    motion = RowwiseDiffDrive(setup.motion.wheel_base, per_row["k_xy"], per_row["k_xy"],
+                              per_row["k_s_theta"], per_row["k_theta_theta"])
+    stream = _range_bearing_stream(setup).take(rows)
+    sr = per_row["sigma_range"][:, None] + per_row["sigma_range_per_m"][:, None] * torch.nan_to_num(
+        setup.s_range[rows])
+    R = torch.zeros_like(stream.R)
+    R[..., 0, 0] = sr**2
+    R[..., 1, 1] = per_row["sigma_bearing"][:, None] ** 2
+    stream = dataclasses.replace(stream, R=R)
+    rc = cfg.reacquire
+    reacq = Reacquire(after=rc.after, var_xy=rc.var_xy, var_theta=rc.var_theta) if rc.enabled else None
+    res = run_filter(setup.grid.take(rows), motion, setup.x0[rows], setup.P0, [stream], reacquire=reacq,
+                     record_cov=False, layout="batch_last")
+    if objective == "rmse":
+        err, ok = position_errors(res.x[..., :2], setup.truth[rows][..., :2], setup.truth_valid[rows])
+        sq = torch.where(ok, err, torch.zeros_like(err)).pow(2).view(C, -1).sum(1)
+        return torch.sqrt(sq / ok.view(C, -1).sum(1).clamp_min(1))
+    if objective != "nll":
+        raise ValueError(f"objective: expected 'nll' or 'rmse', got {objective!r}")
+    nis, ll = res.nis["landmarks"], res.log_likelihood["landmarks"]
+    seen = ~torch.isnan(ll)
+    if cfg.range_bearing.gate is not None:  # a rejected sighting counts at the gate's edge
+        g = float(chi2_quantile(float(cfg.range_bearing.gate), 2))
+        ll = torch.where(seen & (nis > g), ll + 0.5 * (nis - g), ll)
+    nll = -torch.where(seen, ll, torch.zeros_like(ll)).view(C, -1).sum(1)
+    return nll / seen.view(C, -1).sum(1).clamp_min(1)
+
+
+def _quadratic_terms(d: np.ndarray) -> np.ndarray:
+    """Design matrix of a full quadratic in p variables: 1, d_i, d_i d_j (i <= j); (N, 1 + p + p(p+1)/2)."""
+    iu = np.triu_indices(d.shape[1])
+    return np.concatenate([np.ones((len(d), 1)), d, d[:, iu[0]] * d[:, iu[1]]], 1)
+
+
+def _quadratic_vertex(d: np.ndarray, scores: np.ndarray, radius: float) -> np.ndarray:
+    """The minimiser of the least-squares quadratic through (d, scores), each coordinate clamped to
+    [-radius, radius]. A Hessian that is not positive definite (the box is wider than the bowl) has
+    its eigenvalues floored at 1e-3 of the largest: a damped Newton step, still downhill."""
+    ok = np.isfinite(scores)
+    p = d.shape[1]
+    coef = np.linalg.lstsq(_quadratic_terms(d[ok]), scores[ok], rcond=None)[0]
+    g = coef[1:1 + p]
+    A = np.zeros((p, p))
+    A[np.triu_indices(p)] = coef[1 + p:]
+    A = A + A.T  # the Hessian: diagonal 2 c_ii, off-diagonal c_ij
+    lam, V = np.linalg.eigh(A)
+    lam = np.maximum(lam, 1e-3 * max(float(np.abs(lam).max()), 1e-300))
+    return np.clip(-(V @ ((V.T @ g) / lam)), -radius, radius)
+
+
+def _design(p: int, n: int, seed: int) -> np.ndarray:
+    """(n, p) points in [-1, 1]^p: the centre, the 2 p axial points, then scrambled Sobol points."""
+    axial = np.concatenate([np.eye(p), -np.eye(p)])
+    m = max(n - 1 - 2 * p, 0)
+    sob = torch.quasirandom.SobolEngine(p, scramble=True, seed=seed).draw(m, dtype=torch.float64).numpy()
+    return np.concatenate([np.zeros((1, p)), axial, 2.0 * sob - 1.0])
+
+
+def _check_params(params: Sequence[str]) -> None:
+    bad = [p for p in params if p not in PARAMETERS]
+    if bad or not params:
+        raise ValueError(f"params: unknown {bad}; choose from {list(PARAMETERS)}")
+
+
+def tune_mrclam(
+    dataset: Dataset,
+    cfg: MrclamConfig | None = None,
+    *,
+    params: Sequence[str] = tuple(PARAMETERS),
+    objective: Literal["nll", "rmse"] = "nll",
+    rounds: int = 4,
+    factor: float = 3.0,
+    candidates: int = 64,
+    seed: int = 0,
+) -> TuneResult:
+    """Fit ``params`` on ``dataset`` (module docstring): a batched response-surface search in log space.
+
+    Each round scores ``candidates`` settings in one batched filter run: the centre, each
+    parameter alone times ``factor`` and divided by it, and scrambled Sobol points in the box
+    ``[centre / factor, centre * factor]`` (in log space). A full quadratic is fitted to the
+    scores by least squares; its minimiser (clamped to the box) is the next centre, and the box
+    shrinks (``factor <- sqrt(factor)``). With too few candidates for a quadratic, the best
+    setting so far is the next centre. The answer is the best setting scored in any round.
+
+    Args:
+        dataset: an MRCLAM dataset (or a :func:`subset_dataset` of one).
+        cfg: the starting point and everything not tuned (default: :class:`~.mrclam.MrclamConfig`).
+        params: which :data:`PARAMETERS` to fit (each must start > 0).
+        objective: ``"nll"`` (innovation likelihood, no ground truth used) or ``"rmse"``.
+        rounds: search rounds (one batched filter run each).
+        factor: the first round's box half-width, as a factor (> 1).
+        candidates: settings per round (at least ``1 + 2 p``; a full quadratic needs
+            ``(p + 1)(p + 2) / 2`` of them).
+        seed: of the Sobol points.
+
+    Returns:
+        :class:`TuneResult`.
+    """
+    _check_params(params)
+    p = len(params)
+    if rounds < 1 or not factor > 1.0 or candidates < 1 + 2 * p:
+        raise ValueError(f"expected rounds >= 1, factor > 1, candidates >= {1 + 2 * p}; "
+                         f"got {rounds}, {factor}, {candidates}")
+    cfg = cfg or MrclamConfig()
+    t0 = time.perf_counter()
+    setup = prepare_mrclam(dataset, cfg)
+    start = {k: float(v[0]) for k, v in _settings_tensor(cfg, [{}]).items() if k in params}
+    for k, val in start.items():
+        if not val > 0:
+            raise ValueError(f"{k}: the starting value must be > 0 to search in log space, got {val}")
+    centre = np.log([start[k] for k in params])
+    radius = math.log(factor)
+    fit_ok = (p + 1) * (p + 2) // 2 <= candidates
+    if not fit_ok:
+        logger.warning("tune: %d candidates cannot fit a quadratic in %d parameters; best-point search",
+                       candidates, p)
+    best, best_score, start_score, history, evals = centre, math.inf, math.nan, [], 0
+    for r in range(rounds):
+        d = radius * _design(p, candidates, seed + r)
+        logs = centre + d
+        settings = [dict(zip(params, np.exp(row).tolist())) for row in logs]
+        scores = evaluate_settings(setup, settings, objective).numpy()
+        evals += len(settings)
+        if r == 0:
+            start_score = float(scores[0])
+        i = int(np.argmin(np.where(np.isfinite(scores), scores, np.inf)))
+        if scores[i] < best_score:
+            best, best_score = logs[i], float(scores[i])
+        step = _quadratic_vertex(d, scores, radius) if fit_ok else None
+        history.append({"round": r, "centre": dict(zip(params, np.exp(centre).tolist())),
+                        "factor": math.exp(radius), "centre_score": float(scores[0]),
+                        "best_score": best_score})
+        logger.info("tune round %d: centre %.5f, best %.5f (%s)", r, scores[0], best_score, objective)
+        centre = centre + step if step is not None else best
+        radius *= 0.5
+    values = dict(zip(params, np.exp(best).tolist()))
+    return TuneResult(config=apply_values(cfg, values), values=values, objective=objective, score=best_score,
+                      start_score=start_score, history=history, evaluations=evals,
+                      seconds=time.perf_counter() - t0)
+
+
+def apply_values(cfg: MrclamConfig, values: dict[str, float]) -> MrclamConfig:
+    """``cfg`` with the :data:`PARAMETERS` ``values`` set (k_xy sets both k_x and k_y)."""
+    _check_params(list(values))
+    sections = {}
+    for name, val in values.items():
+        section, keys = PARAMETERS[name]
+        sections.setdefault(section, {}).update({k: float(val) for k in keys})
+    return dataclasses.replace(cfg, **{s: dataclasses.replace(getattr(cfg, s), **kv)
+                                       for s, kv in sections.items()})
