@@ -42,7 +42,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     t.add_argument("--objective", choices=("nll", "rmse"), default="nll",
                    help="innovation negative log-likelihood (no ground truth used) or position RMSE "
                         "against ground truth (default: nll)")
-    t.add_argument("--rounds", type=int, default=4, help="search rounds, one batched filter run each (default: 4)")
+    t.add_argument("--rounds", type=int, default=4,
+                   help="search rounds, one batched filter run each (default: 4)")
     t.add_argument("--candidates", type=int, default=64, help="settings scored per round (default: 64)")
     t.add_argument("--factor", type=float, default=3.0,
                    help="first round's search box half-width as a factor (default: 3)")
@@ -80,7 +81,8 @@ def run(args: argparse.Namespace) -> int:
     if args.dataset_dir == "tune" and args.tune_dir:
         return _run_tune(args, cfg)
     if args.tune_dir:
-        raise ConfigError(f"unexpected argument {args.tune_dir!r} (tuning is 'ssavlad mrclam tune DATASET_DIR')")
+        raise ConfigError(f"unexpected argument {args.tune_dir!r} "
+                          "(tuning is 'ssavlad mrclam tune DATASET_DIR')")
     if not args.dataset_dir or not args.out:
         raise ConfigError("give DATASET_DIR and --out (or --print-config)")
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
@@ -110,7 +112,8 @@ def _dataset(args: argparse.Namespace, folder: str):
     try:
         a, b = (float(v) for v in args.time_fraction.split(","))
     except ValueError:
-        raise ConfigError(f"--time-fraction: expected A,B (two numbers), got {args.time_fraction!r}") from None
+        raise ConfigError(f"--time-fraction: expected A,B (two numbers), "
+                          f"got {args.time_fraction!r}") from None
     robots = [r.strip() for r in args.robots.split(",") if r.strip()] if args.robots else None
     ds = load_mrclam(folder)
     try:

@@ -35,11 +35,11 @@ from typing import Any, Literal, Sequence
 import numpy as np
 import torch
 
-from ..datasets.types import Dataset, Odometry, PoseTrack, RobotLog, Sightings
+from ..datasets.types import Dataset, Odometry, PoseTrack, Sightings
 from ..ekf import chi2_quantile
 from ..fusion import Reacquire, run_filter
 from ..motion import DiffDrive
-from .metrics import error_stats, position_errors
+from .metrics import position_errors
 from .mrclam import MrclamConfig, MrclamSetup, _range_bearing_stream, prepare_mrclam
 
 __all__ = ["PARAMETERS", "TuneResult", "RowwiseDiffDrive", "subset_dataset", "evaluate_settings",

@@ -1,0 +1,103 @@
+"""MRCLAM noise tuning (evaluation/mrclam_tune.py, ``ssavlad mrclam tune``) on simulated runs of
+known noise."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from ssavlad_torch.cli import main
+from ssavlad_torch.config import load_config
+from ssavlad_torch.evaluation.mrclam import MrclamConfig, prepare_mrclam
+from ssavlad_torch.evaluation.mrclam_tune import (
+    PARAMETERS,
+    RowwiseDiffDrive,
+    apply_values,
+    evaluate_settings,
+    subset_dataset,
+)
+from ssavlad_torch.motion import DiffDrive
+from ssavlad_torch.sim.mrclam_like import simulate_mrclam, write_mrclam
+
+TRUTH = {"k_xy": 1e-3, "k_s_theta": 5e-3, "k_theta_theta": 1e-3, "sigma_range": 0.05,
+         "sigma_range_per_m": 0.03, "sigma_bearing": 0.02}
+
+
+def _cfg(values: dict[str, float]) -> MrclamConfig:
+    cfg = apply_values(MrclamConfig(), values)
+    return dataclasses.replace(cfg, grid=dataclasses.replace(cfg.grid, dt=0.1))
+
+
+def test_rowwise_diffdrive_equals_one_model_per_row() -> None:
+    gen = torch.Generator().manual_seed(0)
+    ks = torch.tensor([[1e-3, 2e-3], [3e-3, 1e-4], [5e-3, 0.0], [1e-3, 4e-3]], dtype=torch.float64)
+    rows = RowwiseDiffDrive(0.3, *ks)
+    x = torch.randn(2, 3, generator=gen, dtype=torch.float64)
+    u = 0.1 * torch.rand(2, 4, 2, generator=gen, dtype=torch.float64)
+    _, _, Qc = rows.propagate(x, u)  # (B W) rows inside, trajectory-major
+    for b in range(2):
+        one = DiffDrive(0.3, k_x=float(ks[0, b]), k_y=float(ks[1, b]), k_s_theta=float(ks[2, b]),
+                        k_theta_theta=float(ks[3, b]))
+        torch.testing.assert_close(rows.noise(x, u[:, 0])[b], one.noise(x[b:b + 1], u[b:b + 1, 0])[0],
+                                   rtol=1e-14, atol=0)
+        torch.testing.assert_close(Qc[b], one.propagate(x[b:b + 1], u[b:b + 1])[2][0], rtol=1e-13, atol=0)
+
+
+def test_settings_batched_equal_one_by_one_and_truth_scores_best() -> None:
+    """C settings in one batched run score as each alone; the true noise has a lower NLL than
+    settings with one parameter off by a factor 2 either way."""
+    ds = simulate_mrclam(TRUTH, robots=2, steps=300, seed=1)
+    setup = prepare_mrclam(ds, _cfg(TRUTH))
+    off = [{**TRUTH, "sigma_bearing": TRUTH["sigma_bearing"] * 2},
+           {**TRUTH, "k_s_theta": TRUTH["k_s_theta"] / 2}, {**TRUTH, "sigma_range": TRUTH["sigma_range"] * 2}]
+    batched = evaluate_settings(setup, [TRUTH, *off])
+    alone = evaluate_settings(setup, [off[0]])
+    torch.testing.assert_close(batched[1:2], alone, rtol=1e-10, atol=0)
+    assert bool((batched[0] < batched[1:]).all()), batched.tolist()
+    rmse = evaluate_settings(setup, [TRUTH], objective="rmse")
+    assert 0 < float(rmse[0]) < 0.5
+
+
+def test_subset_dataset_by_robot_and_time() -> None:
+    ds = simulate_mrclam(TRUTH, robots=3, steps=100, seed=2)
+    sub = subset_dataset(ds, ["Robot3", "Robot1"], (0.5, 1.0))
+    assert [r.name for r in sub.robots] == ["Robot3", "Robot1"]
+    r = sub.robots[1]
+    t0, t1 = ds.robots[0].odometry.t[[0, -1]]
+    assert r.odometry.t[0] >= t0 + 0.5 * (t1 - t0) and r.odometry.t[-1] == t1
+    assert (r.sightings.t >= r.odometry.t[0]).all() and len(r.sightings) < len(ds.robots[0].sightings)
+    with pytest.raises(KeyError, match="Robot9"):
+        subset_dataset(ds, ["Robot9"])
+    with pytest.raises(ValueError, match="time_fraction"):
+        subset_dataset(ds, None, (0.6, 0.2))
+
+
+def test_tune_cli_errors_are_one_line(tmp_path: Path, capsys) -> None:
+    folder = write_mrclam(simulate_mrclam(TRUTH, robots=1, steps=50), tmp_path / "sim")
+    assert main(["mrclam", "tune", str(folder)]) == 2
+    assert "tune: give --out" in capsys.readouterr().err
+    assert main(["mrclam", "tune", str(folder), "--out", str(tmp_path / "t.yaml"), "--params", "k_z"]) == 2
+    assert "--params: unknown ['k_z']" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_tune_command_recovers_simulated_noise_within_20_percent(tmp_path: Path) -> None:
+    """``ssavlad mrclam tune`` on MRCLAM-format files of a simulated run (16 robots x 60 s) whose
+    noise is known, starting from values off by 2x: every fitted parameter within 20%."""
+    folder = write_mrclam(simulate_mrclam(TRUTH, robots=16, steps=600, seed=0), tmp_path / "sim")
+    start = {k: v * (2.0 if i % 2 else 0.5) for i, (k, v) in enumerate(TRUTH.items())}
+    args = ["mrclam", "tune", str(folder), "--out", str(tmp_path / "tuned.yaml"), "--set", "grid.dt=0.1",
+            "--set", "reacquire.enabled=false"]
+    for k, v in start.items():
+        section, keys = PARAMETERS[k]
+        args += [a for key in keys for a in ("--set", f"{section}.{key}={v}")]
+    assert main(args) == 0
+    cfg = load_config(MrclamConfig, tmp_path / "tuned.yaml")
+    got = {k: getattr(getattr(cfg, section), keys[0]) for k, (section, keys) in PARAMETERS.items()}
+    ratio = {k: got[k] / TRUTH[k] for k in TRUTH}
+    assert cfg.motion.k_y == cfg.motion.k_x and cfg.grid.dt == 0.1
+    assert all(abs(np.log(r)) < np.log(1.2) for r in ratio.values()), ratio
