@@ -131,23 +131,29 @@ def _run_tune(args: argparse.Namespace, cfg: MrclamConfig) -> int:
     if bad or not params:
         raise ConfigError(f"--params: unknown {bad}; choose from {list(PARAMETERS)}")
     ds = _dataset(args, args.tune_dir)
+    command = (f"ssavlad mrclam tune {args.tune_dir}" + (f" --robots {args.robots}" if args.robots else "")
+               + (f" --time-fraction {args.time_fraction}" if args.time_fraction != "0,1" else "")
+               + f" --objective {args.objective} --rounds {args.rounds} --candidates {args.candidates}"
+               + "".join(f" --set {o}" for o in args.overrides))
+
+    def write(res) -> list[str]:  # after every round: an interrupted run leaves its best so far
+        done = len(res.history)
+        head = [f"MRCLAM filter config fitted by: {command}",
+                f"ssavlad_torch {__version__}, git {_git_revision()}; dataset {ds.name}, robots "
+                + ", ".join(r.name for r in ds.robots),
+                f"fitted: {', '.join(f'{k}={v:.4g}' for k, v in res.values.items())}",
+                f"{args.objective}: {res.start_score:.5f} at the start -> {res.score:.5f} "
+                f"({res.evaluations} settings, round {done} of {args.rounds}, {res.seconds:.0f} s)",
+                "Load with: ssavlad mrclam DATASET_DIR --config THIS_FILE --out OUT.json"]
+        text = "".join(f"# {h}\n" for h in head) + yaml.safe_dump(to_plain(res.config), sort_keys=False)
+        atomic_write_text(args.out, text)
+        return head
+
     try:
         res = tune_mrclam(ds, cfg, params=params, objective=args.objective, rounds=args.rounds,
-                          factor=args.factor, candidates=args.candidates)
+                          factor=args.factor, candidates=args.candidates, on_round=write)
     except ValueError as e:
         raise ConfigError(f"tune: {e}") from None
-    head = [f"MRCLAM filter config fitted by: ssavlad mrclam tune {args.tune_dir}"
-            + (f" --robots {args.robots}" if args.robots else "")
-            + (f" --time-fraction {args.time_fraction}" if args.time_fraction != "0,1" else "")
-            + f" --objective {args.objective} --rounds {args.rounds} --candidates {args.candidates}",
-            f"ssavlad_torch {__version__}, git {_git_revision()}; dataset {ds.name}, robots "
-            + ", ".join(r.name for r in ds.robots),
-            f"fitted: {', '.join(f'{k}={v:.4g}' for k, v in res.values.items())}",
-            f"{args.objective}: {res.start_score:.5f} at the start -> {res.score:.5f} "
-            f"({res.evaluations} settings in {res.seconds:.0f} s)",
-            "Load with: ssavlad mrclam DATASET_DIR --config THIS_FILE --out OUT.json"]
-    text = "".join(f"# {h}\n" for h in head) + yaml.safe_dump(to_plain(res.config), sort_keys=False)
-    atomic_write_text(args.out, text)
-    print("\n".join(head[2:4]))
+    print("\n".join(write(res)[2:4]))
     print(f"wrote {args.out}")
     return 0

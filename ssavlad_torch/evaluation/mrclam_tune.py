@@ -30,7 +30,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Literal, Sequence
+from typing import Any, Callable, Literal, Sequence
 
 import numpy as np
 import torch
@@ -246,6 +246,7 @@ def tune_mrclam(
     factor: float = 3.0,
     candidates: int = 64,
     seed: int = 0,
+    on_round: Callable[[TuneResult], None] | None = None,
 ) -> TuneResult:
     """Fit ``params`` on ``dataset`` (module docstring): a batched response-surface search in log space.
 
@@ -266,6 +267,7 @@ def tune_mrclam(
         candidates: settings per round (at least ``1 + 2 p``; a full quadratic needs
             ``(p + 1)(p + 2) / 2`` of them).
         seed: of the Sobol points.
+        on_round: called after each round with the result so far (e.g. to write a checkpoint).
 
     Returns:
         :class:`TuneResult`.
@@ -307,10 +309,13 @@ def tune_mrclam(
         logger.info("tune round %d: centre %.5f, best %.5f (%s)", r, scores[0], best_score, objective)
         centre = centre + step if step is not None else best
         radius *= 0.5
-    values = dict(zip(params, np.exp(best).tolist()))
-    return TuneResult(config=apply_values(cfg, values), values=values, objective=objective, score=best_score,
-                      start_score=start_score, history=history, evaluations=evals,
-                      seconds=time.perf_counter() - t0)
+        values = dict(zip(params, np.exp(best).tolist()))
+        result = TuneResult(config=apply_values(cfg, values), values=values, objective=objective,
+                            score=best_score, start_score=start_score, history=history, evaluations=evals,
+                            seconds=time.perf_counter() - t0)
+        if on_round is not None:
+            on_round(result)
+    return result
 
 
 def apply_values(cfg: MrclamConfig, values: dict[str, float]) -> MrclamConfig:

@@ -1,0 +1,55 @@
+"""MRCLAM sightings against the Vicon ground truth: range and bearing residuals, no filter.
+
+    python -m eval.mrclam_residuals ../shared/data/mrclam/Dataset6
+
+For each sighting, the true range and bearing from the interpolated ground-truth pose to the
+surveyed landmark; per robot the median and robust std (1.4826 x MAD) of the residuals, then the
+range residual's robust std by range bin. A check of the tuned noise model
+(``ssavlad mrclam tune``) that does not go through the filter. Robust statistics, because a few
+sightings are misread barcodes (bearing residuals of radians).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from ssavlad_torch.datasets.mrclam import load_mrclam
+
+
+def _rstd(e: np.ndarray) -> float:
+    return float(1.4826 * np.median(np.abs(e - np.median(e)))) if len(e) else float("nan")
+
+
+def residuals(dataset_dir: str) -> None:
+    ds = load_mrclam(dataset_dir)
+    lm = ds.landmarks.xy
+    rows = []
+    print(f"{ds.name}: sightings vs Vicon      n   range median  range rstd  bearing median  bearing rstd")
+    for r in ds.robots:
+        s = r.sightings
+        pose, ok = r.ground_truth.interp(s.t)
+        d = lm[s.landmark] - pose[:, :2]
+        rt = np.hypot(d[:, 0], d[:, 1])
+        er = (s.range - rt)[ok]
+        eb = np.angle(np.exp(1j * (s.bearing - np.arctan2(d[:, 1], d[:, 0]) + pose[:, 2])))[ok]
+        rows.append((rt[ok], er, eb))
+        print(f"{r.name:<28}{len(er):7d}  {np.median(er):12.3f}  {_rstd(er):10.3f}  {np.median(eb):14.4f}  "
+              f"{_rstd(eb):12.4f}")
+    rt, er, eb = (np.concatenate(c) for c in zip(*rows))
+    print("true range (m)      n   range median  range rstd  rstd / range  bearing rstd")
+    for lo, hi in ((0, 2), (2, 3), (3, 4), (4, 7)):
+        m = (rt >= lo) & (rt < hi)
+        print(f"{lo}-{hi}{'':<13}{int(m.sum()):6d}  {np.median(er[m]):12.3f}  {_rstd(er[m]):10.3f}  "
+              f"{_rstd(er[m]) / np.median(rt[m]):12.3f}  {_rstd(eb[m]):12.4f}")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("dataset_dir", help="an MRCLAM dataset folder")
+    residuals(p.parse_args().dataset_dir)
+
+
+if __name__ == "__main__":
+    main()
