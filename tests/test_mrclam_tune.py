@@ -56,10 +56,11 @@ def test_settings_batched_equal_one_by_one_and_truth_scores_best() -> None:
            {**TRUTH, "k_s_theta": TRUTH["k_s_theta"] / 2}, {**TRUTH, "sigma_range": TRUTH["sigma_range"] * 2}]
     batched = evaluate_settings(setup, [TRUTH, *off])
     alone = evaluate_settings(setup, [off[0]])
-    torch.testing.assert_close(batched[1:2], alone, rtol=1e-10, atol=0)
-    assert bool((batched[0] < batched[1:]).all()), batched.tolist()
-    rmse = evaluate_settings(setup, [TRUTH], objective="rmse")
-    assert 0 < float(rmse[0]) < 0.5
+    for k in ("nll", "rmse"):
+        torch.testing.assert_close(batched[k][1:2], alone[k], rtol=1e-10, atol=0)
+    nll = batched["nll"]
+    assert bool((nll[0] < nll[1:]).all()), nll.tolist()
+    assert 0 < float(batched["rmse"][0]) < 0.5
 
 
 def test_subset_dataset_by_robot_and_time() -> None:

@@ -144,6 +144,8 @@ def _run_tune(args: argparse.Namespace, cfg: MrclamConfig) -> int:
                 f"fitted: {', '.join(f'{k}={v:.4g}' for k, v in res.values.items())}",
                 f"{args.objective}: {res.start_score:.5f} at the start -> {res.score:.5f} "
                 f"({res.evaluations} settings, round {done} of {args.rounds}, {res.seconds:.0f} s)",
+                f"position RMSE vs ground truth (reported, in-sample): {res.start_rmse:.4f} m at the start "
+                f"-> {res.rmse:.4f} m",
                 "Load with: ssavlad mrclam DATASET_DIR --config THIS_FILE --out OUT.json"]
         text = "".join(f"# {h}\n" for h in head) + yaml.safe_dump(to_plain(res.config), sort_keys=False)
         atomic_write_text(args.out, text)
@@ -154,6 +156,6 @@ def _run_tune(args: argparse.Namespace, cfg: MrclamConfig) -> int:
                           factor=args.factor, candidates=args.candidates, on_round=write)
     except ValueError as e:
         raise ConfigError(f"tune: {e}") from None
-    print("\n".join(write(res)[2:4]))
+    print("\n".join(write(res)[2:5]))
     print(f"wrote {args.out}")
     return 0

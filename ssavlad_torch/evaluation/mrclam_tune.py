@@ -94,6 +94,8 @@ class TuneResult:
         values: the fitted parameters, by :data:`PARAMETERS` name.
         objective: ``"nll"`` or ``"rmse"``; score: its value at ``values`` (NLL per sighting, or m).
         start_score: its value at the input config.
+        rmse, start_rmse: the position RMSE (m) of the filter at ``values`` and at the input config
+            (reported, not optimised, with ``objective="nll"``).
         history: per round, the centre, the step factor and the best score so far.
         evaluations: settings evaluated; seconds: wall time.
     """
@@ -103,6 +105,8 @@ class TuneResult:
     objective: str
     score: float
     start_score: float
+    rmse: float
+    start_rmse: float
     history: list[dict[str, Any]]
     evaluations: int
     seconds: float
@@ -154,19 +158,18 @@ def _settings_tensor(cfg: MrclamConfig, settings: Sequence[dict[str, float]]) ->
     return out
 
 
-def evaluate_settings(setup: MrclamSetup, settings: Sequence[dict[str, float]],
-                      objective: Literal["nll", "rmse"] = "nll") -> torch.Tensor:
+def evaluate_settings(setup: MrclamSetup, settings: Sequence[dict[str, float]]) -> dict[str, torch.Tensor]:
     """Score C noise settings on every robot of ``setup`` in one batched filter run (C B rows).
 
     Args:
         setup: :func:`~.mrclam.prepare_mrclam`'s batched inputs (its config supplies everything a
             setting does not name, and the gate).
         settings: C dicts of :data:`PARAMETERS` values.
-        objective: ``"nll"``: the gated innovation NLL per sighting (module docstring);
-            ``"rmse"``: the pooled position RMSE over the robots (m).
 
     Returns:
-        (C,) scores, lower is better.
+        (C,) scores each, lower is better: ``"nll"``, the gated innovation NLL per sighting (module
+        docstring), and ``"rmse"``, the pooled position RMSE over the robots (m; a by-product:
+        where ground truth exists).
     """
     cfg, B, C = setup.cfg, setup.grid.batch_size, len(settings)
     v = _settings_tensor(cfg, settings)
@@ -185,19 +188,16 @@ def evaluate_settings(setup: MrclamSetup, settings: Sequence[dict[str, float]],
     reacq = Reacquire(after=rc.after, var_xy=rc.var_xy, var_theta=rc.var_theta) if rc.enabled else None
     res = run_filter(setup.grid.take(rows), motion, setup.x0[rows], setup.P0, [stream], reacquire=reacq,
                      record_cov=False, layout="batch_last")
-    if objective == "rmse":
-        err, ok = position_errors(res.x[..., :2], setup.truth[rows][..., :2], setup.truth_valid[rows])
-        sq = torch.where(ok, err, torch.zeros_like(err)).pow(2).view(C, -1).sum(1)
-        return torch.sqrt(sq / ok.view(C, -1).sum(1).clamp_min(1))
-    if objective != "nll":
-        raise ValueError(f"objective: expected 'nll' or 'rmse', got {objective!r}")
+    err, ok = position_errors(res.x[..., :2], setup.truth[rows][..., :2], setup.truth_valid[rows])
+    sq = torch.where(ok, err, torch.zeros_like(err)).pow(2).view(C, -1).sum(1)
+    rmse = torch.sqrt(sq / ok.view(C, -1).sum(1).clamp_min(1))
     nis, ll = res.nis["landmarks"], res.log_likelihood["landmarks"]
     seen = ~torch.isnan(ll)
     if cfg.range_bearing.gate is not None:  # a rejected sighting counts at the gate's edge
         g = float(chi2_quantile(float(cfg.range_bearing.gate), 2))
         ll = torch.where(seen & (nis > g), ll + 0.5 * (nis - g), ll)
     nll = -torch.where(seen, ll, torch.zeros_like(ll)).view(C, -1).sum(1)
-    return nll / seen.view(C, -1).sum(1).clamp_min(1)
+    return {"nll": nll / seen.view(C, -1).sum(1).clamp_min(1), "rmse": rmse}
 
 
 def _quadratic_terms(d: np.ndarray) -> np.ndarray:
@@ -252,10 +252,10 @@ def tune_mrclam(
 
     Each round scores ``candidates`` settings in one batched filter run: the centre, each
     parameter alone times ``factor`` and divided by it, and scrambled Sobol points in the box
-    ``[centre / factor, centre * factor]`` (in log space). A full quadratic is fitted to the
-    scores by least squares; its minimiser (clamped to the box) is the next centre, and the box
-    shrinks (``factor <- sqrt(factor)``). With too few candidates for a quadratic, the best
-    setting so far is the next centre. The answer is the best setting scored in any round.
+    ``[centre / factor, centre * factor]`` (in log space), and the minimiser of the last round's
+    quadratic. The centre is always the best setting scored so far; a full quadratic fitted to
+    each round's scores by least squares proposes the next round's extra candidate, and the box
+    shrinks (``factor <- sqrt(factor)``). The answer is the best setting scored in any round.
 
     Args:
         dataset: an MRCLAM dataset (or a :func:`subset_dataset` of one).
@@ -286,33 +286,36 @@ def tune_mrclam(
             raise ValueError(f"{k}: the starting value must be > 0 to search in log space, got {val}")
     centre = np.log([start[k] for k in params])
     radius = math.log(factor)
-    fit_ok = (p + 1) * (p + 2) // 2 <= candidates
+    fit_ok = (p + 1) * (p + 2) // 2 <= candidates - 1
     if not fit_ok:
         logger.warning("tune: %d candidates cannot fit a quadratic in %d parameters; best-point search",
                        candidates, p)
-    best, best_score, start_score, history, evals = centre, math.inf, math.nan, [], 0
+    best_score = best_rmse = start_score = start_rmse = math.nan
+    history: list[dict[str, Any]] = []
+    evals, vertex = 0, None
     for r in range(rounds):
-        d = radius * _design(p, candidates, seed + r)
-        logs = centre + d
+        # Around the best setting so far, plus the last fit's minimum: the search never leaves the best.
+        d = radius * _design(p, candidates - (vertex is not None), seed + r)
+        logs = centre + d if vertex is None else np.concatenate([centre + d, vertex[None]])
         settings = [dict(zip(params, np.exp(row).tolist())) for row in logs]
-        scores = evaluate_settings(setup, settings, objective).numpy()
+        scored = evaluate_settings(setup, settings)
+        scores, rmses = scored[objective].numpy(), scored["rmse"].numpy()
         evals += len(settings)
         if r == 0:
-            start_score = float(scores[0])
+            start_score, start_rmse, best_score = float(scores[0]), float(rmses[0]), float(scores[0])
         i = int(np.argmin(np.where(np.isfinite(scores), scores, np.inf)))
-        if scores[i] < best_score:
-            best, best_score = logs[i], float(scores[i])
-        step = _quadratic_vertex(d, scores, radius) if fit_ok else None
-        history.append({"round": r, "centre": dict(zip(params, np.exp(centre).tolist())),
-                        "factor": math.exp(radius), "centre_score": float(scores[0]),
-                        "best_score": best_score})
-        logger.info("tune round %d: centre %.5f, best %.5f (%s)", r, scores[0], best_score, objective)
-        centre = centre + step if step is not None else best
+        if scores[i] <= best_score:
+            centre, best_score, best_rmse = logs[i], float(scores[i]), float(rmses[i])
+        vertex = logs[0] + _quadratic_vertex(logs - logs[0], scores, radius) if fit_ok else None
+        history.append({"round": r, "factor": math.exp(radius), "best_score": best_score,
+                        "best_rmse": best_rmse, "best": dict(zip(params, np.exp(centre).tolist()))})
+        logger.info("tune round %d: best %s %.5f (rmse %.4f m) at %s", r, objective, best_score, best_rmse,
+                    history[-1]["best"])
         radius *= 0.5
-        values = dict(zip(params, np.exp(best).tolist()))
+        values = dict(zip(params, np.exp(centre).tolist()))
         result = TuneResult(config=apply_values(cfg, values), values=values, objective=objective,
-                            score=best_score, start_score=start_score, history=history, evaluations=evals,
-                            seconds=time.perf_counter() - t0)
+                            score=best_score, start_score=start_score, rmse=best_rmse, start_rmse=start_rmse,
+                            history=history, evaluations=evals, seconds=time.perf_counter() - t0)
         if on_round is not None:
             on_round(result)
     return result
