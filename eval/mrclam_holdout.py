@@ -36,7 +36,8 @@ def main() -> None:
     scores = evaluate_settings(prepare_mrclam(ds, cfgs[0]), settings)
     print(f"{ds.name}: robots {', '.join(r.name for r in ds.robots)}")
     for name, s, nll, rmse in zip(a.configs, settings, scores["nll"].tolist(), scores["rmse"].tolist()):
-        print(f"{name}: nll {nll:.4f}  rmse {rmse:.4f} m  ({', '.join(f'{k}={v:.4g}' for k, v in s.items())})")
+        vals = ", ".join(f"{k}={v:.4g}" for k, v in s.items())
+        print(f"{name}: nll {nll:.4f}  rmse {rmse:.4f} m  ({vals})")
 
 
 if __name__ == "__main__":
