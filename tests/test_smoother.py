@@ -167,3 +167,22 @@ def test_rts_smooth_rejects_bad_shapes_and_priors() -> None:
     bad[1, 2] = -torch.eye(3)
     with pytest.raises(ValueError, match=r"P_prior\[1, 2\]"):
         rts_smooth(x, P, x, bad, P)
+
+
+def test_real_data_smoothed_beats_filtered_on_mrclam(mrclam_dir) -> None:
+    """Dataset6, the first 10% of every robot's run (all 5 robots in one batched run): the RTS
+    smoother's position RMSE is at most 0.8 x the filter's (issue 13's acceptance, on a slice to
+    keep CI short; the whole dataset's figures are in docs/results.md)."""
+    from ssavlad_torch.datasets.mrclam import load_mrclam
+    from ssavlad_torch.evaluation.metrics import error_stats, position_errors
+    from ssavlad_torch.evaluation.mrclam import MrclamConfig, prepare_mrclam, run_variant
+    from ssavlad_torch.evaluation.mrclam_tune import subset_dataset
+
+    setup = prepare_mrclam(subset_dataset(load_mrclam(mrclam_dir), None, (0.0, 0.1)), MrclamConfig())
+    xy, truth, valid, res, _ = run_variant(setup, "ekf_range_bearing_smoothed")
+    rmse = {}
+    for name, est in (("smoothed", xy), ("filtered", res.x[..., :2])):
+        err, ok = position_errors(est, truth, valid)
+        rmse[name] = float(error_stats(err, ok, dim=None, ddof=1)["rmse"])
+    assert rmse["smoothed"] <= 0.8 * rmse["filtered"], rmse
+    assert res.P is not None and res.P.shape[:2] == res.x.shape[:2]

@@ -26,6 +26,7 @@ VARIANT_LABELS = {
     "centroid": "WSN centroid alone", "ekf_centroid": "WSN-only (EKF + centroid)",
     "ekf_both": "EKF range-bearing + centroid", "centroid_range_gated": "WSN centroid alone, range-gated",
     "ekf_centroid_range_gated": "WSN-only, range-gated", "ekf_both_range_gated": "EKF both, range-gated",
+    "ekf_range_bearing_smoothed": "EKF range-bearing, RTS-smoothed (offline)",
 }
 
 
