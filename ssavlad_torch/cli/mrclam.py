@@ -29,7 +29,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dataset_dir", nargs="?",
                    help="an MRCLAM dataset folder (Barcodes.dat, RobotN_*.dat, ...; "
                         "required unless --print-config); or 'tune' followed by the folder")
-    p.add_argument("tune_dir", nargs="?", help=argparse.SUPPRESS)
+    p.add_argument("tune_dir", nargs="?",
+                   help="after 'tune': the dataset folder to fit the noise on (required with 'tune')")
     p.add_argument("--out", help="output JSON file (tune: the YAML config to write; required)")
     p.add_argument("--robots", default=None,
                    help="comma-separated robot names to use, e.g. Robot1,Robot2 (default: all)")
