@@ -12,13 +12,13 @@ not tuned): a sighting the gate rejects (a misread barcode, a reflection) contri
 likelihood at the gate's edge, so one outlier cannot inflate the fitted noise. Both parts of the
 noise enter ``S`` (the motion noise through ``P``), so both are identified; the objective needs no
 ground truth. ``objective="rmse"`` instead minimises the position RMSE against ground truth
-(:func:`~.metrics.error_stats`), for comparison.
+(reported beside the NLL either way), for comparison.
 
 The search (:func:`tune_mrclam`) works in log space over a few physically meaningful parameters
 (:data:`PARAMETERS`): a batched response-surface search. Each round scores 64 settings around the
-current centre (the axial points and scrambled Sobol points of a box) times B robots in one
-:func:`~ssavlad_torch.fusion.run_filter` call, fits a full quadratic to the scores, moves to its
-minimum and halves the box in log space. The answer is the best setting scored in any round.
+best setting so far (the axial points and scrambled Sobol points of a box, and the minimum of the
+last round's fitted quadratic) times B robots in one :func:`~ssavlad_torch.fusion.run_filter`
+call, then halves the box in log space. The answer is the best setting scored in any round.
 
 Everything else of the config (grid, gate, initial covariance, re-acquisition) is taken as given.
 """
@@ -273,6 +273,8 @@ def tune_mrclam(
         :class:`TuneResult`.
     """
     _check_params(params)
+    if objective not in ("nll", "rmse"):
+        raise ValueError(f"objective: expected 'nll' or 'rmse', got {objective!r}")
     p = len(params)
     if rounds < 1 or not factor > 1.0 or candidates < 1 + 2 * p:
         raise ValueError(f"expected rounds >= 1, factor > 1, candidates >= {1 + 2 * p}; "
