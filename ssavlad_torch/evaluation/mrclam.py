@@ -70,11 +70,10 @@ class GridConfig:
 class MotionConfig:
     """Eq. 19 coefficients (variance per metre / per radian) and wheel-travel noise."""
 
-    # Fitted on Dataset6 by ``ssavlad mrclam tune`` (docs/results.md, "MRCLAM Dataset6"), 4 digits.
-    k_x: float = 2.589e-4
-    k_y: float = 2.589e-4
-    k_s_theta: float = 1.340e-2
-    k_theta_theta: float = 1.850e-2
+    k_x: float = 3e-4
+    k_y: float = 3e-4
+    k_s_theta: float = 3e-2
+    k_theta_theta: float = 1e-2
     input_var: float = 0.0
     input_var_per_m: float = 0.0
     wheel_base: float | None = None  # None: the dataset's meta (iRobot Create, 0.26 m)
@@ -88,9 +87,9 @@ class InitConfig:
 
 @dataclass
 class RangeBearingConfig:
-    sigma_range: float = 0.05605       # m        (these three fitted on Dataset6 by `ssavlad mrclam tune`)
-    sigma_range_per_m: float = 0.03518  # m of range std per m of range
-    sigma_bearing: float = 0.005448    # rad
+    sigma_range: float = 0.1           # m
+    sigma_range_per_m: float = 0.08    # m of range std per m of range
+    sigma_bearing: float = 0.01        # rad
     gate: float | None = 0.99999       # chi-square gate probability
     max_range: float | None = None     # ignore sightings beyond (m)
 
@@ -119,8 +118,7 @@ class ReacquireConfig:
 @dataclass
 class MrclamConfig:
     """Everything the experiment uses. The defaults are the values tuned on MRCLAM Dataset6 only
-    (the motion and range-bearing noise by ``ssavlad mrclam tune``, the rest by hand) and used
-    unchanged on every other MRCLAM dataset; they exist only here (``ssavlad mrclam
+    and used unchanged on every other MRCLAM dataset; they exist only here (``ssavlad mrclam
     --print-config`` writes them as YAML). Load a YAML that overrides some of them with
     :func:`~ssavlad_torch.config.load_config` (``load_config(MrclamConfig, path)``)."""
 
