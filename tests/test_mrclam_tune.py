@@ -92,7 +92,8 @@ RECOVER = {"k_xy": 1e-2, "k_s_theta": 1e-2, "k_theta_theta": 5e-3, "sigma_range"
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=False, reason="measured: after 5 rounds sigma_range 0.73x and k_theta_theta 0.80x "
-                                        "the truth (the other four within 18%); docs/results.md")
+                                        "the truth (the other four within 18%; 8 rounds: 0.77x, 0.83x, "
+                                        "converged); docs/results.md")
 def test_tune_command_recovers_simulated_noise_within_20_percent(tmp_path: Path) -> None:
     """``ssavlad mrclam tune`` on MRCLAM-format files of a simulated run (16 robots x 120 s) whose
     noise is known, starting from values off by 2x: every fitted parameter within 20%."""
