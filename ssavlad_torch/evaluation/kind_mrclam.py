@@ -28,6 +28,7 @@ VARIANT_LABELS = {
     "ekf_centroid_range_gated": "WSN-only, range-gated", "ekf_both_range_gated": "EKF both, range-gated",
     "ekf_slam": "EKF-SLAM, a map per robot", "ekf_slam_fused": "EKF-SLAM, per-robot maps fused",
     "ekf_slam_shared": "EKF-SLAM, one shared map",
+    "ekf_range_bearing_smoothed": "EKF range-bearing, RTS-smoothed (offline)",
 }
 
 
