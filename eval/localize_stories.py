@@ -4,8 +4,8 @@
 Corridor: the reference traversal is the map, ref frame i at x = i (frame-index poses); query frame
 i shows ref frame i's place, so its true x is i. The world (``configs/world_small.yaml``): the
 ``db`` traversal is the map, ``query0`` is localized with vision only, then with its odometry and
-radio; the robot's constants are the world's wheel base and 4 x its Eq. 19 noise (the sweep's
-``filter.motion.noise_scale`` default), nothing fitted on the query run.
+radio; the robot's constants are the world's wheel base and its Eq. 19 noise times the sweep's
+``filter.motion.noise_scale`` default, nothing fitted on the query run.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import argparse
 from pathlib import Path
 
 from ssavlad_torch.cli import main as cli
+from ssavlad_torch.evaluation.sweep_config import MotionSpec
 from ssavlad_torch.sim import ensure_world
 
 REPO = Path(__file__).resolve().parents[1]
@@ -83,7 +84,8 @@ def world(out: Path) -> None:
         out / "world_anchors.csv", "id,x,y", ((int(i), g(x), g(y)) for i, (x, y) in zip(ids, ds.anchors.xy))
     )
     sets = [f"motion.wheel_base={ds.meta['wheel_base']}"]
-    sets += [f"motion.{k}={4 * v}" for k, v in ds.meta["noise"]["odometry"]["eq19"].items()]
+    scale = MotionSpec().noise_scale
+    sets += [f"motion.{k}={scale * v}" for k, v in ds.meta["noise"]["odometry"]["eq19"].items()]
     sets = [a for s in sets for a in ("--set", s)]
     print("== world_small, query0 (errors in m)")
     cli(["build-map", "/", str(poses), "--out", str(out / "world_map.pt"), "--no-progress"])
