@@ -30,15 +30,26 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from eval.bench_ekf_parts import (
-    R_POS,
-    WHEEL_BASE,
-    K,
-    filterpy_steps_per_s,
-    float32_accuracy,
-    kernel_variants,
-    make_inputs,
-)
+try:  # run as a script: eval/ is the first import path
+    from bench_ekf_parts import (
+        R_POS,
+        WHEEL_BASE,
+        K,
+        filterpy_steps_per_s,
+        float32_accuracy,
+        kernel_variants,
+        make_inputs,
+    )
+except ModuleNotFoundError:  # python -m eval.bench_ekf
+    from eval.bench_ekf_parts import (
+        R_POS,
+        WHEEL_BASE,
+        K,
+        filterpy_steps_per_s,
+        float32_accuracy,
+        kernel_variants,
+        make_inputs,
+    )
 from ssavlad_torch._io import atomic_write_json
 from ssavlad_torch.ekf import BatchedEKF
 from ssavlad_torch.motion import DiffDrive

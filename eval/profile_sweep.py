@@ -25,8 +25,12 @@ import shutil
 import time
 from pathlib import Path
 
-from eval.bench_roofline import measure_peaks
-from eval.op_counter import OpCounter
+try:  # run as a script: eval/ is the first import path
+    from bench_roofline import measure_peaks
+    from op_counter import OpCounter
+except ModuleNotFoundError:  # python -m eval.profile_sweep
+    from eval.bench_roofline import measure_peaks
+    from eval.op_counter import OpCounter
 from ssavlad_torch._io import atomic_write_json
 from ssavlad_torch.evaluation import sweep as sweep_mod
 from ssavlad_torch.evaluation.sweep import run_sweep

@@ -37,6 +37,37 @@ def test_script_shims_run_from_the_repo_root() -> None:
         assert "usage:" in out
 
 
+_RUN_AS_SCRIPTS = """
+import contextlib, io, runpy, sys
+bad = []
+for path in sys.argv[1:]:
+    sys.path[0] = path.rsplit("/", 1)[0]  # what `python eval/x.py` puts first
+    sys.argv = [path, "--help"]
+    out = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(out):
+            runpy.run_path(path, run_name="__main__")
+    except SystemExit as e:
+        if e.code not in (0, None) or "usage:" not in out.getvalue():
+            bad.append(f"{path}: exit {e.code}")
+    except Exception as e:  # an import that works only with the repo on PYTHONPATH
+        bad.append(f"{path}: {type(e).__name__}: {e}")
+print("\\n".join(bad))
+"""
+
+
+def test_every_eval_script_answers_help_when_run_as_a_script() -> None:
+    """``python eval/bench_x.py --help`` as docs/benchmarks.md writes it: not only ``python -m``.
+    One interpreter runs them all (each alone would import torch again)."""
+    scripts = sorted(str(p.relative_to(REPO)) for p in (REPO / "eval").glob("*.py")
+                     if "argparse" in p.read_text())
+    assert len(scripts) > 10
+    env = {k: v for k, v in __import__("os").environ.items() if k != "PYTHONPATH"}
+    out = subprocess.run([sys.executable, "-c", _RUN_AS_SCRIPTS, *scripts], cwd=REPO, env=env,
+                         capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "", out
+
+
 def test_fit_pca_cli_and_encoder_file(corridor_dir: Path, tmp_path: Path, capsys) -> None:
     import torch
 
