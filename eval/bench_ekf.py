@@ -31,25 +31,10 @@ import numpy as np
 import torch
 
 try:  # run as a script: eval/ is the first import path
-    from bench_ekf_parts import (
-        R_POS,
-        WHEEL_BASE,
-        K,
-        filterpy_steps_per_s,
-        float32_accuracy,
-        kernel_variants,
-        make_inputs,
-    )
+    import bench_ekf_parts as parts
 except ModuleNotFoundError:  # python -m eval.bench_ekf
-    from eval.bench_ekf_parts import (
-        R_POS,
-        WHEEL_BASE,
-        K,
-        filterpy_steps_per_s,
-        float32_accuracy,
-        kernel_variants,
-        make_inputs,
-    )
+    from eval import bench_ekf_parts as parts
+
 from ssavlad_torch._io import atomic_write_json
 from ssavlad_torch.ekf import BatchedEKF
 from ssavlad_torch.motion import DiffDrive
@@ -66,9 +51,9 @@ def sync(device: torch.device) -> None:
 def torch_steps_per_s(B: int, steps: int, device: torch.device, mode: str, warmup: int,
                       validate: bool = True, dtype: torch.dtype = torch.float64) -> tuple[float, float]:
     """BatchedEKF: B trajectories, ``steps`` timed predict+update pairs; returns (steps/s, warm-up s)."""
-    u, z = make_inputs(B, device, dtype)
-    R = torch.as_tensor(R_POS, device=device, dtype=dtype)
-    motion, pos = DiffDrive(WHEEL_BASE, **K), PositionFix()
+    u, z = parts.make_inputs(B, device, dtype)
+    R = torch.as_tensor(parts.R_POS, device=device, dtype=dtype)
+    motion, pos = DiffDrive(parts.WHEEL_BASE, **parts.K), PositionFix()
     compile = mode != "eager"
     ekf = BatchedEKF(torch.zeros(B, 3), 0.01 * torch.eye(3), device=device, dtype=dtype, compile=compile,
                      layout="batch_last" if compile else "auto", validate=validate)
@@ -125,7 +110,7 @@ def sweep(args: argparse.Namespace, device: torch.device, sizes: list[int]) -> d
         dtype = getattr(torch, dt_name)
         for mode in args.modes.split(","):
             for B in sizes:
-                fp = filterpy_steps_per_s(args.filterpy_steps)
+                fp = parts.filterpy_steps_per_s(args.filterpy_steps)
                 steps = min(args.max_steps, max(20, int(args.traj_steps / B)))
                 rate, warm = torch_steps_per_s(B, steps, device, mode, warmup=3 if mode == "eager" else 5,
                                                dtype=dtype)
@@ -141,7 +126,7 @@ def sweep(args: argparse.Namespace, device: torch.device, sizes: list[int]) -> d
               f"{r['filterpy_steps_per_s']:>11,.0f} {r['ratio']:>10.1f}x {r['warmup_s']:>10.1f}")
     out = {"rows": rows, "env": env}
     if "float32" in args.dtypes.split(","):
-        acc = float32_accuracy(args.accuracy_batch, args.accuracy_steps, device,
+        acc = parts.float32_accuracy(args.accuracy_batch, args.accuracy_steps, device,
                                compile="compile" in args.modes)
         print(f"float32 vs float64, same inputs, B = {acc['B']}, {acc['steps']} steps: max |dx, dy| "
               f"{acc['max_pos_err_m']:.2e} m, max |dtheta| {acc['max_heading_err_rad']:.2e} rad, "
@@ -215,7 +200,8 @@ def main() -> None:
     if args.orders:
         return orders(args)
     if args.kernel_variants:
-        out = kernel_variants(sizes[-1], device, getattr(torch, args.dtypes.split(",")[0]), args.repeats)
+        dtype = getattr(torch, args.dtypes.split(",")[0])
+        out = parts.kernel_variants(sizes[-1], device, dtype, args.repeats)
     else:
         out = sweep(args, device, sizes)
     if args.json:
