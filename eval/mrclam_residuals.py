@@ -7,6 +7,10 @@ surveyed landmark; per robot the median and robust std (1.4826 x MAD) of the res
 range residual's robust std by range bin. A check of the tuned noise model
 (``ssavlad mrclam tune``) that does not go through the filter. Robust statistics, because a few
 sightings are misread barcodes (bearing residuals of radians).
+
+``--oracle-bearing-bias``: a diagnostic, not a method. It subtracts each robot's median bearing
+residual (read off this same dataset's ground truth, so never a setting) and reruns
+``ekf_range_bearing``, to bound what a per-robot bearing-bias model could gain.
 """
 
 from __future__ import annotations
@@ -16,16 +20,18 @@ import argparse
 import numpy as np
 
 from ssavlad_torch.datasets.mrclam import load_mrclam
+from ssavlad_torch.datasets.types import Dataset
+from ssavlad_torch.evaluation.mrclam import evaluate_mrclam
 
 
 def _rstd(e: np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(e - np.median(e)))) if len(e) else float("nan")
 
 
-def residuals(dataset_dir: str) -> None:
-    ds = load_mrclam(dataset_dir)
+def residuals(ds: Dataset) -> list[float]:
+    """Print the residual tables; return each robot's median bearing residual (rad)."""
     lm = ds.landmarks.xy
-    rows = []
+    rows, medians = [], []
     print(f"{ds.name}: sightings vs Vicon      n   range median  range rstd  bearing median  bearing rstd")
     for r in ds.robots:
         s = r.sightings
@@ -35,6 +41,7 @@ def residuals(dataset_dir: str) -> None:
         er = (s.range - rt)[ok]
         eb = np.angle(np.exp(1j * (s.bearing - np.arctan2(d[:, 1], d[:, 0]) + pose[:, 2])))[ok]
         rows.append((rt[ok], er, eb))
+        medians.append(float(np.median(eb)))
         print(f"{r.name:<28}{len(er):7d}  {np.median(er):12.3f}  {_rstd(er):10.3f}  {np.median(eb):14.4f}  "
               f"{_rstd(eb):12.4f}")
     rt, er, eb = (np.concatenate(c) for c in zip(*rows))
@@ -43,12 +50,29 @@ def residuals(dataset_dir: str) -> None:
         m = (rt >= lo) & (rt < hi)
         print(f"{lo}-{hi}{'':<13}{int(m.sum()):6d}  {np.median(er[m]):12.3f}  {_rstd(er[m]):10.3f}  "
               f"{_rstd(er[m]) / np.median(rt[m]):12.3f}  {_rstd(eb[m]):12.4f}")
+    return medians
+
+
+def oracle_bearing_bias(ds: Dataset, medians: list[float]) -> None:
+    """ekf_range_bearing's RMSE as loaded, and with each robot's median bearing residual removed."""
+    before = evaluate_mrclam(ds, variants=["ekf_range_bearing"])["variants"]["ekf_range_bearing"]
+    for r, m in zip(ds.robots, medians):
+        r.sightings.bearing = r.sightings.bearing - m
+    after = evaluate_mrclam(ds, variants=["ekf_range_bearing"])["variants"]["ekf_range_bearing"]
+    print(f"ekf_range_bearing RMSE: {before['overall']['rmse']:.4f} m as loaded, "
+          f"{after['overall']['rmse']:.4f} m with the median bearing residuals removed (oracle)")
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("dataset_dir", help="an MRCLAM dataset folder")
-    residuals(p.parse_args().dataset_dir)
+    p.add_argument("--oracle-bearing-bias", action="store_true",
+                   help="also rerun ekf_range_bearing without each robot's median bearing residual")
+    a = p.parse_args()
+    ds = load_mrclam(a.dataset_dir)
+    medians = residuals(ds)
+    if a.oracle_bearing_bias:
+        oracle_bearing_bias(ds, medians)
 
 
 if __name__ == "__main__":
