@@ -137,6 +137,47 @@ def _refuse_bad_rssi(rssi: torch.Tensor, counted: torch.Tensor) -> None:
                          f"({int(bad.sum())} such events; mark unreceived events with valid=False)")
 
 
+def _checked_events(
+    anchors_xy, times, anchor, query_times, valid, ranges, max_range: float | None, rssi, need_rssi: bool,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """:func:`centroid_localize`'s inputs as tensors on the anchors' device, shapes checked, and
+    ``ok`` (R, E): the events that count (finite time, valid, in range). Raises naming the input."""
+    anchors_xy = as_tensor(anchors_xy, "anchors_xy")
+    A = check_shape(anchors_xy, "anchors_xy", ("A", 2))["A"]
+    check_anchors(anchors_xy)
+    dev = anchors_xy.device
+    times = as_tensor(times, "times", device=dev)
+    s = check_shape(times, "times", ("R", "E"))
+    anchor = as_tensor(anchor, "anchor", device=dev)
+    check_shape(anchor, "anchor", ("R", "E"), **s)
+    if anchor.is_floating_point() or anchor.dtype == torch.bool:
+        raise ValueError(f"anchor: expected an integer tensor, got {anchor.dtype}")
+    anchor = anchor.long()
+    query_times = as_tensor(query_times, "query_times", device=dev)
+    check_shape(query_times, "query_times", ("R", "T"), R=s["R"])
+    ok = torch.isfinite(times)
+    if valid is not None:
+        valid = as_tensor(valid, "valid", device=dev)
+        check_shape(valid, "valid", ("R", "E"), **s)
+        ok = ok & valid.bool()
+    bad = ok & ((anchor < 0) | (anchor >= A))
+    if bool(bad.any()):
+        raise ValueError(f"anchor: {int(bad.sum())} valid events have an index outside [0, {A})")
+    if max_range is not None:
+        if ranges is None:
+            raise ValueError("ranges: required when max_range is given")
+        ranges = as_tensor(ranges, "ranges", device=dev)
+        check_shape(ranges, "ranges", ("R", "E"), **s)
+        ok = ok & (ranges <= max_range)
+    if need_rssi:
+        if rssi is None:
+            raise ValueError("rssi: required for weighting='rssi'")
+        rssi = as_tensor(rssi, "rssi", device=dev)
+        check_shape(rssi, "rssi", ("R", "E"), **s)
+        _refuse_bad_rssi(rssi, ok)
+    return anchors_xy, times, anchor, query_times, ok, rssi
+
+
 def centroid_localize(
     anchors_xy: torch.Tensor,
     times: torch.Tensor,
@@ -192,41 +233,12 @@ def centroid_localize(
         raise ValueError(f"threshold: expected >= 1, got {threshold}")
     if int(min_anchors) < 1:
         raise ValueError(f"min_anchors: expected >= 1, got {min_anchors}")
-    anchors_xy = as_tensor(anchors_xy, "anchors_xy")
-    A = check_shape(anchors_xy, "anchors_xy", ("A", 2))["A"]
-    check_anchors(anchors_xy)
-    dev = anchors_xy.device
-    times = as_tensor(times, "times", device=dev)
-    s = check_shape(times, "times", ("R", "E"))
-    anchor = as_tensor(anchor, "anchor", device=dev)
-    check_shape(anchor, "anchor", ("R", "E"), **s)
-    if anchor.is_floating_point() or anchor.dtype == torch.bool:
-        raise ValueError(f"anchor: expected an integer tensor, got {anchor.dtype}")
-    anchor = anchor.long()
-    query_times = as_tensor(query_times, "query_times", device=dev)
-    check_shape(query_times, "query_times", ("R", "T"), R=s["R"])
-    ok = torch.isfinite(times)
-    if valid is not None:
-        valid = as_tensor(valid, "valid", device=dev)
-        check_shape(valid, "valid", ("R", "E"), **s)
-        ok = ok & valid.bool()
-    bad = ok & ((anchor < 0) | (anchor >= A))
-    if bool(bad.any()):
-        raise ValueError(f"anchor: {int(bad.sum())} valid events have an index outside [0, {A})")
-    if max_range is not None:
-        if ranges is None:
-            raise ValueError("ranges: required when max_range is given")
-        ranges = as_tensor(ranges, "ranges", device=dev)
-        check_shape(ranges, "ranges", ("R", "E"), **s)
-        ok = ok & (ranges <= max_range)
-    if weighting == "rssi":
-        if rssi is None:
-            raise ValueError("rssi: required for weighting='rssi'")
-        rssi = as_tensor(rssi, "rssi", device=dev)
-        check_shape(rssi, "rssi", ("R", "E"), **s)
-        _refuse_bad_rssi(rssi, ok)
+    anchors_xy, times, anchor, query_times, ok, rssi = _checked_events(
+        anchors_xy, times, anchor, query_times, valid, ranges, max_range,
+        rssi if weighting == "rssi" else None, weighting == "rssi")
+    A = anchors_xy.shape[0]
     count, rsum = _window_sums(
-        times.to(torch.float64), anchor.clamp(0, A - 1), ok, rssi if weighting == "rssi" else None,
+        times.to(torch.float64), anchor.clamp(0, A - 1), ok, rssi,
         query_times, A, float(window),
     )
     dtype = anchors_xy.dtype if anchors_xy.is_floating_point() else torch.float64
