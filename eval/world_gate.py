@@ -21,7 +21,7 @@ import torch
 
 from ssavlad_torch.evaluation.kind_world import prepare_world
 from ssavlad_torch.evaluation.kind_world_vision import _fix_scale
-from ssavlad_torch.evaluation.sweep import _load_dataset
+from ssavlad_torch.evaluation.sweep import _load_dataset, _Timer
 from ssavlad_torch.evaluation.sweep_config import load_sweep_config
 from ssavlad_torch.evaluation.vision import Variant, cached_codebook, encode_variants, variant_encoders
 from ssavlad_torch.fusion import Stream, run_filter
@@ -30,11 +30,6 @@ from ssavlad_torch.retrieval import KeyframeDatabase, correct_by_distance
 from ssavlad_torch.retrieval_gate import gated_localize
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "quick.yaml"
-
-
-class _Timer:
-    def add(self, *_a) -> None:
-        pass
 
 
 def _filter(ctx, streams):

@@ -20,6 +20,7 @@ from ssavlad_torch.evaluation.mrclam import (
     run_variant,
 )
 from ssavlad_torch.evaluation.mrclam_slam import fuse_maps, landmark_report, rigid_align_2d
+from ssavlad_torch.evaluation.sweep import _Timer
 
 f64 = torch.float64
 
@@ -146,13 +147,9 @@ def test_sweep_rows_carry_the_feature_error_of_slam_variants(monkeypatch, mrclam
     class Cfg:
         seeds = [0]
 
-    class Timer:
-        def add(self, key: str, t0: float) -> None:
-            pass
-
     spec = DatasetSpec(name="Dataset6", kind="mrclam", path=str(mrclam_dir))
     runner = kind_mrclam.MrclamRunner.__new__(kind_mrclam.MrclamRunner)
-    runner.spec, runner.cfg, runner.timer, runner.progress = spec, Cfg(), Timer(), False
+    runner.spec, runner.cfg, runner.timer, runner.progress = spec, Cfg(), _Timer(), False
     runner.mrclam, runner.unit = MrclamConfig(), "unit"
     (_, (rows, _)), = list(runner.run(["unit"]))
     got = {(r.method, r.metric): r.value for r in rows}
