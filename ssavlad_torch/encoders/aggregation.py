@@ -219,6 +219,42 @@ def _plan(assignments: Sequence[Assignment]) -> tuple[list[int], list[object], o
     return order, keys, readers[-1] if readers else None, last_of_key
 
 
+def _chunk_sizes(B: int, N: int, K: int, max_elems: int) -> tuple[int, int]:
+    """(images, descriptors) per chunk of a (B, N) batch against K centers: whole images while at
+    least one fits in ``max_elems`` distance entries, else one image split over its descriptors."""
+    n_chunk = max(1, min(N, max_elems // K)) if N else 1
+    b_chunk = max(1, max_elems // (max(N, 1) * K)) if n_chunk == N else 1
+    return b_chunk, n_chunk
+
+
+def _chunk_sums(
+    xc: torch.Tensor, mc: torch.Tensor, centers: torch.Tensor, assignments: Sequence[Assignment],
+    plan: tuple[list[int], list[object], object, dict[object, int]], full_d2: bool,
+    block: torch.Tensor | None, scratch: torch.Tensor | None,
+) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+    """One chunk's (V (b, K, D), mass (b, K), no-sphere count (b,)) per assignment, in order.
+
+    The distances (or, when no assignment needs d2, the scores) of ``xc`` (b, n, D) are computed
+    once into ``block``; the assignments then read them in :func:`_plan`'s order, the block's last
+    reader overwriting it, each hypersphere preparation shared by its sigmas.
+    """
+    order, keys, last_reader, last_of_key = plan
+    s = _distances(xc, centers, block) if full_d2 else _scores(xc, centers, block)
+    preps: dict[object, SpherePrep] = {}  # SSA-VLAD at several sigmas: attribution once
+    sums: list = [None] * len(assignments)
+    for i in order:
+        a, own = assignments[i], keys[i] == last_reader  # the last reader may overwrite s
+        if isinstance(a, Sphere):
+            if keys[i] not in preps:
+                preps[keys[i]] = a.prepare(s, own, scratch)
+            prep = preps[keys[i]]
+            w, idx, miss = a(s, mc, prep, out=prep.base if last_of_key[keys[i]] == i else None)
+        else:
+            w, idx, miss = a(s.clone() if a.in_place and not own else s, mc, scratch)
+        sums[i] = (*aggregate(xc, centers, w, idx), miss)
+    return sums
+
+
 def encode_multi(
     x: torch.Tensor,
     mask: torch.Tensor | None,
@@ -264,9 +300,8 @@ def encode_multi(
     if not check or not bool(_finite_rows(x, mask).all()):
         x = x.masked_fill(~mask.unsqueeze(-1), 0)
     full_d2 = any(a.needs_d2 for a in assignments)
-    order, keys, last_reader, last_of_key = _plan(assignments)
-    n_chunk = max(1, min(N, max_elems // K)) if N else 1
-    b_chunk = max(1, max_elems // (max(N, 1) * K)) if n_chunk == N else 1
+    plan = _plan(assignments)
+    b_chunk, n_chunk = _chunk_sizes(B, N, K, max_elems)
     # Eager: two (b, n, K) blocks reused by every chunk, the distances and a scratch (no allocation
     # per chunk). Compiled: none, inductor plans the memory (writes into views of a buffer fused worse).
     reuse = not torch.compiler.is_compiling()
@@ -282,20 +317,8 @@ def encode_multi(
             size = xc.shape[0] * xc.shape[1] * K
             block, scratch = ((buf[:size].view(-1, K), spare[:size].view(*xc.shape[:2], K)) if reuse
                               else (None, None))
-            s = _distances(xc, centers, block) if full_d2 else _scores(xc, centers, block)
-            preps: dict[tuple, SpherePrep] = {}  # SSA-VLAD at several sigmas: attribution once
-            for i in order:
-                a, own = assignments[i], keys[i] == last_reader  # the last reader may overwrite s
-                if isinstance(a, Sphere):
-                    if keys[i] not in preps:
-                        preps[keys[i]] = a.prepare(s, own, scratch)
-                    prep = preps[keys[i]]
-                    w, idx, miss = a(s, mc, prep, out=prep.base if last_of_key[keys[i]] == i else None)
-                else:
-                    w, idx, miss = a(s.clone() if a.in_place and not own else s, mc, scratch)
-                v, m = aggregate(xc, centers, w, idx)
-                V, M, ns = acc[i]
-                acc[i] = (V + v, M + m, ns + miss)
+            sums = _chunk_sums(xc, mc, centers, assignments, plan, full_d2, block, scratch)
+            acc = [(V + v, M + m, ns + miss) for (V, M, ns), (v, m, miss) in zip(acc, sums)]
         for i, (V, M, ns) in enumerate(acc):
             outs[i].append(normalize_vlad(V, M, power=power, intra=intra, mass_norm=mass, l2=l2))
             misses[i].append(ns)

@@ -236,6 +236,50 @@ def _check_params(params: Sequence[str]) -> None:
         raise ValueError(f"params: unknown {bad}; choose from {list(PARAMETERS)}")
 
 
+def _check_search(params: Sequence[str], objective: str, rounds: int, factor: float, candidates: int) -> None:
+    """Raise on settings :func:`tune_mrclam` cannot search with, naming the argument."""
+    _check_params(params)
+    if objective not in ("nll", "rmse"):
+        raise ValueError(f"objective: expected 'nll' or 'rmse', got {objective!r}")
+    p = len(params)
+    if rounds < 1 or not factor > 1.0 or candidates < 1 + 2 * p:
+        raise ValueError(f"expected rounds >= 1, factor > 1, candidates >= {1 + 2 * p}; "
+                         f"got {rounds}, {factor}, {candidates}")
+
+
+def _start_values(cfg: MrclamConfig, params: Sequence[str]) -> list[float]:
+    """The config's value of each of ``params``, in order; raises on one that is not > 0 (the search
+    works in log space)."""
+    start = {k: float(v[0]) for k, v in _settings_tensor(cfg, [{}]).items() if k in params}
+    for k, val in start.items():
+        if not val > 0:
+            raise ValueError(f"{k}: the starting value must be > 0 to search in log space, got {val}")
+    return [start[k] for k in params]
+
+
+def _score_round(
+    setup: MrclamSetup, params: Sequence[str], objective: str, centre: np.ndarray, radius: float,
+    vertex: np.ndarray | None, candidates: int, seed: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One search round in one batched filter run.
+
+    Args:
+        setup: the batched inputs; params: the p parameters searched.
+        centre: (p,) log values, the best setting so far; radius: the box half-width in log space.
+        vertex: (p,) the last round's quadratic minimiser in log space (None: no fit).
+        candidates: settings scored, ``vertex`` included; seed: of the design's Sobol points.
+
+    Returns:
+        The (candidates, p) log settings (the centre first, ``vertex`` last), their ``objective``
+        scores and RMSEs, (candidates,) each.
+    """
+    # Around the best setting so far, plus the last fit's minimum: the search never leaves the best.
+    d = radius * _design(len(params), candidates - (vertex is not None), seed)
+    logs = centre + d if vertex is None else np.concatenate([centre + d, vertex[None]])
+    scored = evaluate_settings(setup, [dict(zip(params, np.exp(row).tolist())) for row in logs])
+    return logs, scored[objective].numpy(), scored["rmse"].numpy()
+
+
 def tune_mrclam(
     dataset: Dataset,
     cfg: MrclamConfig | None = None,
@@ -272,21 +316,12 @@ def tune_mrclam(
     Returns:
         :class:`TuneResult`.
     """
-    _check_params(params)
-    if objective not in ("nll", "rmse"):
-        raise ValueError(f"objective: expected 'nll' or 'rmse', got {objective!r}")
+    _check_search(params, objective, rounds, factor, candidates)
     p = len(params)
-    if rounds < 1 or not factor > 1.0 or candidates < 1 + 2 * p:
-        raise ValueError(f"expected rounds >= 1, factor > 1, candidates >= {1 + 2 * p}; "
-                         f"got {rounds}, {factor}, {candidates}")
     cfg = cfg or MrclamConfig()
     t0 = time.perf_counter()
     setup = prepare_mrclam(dataset, cfg)
-    start = {k: float(v[0]) for k, v in _settings_tensor(cfg, [{}]).items() if k in params}
-    for k, val in start.items():
-        if not val > 0:
-            raise ValueError(f"{k}: the starting value must be > 0 to search in log space, got {val}")
-    centre = np.log([start[k] for k in params])
+    centre = np.log(_start_values(cfg, params))
     radius = math.log(factor)
     fit_ok = (p + 1) * (p + 2) // 2 <= candidates - 1
     if not fit_ok:
@@ -296,13 +331,9 @@ def tune_mrclam(
     history: list[dict[str, Any]] = []
     evals, vertex = 0, None
     for r in range(rounds):
-        # Around the best setting so far, plus the last fit's minimum: the search never leaves the best.
-        d = radius * _design(p, candidates - (vertex is not None), seed + r)
-        logs = centre + d if vertex is None else np.concatenate([centre + d, vertex[None]])
-        settings = [dict(zip(params, np.exp(row).tolist())) for row in logs]
-        scored = evaluate_settings(setup, settings)
-        scores, rmses = scored[objective].numpy(), scored["rmse"].numpy()
-        evals += len(settings)
+        logs, scores, rmses = _score_round(setup, params, objective, centre, radius, vertex, candidates,
+                                           seed + r)
+        evals += len(logs)
         if r == 0:
             start_score, start_rmse, best_score = float(scores[0]), float(rmses[0]), float(scores[0])
         i = int(np.argmin(np.where(np.isfinite(scores), scores, np.inf)))

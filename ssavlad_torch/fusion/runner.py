@@ -3,8 +3,9 @@
 :func:`run_filter` bins every stream onto the grid, then builds its schedule once (:func:`_schedule`):
 one :class:`_Step` per grid step that must be visited, each with the prediction that reaches it
 (one step, or a composite window over steps without measurements) and the (stream, slot) updates
-to apply there. The loop then only executes it: predict (Eq. 12), the policies' time update, the
-updates through the policies' hooks (Eq. 13), record the pose.
+to apply there. The loop (:func:`_execute`) then only executes it: predict (Eq. 12), the policies'
+time update, the updates through the policies' hooks (Eq. 13), record the pose; :func:`_result`
+collects the :class:`FilterResult`.
 
 Shapes: B trajectories, T grid steps, S slots per step, m measurement components, L landmarks.
 """
@@ -289,15 +290,29 @@ def run_filter(
     runs, bias_cov, re_hook = _stream_runs(binned, reacquire, bias_start, B, dtype, dev)
     ekf = BatchedEKF(x0, P0, num_landmarks=num_landmarks, bias_cov=bias_cov, dtype=dtype, device=dev,
                      layout=layout, compile=compile)
-    hooks = list({id(h): h for r in runs for h in r.hooks}.values())  # each once, in stream order
     schedule = _schedule([bs.n_slots for bs in binned], B, T, record_cov)
+    xs, Ps = _execute(schedule, ekf, motion, grid, runs, dtype, dev, record_cov=record_cov, progress=progress)
+    return _result(grid, ekf, runs, re_hook, xs, Ps if record_cov else None, dev, num_landmarks=num_landmarks)
+
+
+def _execute(
+    schedule: Sequence[_Step], ekf: BatchedEKF, motion: DiffDrive, grid: TimeGrid, runs: Sequence[_StreamRun],
+    dtype: torch.dtype, dev: torch.device, *, record_cov: bool, progress: bool,
+) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    """Execute the schedule on ``ekf``: at each step the prediction (Eq. 12), the hooks' time update
+    over the elapsed time, the streams' updates (Eq. 13), then the pose is recorded.
+
+    Returns:
+        T poses (B, 3) and, with ``record_cov``, T pose covariances (B, 3, 3) (else empty).
+    """
+    hooks = list({id(h): h for r in runs for h in r.hooks}.values())  # each once, in stream order
     t_grid = _held_times(grid, dtype, dev)
     u = grid.u.to(device=dev, dtype=dtype)
     valid = grid.valid.to(dev)
     all_valid = grid.valid.all(0).cpu().numpy()
     xs: list[torch.Tensor] = []
     Ps: list[torch.Tensor] = []
-    bar = tqdm(total=T, disable=not progress, desc="filter", unit="step")
+    bar = tqdm(total=grid.num_steps, disable=not progress, desc="filter", unit="step")
     for step in schedule:
         k, prev = step.k, step.prev
         _predict(ekf, motion, step, u, valid, all_valid, xs)
@@ -312,15 +327,27 @@ def run_filter(
         if record_cov:
             Ps.append(ekf.P[:, :3, :3].clone())
     bar.close()
+    return xs, Ps
+
+
+def _result(
+    grid: TimeGrid, ekf: BatchedEKF, runs: Sequence[_StreamRun], re_hook: _ReacquireHook | None,
+    xs: list[torch.Tensor], Ps: list[torch.Tensor] | None, dev: torch.device, *, num_landmarks: int,
+) -> FilterResult:
+    """The :class:`FilterResult` of a finished run: the T recorded poses ``xs`` (B, 3) and pose
+    covariances ``Ps`` (B, 3, 3) (None: not recorded), each stream's diagnostics and counts, the SLAM
+    map."""
     lms = lcov = linit = None
     if num_landmarks:
         lms, lcov = ekf.landmarks()
         linit = ekf.initialized.clone()
+    no_reacq = torch.zeros(grid.batch_size, dtype=torch.long, device=dev)
     return FilterResult(
-        t=grid.t.to(dev), valid=valid, x=torch.stack(xs, 1), P=torch.stack(Ps, 1) if record_cov else None,
+        t=grid.t.to(dev), valid=grid.valid.to(dev), x=torch.stack(xs, 1),
+        P=None if Ps is None else torch.stack(Ps, 1),
         nis={r.name: r.nis for r in runs}, log_likelihood={r.name: r.log_likelihood for r in runs},
         accepted={r.name: r.accepted for r in runs},
         counts={r.name: r.counts() for r in runs},
-        reacquisitions=re_hook.count if re_hook is not None else torch.zeros(B, dtype=torch.long, device=dev),
+        reacquisitions=re_hook.count if re_hook is not None else no_reacq,
         landmarks=lms, landmark_cov=lcov, landmark_initialized=linit, filter=ekf,
     )

@@ -35,7 +35,7 @@ from tqdm.auto import tqdm
 from .. import __version__
 from .._io import atomic_write_bytes
 from ..datasets.format import FORMAT, load_dataset, write_dataset
-from ..datasets.types import Dataset, Frames, RobotLog
+from ..datasets.types import Beacons, Dataset, Frames, RobotLog
 from .conditions import Condition, apply_condition, to_uint8
 from .landmarks import simulate_sightings
 from .network import simulate_beacon_logs
@@ -133,6 +133,63 @@ def _drive(world: World, name: str, route: np.ndarray, speed_scale: float) -> Ru
     return run
 
 
+def _drive_runs(
+    world: World, route: np.ndarray
+) -> tuple[dict[str, Run], dict[str, Condition], dict[str, str]]:
+    """Drive every run of the world: ``db`` along ``route`` (W, 2), then ``query0`` .. and ``cal0`` ..
+    along it shifted by their condition's ``lateral_offset`` at its ``speed_scale``.
+
+    Returns:
+        By robot name, in that order: the run, its condition and its traversal.
+    """
+    cfg = world.config
+    runs: dict[str, Run] = {"db": _drive(world, "db", route, 1.0)}
+    conditions: dict[str, Condition] = {"db": Condition()}
+    traversal = {"db": "db"}
+    for prefix, trav, conds in (("query", "query", cfg.queries), ("cal", "cal", cfg.calibration)):
+        for q, cond in enumerate(conds):
+            name = f"{prefix}{q}"
+            runs[name] = _drive(world, name, offset_route(route, cond.lateral_offset), cond.speed_scale)
+            conditions[name] = cond
+            traversal[name] = trav
+    return runs, conditions, traversal
+
+
+def _robot_log(
+    world: World, name: str, k: int, run: Run, cond: Condition, trav: str, beacons: Beacons, out: Path,
+    bar: tqdm,
+) -> RobotLog:
+    """Robot ``name``, the k-th run (``k`` seeds its streams): its frames rendered under ``cond`` and
+    written below ``out``, its noisy odometry, ground truth, poster sightings and its ``beacons``."""
+    cfg = world.config
+    fp = run.pose[run.frames]
+    images = _write_frames(world, name, fp, cond, out, cfg.seed, k, bar)
+    return RobotLog(
+        name=name,
+        odometry=noisy_odometry(run, cfg.robot.odometry_noise, seeded_rng(cfg.seed, "odometry", k)),
+        ground_truth=run.ground_truth(),
+        sightings=simulate_sightings(
+            world.posters, run.t[run.frames], fp, world.floorplan, cfg.camera.hfov_deg, cfg.sightings,
+            seeded_rng(cfg.seed, "sightings", k),
+        ),
+        beacons=beacons,
+        frames=Frames(
+            t=run.t[run.frames], image=images, x=fp[:, 0], y=fp[:, 1], theta=fp[:, 2],
+            traversal=[trav] * len(fp), frame=np.arange(len(fp)),
+        ),
+    )
+
+
+def _train_log(world: World, poses: np.ndarray, k: int, out: Path, bar: tqdm) -> RobotLog:
+    """The ``train`` robot: frames only, at the (n, 3) ``poses``, unchanged, seeded by ``k``."""
+    images = _write_frames(world, "train", poses, Condition(), out, world.config.seed, k, bar)
+    n = len(poses)
+    return RobotLog(name="train", frames=Frames(
+        t=np.arange(n, dtype=np.float64), image=images, x=poses[:, 0], y=poses[:, 1],
+        theta=poses[:, 2], traversal=["train"] * n, frame=np.arange(n),
+    ))
+
+
 def generate_world(
     config: WorldConfig | str | os.PathLike,
     out_dir: str | os.PathLike,
@@ -160,24 +217,12 @@ def generate_world(
     if len(cfg.route) < 2:
         raise ValueError("route: expected at least two waypoints")
     world = World.build(cfg, device=device)
-    route = np.asarray(cfg.route, dtype=np.float64)
-    plan, rcfg = world.floorplan, cfg.robot
-
-    runs: dict[str, Run] = {"db": _drive(world, "db", route, 1.0)}
-    conditions: dict[str, Condition] = {"db": Condition()}
-    traversal = {"db": "db"}
-    for prefix, trav, conds in (("query", "query", cfg.queries), ("cal", "cal", cfg.calibration)):
-        for q, cond in enumerate(conds):
-            name = f"{prefix}{q}"
-            runs[name] = _drive(world, name, offset_route(route, cond.lateral_offset), cond.speed_scale)
-            conditions[name] = cond
-            traversal[name] = trav
+    runs, conditions, traversal = _drive_runs(world, np.asarray(cfg.route, dtype=np.float64))
     train_poses = sample_free_poses(
-        plan, int(cfg.train.count), cfg.train.clearance, seeded_rng(cfg.seed, "train")
+        world.floorplan, int(cfg.train.count), cfg.train.clearance, seeded_rng(cfg.seed, "train")
     )
-
     beacons = simulate_beacon_logs(
-        world.anchors, [r.ground_truth() for r in runs.values()], plan, cfg.wsn,
+        world.anchors, [r.ground_truth() for r in runs.values()], world.floorplan, cfg.wsn,
         generator=seeded_torch(cfg.seed, "beacons"),
     )
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -185,32 +230,10 @@ def generate_world(
     try:
         os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes it private; the dataset is an ordinary folder
         n_frames = sum(len(r.frames) for r in runs.values()) + len(train_poses)
-        robots: list[RobotLog] = []
         with tqdm(total=n_frames, desc=f"make-world {cfg.name}", unit="frame", disable=not progress) as bar:
-            for k, (name, run) in enumerate(runs.items()):
-                fp = run.pose[run.frames]
-                images = _write_frames(world, name, fp, conditions[name], tmp, cfg.seed, k, bar)
-                trav = traversal[name]
-                robots.append(RobotLog(
-                    name=name,
-                    odometry=noisy_odometry(run, rcfg.odometry_noise, seeded_rng(cfg.seed, "odometry", k)),
-                    ground_truth=run.ground_truth(),
-                    sightings=simulate_sightings(
-                        world.posters, run.t[run.frames], fp, plan, cfg.camera.hfov_deg, cfg.sightings,
-                        seeded_rng(cfg.seed, "sightings", k),
-                    ),
-                    beacons=beacons[k],
-                    frames=Frames(
-                        t=run.t[run.frames], image=images, x=fp[:, 0], y=fp[:, 1], theta=fp[:, 2],
-                        traversal=[trav] * len(fp), frame=np.arange(len(fp)),
-                    ),
-                ))
-            images = _write_frames(world, "train", train_poses, Condition(), tmp, cfg.seed, len(runs), bar)
-            n = len(train_poses)
-            robots.append(RobotLog(name="train", frames=Frames(
-                t=np.arange(n, dtype=np.float64), image=images, x=train_poses[:, 0], y=train_poses[:, 1],
-                theta=train_poses[:, 2], traversal=["train"] * n, frame=np.arange(n),
-            )))
+            robots = [_robot_log(world, name, k, run, conditions[name], traversal[name], beacons[k], tmp, bar)
+                      for k, (name, run) in enumerate(runs.items())]
+            robots.append(_train_log(world, train_poses, len(runs), tmp, bar))
         ds = Dataset(
             name=cfg.name, root=tmp, robots=robots, landmarks=world.posters.landmarks, anchors=world.anchors,
             meta=world_meta(cfg, world, conditions),
