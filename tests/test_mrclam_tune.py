@@ -63,6 +63,17 @@ def test_settings_batched_equal_one_by_one_and_truth_scores_best() -> None:
     assert 0 < float(batched["rmse"][0]) < 0.5
 
 
+def test_design_centre_axial_then_sobol_down_to_the_smallest_allowed_size() -> None:
+    """The design of a round: the centre, the 2 p axial points, then Sobol points in [-1, 1]^p; with
+    ``candidates = 1 + 2 p`` (the smallest ``tune_mrclam`` accepts) no Sobol points at all."""
+    from ssavlad_torch.evaluation.mrclam_tune import _design
+
+    d = _design(2, 9, seed=0)
+    assert d.shape == (9, 2) and np.array_equal(d[:5], [[0, 0], [1, 0], [0, 1], [-1, 0], [0, -1]])
+    assert np.abs(d[5:]).max() <= 1 and len(np.unique(d[5:], axis=0)) == 4
+    assert np.array_equal(_design(2, 5, seed=0), d[:5])
+
+
 def test_subset_dataset_by_robot_and_time() -> None:
     ds = simulate_mrclam(TRUTH, robots=3, steps=100, seed=2)
     sub = subset_dataset(ds, ["Robot3", "Robot1"], (0.5, 1.0))

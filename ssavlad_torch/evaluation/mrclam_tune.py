@@ -226,7 +226,9 @@ def _design(p: int, n: int, seed: int) -> np.ndarray:
     """(n, p) points in [-1, 1]^p: the centre, the 2 p axial points, then scrambled Sobol points."""
     axial = np.concatenate([np.eye(p), -np.eye(p)])
     m = max(n - 1 - 2 * p, 0)
-    sob = torch.quasirandom.SobolEngine(p, scramble=True, seed=seed).draw(m, dtype=torch.float64).numpy()
+    sob = np.zeros((0, p))  # n = 1 + 2 p, the smallest allowed: no Sobol points (SobolEngine.draw(0) raises)
+    if m:
+        sob = torch.quasirandom.SobolEngine(p, scramble=True, seed=seed).draw(m, dtype=torch.float64).numpy()
     return np.concatenate([np.zeros((1, p)), axial, 2.0 * sob - 1.0])
 
 
