@@ -224,13 +224,15 @@ def _is_int(s: str) -> bool:
     return True
 
 
-def image_paths(table: Table, folder: str | os.PathLike, column: str = "image") -> list[str]:
-    """The image files a table's ``column`` names, relative ones resolved against ``folder``; a
-    missing file is a :class:`FileNotFoundError` naming the table's file, line and column."""
+def image_paths(
+    table: Table, folder: str | os.PathLike, column: str = "image", *, check: bool = True
+) -> list[str]:
+    """The image files a table's ``column`` names, relative ones resolved against ``folder``; with
+    ``check``, a missing file is a :class:`FileNotFoundError` naming the table's file, line and column."""
     out = []
     for i, name in enumerate(table.columns[column]):
         full = Path(name) if os.path.isabs(name) else Path(folder) / name
-        if not full.is_file():
+        if check and not full.is_file():
             raise FileNotFoundError(f"{table.where(i, column)}: image file not found: {full}")
         out.append(str(full))
     return out

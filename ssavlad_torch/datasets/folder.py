@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..geometry import wrap_angle_np
-from ._csv import Col, DatasetFormatError, read_table
+from ._csv import Col, DatasetFormatError, image_paths, read_table
 from .format import TRAVERSALS
 from .types import Dataset, Frames, RobotLog
 
@@ -66,12 +66,7 @@ def load_image_folder(
     csv_path = Path(poses_csv) if poses_csv is not None else folder / "poses.csv"
     table = read_table(csv_path, _POSES)
     c = table.columns
-    images: list[str] = []
-    for i, p in enumerate(c["image"]):
-        full = Path(p) if os.path.isabs(p) else folder / p
-        if check_images and not full.is_file():
-            raise FileNotFoundError(f"{table.where(i, 'image')}: image file not found: {full}")
-        images.append(str(full))
+    images = image_paths(table, folder, check=check_images)
     for i, trav in enumerate(c["traversal"]):
         if trav not in TRAVERSALS:
             raise DatasetFormatError(

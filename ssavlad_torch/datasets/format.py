@@ -36,7 +36,7 @@ import numpy as np
 
 from .._io import atomic_write_bytes, atomic_write_json
 from ..geometry import wrap_angle_np
-from ._csv import Col, DatasetFormatError, Table, read_table, where, write_table
+from ._csv import Col, DatasetFormatError, Table, image_paths, read_table, where, write_table
 from .types import Beacons, Dataset, Frames, Odometry, PointSet, PoseTrack, RobotLog, Sightings
 
 __all__ = ["load_dataset", "write_dataset", "DatasetFormatError", "FORMAT", "TRAVERSALS"]
@@ -300,13 +300,7 @@ def _check_frames(root: Path, frames: Table, check_images: bool) -> None:
                 f"(first on line {frames.lines[seen[(r, f)]]})"
             )
         seen[(r, f)] = i
-    images = []
-    for i, p in enumerate(c["image"]):
-        full = Path(p) if os.path.isabs(p) else root / p
-        if check_images and not full.is_file():
-            raise FileNotFoundError(f"{frames.where(i, 'image')}: image file not found: {full}")
-        images.append(str(full))
-    c["image"] = images
+    c["image"] = image_paths(frames, root, check=check_images)
 
 
 def _correspondences(corr: Table, robots: list[RobotLog]) -> list[list[int]]:
