@@ -325,6 +325,8 @@ def test_image_folder_errors(tmp_path):
     with pytest.raises(FileNotFoundError,
                        match=r"poses\.csv: line 3, column 1 \('image'\): image file not found"):
         load_image_folder(tmp_path)
+    unchecked = load_image_folder(tmp_path, check_images=False)  # the paths, resolved, not checked
+    assert unchecked.robots[0].frames.image == [str(tmp_path / "img0.png"), str(tmp_path / "img9.png")]
     (tmp_path / "poses.csv").write_text("image,x,y,theta\nimg0.png,1,two,0\n")
     with pytest.raises(DatasetFormatError,
                        match=r"poses\.csv: line 2, column 3 \('y'\): expected a number or an empty field, "
