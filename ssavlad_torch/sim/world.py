@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..config import from_dict, load_yaml
+from ..config import from_dict, load_yaml, to_plain
 from ..datasets.types import PointSet
 from .conditions import Condition
 from .floorplan import Floorplan, FloorplanConfig, build_floorplan
@@ -70,15 +70,7 @@ class WorldConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain nested dict (JSON / YAML serialisable) that :func:`world_config_from_dict` reads back."""
-        return _plain(dataclasses.asdict(self))
-
-
-def _plain(o: Any) -> Any:
-    if isinstance(o, dict):
-        return {k: _plain(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_plain(v) for v in o]
-    return o
+        return to_plain(self)
 
 
 def world_config_from_dict(data: dict[str, Any]) -> WorldConfig:
