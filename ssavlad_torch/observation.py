@@ -16,6 +16,9 @@ trajectory (B,) and work in one of two modes:
 - EKF-SLAM: no table; landmark ``i``'s position is read from state columns ``3 + 2 i`` and
   ``4 + 2 i`` and ``H`` is nonzero there too. :meth:`inverse` and :meth:`inverse_jacobians` give a
   landmark position from one measurement, to initialise it on first sighting.
+
+:class:`RelativeRangeBearing` is one robot seen by another (MRCLAM's cooperative sightings): its
+state is the pair of poses, ``x = (pose_i, pose_j)`` (B, 6).
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ __all__ = [
     "PoseFix",
     "LandmarkPose",
     "RangeBearing",
+    "RelativeRangeBearing",
 ]
 
 class ObservationModel(abc.ABC):
@@ -384,3 +388,37 @@ class LandmarkPose(_LandmarkModel):
         )
         Gz = torch.stack([torch.stack([c, -s, zero], -1), torch.stack([s, c, zero], -1)], dim=1)
         return Gx, Gz
+
+
+class RelativeRangeBearing(ObservationModel):
+    """Range and bearing of robot j's position seen from robot i's pose, both poses in the state:
+    ``x = (x_i, y_i, theta_i, x_j, y_j, theta_j)`` (B, 6),
+    ``z = (|p_j - p_i|, atan2(y_j - y_i, x_j - x_i) - theta_i)``.
+
+    :class:`RangeBearing` with robot j's position as the landmark; ``dz/dtheta_j = 0``. A joint
+    filter (:class:`~ssavlad_torch.ekf.slam_joint.JointSLAM`) scatters ``H``'s two 3-column blocks
+    onto both robots' pose columns. The bearing residual is wrapped.
+
+    >>> x = torch.tensor([[0.0, 0.0, 0.0, 3.0, 4.0, 1.0]], dtype=torch.float64)
+    >>> RelativeRangeBearing().h(x).round(decimals=6).tolist()
+    [[5.0, 0.927295]]
+    """
+
+    dim = 2
+    angle_dims = (1,)
+
+    def __init__(self) -> None:
+        self._rb = RangeBearing()  # SLAM mode: the target's (x, y) as landmark 0 after the pose
+
+    def _check(self, x: torch.Tensor) -> torch.Tensor:
+        if x.ndim != 2 or x.shape[1] != 2 * POSE_DIM:
+            raise ValueError(f"x: expected (B, 6) pairs of poses, got {tuple(x.shape)}")
+        return torch.zeros(x.shape[0], dtype=torch.long, device=x.device)
+
+    def h(self, x: torch.Tensor, landmark: torch.Tensor | None = None) -> torch.Tensor:
+        return self._rb.h(x[:, :POSE_DIM + 2], self._check(x))
+
+    def jacobian(self, x: torch.Tensor, landmark: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, 2, 6): the observer's pose block, then the target's (its heading column zero)."""
+        H = self._rb.jacobian(x[:, :POSE_DIM + 2], self._check(x))
+        return torch.cat([H, torch.zeros_like(H[..., :1])], -1)

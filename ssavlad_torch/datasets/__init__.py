@@ -18,10 +18,21 @@ from .corridor import load_corridor
 from .folder import load_image_folder
 from .format import load_dataset, write_dataset
 from .librsf import load_librsf
-from .types import Beacons, Dataset, Frames, Odometry, PointSet, PoseTrack, RobotLog, Sightings
+from .types import (
+    Beacons,
+    Dataset,
+    Frames,
+    Odometry,
+    PointSet,
+    PoseTrack,
+    RobotLog,
+    RobotSightings,
+    Sightings,
+)
 
 __all__ = [
-    "Beacons", "Dataset", "Frames", "Odometry", "PointSet", "PoseTrack", "RobotLog", "Sightings",
+    "Beacons", "Dataset", "Frames", "Odometry", "PointSet", "PoseTrack", "RobotLog", "RobotSightings",
+    "Sightings",
     "DatasetFormatError", "load_dataset", "write_dataset", "load_corridor", "load_image_folder",
     "load_mrclam", "load_ble_flat", "load_ble_tracks", "load_librsf",
 ]

@@ -7,9 +7,13 @@ A dataset folder holds ``Barcodes.dat``, ``Landmark_Groundtruth.dat`` and, per r
 and CRLF line endings.
 
 The measurement files name what was seen by its *barcode*; ``Barcodes.dat`` maps barcodes to subjects
-(1-5 robots, 6-20 landmarks). Sightings of other robots and of barcodes absent from ``Barcodes.dat``
-are dropped and counted in ``Dataset.stats`` (``dropped_robot_sightings``,
-``dropped_unknown_barcodes``). Landmark indices in :class:`~.types.Sightings` are positions in
+(1-5 robots, 6-20 landmarks). Sightings of other robots are not landmark sightings: they are kept
+apart, in ``RobotLog.robot_sightings`` (:class:`~.types.RobotSightings`, the sighted robot by its
+subject number; ``Dataset.meta["robot_subjects"]`` maps subject ``k`` to ``"Robotk"``), and counted
+in ``Dataset.stats["dropped_robot_sightings"]`` (dropped from ``sightings``); a robot's sighting of
+its own subject number cannot be a real one and is dropped and counted
+(``dropped_self_sightings``). Barcodes absent from ``Barcodes.dat`` are dropped and counted
+(``dropped_unknown_barcodes``). Landmark indices in :class:`~.types.Sightings` are positions in
 ``Dataset.landmarks`` (ordered as in ``Landmark_Groundtruth.dat``); ``Dataset.landmarks.ids`` holds
 the subject numbers. Rows are sorted by time where a file is not (counted as ``resorted_rows``).
 """
@@ -23,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from ._csv import DatasetFormatError
-from .types import Dataset, Odometry, PointSet, PoseTrack, RobotLog, Sightings
+from .types import Dataset, Odometry, PointSet, PoseTrack, RobotLog, RobotSightings, Sightings
 
 __all__ = ["load_mrclam", "MRCLAM_WHEEL_BASE"]
 
@@ -102,9 +106,10 @@ def load_mrclam(dataset_dir: str | os.PathLike) -> Dataset:
 
     Returns:
         A :class:`~.types.Dataset` with one :class:`~.types.RobotLog` per robot (``"Robot1"``, ...,
-        in robot order) carrying odometry, ground truth and landmark sightings; ``landmarks`` from
-        ``Landmark_Groundtruth.dat``; ``meta`` with the wheel base, the barcode map and landmark
-        position standard deviations; ``stats`` with the dropped-row counts.
+        in robot order) carrying odometry, ground truth, landmark sightings and sightings of the
+        other robots; ``landmarks`` from ``Landmark_Groundtruth.dat``; ``meta`` with the wheel base,
+        the barcode map, the robot subjects' names and landmark position standard deviations;
+        ``stats`` with the dropped-row counts.
 
     Raises:
         DatasetFormatError: missing files (named) or malformed rows (file and line named).
@@ -112,7 +117,8 @@ def load_mrclam(dataset_dir: str | os.PathLike) -> Dataset:
     root = Path(dataset_dir)
     if not root.is_dir():
         raise DatasetFormatError(f"{root}: not a directory")
-    stats = {"dropped_robot_sightings": 0, "dropped_unknown_barcodes": 0, "resorted_rows": 0}
+    stats = {"dropped_robot_sightings": 0, "dropped_unknown_barcodes": 0, "resorted_rows": 0,
+             "dropped_self_sightings": 0}
 
     bc_path = root / "Barcodes.dat"
     bc = _read_numeric(bc_path, 2)
@@ -148,6 +154,11 @@ def load_mrclam(dataset_dir: str | os.PathLike) -> Dataset:
         stats["dropped_robot_sightings"] += int(is_robot.sum())
         stats["dropped_unmapped_subjects"] = stats.get("dropped_unmapped_subjects", 0) + int(
             (known & ~is_robot & ~is_landmark).sum())
+        own = is_robot & (subj == rid)  # MRCLAM: subject k is RobotK
+        stats["dropped_self_sightings"] += int(own.sum())
+        other = is_robot & ~own
+        robot_sightings = RobotSightings(t=ms[other, 0], subject=subj[other], range=ms[other, 2],
+                                         bearing=ms[other, 3])
         keep = is_landmark
         sightings = Sightings(
             t=ms[keep, 0],
@@ -160,6 +171,7 @@ def load_mrclam(dataset_dir: str | os.PathLike) -> Dataset:
             odometry=Odometry(t=od[:, 0], v=od[:, 1], omega=od[:, 2]),
             ground_truth=PoseTrack(t=gt[:, 0], x=gt[:, 1], y=gt[:, 2], theta=gt[:, 3]),
             sightings=sightings,
+            robot_sightings=robot_sightings,
         ))
     meta = {
         "source": "MRCLAM",
@@ -167,5 +179,6 @@ def load_mrclam(dataset_dir: str | os.PathLike) -> Dataset:
         "wheel_base": MRCLAM_WHEEL_BASE,
         "barcodes": {int(k): int(v) for k, v in barcode_to_subject.items()},
         "landmark_std": lm[:, 3:5].tolist(),
+        "robot_subjects": {int(k): f"Robot{k}" for k in sorted(robot_subjects)},
     }
     return Dataset(name=root.name, root=root, robots=robots, landmarks=landmarks, meta=meta, stats=stats)

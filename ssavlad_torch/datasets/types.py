@@ -20,6 +20,7 @@ __all__ = [
     "Odometry",
     "PoseTrack",
     "Sightings",
+    "RobotSightings",
     "Beacons",
     "Frames",
     "RobotLog",
@@ -145,6 +146,31 @@ class Sightings:
 
 
 @dataclass
+class RobotSightings:
+    """Sightings of other robots (MRCLAM's cooperative measurements), time-ordered. Shapes: all (N,).
+
+    ``subject`` is the sighted robot's subject number in the source (MRCLAM's ``Barcodes.dat``);
+    :attr:`Dataset.meta` ``["robot_subjects"]`` maps it to a :class:`RobotLog` name (a name, not an
+    index, so that a subset of the robots keeps the meaning). ``range`` (m) and ``bearing`` (rad, in
+    the sighting robot's frame) of the sighted robot's position.
+    """
+
+    t: np.ndarray
+    subject: np.ndarray
+    range: np.ndarray
+    bearing: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.t, self.range, self.bearing = _f64(self.t), _f64(self.range), _f64(self.bearing)
+        self.subject = np.asarray(self.subject, dtype=np.int64)
+        _check_lengths("RobotSightings", t=self.t, subject=self.subject, range=self.range,
+                       bearing=self.bearing)
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+@dataclass
 class Beacons:
     """WSN beacons received by the robot, time-ordered. Shapes: all (N,). ``rssi`` in dBm."""
 
@@ -217,6 +243,7 @@ class RobotLog:
     sightings: Sightings | None = None
     beacons: Beacons | None = None
     frames: Frames | None = None
+    robot_sightings: RobotSightings | None = None
 
 
 @dataclass

@@ -14,6 +14,14 @@ robot ``r``'s pose in columns ``3 r .. 3 r + 2``, landmark ``i`` in ``3 R + 2 i`
   through the map's cross-covariances, the other robots' poses.
 - A first sighting initialises the landmark from the inverse observation ``m = g(p_r, z)``:
   ``P_mm = G_x P_rr G_x^T + G_z R G_z^T``, ``P_m* = G_x P_r*`` (:mod:`.slam` for one robot).
+- A sighting of another robot ``j`` of the same group (target index ``L + j``; MRCLAM's
+  cooperative sightings) is the same update with
+  :class:`~ssavlad_torch.observation.RelativeRangeBearing`: ``H`` nonzero on both robots' pose
+  columns, so it corrects both and correlates them.
+- A known map (``known_landmarks``): every landmark initialised at its given position with zero
+  covariance. Its rows of ``P`` stay zero (``K = P H^T S^-1`` is zero there), so a sighting
+  updates the poses only, as a known-map EKF: 5 robots with known landmarks in one state, for the
+  robots' sightings of each other.
 """
 
 from __future__ import annotations
@@ -22,7 +30,7 @@ import torch
 
 from .._checks import as_tensor, check_shape
 from ..geometry import POSE_DIM, wrap_angle
-from ..observation import RangeBearing
+from ..observation import RangeBearing, RelativeRangeBearing
 from .batch_first import sym
 from .gating import gate_thresholds
 
@@ -37,6 +45,8 @@ class JointSLAM:
         P0: (3, 3), (R, 3, 3) or (G, R, 3, 3) initial pose covariances (robots uncorrelated).
         num_landmarks: L.
         dtype, device: of the state (float64 and ``x0``'s device by default).
+        known_landmarks: (L, 2) or (G, L, 2) a known map (see the module docstring), or None
+            (EKF-SLAM: landmarks unknown until first sighted).
 
     Attributes:
         x: (G, n); P: (G, n, n); initialized: (G, L) bool.
@@ -50,7 +60,8 @@ class JointSLAM:
     """
 
     def __init__(self, x0: torch.Tensor, P0: torch.Tensor, num_landmarks: int, *,
-                 dtype: torch.dtype = torch.float64, device: torch.device | str | None = None) -> None:
+                 dtype: torch.dtype = torch.float64, device: torch.device | str | None = None,
+                 known_landmarks: torch.Tensor | None = None) -> None:
         x0 = as_tensor(x0, "x0")
         check_shape(x0, "x0", ("G", "R", POSE_DIM))
         dev = torch.device(device) if device is not None else x0.device
@@ -71,7 +82,15 @@ class JointSLAM:
         self.P = torch.zeros(G, self.n, self.n, dtype=dtype, device=dev)
         self.P[:, :POSE_DIM * R, :POSE_DIM * R] = self._block_diag(sym(P0))
         self.initialized = torch.zeros(G, L, dtype=torch.bool, device=dev)
-        self._model = RangeBearing()  # SLAM mode: reads the landmark from the robot's view (below)
+        self._model = RangeBearing()  # SLAM mode: the inverse observation of a first sighting
+        self._pair = RelativeRangeBearing()  # every update: the robot's pose and its target's (below)
+        if known_landmarks is not None:
+            lm = as_tensor(known_landmarks, "known_landmarks").to(device=dev, dtype=dtype)
+            if lm.shape[-2:] != (L, 2) or lm.ndim not in (2, 3) or lm.ndim == 3 and lm.shape[0] not in (1, G):
+                raise ValueError(f"known_landmarks: expected (L={L}, 2) or (G={G}, L, 2), "
+                                 f"got {tuple(lm.shape)}")
+            self.x[:, POSE_DIM * R:] = lm.expand(G, L, 2).reshape(G, 2 * L)
+            self.initialized[:] = True
 
     def _block_diag(self, blocks: torch.Tensor) -> torch.Tensor:
         """(G, R, 3, 3) -> (G, 3R, 3R) block diagonal."""
@@ -125,56 +144,65 @@ class JointSLAM:
     def _lm_cols(self, landmark: torch.Tensor) -> torch.Tensor:
         return POSE_DIM * self.R + 2 * landmark[:, None] + torch.arange(2, device=self.device)  # (G, 2)
 
-    def sight(self, robot: torch.Tensor, landmark: torch.Tensor, z: torch.Tensor, R: torch.Tensor,
+    def sight(self, robot: torch.Tensor, target: torch.Tensor, z: torch.Tensor, R: torch.Tensor,
               present: torch.Tensor, gate: float | None = None) -> dict[str, torch.Tensor]:
         """One range-bearing sighting per group: an update (Eq. 13), or the landmark's initialisation.
 
         Args:
-            robot: (G,) long, the sighting robot; landmark: (G,) long, the sighted landmark.
+            robot: (G,) long, the sighting robot.
+            target: (G,) long, what it sighted: landmark ``target`` if ``< L``, else robot
+                ``target - L`` of the same group (a sighting of itself is ignored).
             z: (G, 2) range (m) and bearing (rad); R: (G, 2, 2) its covariance.
             present: (G,) bool, which groups have a sighting (others are untouched).
             gate: chi-square gate probability for updates (None: no gate).
 
         Returns:
-            ``initialized`` (G,) (first sightings), ``active`` (G,) (updates tried), ``accepted``
-            (G,), ``nis`` (G,) (NaN where no update was tried).
+            ``initialized`` (G,) (first sightings of a landmark), ``active`` (G,) (updates tried),
+            ``accepted`` (G,), ``nis`` (G,) (NaN where no update was tried).
         """
-        dev = self.device
-        robot, landmark = robot.to(dev).long(), landmark.to(dev).long()
-        present = present.to(dev).bool()
+        dev, L = self.device, self.L
+        robot, target = robot.to(dev).long(), target.to(dev).long()
+        is_robot = target >= L
+        other = (target - L).clamp(0, self.R - 1)
+        present = present.to(dev).bool() & ~(is_robot & (other == robot))
         z = torch.where(present[:, None], z.to(self.P), torch.zeros((), dtype=self.dtype, device=dev))
         R = R.to(self.P)
-        known = self.initialized.gather(1, landmark[:, None])[:, 0]
+        lm = target.clamp(0, max(L - 1, 0))
+        known = is_robot | (self.initialized.gather(1, lm[:, None])[:, 0] if L else False)
         init, active = present & ~known, present & known
-        pc, lc = self._pose_cols(robot), self._lm_cols(landmark)
-        pose = self.x.gather(1, pc)
-        x_up, P_up, nis, ok = self._update(pose, pc, lc, landmark, z, R)
+        pc = self._pose_cols(robot)
+        lc = self._lm_cols(lm).clamp(max=self.n - 1)
+        # The target's columns: a robot's pose, or a landmark's (x, y) and a stand-in third column
+        # (the pair model's heading column of H is zero).
+        tc = torch.where(is_robot[:, None], self._pose_cols(other), torch.cat([lc, lc[:, :1]], 1))
+        cols = torch.cat([pc, tc], 1)  # (G, 6)
+        x_up, P_up, nis, ok = self._update(cols, z, R)
         accepted = active & ok
         if gate is not None:
             accepted &= nis <= gate_thresholds(float(gate), 2, self.dtype, dev)[2]
         self.x = torch.where(accepted[:, None], x_up, self.x)
         self.P = torch.where(accepted[:, None, None], P_up, self.P)
         if bool(init.any()):  # first sightings are rare: L per group in a whole run
-            x_in, P_in = self._initialize(pose, pc, lc, z, R)
+            x_in, P_in = self._initialize(self.x.gather(1, pc), pc, lc, z, R)
             self.x = torch.where(init[:, None], x_in, self.x)
             self.P = torch.where(init[:, None, None], P_in, self.P)
-        onehot = torch.nn.functional.one_hot(landmark, self.L).bool()
-        self.initialized = self.initialized | (onehot & init[:, None])
+        if L:
+            onehot = torch.nn.functional.one_hot(lm, L).bool()
+            self.initialized = self.initialized | (onehot & init[:, None])
         nan = torch.full_like(nis, float("nan"))
         return {"initialized": init, "active": active, "accepted": accepted,
                 "nis": torch.where(active, nis, nan)}
 
-    def _update(self, pose, pc, lc, landmark, z, R):
-        """Joseph-form update of every group with its sighting (the caller selects)."""
+    def _update(self, cols, z, R):
+        """Joseph-form update of every group with its sighting (the caller selects): ``cols`` (G, 6)
+        the state columns of the sighting robot's pose and of its target (the pair model's view)."""
         G, n = self.G, self.n
-        lm = self.x.gather(1, lc)
-        view = torch.cat([pose, lm], 1)  # the robot's view: its pose and the one landmark (as landmark 0)
-        zero = torch.zeros_like(landmark)
-        zhat = self._model.h(view, zero)
-        Hv = self._model.jacobian(view, zero)  # (G, 2, 5)
+        view = self.x.gather(1, cols)
+        zhat = self._pair.h(view)
+        Hv = self._pair.jacobian(view)  # (G, 2, 6)
         H = torch.zeros(G, 2, n, dtype=self.dtype, device=self.device)
-        H = H.scatter(2, torch.cat([pc, lc], 1)[:, None, :].expand(G, 2, POSE_DIM + 2), Hv)
-        y = self._model.residual(z, zhat)
+        H = H.scatter_add(2, cols[:, None, :].expand(G, 2, 2 * POSE_DIM), Hv)  # a repeated column adds 0
+        y = self._pair.residual(z, zhat)
         PHt = self.P @ H.transpose(1, 2)
         S = sym(H @ PHt + R)
         Lc, info = torch.linalg.cholesky_ex(S)

@@ -35,7 +35,7 @@ from typing import Any, Callable, Literal, Sequence
 import numpy as np
 import torch
 
-from ..datasets.types import Dataset, Odometry, PoseTrack, Sightings
+from ..datasets.types import Dataset, Odometry, PoseTrack, RobotSightings, Sightings
 from ..ekf import chi2_quantile
 from ..fusion import Reacquire, run_filter
 from ..motion import DiffDrive
@@ -138,12 +138,14 @@ def subset_dataset(dataset: Dataset, robots: Sequence[str] | None = None,
         t0 = max(r.odometry.t[0], r.ground_truth.t[0])
         t1 = min(r.odometry.t[-1], r.ground_truth.t[-1])
         lo, hi = t0 + a * (t1 - t0), t0 + b * (t1 - t0)
-        od, gt, s = r.odometry, r.ground_truth, r.sightings
+        od, gt, s, rs = r.odometry, r.ground_truth, r.sightings, r.robot_sightings
         out.append(dataclasses.replace(
             r, odometry=Odometry(*(_cut(v, od.t, lo, hi) for v in (od.t, od.v, od.omega))),
             ground_truth=PoseTrack(*(_cut(v, gt.t, lo, hi) for v in (gt.t, gt.x, gt.y, gt.theta))),
             sightings=None if s is None else Sightings(
-                *(_cut(v, s.t, lo, hi) for v in (s.t, s.landmark, s.range, s.bearing, s.rel_theta)))))
+                *(_cut(v, s.t, lo, hi) for v in (s.t, s.landmark, s.range, s.bearing, s.rel_theta))),
+            robot_sightings=None if rs is None else RobotSightings(
+                *(_cut(v, rs.t, lo, hi) for v in (rs.t, rs.subject, rs.range, rs.bearing)))))
     suffix = "" if (a, b) == (0.0, 1.0) else f"[t {a:g}-{b:g}]"
     names = "" if robots is None else "[" + ",".join(robots) + "]"
     return dataclasses.replace(dataset, name=dataset.name + names + suffix, robots=out)
