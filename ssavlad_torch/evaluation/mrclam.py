@@ -40,6 +40,7 @@ __all__ = [
     "ReacquireConfig",
     "VARIANTS",
     "SLAM_VARIANTS",
+    "COOP_VARIANTS",
     "MrclamSetup",
     "prepare_mrclam",
     "run_variant",
@@ -211,6 +212,9 @@ def prepare_mrclam(dataset: Dataset, cfg: MrclamConfig) -> MrclamSetup:
 # EKF-SLAM variants (landmarks unknown, initialised on first sighting): evaluation/mrclam_slam.py.
 SLAM_VARIANTS = ("ekf_slam", "ekf_slam_fused", "ekf_slam_shared")
 VARIANTS = VARIANTS + SLAM_VARIANTS
+# Cooperative variants (the robots' sightings of each other, one joint state): evaluation/mrclam_coop.py.
+# Opt-in (--variants), not in VARIANTS, the default: out of sample they do not help (docs/results.md).
+COOP_VARIANTS = ("ekf_range_bearing_coop", "ekf_slam_shared_coop")
 
 
 def _range_bearing_stream(setup: MrclamSetup) -> Stream:
@@ -269,8 +273,11 @@ def run_variant(
         score (B, N), the filter result (None for dead reckoning / centroid), and for the centroid
         alone its coverage per robot (B,) (fraction of query times with a fix).
     """
-    if variant not in VARIANTS:
-        raise ValueError(f"variant: expected one of {list(VARIANTS)}, got {variant!r}")
+    if variant not in VARIANTS + COOP_VARIANTS:
+        raise ValueError(f"variant: expected one of {list(VARIANTS + COOP_VARIANTS)}, got {variant!r}")
+    if variant in COOP_VARIANTS:
+        from .mrclam_coop import run_coop_variant
+        return run_coop_variant(setup, variant, progress=progress)
     if variant in SLAM_VARIANTS:
         from .mrclam_slam import run_slam_variant
         return run_slam_variant(setup, variant, progress=progress)
@@ -357,7 +364,7 @@ def evaluate_mrclam(
                 s: {k: [int(c) for c in val] for k, val in cnt.items()} for s, cnt in res.counts.items()
             }
             entry["filter"]["reacquisitions"] = [int(c) for c in res.reacquisitions]
-        if v in SLAM_VARIANTS:
+        if v in SLAM_VARIANTS + ("ekf_slam_shared_coop",):
             from .mrclam_slam import slam_landmarks_entry
             entry["landmarks"] = slam_landmarks_entry(setup, res, names)
         out["variants"][v] = entry
