@@ -112,9 +112,9 @@ def robot_sighting_stream(setup: MrclamSetup) -> tuple[Stream, dict[str, torch.T
         sr = c.sigma_range + c.sigma_range_per_m * rng[keep]
         R = torch.zeros(int(keep.sum()), 2, 2, dtype=torch.float64)
         R[:, 0, 0], R[:, 1, 1] = sr**2, c.sigma_bearing**2
-        ts.append(t[keep].tolist())
-        zs.append(torch.stack([rng[keep], brg[keep]], -1).tolist())
-        tg.append((L + j[keep]).tolist())
+        ts.append(t[keep])
+        zs.append(torch.stack([rng[keep], brg[keep]], -1).reshape(-1, 2))
+        tg.append(L + j[keep])
         Rs.append(R)
     stream = Stream.from_lists("robots", ts, zs, Rs, model=RangeBearing(), landmark=tg, gate=c.gate)
     return stream, {"unknown_robot": unknown, "not_running": off}
