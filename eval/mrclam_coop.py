@@ -1,7 +1,7 @@
 """Cooperative sightings on MRCLAM: the filters with and without the robots' sightings of each other,
 on all of a dataset or on part of it (the out-of-sample check on the second half in time).
 
-    OMP_NUM_THREADS=1 python -m eval.mrclam_coop ../shared/data/mrclam/Dataset6 --time-fraction 0.5,1 \
+    python -m eval.mrclam_coop ../shared/data/mrclam/Dataset6 --time-fraction 0.5,1 --threads 1 \
         --out coop_half.json
 
 Runs, on the same data: ``ekf_range_bearing`` and ``ekf_slam_shared`` (each robot on its own
@@ -28,6 +28,7 @@ from ssavlad_torch.evaluation.metrics import error_stats, position_errors
 from ssavlad_torch.evaluation.mrclam import MrclamConfig, prepare_mrclam, run_variant
 from ssavlad_torch.evaluation.mrclam_coop import common_clock
 from ssavlad_torch.evaluation.mrclam_tune import subset_dataset
+from ssavlad_torch.threads import apply_thread_policy
 
 RUNS = ("ekf_range_bearing", "ekf_range_bearing@common_clock", "ekf_range_bearing_coop",
         "ekf_slam_shared", "ekf_slam_shared@common_clock", "ekf_slam_shared_coop")
@@ -67,7 +68,10 @@ def main() -> None:
     p.add_argument("--time-fraction", default="0,1", help="A,B: the part of each run in time (default: 0,1)")
     p.add_argument("--runs", default=",".join(RUNS), help=f"subset of {','.join(RUNS)} (default: all)")
     p.add_argument("--out", default=None, help="JSON file for the numbers (default: none)")
+    p.add_argument("--threads", type=int, default=None, help="core budget (threads.py's policy; default: "
+                   "$SSAVLAD_THREADS, else the cores)")
     a = p.parse_args()
+    apply_thread_policy(a.threads)
     frac = tuple(float(v) for v in a.time_fraction.split(","))
     ds = subset_dataset(load_mrclam(a.dataset_dir), a.robots.split(",") if a.robots else None, frac)
     setup = prepare_mrclam(ds, MrclamConfig())

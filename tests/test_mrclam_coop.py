@@ -37,6 +37,16 @@ f64 = torch.float64
 TIGHT = {"atol": 1e-9, "rtol": 0.0}
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """The joint filter is a sequence of small updates: one torch thread, as ``ssavlad``'s thread
+    policy gives on 2 cores (many threads spin at every op on a shared machine: 10x slower)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="module")
 def dataset6(mrclam_dir: Path):
     return load_mrclam(mrclam_dir)
