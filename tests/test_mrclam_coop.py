@@ -21,6 +21,7 @@ from ssavlad_torch.datasets.types import Odometry, PoseTrack, RobotSightings, Si
 from ssavlad_torch.ekf.slam_joint import JointSLAM
 from ssavlad_torch.evaluation.mrclam import (
     COOP_VARIANTS,
+    OPT_IN_VARIANTS,
     VARIANTS,
     MrclamConfig,
     evaluate_mrclam,
@@ -282,7 +283,9 @@ def test_robot_sighting_stream_noise_targets_and_counts(dataset6) -> None:
 
 
 def test_coop_variants_json_and_not_in_the_defaults(slice6) -> None:
-    assert not set(COOP_VARIANTS) & set(VARIANTS)  # opt-in: out of sample they do not help
+    # A default where it lowers the held-out error (docs/results.md), opt-in where it does not.
+    assert "ekf_range_bearing_coop" in VARIANTS and "ekf_slam_shared_coop" in OPT_IN_VARIANTS
+    assert "ekf_slam_shared_coop" not in VARIANTS
     out = evaluate_mrclam(slice6, MrclamConfig(), variants=COOP_VARIANTS)
     for v in COOP_VARIANTS:
         e = out["variants"][v]

@@ -20,7 +20,7 @@ from .. import __version__
 from .._io import atomic_write_json, atomic_write_text
 from ..config import ConfigError, load_config, to_plain
 from ..datasets.mrclam import load_mrclam
-from ..evaluation.mrclam import COOP_VARIANTS, VARIANTS, MrclamConfig, evaluate_mrclam
+from ..evaluation.mrclam import OPT_IN_VARIANTS, VARIANTS, MrclamConfig, evaluate_mrclam
 from ..evaluation.mrclam_tune import PARAMETERS, subset_dataset, tune_mrclam
 from . import add_config_arguments, show_progress
 
@@ -53,8 +53,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="print the config in effect (the Dataset6-tuned defaults with --config/--set "
                         "applied) and exit (default: off)")
     p.add_argument("--variants", default=",".join(VARIANTS),
-                   help=f"comma-separated subset of {','.join(VARIANTS)}, or the opt-in cooperative "
-                        f"{','.join(COOP_VARIANTS)} (default: all but those)")
+                   help=f"comma-separated subset of {','.join(VARIANTS)}, and the opt-in "
+                        f"{','.join(OPT_IN_VARIANTS)} (default: all but the opt-in ones)")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the filter kernels (faster runs after a one-off compile; "
                         "default: off)")
@@ -88,9 +88,9 @@ def run(args: argparse.Namespace) -> int:
     if not args.dataset_dir or not args.out:
         raise ConfigError("give DATASET_DIR and --out (or --print-config)")
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
-    bad = sorted(set(variants) - set(VARIANTS + COOP_VARIANTS))
+    bad = sorted(set(variants) - set(VARIANTS + OPT_IN_VARIANTS))
     if bad:
-        raise ConfigError(f"--variants: unknown {bad}; choose from {list(VARIANTS + COOP_VARIANTS)}")
+        raise ConfigError(f"--variants: unknown {bad}; choose from {list(VARIANTS + OPT_IN_VARIANTS)}")
     t0 = time.perf_counter()
     result = evaluate_mrclam(_dataset(args, args.dataset_dir), cfg, variants=variants, compile=args.compile,
                              progress=show_progress(args))

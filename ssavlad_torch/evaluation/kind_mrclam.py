@@ -29,6 +29,8 @@ VARIANT_LABELS = {
     "ekf_slam": "EKF-SLAM, a map per robot", "ekf_slam_fused": "EKF-SLAM, per-robot maps fused",
     "ekf_slam_shared": "EKF-SLAM, one shared map",
     "ekf_range_bearing_smoothed": "EKF range-bearing, RTS-smoothed (offline)",
+    "ekf_range_bearing_coop": "EKF range-bearing + robot sightings (one joint state)",
+    "ekf_slam_shared_coop": "EKF-SLAM, one shared map + robot sightings",
 }
 
 

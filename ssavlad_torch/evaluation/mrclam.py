@@ -41,6 +41,7 @@ __all__ = [
     "VARIANTS",
     "SLAM_VARIANTS",
     "COOP_VARIANTS",
+    "OPT_IN_VARIANTS",
     "MrclamSetup",
     "prepare_mrclam",
     "run_variant",
@@ -213,8 +214,11 @@ def prepare_mrclam(dataset: Dataset, cfg: MrclamConfig) -> MrclamSetup:
 SLAM_VARIANTS = ("ekf_slam", "ekf_slam_fused", "ekf_slam_shared")
 VARIANTS = VARIANTS + SLAM_VARIANTS
 # Cooperative variants (the robots' sightings of each other, one joint state): evaluation/mrclam_coop.py.
-# Opt-in (--variants), not in VARIANTS, the default: out of sample they do not help (docs/results.md).
+# ekf_range_bearing_coop is a default: it lowers the held-out RMSE (docs/results.md, "Cooperative
+# sightings"); ekf_slam_shared_coop is opt-in (--variants): its map is worse than ekf_slam_shared's.
 COOP_VARIANTS = ("ekf_range_bearing_coop", "ekf_slam_shared_coop")
+VARIANTS = VARIANTS + ("ekf_range_bearing_coop",)
+OPT_IN_VARIANTS = ("ekf_slam_shared_coop",)
 
 
 def _range_bearing_stream(setup: MrclamSetup) -> Stream:
@@ -273,8 +277,8 @@ def run_variant(
         score (B, N), the filter result (None for dead reckoning / centroid), and for the centroid
         alone its coverage per robot (B,) (fraction of query times with a fix).
     """
-    if variant not in VARIANTS + COOP_VARIANTS:
-        raise ValueError(f"variant: expected one of {list(VARIANTS + COOP_VARIANTS)}, got {variant!r}")
+    if variant not in VARIANTS + OPT_IN_VARIANTS:
+        raise ValueError(f"variant: expected one of {list(VARIANTS + OPT_IN_VARIANTS)}, got {variant!r}")
     if variant in COOP_VARIANTS:
         from .mrclam_coop import run_coop_variant
         return run_coop_variant(setup, variant, progress=progress)

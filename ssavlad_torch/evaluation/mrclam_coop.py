@@ -2,7 +2,8 @@
 (``RobotLog.robot_sightings``) as relative measurements between two poses of ONE joint state
 (:class:`~ssavlad_torch.ekf.slam_joint.JointSLAM`, :func:`~ssavlad_torch.fusion.joint_slam.run_joint_slam`).
 
-Two variants (``COOP_VARIANTS`` in :mod:`.mrclam`, not run by default):
+Two variants (``COOP_VARIANTS`` in :mod:`.mrclam`; ``ekf_range_bearing_coop`` is among the
+default variants, ``ekf_slam_shared_coop`` is opt-in):
 
 - ``ekf_range_bearing_coop``: the known map; the 5 poses in one state (5 x 3 + 15 x 2 columns, the
   landmark columns fixed with zero covariance), landmark and robot sightings;
