@@ -296,3 +296,18 @@ def test_coop_variants_json_and_not_in_the_defaults(slice6) -> None:
         assert set(e["filter"]["robots"]) == keys
     assert "landmarks" in out["variants"]["ekf_slam_shared_coop"]
     assert "landmarks" not in out["variants"]["ekf_range_bearing_coop"]
+
+
+@pytest.mark.slow
+def test_real_data_robot_sightings_lower_the_held_out_error(dataset6) -> None:
+    """The second half of Dataset6 in time (minutes; docs/results.md, "Cooperative sightings"):
+    with the robot sightings the known-map RMSE is at most 0.85x the filter's without them on the
+    same clock (measured 0.143 against 0.176 m), and below the issue's held-out bar of 0.16 m."""
+    setup = prepare_mrclam(subset_dataset(dataset6, None, (0.5, 1.0)), MrclamConfig())
+    rmse = {}
+    for name, s, v in (("coop", setup, "ekf_range_bearing_coop"),
+                       ("control", common_clock(setup), "ekf_range_bearing")):
+        xy, truth, valid, _, _ = run_variant(s, v)
+        ok = valid & ~torch.isnan(truth[..., 0])
+        rmse[name] = float(((xy - truth)[ok] ** 2).sum(-1).mean().sqrt())
+    assert rmse["coop"] <= 0.85 * rmse["control"] and rmse["coop"] <= 0.16, rmse

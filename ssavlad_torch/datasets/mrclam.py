@@ -98,6 +98,29 @@ def _time_sorted(data: np.ndarray, stats: dict[str, int]) -> np.ndarray:
     return data
 
 
+def _split_measurements(ms: np.ndarray, path: Path, rid: int, barcode_to_subject: dict[int, int],
+                        landmarks: PointSet, robot_subjects: set[int],
+                        stats: dict[str, int]) -> tuple[Sightings, RobotSightings]:
+    """Robot ``rid``'s measurement rows (N, 4) into landmark and robot sightings, counting the rest."""
+    code = _int_column(ms, 1, path)
+    subj = np.array([barcode_to_subject.get(c, -1) for c in code.tolist()], dtype=np.int64)
+    known = subj >= 0
+    is_robot = np.isin(subj, list(robot_subjects)) & known
+    is_landmark = np.isin(subj, landmarks.ids)
+    stats["dropped_unknown_barcodes"] += int((~known).sum())
+    stats["dropped_robot_sightings"] += int(is_robot.sum())
+    stats["dropped_unmapped_subjects"] = stats.get("dropped_unmapped_subjects", 0) + int(
+        (known & ~is_robot & ~is_landmark).sum())
+    own = is_robot & (subj == rid)  # MRCLAM: subject k is RobotK
+    stats["dropped_self_sightings"] += int(own.sum())
+    other = is_robot & ~own
+    index = landmarks.index_of()
+    keep = is_landmark
+    lm = np.array([index[s] for s in subj[keep].tolist()], dtype=np.int64)
+    return (Sightings(t=ms[keep, 0], landmark=lm, range=ms[keep, 2], bearing=ms[keep, 3]),
+            RobotSightings(t=ms[other, 0], subject=subj[other], range=ms[other, 2], bearing=ms[other, 3]))
+
+
 def load_mrclam(dataset_dir: str | os.PathLike) -> Dataset:
     """Load an MRCLAM dataset folder.
 
@@ -131,7 +154,6 @@ def load_mrclam(dataset_dir: str | os.PathLike) -> Dataset:
     lm = _read_numeric(lm_path, 5)
     lm_ids = _int_column(lm, 0, lm_path)
     landmarks = PointSet(ids=lm_ids, xy=lm[:, 1:3])
-    subject_to_index = landmarks.index_of()
 
     robot_ids = sorted(int(m.group(1)) for f in os.listdir(root) if (m := _ROBOT_FILE.match(f)))
     if not robot_ids:
@@ -145,27 +167,8 @@ def load_mrclam(dataset_dir: str | os.PathLike) -> Dataset:
         gt = _time_sorted(_read_numeric(root / f"{name}_Groundtruth.dat", 4), stats)
         ms_path = root / f"{name}_Measurement.dat"
         ms = _time_sorted(_read_numeric(ms_path, 4), stats)
-        code = _int_column(ms, 1, ms_path)
-        subj = np.array([barcode_to_subject.get(c, -1) for c in code.tolist()], dtype=np.int64)
-        known = subj >= 0
-        is_robot = np.isin(subj, list(robot_subjects)) & known
-        is_landmark = np.isin(subj, lm_ids)
-        stats["dropped_unknown_barcodes"] += int((~known).sum())
-        stats["dropped_robot_sightings"] += int(is_robot.sum())
-        stats["dropped_unmapped_subjects"] = stats.get("dropped_unmapped_subjects", 0) + int(
-            (known & ~is_robot & ~is_landmark).sum())
-        own = is_robot & (subj == rid)  # MRCLAM: subject k is RobotK
-        stats["dropped_self_sightings"] += int(own.sum())
-        other = is_robot & ~own
-        robot_sightings = RobotSightings(t=ms[other, 0], subject=subj[other], range=ms[other, 2],
-                                         bearing=ms[other, 3])
-        keep = is_landmark
-        sightings = Sightings(
-            t=ms[keep, 0],
-            landmark=np.array([subject_to_index[s] for s in subj[keep].tolist()], dtype=np.int64),
-            range=ms[keep, 2],
-            bearing=ms[keep, 3],
-        )
+        sightings, robot_sightings = _split_measurements(ms, ms_path, rid, barcode_to_subject, landmarks,
+                                                         robot_subjects, stats)
         robots.append(RobotLog(
             name=name,
             odometry=Odometry(t=od[:, 0], v=od[:, 1], omega=od[:, 2]),
