@@ -26,7 +26,6 @@ import torch
 from ssavlad_torch.datasets.mrclam import load_mrclam
 from ssavlad_torch.evaluation.metrics import error_stats, position_errors
 from ssavlad_torch.evaluation.mrclam import MrclamConfig, prepare_mrclam, run_variant
-from ssavlad_torch.evaluation.mrclam_coop import common_clock
 from ssavlad_torch.evaluation.mrclam_tune import subset_dataset
 from ssavlad_torch.threads import apply_thread_policy
 
@@ -71,6 +70,9 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=None, help="core budget (threads.py's policy; default: "
                    "$SSAVLAD_THREADS, else the cores)")
     a = p.parse_args()
+    # After parsing: `python eval/mrclam_coop.py --help` answers from any installed version.
+    from ssavlad_torch.evaluation.mrclam_coop import common_clock
+
     apply_thread_policy(a.threads)
     frac = tuple(float(v) for v in a.time_fraction.split(","))
     ds = subset_dataset(load_mrclam(a.dataset_dir), a.robots.split(",") if a.robots else None, frac)
