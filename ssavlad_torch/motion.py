@@ -20,7 +20,20 @@ needs no special case. Headings are wrapped to (-pi, pi].
 Process noise (Eq. 19) is diagonal,
 ``Q = diag(k_x |S cos theta|, k_y |S sin theta|, k_s_theta |S| + k_theta_theta |dtheta|)``, plus, if
 set, wheel-travel noise propagated through the input Jacobian, ``G Sigma_u G^T`` (Eq. 12), with
-``var(S_i) = input_var + input_var_per_m |S_i|``.
+``var(S_i) = input_var + input_var_per_m |S_i|``, and, if set, the control-space noise of the
+*velocity motion model* (Thrun et al., Probabilistic Robotics, Table 5.3 / 7.4):
+``M = diag(a1 v^2 + a2 w^2, a3 v^2 + a4 w^2)`` on the velocities, per step of ``dt`` seconds
+``dt^2 M``, i.e. in the step's own travel ``(S, dtheta) = (v dt, w dt)``
+
+.. math::
+
+    \\mathrm{var}(S) = a_1 S^2 + a_2 \\Delta\\theta^2, \\qquad
+    \\mathrm{var}(\\Delta\\theta) = a_3 S^2 + a_4 \\Delta\\theta^2,
+
+propagated as ``G_c M_step G_c^T`` with ``G_c = d(x', y', theta') / d(S, dtheta)``. Unlike Eq. 19
+(variance per metre), this is per step: on a finer grid the same alphas give less noise per second
+(``dt`` times the per-second variance), as in the reference filters that predict once per
+odometry message.
 
 :meth:`DiffDrive.step_terms` gives everything one step needs as plain (B,) tensors
 (:class:`StepTerms`): the next pose, the nonzero entries of ``F``, the Eq. 19 diagonal, ``G`` and
@@ -92,6 +105,9 @@ class StepTerms(NamedTuple):
             heading row is the constant ``(-1/b, 1/b)``, given as Python floats. None unless asked
             for or input noise is set.
         input_var: ``(var S_L, var S_R)``, the diagonal of ``Sigma_u``; None without input noise.
+        G_c: the Jacobian ``d(x', y', theta') / d(S, dtheta)``, three rows of two entries (heading
+            row ``(0.0, 1.0)``); None without control-space (alpha) noise.
+        control_var: ``(var S, var dtheta)`` of the velocity model's alphas; None without them.
     """
 
     pose: tuple[torch.Tensor, torch.Tensor, torch.Tensor]
@@ -99,6 +115,8 @@ class StepTerms(NamedTuple):
     q: tuple[torch.Tensor, torch.Tensor, torch.Tensor]
     G: tuple[tuple[Entry, Entry], ...] | None
     input_var: tuple[torch.Tensor, torch.Tensor] | None
+    G_c: tuple[tuple[Entry, Entry], ...] | None = None
+    control_var: tuple[torch.Tensor, torch.Tensor] | None = None
 
 
 def _dot2(a: tuple[Entry, Entry], b: tuple[Entry, Entry]) -> torch.Tensor:
@@ -118,7 +136,8 @@ def _matrix(rows: list[list[torch.Tensor]]) -> torch.Tensor:
 
 
 def process_noise(t: StepTerms) -> torch.Tensor:
-    """Q (B, 3, 3): the Eq. 19 diagonal plus, with input noise, ``G Sigma_u G^T`` (Eq. 12).
+    """Q (B, 3, 3): the Eq. 19 diagonal plus, with input noise, ``G Sigma_u G^T`` (Eq. 12), plus,
+    with the velocity model's alphas, ``G_c M_step G_c^T``.
 
     >>> t = DiffDrive(0.5, k_x=0.1, k_y=0.1, input_var=0.01).step_terms(
     ...     torch.zeros(1, 3, dtype=torch.float64), torch.tensor([[0.2, 0.2]], dtype=torch.float64))
@@ -127,12 +146,16 @@ def process_noise(t: StepTerms) -> torch.Tensor:
     """
     zero = torch.zeros_like(t.q[0])
     Q: list[list[torch.Tensor]] = [[t.q[i] if i == j else zero for j in range(3)] for i in range(3)]
-    if t.input_var is not None:
-        GS = [tuple(g * v for g, v in zip(row, t.input_var)) for row in t.G]
+    off_zero = True  # the off-diagonals are still the zeros: set, not added (the kernels' bits)
+    for G, var in ((t.G, t.input_var), (t.G_c, t.control_var)):
+        if var is None:
+            continue
+        GS = [tuple(g * v for g, v in zip(row, var)) for row in G]
         for i in range(3):
             for j in range(i, 3):  # upper triangle, mirrored: exactly symmetric
-                gsg = _dot2(GS[i], t.G[j])
-                Q[i][j] = Q[j][i] = Q[i][i] + gsg if i == j else gsg
+                gsg = _dot2(GS[i], G[j])
+                Q[i][j] = Q[j][i] = gsg if (i != j and off_zero) else Q[i][j] + gsg
+        off_zero = False
     return _matrix(Q)
 
 
@@ -147,6 +170,10 @@ class DiffDrive:
         input_var: constant variance of each wheel travel per step (m^2), propagated as
             ``G Sigma_u G^T`` (Eq. 12).
         input_var_per_m: variance of each wheel travel per metre of that wheel's travel (m^2 / m).
+        alpha: ``(a1, a2, a3, a4)`` of the velocity motion model's control-space noise per step,
+            ``var(S) = a1 S^2 + a2 dtheta^2``, ``var(dtheta) = a3 S^2 + a4 dtheta^2`` (module
+            docstring; a1 dimensionless, a2 m^2 / rad^2, a3 rad^2 / m^2, a4 dimensionless), all >= 0;
+            all zero (the default): none.
 
     Shape:
         x (B, n) with n >= 3 (the first three columns are x, y, theta), u (B, 2) as (S_L, S_R).
@@ -164,6 +191,7 @@ class DiffDrive:
         k_theta_theta: float = 1e-3,
         input_var: float = 0.0,
         input_var_per_m: float = 0.0,
+        alpha: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0),
     ) -> None:
         if not wheel_base > 0:
             raise ValueError(f"wheel_base: expected > 0, got {wheel_base}")
@@ -172,6 +200,10 @@ class DiffDrive:
                           ("input_var_per_m", input_var_per_m)):
             if not (val >= 0 and math.isfinite(val)):
                 raise ValueError(f"{name}: expected a finite value >= 0, got {val}")
+        alpha = tuple(float(a) for a in alpha)
+        if len(alpha) != 4 or not all(a >= 0 and math.isfinite(a) for a in alpha):
+            raise ValueError(f"alpha: expected four finite values >= 0 (a1, a2, a3, a4), got {alpha}")
+        self.alpha: tuple[float, float, float, float] = alpha  # type: ignore[assignment]
         self.wheel_base = float(wheel_base)
         self.k_x, self.k_y = float(k_x), float(k_y)
         self.k_s_theta, self.k_theta_theta = float(k_s_theta), float(k_theta_theta)
@@ -181,7 +213,7 @@ class DiffDrive:
         return (
             f"DiffDrive(wheel_base={self.wheel_base}, k_x={self.k_x}, k_y={self.k_y}, "
             f"k_s_theta={self.k_s_theta}, k_theta_theta={self.k_theta_theta}, "
-            f"input_var={self.input_var}, input_var_per_m={self.input_var_per_m})"
+            f"input_var={self.input_var}, input_var_per_m={self.input_var_per_m}, alpha={self.alpha})"
         )
 
     def _check(self, x: torch.Tensor, u: torch.Tensor) -> None:
@@ -198,6 +230,17 @@ class DiffDrive:
     @property
     def has_input_noise(self) -> bool:
         return self.input_var > 0 or self.input_var_per_m > 0
+
+    @property
+    def has_control_noise(self) -> bool:
+        """Whether the velocity model's alphas are set (any > 0)."""
+        return any(a > 0 for a in self.alpha)
+
+    def control_variance(self, s: torch.Tensor, dth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(var S, var dtheta)`` (B,) each, of steps with travel ``s`` and turn ``dth`` (B,)."""
+        a1, a2, a3, a4 = self.alpha
+        s2, d2 = s * s, dth * dth
+        return a1 * s2 + a2 * d2, a3 * s2 + a4 * d2
 
     def step_terms(self, x: torch.Tensor, u: torch.Tensor, *, need_G: bool = False) -> StepTerms:
         """Everything one step needs (Eqs. 14-19), sharing subexpressions, as plain (B,) tensors.
@@ -239,7 +282,13 @@ class DiffDrive:
         var_u = None
         if self.has_input_noise:
             var_u = tuple(self.input_var + self.input_var_per_m * u[:, k].abs() for k in range(2))
-        return StepTerms(pose, (-ds, dc), q, G, var_u)
+        G_c = var_c = None
+        if self.has_control_noise:
+            # d(pose)/dS = (sinc c, sinc sn, 0); d(pose)/d(dtheta): the chord's length and its angle phi.
+            dd_dth = 0.5 * s * sinc_derivative(a)
+            G_c = ((sa * c, dd_dth * c - 0.5 * ds), (sa * sn, dd_dth * sn + 0.5 * dc), (0.0, 1.0))
+            var_c = self.control_variance(s, dth)
+        return StepTerms(pose, (-ds, dc), q, G, var_u, G_c, var_c)
 
     def f(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Next pose (Eqs. 14-18).

@@ -21,7 +21,7 @@ from .._io import atomic_write_json, atomic_write_text
 from ..config import ConfigError, load_config, to_plain
 from ..datasets.mrclam import load_mrclam
 from ..evaluation.mrclam import VARIANTS, MrclamConfig, evaluate_mrclam
-from ..evaluation.mrclam_tune import PARAMETERS, subset_dataset, tune_mrclam
+from ..evaluation.mrclam_tune import DEFAULT_PARAMS, PARAMETERS, subset_dataset, tune_mrclam
 from . import add_config_arguments, show_progress
 
 
@@ -38,8 +38,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="use only the fraction A..B of each robot's run in time, e.g. 0,0.5 "
                         "(default: 0,1, all)")
     t = p.add_argument_group("tune (ssavlad mrclam tune DATASET_DIR --out tuned.yaml)")
-    t.add_argument("--params", default=",".join(PARAMETERS),
-                   help=f"parameters to fit, comma-separated from {','.join(PARAMETERS)} (default: all)")
+    t.add_argument("--params", default=",".join(DEFAULT_PARAMS),
+                   help=f"parameters to fit, comma-separated from {','.join(PARAMETERS)} "
+                        f"(default: {','.join(DEFAULT_PARAMS)})")
     t.add_argument("--objective", choices=("nll", "rmse"), default="nll",
                    help="innovation negative log-likelihood (no ground truth used) or position RMSE "
                         "against ground truth (default: nll)")

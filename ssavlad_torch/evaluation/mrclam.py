@@ -65,11 +65,17 @@ VARIANTS = (
 class GridConfig:
     dt: float = 0.05          # s per filter step
     max_hold: float = 1.0     # s an odometry command is held across a gap
+    odometry_stamp: Literal["start", "end"] = "start"  # a message's command drives the interval
+                              # after it, or it reports the one before it (make_grid's ``stamp``)
 
 
 @dataclass
 class MotionConfig:
-    """Eq. 19 coefficients (variance per metre / per radian) and wheel-travel noise."""
+    """Eq. 19 coefficients (variance per metre / per radian), wheel-travel noise, and the velocity
+    model's control-space noise per grid step, ``var(S) = alpha1 S^2 + alpha2 dtheta^2``,
+    ``var(dtheta) = alpha3 S^2 + alpha4 dtheta^2`` (:class:`~ssavlad_torch.motion.DiffDrive`'s
+    ``alpha``; per step, so they scale with ``grid.dt``: a filter predicting every odometry
+    message of period p has the same noise per second with its alphas times ``p / dt``)."""
 
     k_x: float = 3e-4
     k_y: float = 3e-4
@@ -77,6 +83,10 @@ class MotionConfig:
     k_theta_theta: float = 1e-2
     input_var: float = 0.0
     input_var_per_m: float = 0.0
+    alpha1: float = 0.0
+    alpha2: float = 0.0
+    alpha3: float = 0.0
+    alpha4: float = 0.0
     wheel_base: float | None = None  # None: the dataset's meta (iRobot Create, 0.26 m)
 
 
@@ -178,7 +188,7 @@ def prepare_mrclam(dataset: Dataset, cfg: MrclamConfig) -> MrclamSetup:
     wheel_base = cfg.motion.wheel_base or float(dataset.meta.get("wheel_base", 0.26))
     t_start = [max(float(r.odometry.t[0]), float(r.ground_truth.t[0])) for r in robots]
     grid = make_grid([r.odometry for r in robots], dt=cfg.grid.dt, wheel_base=wheel_base, t_start=t_start,
-                     max_hold=cfg.grid.max_hold)
+                     max_hold=cfg.grid.max_hold, stamp=cfg.grid.odometry_stamp)
     B, T = grid.batch_size, grid.num_steps
     truth = torch.full((B, T, 3), float("nan"), dtype=torch.float64)
     tv = torch.zeros(B, T, dtype=torch.bool)
@@ -191,7 +201,8 @@ def prepare_mrclam(dataset: Dataset, cfg: MrclamConfig) -> MrclamSetup:
         raise ValueError(f"{dataset.name}: no ground truth at the grid start of some robot")
     m = cfg.motion
     motion = DiffDrive(wheel_base, k_x=m.k_x, k_y=m.k_y, k_s_theta=m.k_s_theta, k_theta_theta=m.k_theta_theta,
-                       input_var=m.input_var, input_var_per_m=m.input_var_per_m)
+                       input_var=m.input_var, input_var_per_m=m.input_var_per_m,
+                       alpha=(m.alpha1, m.alpha2, m.alpha3, m.alpha4))
     P0 = torch.diag(torch.tensor([cfg.init.sigma_xy**2, cfg.init.sigma_xy**2, cfg.init.sigma_theta**2],
                                  dtype=torch.float64))
     sights = [r.sightings for r in robots]

@@ -42,7 +42,7 @@ from ..motion import DiffDrive
 from .metrics import position_errors
 from .mrclam import MrclamConfig, MrclamSetup, _range_bearing_stream, prepare_mrclam
 
-__all__ = ["PARAMETERS", "TuneResult", "RowwiseDiffDrive", "subset_dataset", "evaluate_settings",
+__all__ = ["PARAMETERS", "DEFAULT_PARAMS", "TuneResult", "RowwiseDiffDrive", "subset_dataset", "evaluate_settings",
            "tune_mrclam"]
 
 logger = logging.getLogger(__name__)
@@ -55,31 +55,55 @@ PARAMETERS: dict[str, tuple[str, tuple[str, ...]]] = {
     "sigma_range": ("range_bearing", ("sigma_range",)),
     "sigma_range_per_m": ("range_bearing", ("sigma_range_per_m",)),
     "sigma_bearing": ("range_bearing", ("sigma_bearing",)),
+    # The velocity model's control-space noise (DiffDrive's alpha); not fitted unless named
+    # (``--params``): the defaults leave it 0, and the search needs a start > 0.
+    "alpha1": ("motion", ("alpha1",)),
+    "alpha2": ("motion", ("alpha2",)),
+    "alpha3": ("motion", ("alpha3",)),
+    "alpha4": ("motion", ("alpha4",)),
 }
+# What ``tune_mrclam`` fits unless told otherwise: Eq. 19 and the range-bearing noise.
+DEFAULT_PARAMS = ("k_xy", "k_s_theta", "k_theta_theta", "sigma_range", "sigma_range_per_m", "sigma_bearing")
 
 
 class RowwiseDiffDrive(DiffDrive):
-    """:class:`~ssavlad_torch.motion.DiffDrive` with its four Eq. 19 coefficients given per
-    trajectory (each a (N,) tensor): N filter rows with N noise settings in one batched run.
+    """:class:`~ssavlad_torch.motion.DiffDrive` with its four Eq. 19 coefficients, and optionally
+    its four velocity-model alphas, given per trajectory (each a (N,) tensor): N filter rows with N
+    noise settings in one batched run.
 
     ``propagate`` evaluates ``step_terms`` on (N W) rows, trajectory-major; the coefficients are
     repeated to match. Input (wheel-travel) noise is not supported (it stays 0).
     """
 
     def __init__(self, wheel_base: float, k_x: torch.Tensor, k_y: torch.Tensor, k_s_theta: torch.Tensor,
-                 k_theta_theta: torch.Tensor) -> None:
-        super().__init__(wheel_base, k_x=1.0, k_y=1.0, k_s_theta=1.0, k_theta_theta=0.0)
+                 k_theta_theta: torch.Tensor, alpha: Sequence[torch.Tensor] | None = None) -> None:
+        rows = None if alpha is None else torch.stack([torch.as_tensor(a, dtype=torch.float64) for a in alpha])
+        use_alpha = rows is not None and bool((rows != 0).any())
+        super().__init__(wheel_base, k_x=1.0, k_y=1.0, k_s_theta=1.0, k_theta_theta=0.0,
+                         alpha=(1.0, 1.0, 1.0, 1.0) if use_alpha else (0.0, 0.0, 0.0, 0.0))
         self.coeffs = torch.stack([torch.as_tensor(k, dtype=torch.float64) for k in
                                    (k_x, k_y, k_s_theta, k_theta_theta)])  # (4, N)
-        if bool((self.coeffs < 0).any()) or not bool(torch.isfinite(self.coeffs).all()):
-            raise ValueError("RowwiseDiffDrive: coefficients must be finite and >= 0")
+        self.alpha_rows = rows if use_alpha else None  # (4, N)
+        for c in (self.coeffs, rows):
+            if c is not None and (bool((c < 0).any()) or not bool(torch.isfinite(c).all())):
+                raise ValueError("RowwiseDiffDrive: coefficients must be finite and >= 0")
+        if rows is not None and rows.shape != self.coeffs.shape:
+            raise ValueError(f"RowwiseDiffDrive: alpha rows {tuple(rows.shape)}, expected {tuple(self.coeffs.shape)}")
+
+    def _per_row(self, c: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+        N = c.shape[1]
+        if like.shape[0] % N:
+            raise ValueError(f"RowwiseDiffDrive: {like.shape[0]} rows for {N} coefficient rows")
+        return c.to(device=like.device, dtype=like.dtype).repeat_interleave(like.shape[0] // N, dim=1)
+
+    def control_variance(self, s: torch.Tensor, dth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        a = self._per_row(self.alpha_rows, s)
+        s2, d2 = s * s, dth * dth
+        return a[0] * s2 + a[1] * d2, a[2] * s2 + a[3] * d2
 
     def step_terms(self, x: torch.Tensor, u: torch.Tensor, *, need_G: bool = False):
         t = super().step_terms(x, u, need_G=need_G)  # unit k_x, k_y, k_s_theta; k_theta_theta 0
-        N = self.coeffs.shape[1]
-        if x.shape[0] % N:
-            raise ValueError(f"RowwiseDiffDrive: {x.shape[0]} rows for {N} coefficient rows")
-        k = self.coeffs.to(device=x.device, dtype=x.dtype).repeat_interleave(x.shape[0] // N, dim=1)
+        k = self._per_row(self.coeffs, x)
         dth = ((u[:, 1] - u[:, 0]) * (1.0 / self.wheel_base)).abs()
         q = (k[0] * t.q[0], k[1] * t.q[1], k[2] * t.q[2] + k[3] * dth)
         return t._replace(q=q)
@@ -176,7 +200,8 @@ def evaluate_settings(setup: MrclamSetup, settings: Sequence[dict[str, float]]) 
     rows = torch.arange(B).repeat(C)  # setting-major: row c B + b is robot b under setting c
     per_row = {k: t.repeat_interleave(B) for k, t in v.items()}
     motion = RowwiseDiffDrive(setup.motion.wheel_base, per_row["k_xy"], per_row["k_xy"],
-                              per_row["k_s_theta"], per_row["k_theta_theta"])
+                              per_row["k_s_theta"], per_row["k_theta_theta"],
+                              alpha=[per_row[f"alpha{i}"] for i in range(1, 5)])
     stream = _range_bearing_stream(setup).take(rows)
     sr = per_row["sigma_range"][:, None] + per_row["sigma_range_per_m"][:, None] * torch.nan_to_num(
         setup.s_range[rows])
@@ -240,7 +265,7 @@ def tune_mrclam(
     dataset: Dataset,
     cfg: MrclamConfig | None = None,
     *,
-    params: Sequence[str] = tuple(PARAMETERS),
+    params: Sequence[str] = DEFAULT_PARAMS,
     objective: Literal["nll", "rmse"] = "nll",
     rounds: int = 4,
     factor: float = 3.0,

@@ -97,6 +97,7 @@ def make_grid(
     t_start: Sequence[float] | None = None,
     t_end: Sequence[float] | None = None,
     max_hold: float = 1.0,
+    stamp: str = "start",
     device: torch.device | str | None = None,
 ) -> TimeGrid:
     """Integrate velocity odometry onto a grid of ``dt`` seconds, one row per trajectory.
@@ -112,6 +113,12 @@ def make_grid(
         wheel_base: b (m).
         t_start, t_end: per-trajectory grid start / end (default: first / last odometry time).
         max_hold: the longest time (s) a command is held.
+        stamp: ``"start"`` (the :class:`~ssavlad_torch.datasets.types.Odometry` convention, default):
+            message i's command drives ``(t[i], t[i+1]]``; ``"end"``: it reports the motion of the
+            interval before it, ``(t[i-1], t[i]]`` (a velocity measured from the encoders and sent
+            when the interval ends), so ``v[i+1], omega[i+1]`` drive ``(t[i], t[i+1]]``. The two
+            differ only where the messages are unevenly spaced or the command changes, most at
+            gaps.
         device: where the grid tensors live.
 
     Returns:
@@ -121,9 +128,13 @@ def make_grid(
     >>> g = make_grid([od], dt=0.5, wheel_base=0.2)
     >>> g.t.tolist(), g.u[0, :, 0].tolist()
     ([[0.0, 0.5, 1.0, 1.5, 2.0]], [0.0, 0.5, 0.5, 0.5, 0.5])
+    >>> make_grid([od], dt=0.5, wheel_base=0.2, stamp="end").u[0, :, 0].tolist()  # v[2] = 0 drives (1, 2]
+    [0.0, 0.5, 0.5, 0.0, 0.0]
     """
     if not dt > 0:
         raise ValueError(f"dt: expected > 0, got {dt}")
+    if stamp not in ("start", "end"):
+        raise ValueError(f"stamp: expected 'start' or 'end', got {stamp!r}")
     B = len(odometry)
     if B == 0:
         raise ValueError("odometry: need at least one trajectory")
@@ -136,6 +147,8 @@ def make_grid(
             raise ValueError(f"odometry[{b}]: times are not sorted")
         t0 = float(od.t[0]) if t_start is None else float(t_start[b])
         t1 = float(od.t[-1]) if t_end is None else float(t_end[b])
+        if stamp == "end":  # v[i + 1] drives (t[i], t[i + 1]]; the last command is held beyond
+            od = Odometry(t=od.t, v=np.append(od.v[1:], od.v[-1]), omega=np.append(od.omega[1:], od.omega[-1]))
         if not t1 > t0:
             raise ValueError(f"trajectory {b}: grid end {t1} is not after its start {t0}")
         g, u, n_capped = _integrate(od, t0, t1, dt, max_hold, wheel_base)
