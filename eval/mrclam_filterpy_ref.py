@@ -90,9 +90,12 @@ class VelocityEKF(ExtendedKalmanFilter):
 
 def run_robot(od, s, lm_xy: np.ndarray, x0: np.ndarray, P0: np.ndarray, t0: float, grid_t: np.ndarray,
               alpha, sigma_range: float, sigma_bearing: float, gate: float, max_hold: float,
-              stamp: str = "start"):
+              stamp: str = "start", substep: float | None = None):
     """One robot: the filter's positions at ``grid_t`` (K, 2) and counts (updates, gated).
-    ``stamp="end"``: the command of message i drives the interval *before* it, ``(t[i-1], t[i]]``."""
+    ``stamp="end"``: the command of message i drives the interval *before* it, ``(t[i-1], t[i]]``.
+    ``substep``: split a predict longer than it into equal steps of at most ``substep`` s (a
+    diagnosis: the velocity model's per-step noise grows with dt^2, so one long step across an
+    odometry gap is far noisier than the same time in short steps)."""
     lead = 1 if stamp == "end" else 0
     a1, a2, a3, a4 = alpha
     ekf = VelocityEKF(dim_x=3, dim_z=2)
@@ -120,10 +123,12 @@ def run_robot(od, s, lm_xy: np.ndarray, x0: np.ndarray, P0: np.ndarray, t0: floa
             dt = min(knots[k] - knots[k - 1], max_hold)
             c = min(cmd[k - 1] + lead, len(od.t) - 1)
             v, w = od.v[c], od.omega[c]
-            nxt, F, V = velocity_step(ekf.x[:, 0], v, w, dt)
-            ekf._next, ekf.F = nxt, F
-            ekf.Q = V @ np.diag([a1 * v * v + a2 * w * w, a3 * v * v + a4 * w * w]) @ V.T
-            ekf.predict()
+            n_sub = 1 if substep is None else max(1, math.ceil(dt / substep - 1e-9))
+            for _ in range(n_sub):
+                nxt, F, V = velocity_step(ekf.x[:, 0], v, w, dt / n_sub)
+                ekf._next, ekf.F = nxt, F
+                ekf.Q = V @ np.diag([a1 * v * v + a2 * w * w, a3 * v * v + a4 * w * w]) @ V.T
+                ekf.predict()
             k_now = k
         else:
             i = idx[o]
@@ -163,6 +168,9 @@ def main() -> None:
     p.add_argument("--stamp", choices=("start", "end"), default="start",
                    help="an odometry message's command drives the interval after it (start, the "
                         "library's reading) or before it (end) (default: start)")
+    p.add_argument("--substep", type=float, default=None,
+                   help="split predicts longer than this many seconds into equal steps (a diagnosis; "
+                        "default: one predict per message)")
     p.add_argument("--odometry-shift", type=float, default=0.0,
                    help="add this many seconds to every odometry time (a diagnosis; default 0)")
     p.add_argument("--robots", default=None, help="comma-separated robot names (default: all)")
@@ -185,7 +193,7 @@ def main() -> None:
         g = setup.grid.t[b, :n].numpy()
         xy, n_upd, n_gated = run_robot(r.odometry, r.sightings, lm_xy, setup.x0[b].numpy(), P0, float(g[0]), g,
                                        alpha, a.sigma_range, a.sigma_bearing, a.gate, cfg.grid.max_hold,
-                                       a.stamp)
+                                       a.stamp, a.substep)
         est[b, :n] = torch.from_numpy(xy)
         err, ok = position_errors(est[b], setup.truth[b, :, :2], setup.truth_valid[b])
         print(f"{r.name}: rmse {float(error_stats(err, ok, dim=None, ddof=1)['rmse']):.4f} m  "

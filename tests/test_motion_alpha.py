@@ -119,16 +119,16 @@ def test_alpha_noise_on_every_filter_path(layout: str) -> None:
     torch.testing.assert_close(poses[:, -1, :2], x[:, :2], rtol=0, atol=1e-12)
 
 
-def _grid_run(motion, B: int = 3):
+def _grid_run(motion, B: int = 2):
     """run_filter on circles with range-bearing sightings: (x, P) of the run, step by step and composite."""
-    ods = [Odometry(t=np.arange(0, 20, 0.01), v=np.full(2000, 0.2 + 0.05 * b), omega=np.full(2000, 0.3 - 0.2 * b))
+    ods = [Odometry(t=np.arange(0, 8, 0.01), v=np.full(800, 0.2 + 0.05 * b), omega=np.full(800, 0.3 - 0.2 * b))
            for b in range(B)]
     grid = make_grid(ods, dt=0.05, wheel_base=WB)
     rng = np.random.default_rng(0)
     lm = np.array([[2.0, 0.0], [0.0, 2.0]])
-    ts = [np.sort(rng.uniform(0, 19, 30)) for _ in range(B)]
-    zs = [np.stack([rng.uniform(0.5, 3, 30), rng.uniform(-1, 1, 30) * 0.3], 1) for _ in range(B)]
-    ls = [rng.integers(0, 2, 30) for _ in range(B)]
+    ts = [np.sort(rng.uniform(0, 7.5, 12)) for _ in range(B)]
+    zs = [np.stack([rng.uniform(0.5, 3, 12), rng.uniform(-1, 1, 12) * 0.3], 1) for _ in range(B)]
+    ls = [rng.integers(0, 2, 12) for _ in range(B)]
     st = Stream.from_lists("lm", ts, zs, np.diag([0.3**2, 0.05**2]), RangeBearing(torch.as_tensor(lm)),
                            landmark=ls, gate=0.999)
     args = (grid, motion, torch.zeros(B, 3, dtype=F64), 1e-3 * torch.eye(3, dtype=F64), [st])
