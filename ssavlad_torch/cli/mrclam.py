@@ -21,7 +21,7 @@ from .._io import atomic_write_json, atomic_write_text
 from ..config import ConfigError, load_config, to_plain
 from ..datasets.mrclam import load_mrclam
 from ..evaluation.mrclam import VARIANTS, MrclamConfig, evaluate_mrclam
-from ..evaluation.mrclam_tune import DEFAULT_PARAMS, PARAMETERS, subset_dataset, tune_mrclam
+from ..evaluation.mrclam_tune import PARAMETERS, default_params, subset_dataset, tune_mrclam
 from . import add_config_arguments, show_progress
 
 
@@ -38,9 +38,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="use only the fraction A..B of each robot's run in time, e.g. 0,0.5 "
                         "(default: 0,1, all)")
     t = p.add_argument_group("tune (ssavlad mrclam tune DATASET_DIR --out tuned.yaml)")
-    t.add_argument("--params", default=",".join(DEFAULT_PARAMS),
+    t.add_argument("--params", default=None,
                    help=f"parameters to fit, comma-separated from {','.join(PARAMETERS)} "
-                        f"(default: {','.join(DEFAULT_PARAMS)})")
+                        "(default: those > 0 in the config)")
     t.add_argument("--objective", choices=("nll", "rmse"), default="nll",
                    help="innovation negative log-likelihood (no ground truth used) or position RMSE "
                         "against ground truth (default: nll)")
@@ -128,7 +128,8 @@ def _run_tune(args: argparse.Namespace, cfg: MrclamConfig) -> int:
     """``ssavlad mrclam tune DATASET_DIR --out tuned.yaml``: fit, then write the config as YAML."""
     if not args.out:
         raise ConfigError("tune: give --out tuned.yaml")
-    params = [p.strip() for p in args.params.split(",") if p.strip()]
+    params = ([p.strip() for p in args.params.split(",") if p.strip()] if args.params is not None
+              else default_params(cfg))
     bad = sorted(set(params) - set(PARAMETERS))
     if bad or not params:
         raise ConfigError(f"--params: unknown {bad}; choose from {list(PARAMETERS)}")

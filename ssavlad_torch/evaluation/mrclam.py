@@ -77,16 +77,19 @@ class MotionConfig:
     ``alpha``; per step, so they scale with ``grid.dt``: a filter predicting every odometry
     message of period p has the same noise per second with its alphas times ``p / dt``)."""
 
-    k_x: float = 3e-4
-    k_y: float = 3e-4
-    k_s_theta: float = 3e-2
-    k_theta_theta: float = 1e-2
+    # Defaults (issue 13, docs/results.md "The velocity motion model ...", chosen on the first
+    # half of Dataset6 and checked on its second half): the velocity model's alphas, Eq. 19 off.
+    # The hand-set Eq. 19 values before them: configs/mrclam_filter_eq19.yaml.
+    k_x: float = 0.0
+    k_y: float = 0.0
+    k_s_theta: float = 0.0
+    k_theta_theta: float = 0.0
     input_var: float = 0.0
     input_var_per_m: float = 0.0
-    alpha1: float = 0.0
-    alpha2: float = 0.0
-    alpha3: float = 0.0
-    alpha4: float = 0.0
+    alpha1: float = 2.0
+    alpha2: float = 0.05
+    alpha3: float = 5.0
+    alpha4: float = 2.0
     wheel_base: float | None = None  # None: the dataset's meta (iRobot Create, 0.26 m)
 
 
@@ -98,10 +101,10 @@ class InitConfig:
 
 @dataclass
 class RangeBearingConfig:
-    sigma_range: float = 0.1           # m
-    sigma_range_per_m: float = 0.08    # m of range std per m of range
+    sigma_range: float = 1.2           # m (with the alphas above; issue 13)
+    sigma_range_per_m: float = 0.0     # m of range std per m of range
     sigma_bearing: float = 0.01        # rad
-    gate: float | None = 0.99999       # chi-square gate probability
+    gate: float | None = 0.999         # chi-square gate probability (NIS 13.8 for 2 dof)
     max_range: float | None = None     # ignore sightings beyond (m)
 
 
@@ -120,7 +123,7 @@ class CentroidConfig:
 
 @dataclass
 class ReacquireConfig:
-    enabled: bool = True
+    enabled: bool = False  # off with issue 13's defaults (on with the Eq. 19 ones before)
     after: int = 5
     var_xy: float = 0.25
     var_theta: float = 0.25

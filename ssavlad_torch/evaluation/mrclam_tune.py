@@ -42,7 +42,7 @@ from ..motion import DiffDrive
 from .metrics import position_errors
 from .mrclam import MrclamConfig, MrclamSetup, _range_bearing_stream, prepare_mrclam
 
-__all__ = ["PARAMETERS", "DEFAULT_PARAMS", "TuneResult", "RowwiseDiffDrive", "subset_dataset", "evaluate_settings",
+__all__ = ["PARAMETERS", "default_params", "TuneResult", "RowwiseDiffDrive", "subset_dataset", "evaluate_settings",
            "tune_mrclam"]
 
 logger = logging.getLogger(__name__)
@@ -55,15 +55,12 @@ PARAMETERS: dict[str, tuple[str, tuple[str, ...]]] = {
     "sigma_range": ("range_bearing", ("sigma_range",)),
     "sigma_range_per_m": ("range_bearing", ("sigma_range_per_m",)),
     "sigma_bearing": ("range_bearing", ("sigma_bearing",)),
-    # The velocity model's control-space noise (DiffDrive's alpha); not fitted unless named
-    # (``--params``): the defaults leave it 0, and the search needs a start > 0.
+    # The velocity model's control-space noise (DiffDrive's alpha).
     "alpha1": ("motion", ("alpha1",)),
     "alpha2": ("motion", ("alpha2",)),
     "alpha3": ("motion", ("alpha3",)),
     "alpha4": ("motion", ("alpha4",)),
 }
-# What ``tune_mrclam`` fits unless told otherwise: Eq. 19 and the range-bearing noise.
-DEFAULT_PARAMS = ("k_xy", "k_s_theta", "k_theta_theta", "sigma_range", "sigma_range_per_m", "sigma_bearing")
 
 
 class RowwiseDiffDrive(DiffDrive):
@@ -255,6 +252,13 @@ def _design(p: int, n: int, seed: int) -> np.ndarray:
     return np.concatenate([np.zeros((1, p)), axial, 2.0 * sob - 1.0])
 
 
+def default_params(cfg: MrclamConfig) -> list[str]:
+    """What :func:`tune_mrclam` fits unless told: every :data:`PARAMETERS` entry that is on (> 0)
+    in ``cfg`` (a noise term switched off stays off; the search is in log space)."""
+    start = _settings_tensor(cfg, [{}])
+    return [k for k in PARAMETERS if float(start[k][0]) > 0]
+
+
 def _check_params(params: Sequence[str]) -> None:
     bad = [p for p in params if p not in PARAMETERS]
     if bad or not params:
@@ -265,7 +269,7 @@ def tune_mrclam(
     dataset: Dataset,
     cfg: MrclamConfig | None = None,
     *,
-    params: Sequence[str] = DEFAULT_PARAMS,
+    params: Sequence[str] | None = None,
     objective: Literal["nll", "rmse"] = "nll",
     rounds: int = 4,
     factor: float = 3.0,
@@ -285,7 +289,8 @@ def tune_mrclam(
     Args:
         dataset: an MRCLAM dataset (or a :func:`subset_dataset` of one).
         cfg: the starting point and everything not tuned (default: :class:`~.mrclam.MrclamConfig`).
-        params: which :data:`PARAMETERS` to fit (each must start > 0).
+        params: which :data:`PARAMETERS` to fit (each must start > 0; None:
+            :func:`default_params`, those > 0 in ``cfg``).
         objective: ``"nll"`` (innovation likelihood, no ground truth used) or ``"rmse"``.
         rounds: search rounds (one batched filter run each).
         factor: the first round's box half-width, as a factor (> 1).
@@ -297,6 +302,8 @@ def tune_mrclam(
     Returns:
         :class:`TuneResult`.
     """
+    cfg = cfg or MrclamConfig()
+    params = default_params(cfg) if params is None else list(params)
     _check_params(params)
     if objective not in ("nll", "rmse"):
         raise ValueError(f"objective: expected 'nll' or 'rmse', got {objective!r}")
@@ -304,7 +311,6 @@ def tune_mrclam(
     if rounds < 1 or not factor > 1.0 or candidates < 1 + 2 * p:
         raise ValueError(f"expected rounds >= 1, factor > 1, candidates >= {1 + 2 * p}; "
                          f"got {rounds}, {factor}, {candidates}")
-    cfg = cfg or MrclamConfig()
     t0 = time.perf_counter()
     setup = prepare_mrclam(dataset, cfg)
     start = {k: float(v[0]) for k, v in _settings_tensor(cfg, [{}]).items() if k in params}
