@@ -17,6 +17,7 @@ from ssavlad_torch.evaluation.mrclam_tune import (
     PARAMETERS,
     RowwiseDiffDrive,
     apply_values,
+    default_params,
     evaluate_settings,
     subset_dataset,
 )
@@ -28,7 +29,8 @@ TRUTH = {"k_xy": 1e-3, "k_s_theta": 5e-3, "k_theta_theta": 1e-3, "sigma_range": 
 
 
 def _cfg(values: dict[str, float]) -> MrclamConfig:
-    cfg = apply_values(MrclamConfig(), values)
+    """The filter with the simulation's own noise model: Eq. 19 and these values, no alphas."""
+    cfg = apply_values(MrclamConfig(), {**{f"alpha{i}": 0.0 for i in range(1, 5)}, **values})
     return dataclasses.replace(cfg, grid=dataclasses.replace(cfg.grid, dt=0.1))
 
 
@@ -101,7 +103,8 @@ def test_tune_command_recovers_simulated_noise_within_20_percent(tmp_path: Path)
     folder = write_mrclam(ds, tmp_path / "sim")
     start = {k: v * (2.0 if i % 2 else 0.5) for i, (k, v) in enumerate(RECOVER.items())}
     args = ["mrclam", "tune", str(folder), "--out", str(tmp_path / "tuned.yaml"), "--rounds", "5",
-            "--set", "grid.dt=0.1", "--set", "reacquire.enabled=false"]
+            "--set", "grid.dt=0.1", "--set", "reacquire.enabled=false", "--set", "range_bearing.gate=0.99999"]
+    args += [a for i in range(1, 5) for a in ("--set", f"motion.alpha{i}=0")]  # the simulation's model: Eq. 19
     for k, v in start.items():
         section, keys = PARAMETERS[k]
         args += [a for key in keys for a in ("--set", f"{section}.{key}={v}")]
@@ -111,3 +114,11 @@ def test_tune_command_recovers_simulated_noise_within_20_percent(tmp_path: Path)
     ratio = {k: got[k] / RECOVER[k] for k in RECOVER}
     assert cfg.motion.k_y == cfg.motion.k_x and cfg.grid.dt == 0.1
     assert all(abs(np.log(r)) < np.log(1.2) for r in ratio.values()), ratio
+
+
+def test_default_params_are_the_terms_that_are_on() -> None:
+    """Unless told, the tuner fits every noise term > 0 in the config: the velocity model's alphas
+    and the constant range and bearing noise with the defaults, Eq. 19's terms with the old ones."""
+    assert default_params(MrclamConfig()) == ["sigma_range", "sigma_bearing", "alpha1", "alpha2", "alpha3",
+                                              "alpha4"]
+    assert default_params(_cfg(TRUTH)) == list(TRUTH)
