@@ -191,7 +191,8 @@ def main() -> None:
     for b, r in enumerate(robots):
         n = int(setup.grid.valid[b].sum())
         g = setup.grid.t[b, :n].numpy()
-        xy, n_upd, n_gated = run_robot(r.odometry, r.sightings, lm_xy, setup.x0[b].numpy(), P0, float(g[0]), g,
+        xy, n_upd, n_gated = run_robot(r.odometry, r.sightings, lm_xy, setup.x0[b].numpy(), P0,
+                                       float(g[0]), g,
                                        alpha, a.sigma_range, a.sigma_bearing, a.gate, cfg.grid.max_hold,
                                        a.stamp, a.substep)
         est[b, :n] = torch.from_numpy(xy)
@@ -201,7 +202,8 @@ def main() -> None:
     err, ok = position_errors(est, setup.truth[..., :2], setup.truth_valid)
     st = error_stats(err, ok, dim=None, ddof=1)
     print(f"{ds.name}: FilterPy velocity-model EKF, alpha {alpha}, sigma {a.sigma_range} m / "
-          f"{a.sigma_bearing} rad, gate {a.gate}: rmse {float(st['rmse']):.4f} m, mean {float(st['mean']):.4f} m, "
+          f"{a.sigma_bearing} rad, gate {a.gate}: rmse {float(st['rmse']):.4f} m, "
+          f"mean {float(st['mean']):.4f} m, "
           f"n {int(st['n'])}")
 
 

@@ -71,7 +71,8 @@ def test_control_jacobian_matches_autograd() -> None:
             u = torch.stack([q[0] - 0.5 * WB * q[1], q[0] + 0.5 * WB * q[1]])[None]
             return m.f(x[b:b + 1], u)[0]
         J = jacobian(f, sd[b])
-        G = torch.tensor([[float(e if not torch.is_tensor(e) else e[b]) for e in row] for row in t.G_c], dtype=F64)
+        G = torch.tensor([[float(e if not torch.is_tensor(e) else e[b]) for e in row] for row in t.G_c],
+                         dtype=F64)
         torch.testing.assert_close(G, J, rtol=1e-10, atol=1e-12)
     s, dth = sd.unbind(1)
     torch.testing.assert_close(torch.stack(t.control_var, 1),
@@ -121,8 +122,8 @@ def test_alpha_noise_on_every_filter_path(layout: str) -> None:
 
 def _grid_run(motion, B: int = 2):
     """run_filter on circles with range-bearing sightings: (x, P) of the run, step by step and composite."""
-    ods = [Odometry(t=np.arange(0, 8, 0.01), v=np.full(800, 0.2 + 0.05 * b), omega=np.full(800, 0.3 - 0.2 * b))
-           for b in range(B)]
+    ods = [Odometry(t=np.arange(0, 8, 0.01), v=np.full(800, 0.2 + 0.05 * b),
+                    omega=np.full(800, 0.3 - 0.2 * b)) for b in range(B)]
     grid = make_grid(ods, dt=0.05, wheel_base=WB)
     rng = np.random.default_rng(0)
     lm = np.array([[2.0, 0.0], [0.0, 2.0]])

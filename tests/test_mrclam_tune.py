@@ -104,7 +104,7 @@ def test_tune_command_recovers_simulated_noise_within_20_percent(tmp_path: Path)
     start = {k: v * (2.0 if i % 2 else 0.5) for i, (k, v) in enumerate(RECOVER.items())}
     args = ["mrclam", "tune", str(folder), "--out", str(tmp_path / "tuned.yaml"), "--rounds", "5",
             "--set", "grid.dt=0.1", "--set", "reacquire.enabled=false", "--set", "range_bearing.gate=0.99999"]
-    args += [a for i in range(1, 5) for a in ("--set", f"motion.alpha{i}=0")]  # the simulation's model: Eq. 19
+    args += [a for i in range(1, 5) for a in ("--set", f"motion.alpha{i}=0")]  # the simulation's Eq. 19
     for k, v in start.items():
         section, keys = PARAMETERS[k]
         args += [a for key in keys for a in ("--set", f"{section}.{key}={v}")]

@@ -42,7 +42,8 @@ from ..motion import DiffDrive
 from .metrics import position_errors
 from .mrclam import MrclamConfig, MrclamSetup, _range_bearing_stream, prepare_mrclam
 
-__all__ = ["PARAMETERS", "default_params", "TuneResult", "RowwiseDiffDrive", "subset_dataset", "evaluate_settings",
+__all__ = ["PARAMETERS", "default_params", "TuneResult", "RowwiseDiffDrive", "subset_dataset",
+           "evaluate_settings",
            "tune_mrclam"]
 
 logger = logging.getLogger(__name__)
@@ -74,7 +75,8 @@ class RowwiseDiffDrive(DiffDrive):
 
     def __init__(self, wheel_base: float, k_x: torch.Tensor, k_y: torch.Tensor, k_s_theta: torch.Tensor,
                  k_theta_theta: torch.Tensor, alpha: Sequence[torch.Tensor] | None = None) -> None:
-        rows = None if alpha is None else torch.stack([torch.as_tensor(a, dtype=torch.float64) for a in alpha])
+        rows = None if alpha is None else torch.stack([torch.as_tensor(a, dtype=torch.float64)
+                                                       for a in alpha])
         use_alpha = rows is not None and bool((rows != 0).any())
         super().__init__(wheel_base, k_x=1.0, k_y=1.0, k_s_theta=1.0, k_theta_theta=0.0,
                          alpha=(1.0, 1.0, 1.0, 1.0) if use_alpha else (0.0, 0.0, 0.0, 0.0))
@@ -85,7 +87,8 @@ class RowwiseDiffDrive(DiffDrive):
             if c is not None and (bool((c < 0).any()) or not bool(torch.isfinite(c).all())):
                 raise ValueError("RowwiseDiffDrive: coefficients must be finite and >= 0")
         if rows is not None and rows.shape != self.coeffs.shape:
-            raise ValueError(f"RowwiseDiffDrive: alpha rows {tuple(rows.shape)}, expected {tuple(self.coeffs.shape)}")
+            raise ValueError(f"RowwiseDiffDrive: alpha rows {tuple(rows.shape)}, "
+                             f"expected {tuple(self.coeffs.shape)}")
 
     def _per_row(self, c: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
         N = c.shape[1]

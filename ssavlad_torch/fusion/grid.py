@@ -148,7 +148,8 @@ def make_grid(
         t0 = float(od.t[0]) if t_start is None else float(t_start[b])
         t1 = float(od.t[-1]) if t_end is None else float(t_end[b])
         if stamp == "end":  # v[i + 1] drives (t[i], t[i + 1]]; the last command is held beyond
-            od = Odometry(t=od.t, v=np.append(od.v[1:], od.v[-1]), omega=np.append(od.omega[1:], od.omega[-1]))
+            od = Odometry(t=od.t, v=np.append(od.v[1:], od.v[-1]),
+                          omega=np.append(od.omega[1:], od.omega[-1]))
         if not t1 > t0:
             raise ValueError(f"trajectory {b}: grid end {t1} is not after its start {t0}")
         g, u, n_capped = _integrate(od, t0, t1, dt, max_hold, wheel_base)
