@@ -206,3 +206,18 @@ def test_grid_end_stamp_reads_each_command_for_the_interval_before_it() -> None:
     assert abs(S(end).sum() - (0.2 + 0.3 + 4.0 * 1.0 + 0.5)) < 1e-9
     with pytest.raises(ValueError, match="stamp"):
         make_grid([od], dt=0.1, wheel_base=WB, stamp="middle")
+
+
+@pytest.mark.slow
+def test_compiled_kernels_with_alphas_match_eager() -> None:
+    """The torch.compile'd batch-last kernels predict with the alpha noise as the eager ones."""
+    m = DiffDrive(WB, k_x=1e-4, k_y=1e-4, k_s_theta=1e-3, k_theta_theta=1e-3, alpha=ALPHA)
+    x0, u = _filter_inputs(B=5, T=10, seed=2)
+    P0 = 0.01 * torch.eye(3, dtype=F64)
+    eager = BatchedEKF(x0, P0, layout="batch_last")
+    comp = BatchedEKF(x0, P0, layout="batch_last", compile=True)
+    for k in range(u.shape[1]):
+        eager.predict(m, u[:, k])
+        comp.predict(m, u[:, k])
+    torch.testing.assert_close(comp.x, eager.x, rtol=0, atol=1e-10)
+    torch.testing.assert_close(comp.P, eager.P, rtol=0, atol=1e-10)
