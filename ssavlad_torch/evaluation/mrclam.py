@@ -67,18 +67,31 @@ VARIANTS = (
 class GridConfig:
     dt: float = 0.05          # s per filter step
     max_hold: float = 1.0     # s an odometry command is held across a gap
+    odometry_stamp: Literal["start", "end"] = "start"  # a message's command drives the interval
+                              # after it, or it reports the one before it (make_grid's ``stamp``)
 
 
 @dataclass
 class MotionConfig:
-    """Eq. 19 coefficients (variance per metre / per radian) and wheel-travel noise."""
+    """Eq. 19 coefficients (variance per metre / per radian), wheel-travel noise, and the velocity
+    model's control-space noise per grid step, ``var(S) = alpha1 S^2 + alpha2 dtheta^2``,
+    ``var(dtheta) = alpha3 S^2 + alpha4 dtheta^2`` (:class:`~ssavlad_torch.motion.DiffDrive`'s
+    ``alpha``; per step, so they scale with ``grid.dt``: a filter predicting every odometry
+    message of period p has the same noise per second with its alphas times ``p / dt``)."""
 
-    k_x: float = 3e-4
-    k_y: float = 3e-4
-    k_s_theta: float = 3e-2
-    k_theta_theta: float = 1e-2
+    # Defaults (issue 13, docs/results.md "The velocity motion model ...", chosen on the first
+    # half of Dataset6 and checked on its second half): the velocity model's alphas, Eq. 19 off.
+    # The hand-set Eq. 19 values before them: configs/mrclam_filter_eq19.yaml.
+    k_x: float = 0.0
+    k_y: float = 0.0
+    k_s_theta: float = 0.0
+    k_theta_theta: float = 0.0
     input_var: float = 0.0
     input_var_per_m: float = 0.0
+    alpha1: float = 2.0
+    alpha2: float = 0.05
+    alpha3: float = 5.0
+    alpha4: float = 2.0
     wheel_base: float | None = None  # None: the dataset's meta (iRobot Create, 0.26 m)
 
 
@@ -90,10 +103,10 @@ class InitConfig:
 
 @dataclass
 class RangeBearingConfig:
-    sigma_range: float = 0.1           # m
-    sigma_range_per_m: float = 0.08    # m of range std per m of range
+    sigma_range: float = 1.2           # m (with the alphas above; issue 13)
+    sigma_range_per_m: float = 0.0     # m of range std per m of range
     sigma_bearing: float = 0.01        # rad
-    gate: float | None = 0.99999       # chi-square gate probability
+    gate: float | None = 0.999         # chi-square gate probability (NIS 13.8 for 2 dof)
     max_range: float | None = None     # ignore sightings beyond (m)
 
 
@@ -112,7 +125,7 @@ class CentroidConfig:
 
 @dataclass
 class ReacquireConfig:
-    enabled: bool = True
+    enabled: bool = False  # off with issue 13's defaults (on with the Eq. 19 ones before)
     after: int = 5
     var_xy: float = 0.25
     var_theta: float = 0.25
@@ -180,7 +193,7 @@ def prepare_mrclam(dataset: Dataset, cfg: MrclamConfig) -> MrclamSetup:
     wheel_base = cfg.motion.wheel_base or float(dataset.meta.get("wheel_base", 0.26))
     t_start = [max(float(r.odometry.t[0]), float(r.ground_truth.t[0])) for r in robots]
     grid = make_grid([r.odometry for r in robots], dt=cfg.grid.dt, wheel_base=wheel_base, t_start=t_start,
-                     max_hold=cfg.grid.max_hold)
+                     max_hold=cfg.grid.max_hold, stamp=cfg.grid.odometry_stamp)
     B, T = grid.batch_size, grid.num_steps
     truth = torch.full((B, T, 3), float("nan"), dtype=torch.float64)
     tv = torch.zeros(B, T, dtype=torch.bool)
@@ -193,7 +206,8 @@ def prepare_mrclam(dataset: Dataset, cfg: MrclamConfig) -> MrclamSetup:
         raise ValueError(f"{dataset.name}: no ground truth at the grid start of some robot")
     m = cfg.motion
     motion = DiffDrive(wheel_base, k_x=m.k_x, k_y=m.k_y, k_s_theta=m.k_s_theta, k_theta_theta=m.k_theta_theta,
-                       input_var=m.input_var, input_var_per_m=m.input_var_per_m)
+                       input_var=m.input_var, input_var_per_m=m.input_var_per_m,
+                       alpha=(m.alpha1, m.alpha2, m.alpha3, m.alpha4))
     P0 = torch.diag(torch.tensor([cfg.init.sigma_xy**2, cfg.init.sigma_xy**2, cfg.init.sigma_theta**2],
                                  dtype=torch.float64))
     sights = [r.sightings for r in robots]
