@@ -16,15 +16,30 @@ from ssavlad_torch.evaluation.mrclam import MrclamConfig, prepare_mrclam
 from ssavlad_torch.evaluation.mrclam_tune import (
     PARAMETERS,
     RowwiseDiffDrive,
+    _design,
+    _model_steps,
+    _quadratic_terms,
+    _trust_region_step,
     apply_values,
     evaluate_settings,
     subset_dataset,
+    tune_mrclam,
 )
 from ssavlad_torch.motion import DiffDrive
 from ssavlad_torch.sim.mrclam_like import simulate_mrclam, write_mrclam
 
 TRUTH = {"k_xy": 1e-3, "k_s_theta": 5e-3, "k_theta_theta": 1e-3, "sigma_range": 0.05,
          "sigma_range_per_m": 0.03, "sigma_bearing": 0.02}
+
+
+# Motion noise large enough to show between sightings (every 0.5 s), as the recovery runs need.
+RECOVER = {"k_xy": 1e-2, "k_s_theta": 1e-2, "k_theta_theta": 5e-3, "sigma_range": 0.02,
+           "sigma_range_per_m": 0.01, "sigma_bearing": 0.01}
+
+
+def _cfg_recover(values: dict[str, float]) -> MrclamConfig:
+    cfg = _cfg(values)
+    return dataclasses.replace(cfg, reacquire=dataclasses.replace(cfg.reacquire, enabled=False))
 
 
 def _cfg(values: dict[str, float]) -> MrclamConfig:
@@ -85,9 +100,51 @@ def test_tune_cli_errors_are_one_line(tmp_path: Path, capsys) -> None:
     assert "--params: unknown ['k_z']" in capsys.readouterr().err
 
 
-# Motion noise large enough to show between sightings (every 0.5 s), as the recovery run needs.
-RECOVER = {"k_xy": 1e-2, "k_s_theta": 1e-2, "k_theta_theta": 5e-3, "sigma_range": 0.02,
-           "sigma_range_per_m": 0.01, "sigma_bearing": 0.01}
+def test_trust_region_step_against_sampling_the_ball() -> None:
+    """The ball-constrained minimum of a quadratic model: no point of a dense sample of the ball is
+    lower, for a convex model (interior and boundary minimum) and an indefinite one."""
+    rng = np.random.default_rng(0)
+    ang = np.linspace(0, 2 * np.pi, 20001)
+    circle = np.stack([np.cos(ang), np.sin(ang)], 1)
+    for A, g, radius in [(np.array([[2.0, 0.9], [0.9, 0.5]]), np.array([1.0, -0.3]), 5.0),
+                         (np.array([[2.0, 0.9], [0.9, 0.5]]), np.array([1.0, -0.3]), 0.2),
+                         (np.array([[1.0, 0.0], [0.0, -0.5]]), np.array([0.2, 0.1]), 0.7),
+                         (np.diag([1e-6, 1.0]), np.array([1e-3, 1.0]), 0.3)]:  # ill-conditioned
+        x = _trust_region_step(g, A, radius)
+        pts = np.concatenate([circle * radius * rng.uniform(0, 1, (len(circle), 1)) ** 0.5, circle * radius])
+        model = pts @ g + 0.5 * np.einsum("ni,ij,nj->n", pts, A, pts)
+        assert np.linalg.norm(x) <= radius * (1 + 1e-9)
+        assert x @ g + 0.5 * x @ A @ x <= model.min() + 1e-9, (A, g, radius)
+
+
+def test_model_steps_find_the_minimum_of_a_quadratic() -> None:
+    """On scores that are a quadratic in log space, the fitted model's proposals walk the
+    trust-region path toward its minimum, the widest one reaching it."""
+    rng = np.random.default_rng(1)
+    M = rng.normal(size=(4, 4))
+    A, x_min = M @ M.T + 0.5 * np.eye(4), np.array([0.3, -0.2, 0.1, 0.25])
+    centre = np.zeros(4)
+    logs = centre + 0.15 * _design(4, 40, seed=0)
+    scores = 0.5 * np.einsum("ni,ij,nj->n", logs - x_min, A, logs - x_min) + 2.0
+    steps = _model_steps(logs, scores, centre, radius=0.15)
+    assert steps.shape == (6, 4) and _quadratic_terms(logs).shape == (40, 15)
+    np.testing.assert_allclose(steps[-1], x_min, atol=1e-9)
+    f = 0.5 * np.einsum("ni,ij,nj->n", steps - x_min, A, steps - x_min)
+    assert (np.diff(f) <= 1e-12).all() and np.linalg.norm(steps[0]) == pytest.approx(0.075)
+    assert _model_steps(logs, scores, centre, 0.15, most=2).shape == (2, 4)
+
+
+def test_search_reaches_a_setting_at_least_as_likely_as_the_truth() -> None:
+    """From a start 2x off, the tuned noise is at least as likely as the true one, as the maximum
+    of the likelihood must be (the search before the trust region stopped short of it on every
+    simulated run tried)."""
+    ds = simulate_mrclam(RECOVER, robots=4, steps=600, every=5, seed=3)
+    start = {k: v * (2.0 if i % 2 else 0.5) for i, (k, v) in enumerate(RECOVER.items())}
+    res = tune_mrclam(ds, _cfg_recover(start), rounds=8)
+    truth = float(evaluate_settings(prepare_mrclam(ds, _cfg_recover(start)), [RECOVER])["nll"][0])
+    assert res.score <= truth < res.start_score, (res.score, truth, res.start_score)
+    best = [h["best_score"] for h in res.history]
+    assert best == sorted(best, reverse=True)
 
 
 @pytest.mark.slow

@@ -15,10 +15,12 @@ ground truth. ``objective="rmse"`` instead minimises the position RMSE against g
 (reported beside the NLL either way), for comparison.
 
 The search (:func:`tune_mrclam`) works in log space over a few physically meaningful parameters
-(:data:`PARAMETERS`): a batched response-surface search. Each round scores 64 settings around the
-best setting so far (the axial points and scrambled Sobol points of a box, and the minimum of the
-last round's fitted quadratic) times B robots in one :func:`~ssavlad_torch.fusion.run_filter`
-call, then halves the box in log space. The answer is the best setting scored in any round.
+(:data:`PARAMETERS`): a batched response-surface search with a trust region. Each round scores 64
+settings around the best setting so far (the axial points and scrambled Sobol points of a box,
+and the last round's proposals: the minimum of its fitted quadratic within balls of growing
+radius) times B robots in one :func:`~ssavlad_torch.fusion.run_filter` call. The box narrows to
++-15 % in log space after a round that found a better setting and halves after one that did not.
+The answer is the best setting scored in any round.
 
 Everything else of the config (grid, gate, initial covariance, re-acquisition) is taken as given.
 """
@@ -206,20 +208,72 @@ def _quadratic_terms(d: np.ndarray) -> np.ndarray:
     return np.concatenate([np.ones((len(d), 1)), d, d[:, iu[0]] * d[:, iu[1]]], 1)
 
 
-def _quadratic_vertex(d: np.ndarray, scores: np.ndarray, radius: float) -> np.ndarray:
-    """The minimiser of the least-squares quadratic through (d, scores), each coordinate clamped to
-    [-radius, radius]. A Hessian that is not positive definite (the box is wider than the bowl) has
-    its eigenvalues floored at 1e-3 of the largest: a damped Newton step, still downhill."""
+# The half-width (log space) of the search box after a round that found a better setting: the range
+# over which the NLL is near enough a quadratic for the fitted model's minimum to be worth scoring
+# (on simulated runs a +-3x box gave proposals worse than the centre; +-15 % gave the winners).
+_MODEL_RADIUS = 0.15
+# Proposals per round: the model's minimum within balls of radius r / 2, r, 2 r, ... 16 r.
+_STEPS = 6
+
+
+def _trust_region_step(g: np.ndarray, A: np.ndarray, radius: float) -> np.ndarray:
+    """The minimiser of the model ``g.x + x^T A x / 2`` over the ball ``|x| <= radius`` (More and
+    Sorensen: ``x = -(A + mu I)^-1 g`` with the smallest ``mu >= max(0, -lambda_min)`` that keeps
+    ``x`` in the ball, by bisection on ``mu``): a descent step even where ``A`` is indefinite or
+    ill-conditioned (a per-coordinate clip of the Newton step is not).
+
+    >>> _trust_region_step(np.array([-2.0, 0.0]), np.eye(2), 10.0).tolist()  # the Newton step
+    [2.0, 0.0]
+    >>> _trust_region_step(np.array([-2.0, 0.0]), np.eye(2), 0.5).tolist()   # on the boundary
+    [0.5, 0.0]
+    """
+    lam, V = np.linalg.eigh(A)
+    gt = V.T @ g
+    scale = max(float(np.abs(lam).max()), 1e-300)
+    if lam.min() > 1e-12 * scale:
+        x = -(V @ (gt / lam))
+        if np.linalg.norm(x) <= radius:
+            return x
+    lo = max(0.0, -float(lam.min())) + 1e-12 * scale
+    hi = lo + float(np.linalg.norm(g)) / radius + scale
+    for _ in range(100):  # |x(mu)| decreases in mu; halve [lo, hi] to machine precision
+        mid = 0.5 * (lo + hi)
+        if np.linalg.norm(gt / (lam + mid)) > radius:
+            lo = mid
+        else:
+            hi = mid
+    return -(V @ (gt / (lam + hi)))
+
+
+def _model_steps(logs: np.ndarray, scores: np.ndarray, centre: np.ndarray, radius: float,
+                 most: int = _STEPS) -> np.ndarray:
+    """The next round's proposals, (K, p) points in log space, K = min(:data:`_STEPS`, most).
+
+    A full quadratic fitted to the round's (logs (N, p), scores (N,)) by least squares, weighted
+    ``1 / (1 + ((s - s_min) / (s_median - s_min))^2)`` so that the points near the minimum count
+    most (far out in a wide box the NLL is nowhere near a quadratic); then its minimum within
+    balls of radius ``radius / 2, radius, ..., 16 radius`` around ``centre``
+    (:func:`_trust_region_step`): a line search along the trust-region path, scored in the same
+    batched run as the next box.
+    """
     ok = np.isfinite(scores)
-    p = d.shape[1]
-    coef = np.linalg.lstsq(_quadratic_terms(d[ok]), scores[ok], rcond=None)[0]
-    g = coef[1:1 + p]
+    s, d = scores[ok], logs[ok] - logs[0]
+    spread = max(float(np.median(s) - s.min()), 1e-300)
+    w = np.sqrt(1.0 / (1.0 + ((s - s.min()) / spread) ** 2))
+    p = logs.shape[1]
+    coef = np.linalg.lstsq(_quadratic_terms(d) * w[:, None], s * w, rcond=None)[0]
     A = np.zeros((p, p))
     A[np.triu_indices(p)] = coef[1 + p:]
     A = A + A.T  # the Hessian: diagonal 2 c_ii, off-diagonal c_ij
-    lam, V = np.linalg.eigh(A)
-    lam = np.maximum(lam, 1e-3 * max(float(np.abs(lam).max()), 1e-300))
-    return np.clip(-(V @ ((V.T @ g) / lam)), -radius, radius)
+    g = coef[1:1 + p] + A @ (centre - logs[0])  # the model's gradient at the centre
+    steps = [centre + _trust_region_step(g, A, radius * 2.0 ** (j - 1)) for j in range(min(_STEPS, most))]
+    return np.stack(steps) if steps else np.zeros((0, p))
+
+
+def _next_radius(radius: float, moved: bool) -> float:
+    """The next round's box half-width (log space): at most :data:`_MODEL_RADIUS` while the search
+    finds better settings, halved after a round that did not (a trust region)."""
+    return min(radius, _MODEL_RADIUS) if moved else 0.5 * radius
 
 
 def _design(p: int, n: int, seed: int) -> np.ndarray:
@@ -252,10 +306,11 @@ def tune_mrclam(
 
     Each round scores ``candidates`` settings in one batched filter run: the centre, each
     parameter alone times ``factor`` and divided by it, and scrambled Sobol points in the box
-    ``[centre / factor, centre * factor]`` (in log space), and the minimiser of the last round's
-    quadratic. The centre is always the best setting scored so far; a full quadratic fitted to
-    each round's scores by least squares proposes the next round's extra candidate, and the box
-    shrinks (``factor <- sqrt(factor)``). The answer is the best setting scored in any round.
+    ``[centre / factor, centre * factor]`` (in log space), and the last round's proposals. The
+    centre is always the best setting scored so far; a full quadratic fitted to each round's
+    scores (weighted toward the best) proposes the next round's extra candidates
+    (:func:`_model_steps`), and the box narrows (:func:`_next_radius`: to at most 15 % while the
+    search moves, halved when it does not). The answer is the best setting scored in any round.
 
     Args:
         dataset: an MRCLAM dataset (or a :func:`subset_dataset` of one).
@@ -294,11 +349,11 @@ def tune_mrclam(
                        candidates, p)
     best_score = best_rmse = start_score = start_rmse = math.nan
     history: list[dict[str, Any]] = []
-    evals, vertex = 0, None
+    evals, steps = 0, np.zeros((0, p))
     for r in range(rounds):
-        # Around the best setting so far, plus the last fit's minimum: the search never leaves the best.
-        d = radius * _design(p, candidates - (vertex is not None), seed + r)
-        logs = centre + d if vertex is None else np.concatenate([centre + d, vertex[None]])
+        # Around the best setting so far, plus the last model's proposals: the search never leaves the best.
+        d = radius * _design(p, candidates - len(steps), seed + r)
+        logs = np.concatenate([centre + d, steps])
         settings = [dict(zip(params, np.exp(row).tolist())) for row in logs]
         scored = evaluate_settings(setup, settings)
         scores, rmses = scored[objective].numpy(), scored["rmse"].numpy()
@@ -308,12 +363,12 @@ def tune_mrclam(
         i = int(np.argmin(np.where(np.isfinite(scores), scores, np.inf)))
         if scores[i] <= best_score:
             centre, best_score, best_rmse = logs[i], float(scores[i]), float(rmses[i])
-        vertex = logs[0] + _quadratic_vertex(logs - logs[0], scores, radius) if fit_ok else None
         history.append({"round": r, "factor": math.exp(radius), "best_score": best_score,
                         "best_rmse": best_rmse, "best": dict(zip(params, np.exp(centre).tolist()))})
         logger.info("tune round %d: best %s %.5f (rmse %.4f m) at %s", r, objective, best_score, best_rmse,
                     history[-1]["best"])
-        radius *= 0.5
+        radius = _next_radius(radius, moved=bool((centre != logs[0]).any()))
+        steps = _model_steps(logs, scores, centre, radius, candidates - 1 - 2 * p) if fit_ok else steps
         values = dict(zip(params, np.exp(centre).tolist()))
         result = TuneResult(config=apply_values(cfg, values), values=values, objective=objective,
                             score=best_score, start_score=start_score, rmse=best_rmse, start_rmse=start_rmse,
