@@ -132,6 +132,8 @@ def test_model_steps_find_the_minimum_of_a_quadratic() -> None:
     f = 0.5 * np.einsum("ni,ij,nj->n", steps - x_min, A, steps - x_min)
     assert (np.diff(f) <= 1e-12).all() and np.linalg.norm(steps[0]) == pytest.approx(0.075)
     assert _model_steps(logs, scores, centre, 0.15, most=2).shape == (2, 4)
+    scores[5:] = np.nan  # too few finite scores for a quadratic: no proposals
+    assert _model_steps(logs, scores, centre, 0.15).shape == (0, 4)
 
 
 def test_search_reaches_a_setting_at_least_as_likely_as_the_truth() -> None:
@@ -148,16 +150,21 @@ def test_search_reaches_a_setting_at_least_as_likely_as_the_truth() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="measured: after 5 rounds sigma_range 0.73x and k_theta_theta 0.80x "
-                                        "the truth (the other four within 18%; 8 rounds: 0.77x, 0.83x, "
-                                        "converged); docs/results.md")
 def test_tune_command_recovers_simulated_noise_within_20_percent(tmp_path: Path) -> None:
-    """``ssavlad mrclam tune`` on MRCLAM-format files of a simulated run (16 robots x 120 s) whose
-    noise is known, starting from values off by 2x: every fitted parameter within 20%."""
-    ds = simulate_mrclam(RECOVER, robots=16, steps=1200, every=5, seed=0)
+    """``ssavlad mrclam tune`` on MRCLAM-format files of a simulated run (32 robots x 120 s) whose
+    noise is known, starting from values off by 2x: every fitted parameter within 20%.
+
+    The run is built so that every parameter is identified: ranges spread over 0-5 m (the constant
+    and the per-metre range noise trade off when ranges span a narrow interval), straight stretches
+    and turns alike (k_theta_theta is seen only in turns), and 32 robots, because the likelihood's
+    own maximum scatters by seed: on 16 robots seeds 0-3 put it up to 14 % off the truth
+    (``eval/mrclam_tune_consistency.py``, docs/results.md), on 64 robots within 3.5 %. The
+    search's 12 rounds reach that maximum.
+    """
+    ds = simulate_mrclam(RECOVER, robots=32, steps=1200, every=5, seed=0)
     folder = write_mrclam(ds, tmp_path / "sim")
     start = {k: v * (2.0 if i % 2 else 0.5) for i, (k, v) in enumerate(RECOVER.items())}
-    args = ["mrclam", "tune", str(folder), "--out", str(tmp_path / "tuned.yaml"), "--rounds", "5",
+    args = ["mrclam", "tune", str(folder), "--out", str(tmp_path / "tuned.yaml"), "--rounds", "12",
             "--set", "grid.dt=0.1", "--set", "reacquire.enabled=false"]
     for k, v in start.items():
         section, keys = PARAMETERS[k]

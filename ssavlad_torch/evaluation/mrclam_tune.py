@@ -222,10 +222,12 @@ def _trust_region_step(g: np.ndarray, A: np.ndarray, radius: float) -> np.ndarra
     ``x`` in the ball, by bisection on ``mu``): a descent step even where ``A`` is indefinite or
     ill-conditioned (a per-coordinate clip of the Newton step is not).
 
-    >>> _trust_region_step(np.array([-2.0, 0.0]), np.eye(2), 10.0).tolist()  # the Newton step
-    [2.0, 0.0]
-    >>> _trust_region_step(np.array([-2.0, 0.0]), np.eye(2), 0.5).tolist()   # on the boundary
-    [0.5, 0.0]
+    >>> g, A = np.array([-2.0, 1.0]), np.diag([1.0, 2.0])
+    >>> _trust_region_step(g, A, 10.0).round(6).tolist()  # the Newton step -A^-1 g
+    [2.0, -0.5]
+    >>> x = _trust_region_step(g, A, 0.5)  # on the boundary
+    >>> round(float(np.linalg.norm(x)), 9), bool(x @ g < 0)
+    (0.5, True)
     """
     lam, V = np.linalg.eigh(A)
     gt = V.T @ g
@@ -236,7 +238,9 @@ def _trust_region_step(g: np.ndarray, A: np.ndarray, radius: float) -> np.ndarra
             return x
     lo = max(0.0, -float(lam.min())) + 1e-12 * scale
     hi = lo + float(np.linalg.norm(g)) / radius + scale
-    for _ in range(100):  # |x(mu)| decreases in mu; halve [lo, hi] to machine precision
+    # |x(mu)| decreases in mu; halve [lo, hi] to machine precision. (In More and Sorensen's "hard
+    # case", g orthogonal to lambda_min's eigenvector, the step stays inside the ball: still downhill.)
+    for _ in range(100):
         mid = 0.5 * (lo + hi)
         if np.linalg.norm(gt / (lam + mid)) > radius:
             lo = mid
@@ -258,9 +262,11 @@ def _model_steps(logs: np.ndarray, scores: np.ndarray, centre: np.ndarray, radiu
     """
     ok = np.isfinite(scores)
     s, d = scores[ok], logs[ok] - logs[0]
+    p = logs.shape[1]
+    if len(s) < (p + 1) * (p + 2) // 2:  # too few finite scores to fit a quadratic: no proposals
+        return np.zeros((0, p))
     spread = max(float(np.median(s) - s.min()), 1e-300)
     w = np.sqrt(1.0 / (1.0 + ((s - s.min()) / spread) ** 2))
-    p = logs.shape[1]
     coef = np.linalg.lstsq(_quadratic_terms(d) * w[:, None], s * w, rcond=None)[0]
     A = np.zeros((p, p))
     A[np.triu_indices(p)] = coef[1 + p:]
