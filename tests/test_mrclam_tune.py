@@ -12,6 +12,7 @@ import torch
 
 from ssavlad_torch.cli import main
 from ssavlad_torch.config import load_config
+from ssavlad_torch.datasets.mrclam import load_mrclam
 from ssavlad_torch.evaluation.mrclam import MrclamConfig, prepare_mrclam
 from ssavlad_torch.evaluation.mrclam_tune import (
     PARAMETERS,
@@ -90,6 +91,18 @@ def test_subset_dataset_by_robot_and_time() -> None:
         subset_dataset(ds, ["Robot9"])
     with pytest.raises(ValueError, match="time_fraction"):
         subset_dataset(ds, None, (0.6, 0.2))
+
+
+def test_write_mrclam_more_robots_than_mrclam_round_trips(tmp_path: Path) -> None:
+    """8 robots: robot subjects skip the landmarks' numbers (6-14), so barcodes stay unique and
+    load_mrclam reads back every robot's sightings of the right landmarks."""
+    ds = simulate_mrclam(TRUTH, robots=8, steps=60, seed=4)
+    back = load_mrclam(write_mrclam(ds, tmp_path / "sim"))
+    assert [r.name for r in back.robots] == [r.name for r in ds.robots]
+    np.testing.assert_array_equal(back.landmarks.ids, ds.landmarks.ids)
+    for a, b in zip(ds.robots, back.robots):
+        np.testing.assert_array_equal(b.sightings.landmark, a.sightings.landmark)
+        np.testing.assert_allclose(b.sightings.range, a.sightings.range, atol=1e-9)
 
 
 def test_tune_cli_errors_are_one_line(tmp_path: Path, capsys) -> None:

@@ -100,11 +100,17 @@ def simulate_mrclam(noise: dict[str, float], *, robots: int = 4, steps: int = 60
 
 def write_mrclam(dataset: Dataset, folder: str | Path) -> Path:
     """Write a dataset (e.g. :func:`simulate_mrclam`'s) as MRCLAM files: ``Barcodes.dat`` (barcode
-    = subject + 100), ``Landmark_Groundtruth.dat``, ``RobotN_{Odometry,Measurement,Groundtruth}.dat``."""
+    = subject + 100), ``Landmark_Groundtruth.dat``, ``RobotN_{Odometry,Measurement,Groundtruth}.dat``.
+
+    The robots are subjects 1, 2, ... as in MRCLAM, skipping the landmarks' subject numbers (more
+    than 5 robots would otherwise share barcodes with landmarks 6, 7, ..., which the loader rejects).
+    """
     root = Path(folder)
     root.mkdir(parents=True, exist_ok=True)
     ids = dataset.landmarks.ids
-    subjects = list(range(1, len(dataset.robots) + 1)) + ids.tolist()
+    taken = set(ids.tolist())
+    robot_subjects = [s for s in range(1, len(dataset.robots) + len(taken) + 1) if s not in taken]
+    subjects = robot_subjects[:len(dataset.robots)] + ids.tolist()
     np.savetxt(root / "Barcodes.dat", np.array([[s, s + 100] for s in subjects]), fmt="%d",
                header="Subject #    Barcode #")
     np.savetxt(root / "Landmark_Groundtruth.dat",
