@@ -167,12 +167,12 @@ def test_tune_command_recovers_simulated_noise_within_20_percent(tmp_path: Path)
     """``ssavlad mrclam tune`` on MRCLAM-format files of a simulated run (32 robots x 120 s) whose
     noise is known, starting from values off by 2x: every fitted parameter within 20%.
 
-    The run is built so that every parameter is identified: ranges spread over 0-5 m (the constant
-    and the per-metre range noise trade off when ranges span a narrow interval), straight stretches
-    and turns alike (k_theta_theta is seen only in turns), and 32 robots, because the likelihood's
-    own maximum scatters by seed: on 16 robots seeds 0-3 put it up to 14 % off the truth
-    (``eval/mrclam_tune_consistency.py``, docs/results.md), on 64 robots within 3.5 %. The
-    search's 12 rounds reach that maximum.
+    The run is built so that every parameter is identified: ranges spread over 0-5 m (10-90 %:
+    1.3-4.6 m; the constant and the per-metre range noise trade off when ranges span a narrow
+    interval), straight stretches and turns alike (k_theta_theta is seen only in turns), and 32
+    robots, because the likelihood's own maximum scatters by seed: on 16 robots seeds 0-3 put it
+    up to 14 % off the truth (``eval/mrclam_tune_consistency.py``, docs/results.md), on 64 robots
+    within 3.5 %. The search's 12 rounds reach that maximum.
     """
     ds = simulate_mrclam(RECOVER, robots=32, steps=1200, every=5, seed=0)
     folder = write_mrclam(ds, tmp_path / "sim")
