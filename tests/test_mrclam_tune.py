@@ -152,10 +152,11 @@ def test_model_steps_find_the_minimum_of_a_quadratic() -> None:
 def test_search_reaches_a_setting_at_least_as_likely_as_the_truth() -> None:
     """From a start 2x off, the tuned noise is at least as likely as the true one, as the maximum
     of the likelihood must be (the search before the trust region stopped short of it on every
-    simulated run tried)."""
+    simulated run tried: here 0.26 in log-likelihood below the truth after 8 rounds; now about 2
+    above it after 6, of 952 sightings)."""
     ds = simulate_mrclam(RECOVER, robots=4, steps=600, every=5, seed=3)
     start = {k: v * (2.0 if i % 2 else 0.5) for i, (k, v) in enumerate(RECOVER.items())}
-    res = tune_mrclam(ds, _cfg_recover(start), rounds=8)
+    res = tune_mrclam(ds, _cfg_recover(start), rounds=6)
     truth = float(evaluate_settings(prepare_mrclam(ds, _cfg_recover(start)), [RECOVER])["nll"][0])
     assert res.score <= truth < res.start_score, (res.score, truth, res.start_score)
     best = [h["best_score"] for h in res.history]
