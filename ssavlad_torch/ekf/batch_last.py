@@ -187,7 +187,7 @@ def fused_update(model, aux, x, P, z, R, mask, thr, nan_count, want_factors: boo
         new x, new P, the running NaN count; with ``want_factors`` also the innovation, nis, ok,
         presence (B, m), accepted, NaN count of this update, S and L.
     """
-    finite = ~torch.isnan(z)
+    finite = z == z  # not NaN; inductor's CPU code tests isnan lane by lane, a compare is one vector op
     present = finite if mask is None else finite & mask
     n_nan = _count((~finite if mask is None else ~finite & mask).unbind(-1))
     x_new, P_new, y, nis, ok, accepted, S, L = update(model, aux, x, P, z, R, present, False, thr, True,

@@ -3,6 +3,7 @@ as a tensor of the filter's dtype and device, or raises ``ValueError`` naming it
 
 from __future__ import annotations
 
+import math
 import weakref
 
 import torch
@@ -177,12 +178,20 @@ def check_finite_at(values: torch.Tensor, name: str, what: str, kind: str, step0
     along dimension 1 when ``stepped``: (B, W, ...) values of W steps). One host sync when all is
     well.
 
+    A valid call costs one reduction, the sum (``nansum`` with ``allow_nan``): NaN and inf
+    propagate through a sum, so a finite sum proves every value finite. A non-finite sum (a bad
+    value, maybe where ``use`` is False, or an overflow of large finite values) runs the exact
+    entrywise test, which alone raises (the entrywise test cost 2.6x the compiled filter step at
+    B = 1e5, docs/benchmarks.md).
+
     >>> check_finite_at(torch.tensor([[0.1, 0.2], [float("inf"), 0.0]]), "u", "non-finite odometry",
     ...                 "predict", 7)
     Traceback (most recent call last):
     ...
     ValueError: u: non-finite odometry inf in trajectory 1, component 0 at predict step 7 (1 such values)
     """
+    if values.is_floating_point() and math.isfinite(float(values.nansum() if allow_nan else values.sum())):
+        return
     bad = torch.isinf(values) if allow_nan else ~torch.isfinite(values)
     if use is not None:
         bad = bad & use
