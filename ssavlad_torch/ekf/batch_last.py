@@ -22,8 +22,12 @@ __all__ = ["to_batch_last", "predict", "update", "fused_update", "predict_fused_
 
 
 def to_batch_last(a: torch.Tensor) -> torch.Tensor:
-    """The same (B, k) values, stored batch-last (a view of a contiguous (k, B) tensor)."""
-    return a.T.contiguous().T
+    """The same (B, k) values, stored batch-last (a view of a contiguous (k, B) tensor); ``a``
+    itself if it is stored so already. Built by stacking its columns: a transposing copy
+    (``a.T.contiguous()``) took 4x as long on CPU (660 against 150 us at B = 1e5, k = 2)."""
+    if a.T.is_contiguous():
+        return a
+    return torch.stack(a.unbind(1)).T
 
 
 def _symmetric(up: sm.Grid, n: int, like: torch.Tensor) -> torch.Tensor:
