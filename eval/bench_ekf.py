@@ -4,8 +4,11 @@ One step = a differential-drive predict (Eqs. 14-19) and a position-fix update (
 3-state pose. FilterPy runs the same filter one trajectory at a time (its ExtendedKalmanFilter with
 the motion model written in NumPy); BatchedEKF runs B trajectories at once. Modes: ``eager``;
 ``compile`` (``compile=True``, one fused kernel per step via ``predict_update``); ``compile-separate``
-(``compile=True``, ``predict`` then ``update``: two kernels). FilterPy is timed again before each
-row (the machine's load changes), and each row's ratio uses its own FilterPy figure.
+(``compile=True``, ``predict`` then ``update``: two kernels). The workload of every row and of
+``--orders``: B trajectories, ``min(--max-steps, max(20, --traj-steps / B))`` timed steps with the
+input checks on (the filter's default), the same 8 input sets cycled. The figures of a row
+(:func:`row_figures`): ``--rounds`` rounds, each timing FilterPy then BatchedEKF, so both sides see
+the same load; best rate over best rate.
 
     python eval/bench_ekf.py                       # CPU, B = 1, 1e3, 1e5, eager + compile, float64
     python eval/bench_ekf.py --device cuda
@@ -48,9 +51,10 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize()
 
 
-def torch_steps_per_s(B: int, steps: int, device: torch.device, mode: str, warmup: int,
-                      validate: bool = True, dtype: torch.dtype = torch.float64) -> tuple[float, float]:
-    """BatchedEKF: B trajectories, ``steps`` timed predict+update pairs; returns (steps/s, warm-up s)."""
+def make_stepper(B: int, device: torch.device, mode: str, validate: bool = True,
+                 dtype: torch.dtype = torch.float64):
+    """A BatchedEKF over B trajectories and ``run(n)``: n predict+update pairs of it (the inputs
+    cycle through ``parts.N_INPUTS`` sets), returning the seconds they took (device synced)."""
     u, z = parts.make_inputs(B, device, dtype)
     R = torch.as_tensor(parts.R_POS, device=device, dtype=dtype)
     motion, pos = DiffDrive(parts.WHEEL_BASE, **parts.K), PositionFix()
@@ -65,16 +69,42 @@ def torch_steps_per_s(B: int, steps: int, device: torch.device, mode: str, warmu
             ekf.predict(motion, u[k % len(u)])
             ekf.update(z[k % len(z)], pos, R)
 
-    t0 = time.perf_counter()
-    for k in range(warmup):
-        one(k)
-    sync(device)
-    t_warm = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    for k in range(steps):
-        one(k)
-    sync(device)
-    return B * steps / (time.perf_counter() - t0), t_warm
+    def run(n: int) -> float:
+        t0 = time.perf_counter()
+        for k in range(n):
+            one(k)
+        sync(device)
+        return time.perf_counter() - t0
+
+    return run
+
+
+def torch_steps_per_s(B: int, steps: int, device: torch.device, mode: str, warmup: int,
+                      validate: bool = True, dtype: torch.dtype = torch.float64) -> tuple[float, float]:
+    """BatchedEKF: B trajectories, ``steps`` timed predict+update pairs; returns (steps/s, warm-up s)."""
+    run = make_stepper(B, device, mode, validate, dtype)
+    t_warm = run(warmup)
+    return B * steps / run(steps), t_warm
+
+
+def row_figures(B: int, steps: int, device: torch.device, mode: str, dtype: torch.dtype,
+                args: argparse.Namespace) -> dict:
+    """One row of the sweep, the benchmark's one definition of its figures: after the warm-up
+    (which compiles), ``args.rounds`` rounds, each a FilterPy run (``args.filterpy_steps`` steps)
+    then ``steps`` BatchedEKF steps; the row's rates are the best of the rounds on either side and
+    its ratio is best over best (the median of the per-round ratios beside it). A single short run
+    on either side swings by 10-30 % on this machine even when it is quiet."""
+    run = make_stepper(B, device, mode, not args.no_validate, dtype)
+    warm = run(3 if mode == "eager" else 5)
+    fp, rate = [], []
+    for _ in range(args.rounds):
+        fp.append(parts.filterpy_steps_per_s(args.filterpy_steps))
+        rate.append(B * steps / run(steps))
+    return {"B": B, "mode": mode, "dtype": str(dtype).removeprefix("torch."), "steps": steps,
+            "rounds": args.rounds, "validate": not args.no_validate, "steps_per_s": max(rate),
+            "filterpy_steps_per_s": max(fp), "ratio": max(rate) / max(fp),
+            "ratio_median": float(np.median([r / f for r, f in zip(rate, fp)])), "warmup_s": warm,
+            "all_steps_per_s": rate, "all_filterpy_steps_per_s": fp}
 
 
 def validation_cost(sizes: list[int], args: argparse.Namespace, device: torch.device) -> None:
@@ -104,26 +134,23 @@ def environment(device: torch.device) -> dict:
 
 
 def sweep(args: argparse.Namespace, device: torch.device, sizes: list[int]) -> dict:
-    """Every (dtype, mode, B) in this process, in that order; each row with its own FilterPy rate."""
+    """Every (dtype, mode, B) in this process, in that order (:func:`row_figures` each)."""
     rows = []
     for dt_name in args.dtypes.split(","):
-        dtype = getattr(torch, dt_name)
         for mode in args.modes.split(","):
             for B in sizes:
-                fp = parts.filterpy_steps_per_s(args.filterpy_steps)
                 steps = min(args.max_steps, max(20, int(args.traj_steps / B)))
-                rate, warm = torch_steps_per_s(B, steps, device, mode, warmup=3 if mode == "eager" else 5,
-                                               dtype=dtype)
-                rows.append({"B": B, "mode": mode, "dtype": dt_name, "steps": steps, "steps_per_s": rate,
-                             "filterpy_steps_per_s": fp, "ratio": rate / fp, "warmup_s": warm})
+                rows.append(row_figures(B, steps, device, mode, getattr(torch, dt_name), args))
     env = environment(device)
     print(f"BatchedEKF on {device} ({env['threads']} threads{', ' + env['gpu'] if env['gpu'] else ''}, "
-          f"load average {env['load_avg_1min']:.1f}); FilterPy timed before each row:")
+          f"load average {env['load_avg_1min']:.1f}, input checks {'off' if args.no_validate else 'on'}); "
+          f"best of {args.rounds} rounds, FilterPy and BatchedEKF interleaved:")
     print(f"{'B':>8} {'dtype':>8} {'mode':>17} {'traj-steps/s':>14} {'FilterPy/s':>11} {'x FilterPy':>11}"
-          f" {'warm-up s':>10}")
+          f" {'median x':>9} {'warm-up s':>10}")
     for r in rows:
         print(f"{r['B']:>8} {r['dtype']:>8} {r['mode']:>17} {r['steps_per_s']:>14,.0f} "
-              f"{r['filterpy_steps_per_s']:>11,.0f} {r['ratio']:>10.1f}x {r['warmup_s']:>10.1f}")
+              f"{r['filterpy_steps_per_s']:>11,.0f} {r['ratio']:>10.1f}x {r['ratio_median']:>8.1f}x "
+              f"{r['warmup_s']:>10.1f}")
     out = {"rows": rows, "env": env}
     if "float32" in args.dtypes.split(","):
         acc = parts.float32_accuracy(args.accuracy_batch, args.accuracy_steps, device,
@@ -145,7 +172,10 @@ def orders(args: argparse.Namespace) -> None:
             out = Path(tmp) / "o.json"
             cmd = [sys.executable, "-m", "eval.bench_ekf", "--device", args.device, "--modes", "compile",
                    "--dtypes", args.dtypes, "--batch-sizes", ",".join(map(str, bs)), "--json", str(out),
-                   "--traj-steps", str(args.traj_steps), "--max-steps", str(args.max_steps)]
+                   "--traj-steps", str(args.traj_steps), "--max-steps", str(args.max_steps),
+                   "--rounds", str(args.rounds), "--filterpy-steps", str(args.filterpy_steps)]
+            if args.no_validate:
+                cmd.append("--no-validate")
             if args.threads:
                 cmd += ["--threads", str(args.threads)]
             root = str(Path(__file__).resolve().parent.parent)
@@ -153,12 +183,14 @@ def orders(args: argparse.Namespace) -> None:
             subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, cwd=root, env=env)
             runs[name] = json.loads(out.read_text())
     print(f"B = {sizes[-1]}, compile=True (predict_update), each order in a fresh process "
-          f"(load average {os.getloadavg()[0]:.1f}):")
-    print(f"{'order':>22} {'dtype':>8} {'traj-steps/s':>14} {'x FilterPy':>11} {'warm-up s':>10}")
+          f"(load average {os.getloadavg()[0]:.1f}); best of {args.rounds} interleaved rounds:")
+    print(f"{'order':>22} {'dtype':>8} {'traj-steps/s':>14} {'FilterPy/s':>11} {'x FilterPy':>11} "
+          f"{'median x':>9} {'warm-up s':>10}")
     for name, run in runs.items():
         for r in run["rows"]:
             if r["B"] == sizes[-1]:
-                print(f"{name:>22} {r['dtype']:>8} {r['steps_per_s']:>14,.0f} {r['ratio']:>10.1f}x "
+                print(f"{name:>22} {r['dtype']:>8} {r['steps_per_s']:>14,.0f} "
+                      f"{r['filterpy_steps_per_s']:>11,.0f} {r['ratio']:>10.1f}x {r['ratio_median']:>8.1f}x "
                       f"{r['warmup_s']:>10.1f}")
     if args.json:
         atomic_write_json(args.json, {"orders": runs})
@@ -176,6 +208,10 @@ def main() -> None:
     p.add_argument("--max-steps", type=int, default=2000, help="most timed filter steps per batch size")
     p.add_argument("--accuracy-batch", type=int, default=10000, help="B of the float32 accuracy run")
     p.add_argument("--accuracy-steps", type=int, default=1000, help="steps of the float32 accuracy run")
+    p.add_argument("--rounds", type=int, default=5,
+                   help="interleaved FilterPy / BatchedEKF rounds per row; the figures are the best of them")
+    p.add_argument("--no-validate", action="store_true",
+                   help="BatchedEKF(validate=False): without the per-call input checks (default: on)")
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     p.add_argument("--json", help="also write the figures here")
     p.add_argument("--orders", action="store_true",

@@ -8,6 +8,7 @@ import torch
 
 import ssavlad_torch.ekf.compiled as compiled_mod
 from ssavlad_torch.ekf import BatchedEKF
+from ssavlad_torch.ekf.batch_last import to_batch_last
 from ssavlad_torch.motion import DiffDrive
 from ssavlad_torch.observation import PositionFix
 
@@ -60,6 +61,29 @@ def test_predict_update_equals_predict_then_update(layout: str, compile: bool, m
         torch.testing.assert_close(g, r, rtol=1e-12, atol=1e-12, equal_nan=True)
     assert not bool(got[-2].all()) and int(got[-1].sum()) >= 1  # the gate and the NaN were exercised
     assert bool(calls and all(c.get("dynamic") is False for c in calls)) == compile
+
+
+def test_to_batch_last_copies_only_what_is_not_batch_last() -> None:
+    """The same values stored batch-last (a stack of the columns), any dtype; a tensor stored so
+    already is used as it is."""
+    for a in (torch.arange(12.0).view(6, 2), torch.rand(5, 3) > 0.5, torch.arange(4).view(1, 4)):
+        b = to_batch_last(a)
+        assert torch.equal(a, b) and b.dtype == a.dtype and b.T.is_contiguous()
+        assert to_batch_last(b) is b
+
+
+def test_predict_update_takes_batch_last_inputs_as_they_are(monkeypatch) -> None:
+    """Inputs given batch-last (no copy) give the same bits as the usual (B, k) ones."""
+    monkeypatch.setattr(compiled_mod.torch, "compile", lambda fn, **kw: fn)
+    monkeypatch.setattr(compiled_mod, "_COMPILED", {})
+    u, z, mask, x0 = _inputs(5, 6, seed=5)
+    P0 = 0.05 * torch.eye(3, dtype=torch.float64)
+    ub, zb = (a.permute(1, 2, 0).contiguous().permute(2, 0, 1) for a in (u, z))  # each step (2, B)
+    assert ub[:, 0].T.is_contiguous() and not u[:, 0].T.is_contiguous()
+    got = _run(BatchedEKF(x0, P0, layout="batch_last", compile=True), ub, zb, mask, fused=True)
+    want = _run(BatchedEKF(x0, P0, layout="batch_last", compile=True), u, z, mask, fused=True)
+    for g, w in zip(got, want):
+        assert torch.equal(g.nan_to_num(7.0), w.nan_to_num(7.0))
 
 
 def test_float32_stays_close_to_float64(device: torch.device) -> None:

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from ssavlad_torch.ekf import BatchedEKF
-from ssavlad_torch.ekf.inputs import check_covariance
+from ssavlad_torch.ekf.inputs import check_covariance, check_finite_at
 from ssavlad_torch.motion import DiffDrive
 from ssavlad_torch.observation import PositionFix
 from ssavlad_torch.retrieval import KeyframeDatabase
@@ -45,6 +45,23 @@ def test_nan_measurement_stays_a_counted_skip(layout: str) -> None:
     z[1] = NAN
     ekf.update(z, PositionFix(), R)
     assert ekf.nan_components.tolist() == [0, 2, 0, 0]
+
+
+def test_finite_check_sum_fast_path_falls_back_to_the_exact_test() -> None:
+    """A valid call is proved finite by one sum; a non-finite sum of finite values (overflow), or
+    one from a NaN where NaN is allowed, runs the entrywise test, which does not raise; a real inf
+    still does, named."""
+    big = torch.full((4, 2), 1e308, dtype=torch.float64)
+    assert not torch.isfinite(big.sum())
+    check_finite_at(big, "u", "non-finite odometry", "predict", 0)
+    big[0, 1] = NAN
+    check_finite_at(big, "z", "non-finite measurement", "update", 0, allow_nan=True)
+    big[2, 0] = -INF
+    with pytest.raises(ValueError, match=r"z: non-finite measurement -inf in trajectory 2, component 0 "
+                                         r"at update step 5 \(1 such values\)"):
+        check_finite_at(big, "z", "non-finite measurement", "update", 5, allow_nan=True)
+    check_finite_at(big, "z", "non-finite measurement", "update", 5,
+                    torch.tensor([True, True, False, True])[:, None], allow_nan=True)  # not used
 
 
 @pytest.mark.parametrize("bad", [NAN, INF, -INF])
