@@ -43,9 +43,18 @@ __all__ = ["DiffDrive", "StepTerms", "process_noise", "travels_from_velocity", "
 Entry = Union[torch.Tensor, float]
 
 
-def sinc(a: torch.Tensor) -> torch.Tensor:
-    """Unnormalised sinc ``sin(a) / a`` (1 at 0), any shape."""
-    return torch.sinc(a / math.pi)
+def sinc(a: torch.Tensor, sin_a: torch.Tensor | None = None) -> torch.Tensor:
+    """Unnormalised sinc ``sin(a) / a`` (1 at 0), any shape; ``sin_a``: ``sin(a)`` if already known.
+
+    Computed as written, not as ``torch.sinc(a / pi)``: that divides by pi and multiplies back (one
+    more rounding, and a division in the compiled filter's loop).
+
+    >>> sinc(torch.tensor([0.0, 1e-300, math.pi / 2], dtype=torch.float64)).tolist() == [1, 1, 2 / math.pi]
+    True
+    """
+    zero = a == 0
+    safe = torch.where(zero, 1.0, a)  # no 0 / 0 at 0, where autograd would carry a NaN
+    return torch.where(zero, 1.0, (torch.sin(a) if sin_a is None else sin_a) / safe)
 
 
 def sinc_derivative(a: torch.Tensor) -> torch.Tensor:
@@ -190,10 +199,21 @@ class DiffDrive:
         check_shape(u, "u", ("B", 2), B=x.shape[0])
 
     def _terms(self, x: torch.Tensor, u: torch.Tensor):
+        """``S``, ``dtheta``, ``sinc(dtheta / 2)``, the chord ``D`` (Eqs. 14-16), ``cos``/``sin`` of
+        the heading theta and of the chord's direction ``phi = theta + dtheta / 2``. Four
+        transcendentals, not five: phi's come from theta's and ``dtheta / 2``'s by the angle-sum
+        formulas, and the sinc reuses ``sin(dtheta / 2)`` (the compiled filter's step is
+        compute-bound, docs/benchmarks.md)."""
         s = 0.5 * (u[:, 0] + u[:, 1])
         dth = (u[:, 1] - u[:, 0]) * (1.0 / self.wheel_base)
-        phi = x[:, 2] + 0.5 * dth
-        return s, dth, phi
+        a = 0.5 * dth
+        sin_a, cos_a = torch.sin(a), torch.cos(a)
+        sa = sinc(a, sin_a)
+        th = x[:, 2]
+        ct, st = torch.cos(th), torch.sin(th)
+        c = ct * cos_a - st * sin_a
+        sn = st * cos_a + ct * sin_a
+        return s, dth, sa, s * sa, (ct, st), (c, sn)
 
     @property
     def has_input_noise(self) -> bool:
@@ -216,20 +236,15 @@ class DiffDrive:
         >>> [float(p) for p in t.pose], [float(e) for e in t.F_theta], t.G[2]
         ([0.1, 0.0, 0.0], [-0.0, 0.1], (-2.0, 2.0))
         """
-        s, dth, phi = self._terms(x, u)
-        a = 0.5 * dth
-        sa = sinc(a)
-        d = s * sa
-        c, sn = torch.cos(phi), torch.sin(phi)
+        s, dth, sa, d, (ct, st), (c, sn) = self._terms(x, u)
         dc, ds = d * c, d * sn
         pose = (x[:, 0] + dc, x[:, 1] + ds, wrap_angle(x[:, 2] + dth))
-        th = x[:, 2]
-        q = (self.k_x * (s * torch.cos(th)).abs(), self.k_y * (s * torch.sin(th)).abs(),
+        q = (self.k_x * (s * ct).abs(), self.k_y * (s * st).abs(),
              self.k_s_theta * s.abs() + self.k_theta_theta * dth.abs())
         G = None
         if need_G or self.has_input_noise:
             # dD/dS and dD/d(dtheta); then the chain through dS/dS_i = 1/2, d(dtheta)/dS_i = -+1/b.
-            dd_dth = 0.5 * s * sinc_derivative(a)
+            dd_dth = 0.5 * s * sinc_derivative(0.5 * dth)
             inv_b = 1.0 / self.wheel_base
             cols = []
             for dth_du in (-inv_b, inv_b):
@@ -252,11 +267,8 @@ class DiffDrive:
             (B, 3) the new (x, y, theta), theta wrapped to (-pi, pi] (stored batch-last).
         """
         self._check(x, u)
-        s, dth, phi = self._terms(x, u)
-        d = s * sinc(0.5 * dth)
-        return torch.stack(
-            [x[:, 0] + d * torch.cos(phi), x[:, 1] + d * torch.sin(phi), wrap_angle(x[:, 2] + dth)], dim=0
-        ).T
+        _, dth, _, d, _, (c, sn) = self._terms(x, u)
+        return torch.stack([x[:, 0] + d * c, x[:, 1] + d * sn, wrap_angle(x[:, 2] + dth)], dim=0).T
 
     def jacobians(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Analytic Jacobians of :meth:`f`.
