@@ -14,7 +14,7 @@ Inputs are the wheel travels over one step, ``u = (S_L, S_R)`` (m). With wheel b
 Convention: theta is counter-clockwise from the world x axis, so a faster right wheel turns left
 (``dtheta > 0``). The paper's Eq. 14 writes ``dtheta = S_L - S_R`` without the wheel base; that is a
 clockwise heading in units of the wheel base, and we use the dimensionally consistent CCW form above.
-The chord uses the unnormalised sinc ``sin(a)/a`` (``torch.sinc`` is stable at 0), so straight motion
+The chord uses the unnormalised sinc ``sin(a)/a`` (:func:`sinc`, 1 at 0), so straight motion
 needs no special case. Headings are wrapped to (-pi, pi].
 
 Process noise (Eq. 19) is diagonal,

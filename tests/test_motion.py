@@ -73,7 +73,7 @@ def test_jacobians_match_autograd() -> None:
     for b in range(x.shape[0]):
         Fa = jacobian(lambda xx: m.f(xx[None], u[b:b + 1])[0], x[b])
         Ga = jacobian(lambda uu: m.f(x[b:b + 1], uu[None])[0], u[b])
-        if b == 0:  # torch.sinc's autograd is undefined at exactly 0; the series is the limit
+        if b == 0:  # off sinc's special case at exactly 0 (autograd of a where)
             Ga = jacobian(lambda uu: m.f(x[b:b + 1], uu[None])[0], u[b] + torch.tensor([0.0, 1e-9]))
         torch.testing.assert_close(F[b], Fa, rtol=1e-9, atol=1e-9)
         torch.testing.assert_close(G[b], Ga, rtol=1e-6, atol=1e-8)
