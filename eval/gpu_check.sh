@@ -73,14 +73,14 @@ if [ "$DEVICE" = cuda ]; then
   step roofline 20 "$PY" -m eval.bench_roofline --device cuda
   step bench_encode 60 "$PY" -m eval.bench_encode --device cuda --reps 5
   step bench_ekf 90 "$PY" -m eval.bench_ekf --device cuda --batch-sizes 1000,100000,1000000 \
-    --modes eager,compile --dtypes float64,float32 --max-steps 200 --traj-steps 2e7
+    --modes eager,compile --dtypes float64,float32 --max-steps 200 --traj-steps 2e7 --rounds 2
   step bench_codebook 60 "$PY" -m eval.bench_codebook --device cuda --sizes 100000 1000000 --ks 64 256
 else  # dry mode: every command, tiny sizes
   step tests 240 "$PY" -m pytest -q -m on_device --device cpu -p no:cacheprovider tests
   step roofline 120 "$PY" -m eval.bench_roofline --device cpu --reps 1 --mb 32
   step bench_encode 120 "$PY" -m eval.bench_encode --device cpu --ks 16 --n 100 --batch 8 --reps 1
   step bench_ekf 120 "$PY" -m eval.bench_ekf --device cpu --batch-sizes 1000 --modes eager \
-    --dtypes float64,float32 --max-steps 20 --traj-steps 1e4 --filterpy-steps 200 \
+    --dtypes float64,float32 --max-steps 20 --traj-steps 1e4 --filterpy-steps 200 --rounds 1 \
     --accuracy-batch 100 --accuracy-steps 20
   step bench_codebook 120 "$PY" -m eval.bench_codebook --device cpu --sizes 20000 --ks 16 --iters 2
 fi
