@@ -181,8 +181,8 @@ def check_finite_at(values: torch.Tensor, name: str, what: str, kind: str, step0
     A valid call costs one reduction, the sum (``nansum`` with ``allow_nan``): NaN and inf
     propagate through a sum, so a finite sum proves every value finite. A non-finite sum (a bad
     value, maybe where ``use`` is False, or an overflow of large finite values) runs the exact
-    entrywise test, which alone raises (the entrywise test cost 2.6x the compiled filter step at
-    B = 1e5, docs/benchmarks.md).
+    entrywise test, which alone raises (at every call it made the compiled filter step at B = 1e5
+    2.6x slower, docs/benchmarks.md).
 
     >>> check_finite_at(torch.tensor([[0.1, 0.2], [float("inf"), 0.0]]), "u", "non-finite odometry",
     ...                 "predict", 7)
