@@ -25,7 +25,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-__all__ = ["grid_keypoints", "dense_sift"]
+__all__ = ["grid_keypoints", "keep_evenly", "dense_sift"]
 
 _DENSE_SIFT: list = []
 
@@ -51,6 +51,14 @@ def grid_keypoints(height: int, width: int, sizes: Sequence[int], step: float) -
     return np.concatenate(out).astype(np.float32) if out else np.zeros((0, 3), np.float32)
 
 
+def keep_evenly(n: int, max_keypoints: int) -> np.ndarray:
+    """Indices of at most ``max_keypoints`` of ``n`` grid points, evenly spaced over the list
+    (deterministic); all of them when ``max_keypoints`` is 0 or not below ``n``."""
+    if max_keypoints and n > max_keypoints:
+        return np.linspace(0, n - 1, max_keypoints).round().astype(np.int64)
+    return np.arange(n, dtype=np.int64)
+
+
 def _describer() -> cv2.SIFT:
     """One OpenCV SIFT used only to describe (no detection), created once per process."""
     if not _DENSE_SIFT:
@@ -74,8 +82,7 @@ def dense_sift(gray: np.ndarray, sizes: Sequence[int], step: float,
         every patch.
     """
     kp = grid_keypoints(gray.shape[0], gray.shape[1], sizes, step)
-    if max_keypoints and len(kp) > max_keypoints:
-        kp = kp[np.linspace(0, len(kp) - 1, max_keypoints).round().astype(np.int64)]
+    kp = kp[keep_evenly(len(kp), max_keypoints)]
     if len(kp) == 0:
         return np.zeros((0, 128), np.float32), np.zeros((0, 4), np.float32)
     kps = [cv2.KeyPoint(float(x), float(y), float(s), 0.0) for x, y, s in kp]

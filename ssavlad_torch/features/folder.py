@@ -32,7 +32,9 @@ from .._checks import check_choice
 from .._io import stable_hash
 from ..threads import cpu_budget
 from .cache import FeatureCache
-from .sift import SIFT_DIM, ImageReadError, SIFTConfig, extract_sift
+from .sift import (
+    DENSE_BATCH_PIXELS, SIFT_DIM, ImageReadError, SIFTConfig, describe_grays, extract_sift, prepare_gray,
+)
 
 __all__ = ["IMAGE_EXTENSIONS", "list_images", "FeatureSet", "extract_folder", "pad_descriptors"]
 
@@ -119,30 +121,35 @@ class FeatureSet:
 
 
 class _ImageFiles(Dataset):
-    """Item i: ``(i, descriptors or None, cached, error or None)``. Errors are values, not
-    exceptions, so a worker's failure reaches the main process with the file's name intact."""
+    """Item i: ``(i, descriptors or None, cached, error or None, gray or None)``. Errors are values,
+    not exceptions, so a worker's failure reaches the main process with the file's name intact.
+    With the batched dense backend (``dense_backend="torch"``) a miss returns the prepared gray
+    image instead of descriptors: the main process describes such images in batches."""
 
     def __init__(self, paths: Sequence[str], config: SIFTConfig, cache: FeatureCache | None) -> None:
         self.paths, self.config, self.cache = list(paths), config, cache
+        self.batched = config.detector == "dense" and config.dense_backend == "torch"
 
     def __len__(self) -> int:
         return len(self.paths)
 
-    def __getitem__(self, i: int) -> tuple[int, np.ndarray | None, bool, str | None]:
+    def __getitem__(self, i: int) -> tuple[int, np.ndarray | None, bool, str | None, np.ndarray | None]:
         p = self.paths[i]
         if self.cache is not None:
             hit = self.cache.get(p, self.config)
             if hit is not None:
-                return i, hit, True, None
+                return i, hit, True, None, None
         try:
+            if self.batched:
+                return i, None, False, None, prepare_gray(p, self.config)
             des = extract_sift(p, self.config)
         except ImageReadError as e:
-            return i, None, False, e.reason
+            return i, None, False, e.reason, None
         except (ValueError, cv2.error) as e:  # e.g. an image array of an unsupported layout
-            return i, None, False, str(e)
+            return i, None, False, str(e), None
         if self.cache is not None:
             self.cache.put(p, self.config, des)
-        return i, des, False, None
+        return i, des, False, None, None
 
 
 def _worker_init(_: int) -> None:  # the worker part of the thread policy (ssavlad_torch.threads)
@@ -205,17 +212,31 @@ def extract_folder(
     descs: list[np.ndarray | None] = [None] * len(paths)
     skipped: list[tuple[str, str]] = []
     n_cached = 0
+    pending: dict[int, np.ndarray] = {}  # gray images for the batched dense backend
+
+    def describe_pending() -> None:
+        for i, des in zip(pending, describe_grays(list(pending.values()), config)):
+            descs[i] = des
+            if cache is not None:
+                cache.put(paths[i], config, des)
+        pending.clear()
+
     with tqdm(total=len(paths), desc=desc, unit="img", disable=not progress, leave=False) as bar:
         for batch in loader:
-            for i, des, cached, err in batch:
+            for i, des, cached, err, gray in batch:
                 if err is not None:
                     if on_error == "raise":
                         raise ImageReadError(paths[i], err)
                     skipped.append((paths[i], err))
+                elif gray is not None:
+                    pending[i] = gray
                 else:
                     descs[i] = des
                     n_cached += int(cached)
+            if sum(g.size for g in pending.values()) >= DENSE_BATCH_PIXELS:
+                describe_pending()
             bar.update(len(batch))
+        describe_pending()
     if skipped:
         log.warning(
             "skipped %d unreadable image(s) of %d: %s%s", len(skipped), len(paths),

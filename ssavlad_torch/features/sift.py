@@ -23,9 +23,11 @@ from typing import Any, Literal
 
 import cv2
 import numpy as np
+import torch
 
 from .._checks import check_choice
-from .dense import dense_sift
+from .dense_conv import dense_sift_conv
+from .dense import dense_sift, grid_keypoints, keep_evenly
 
 __all__ = ["SIFT_DIM", "ImageReadError", "SIFTConfig", "read_image", "to_gray_uint8", "extract_sift"]
 
@@ -61,6 +63,10 @@ class SIFTConfig:
             many evenly spaced grid points.
         dense_sizes: patch sizes in pixels of the dense grid (dense only).
         dense_step: grid step as a fraction of each patch size (dense only).
+        dense_backend: who computes the dense descriptors: ``"opencv"`` (``cv2.SIFT.compute`` at the
+            grid keypoints, :mod:`~ssavlad_torch.features.dense`) or ``"torch"`` (the same descriptor,
+            batched over images, :mod:`~ssavlad_torch.features.dense_conv`; equal but for about 0.1%
+            of the entries, off by 1 of 255). Part of the cache key only when ``"torch"``.
     """
 
     max_keypoints: int = 0
@@ -73,9 +79,11 @@ class SIFTConfig:
     detector: Literal["dog", "dense"] = "dog"
     dense_sizes: tuple[int, ...] = (8, 12, 16)
     dense_step: float = 0.5
+    dense_backend: Literal["opencv", "torch"] = "opencv"
 
     def __post_init__(self) -> None:
         check_choice(self.detector, "detector", ("dog", "dense"))
+        check_choice(self.dense_backend, "dense_backend", ("opencv", "torch"))
         if isinstance(self.dense_sizes, list):
             object.__setattr__(self, "dense_sizes", tuple(self.dense_sizes))
         if not self.dense_sizes or not all(isinstance(v, int) and v > 0 for v in self.dense_sizes):
@@ -106,10 +114,12 @@ class SIFTConfig:
         d = dataclasses.asdict(self)
         d["resize"] = list(self.resize) if isinstance(self.resize, tuple) else self.resize
         if self.detector == "dog":  # DoG keys stay what they were before the dense option existed
-            for k in ("detector", "dense_sizes", "dense_step"):
+            for k in ("detector", "dense_sizes", "dense_step", "dense_backend"):
                 del d[k]
         else:
             d["dense_sizes"] = list(self.dense_sizes)
+            if self.dense_backend == "opencv":  # OpenCV's dense keys stay what they were
+                del d["dense_backend"]
             for k in ("contrast_threshold", "edge_threshold", "sigma", "n_octave_layers"):
                 del d[k]
         return d
@@ -208,9 +218,51 @@ def _resize(gray: np.ndarray, resize: int | tuple[int, int] | None) -> np.ndarra
     return cv2.resize(gray, size, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
 
 
+def dense_keypoints(shape: tuple[int, int], config: SIFTConfig) -> np.ndarray:
+    """(N, 4) rows (x, y, size, 0) of the dense grid of an (H, W) image, capped as ``config`` says."""
+    kp = grid_keypoints(shape[0], shape[1], config.dense_sizes, config.dense_step)
+    kp = kp[keep_evenly(len(kp), config.max_keypoints)]
+    return np.concatenate([kp, np.zeros((len(kp), 1), np.float32)], 1)
+
+
+DENSE_BATCH_PIXELS = 1 << 20  # pixels per batch of the torch dense backend: about 0.2 GB of maps
+
+
+def describe_grays(grays: list[np.ndarray], config: SIFTConfig) -> list[np.ndarray]:
+    """Dense SIFT of gray images with the batched torch descriptor (``dense_backend="torch"``):
+    images of one size go through :func:`~.dense_conv.dense_sift_conv` in batches of about
+    ``DENSE_BATCH_PIXELS`` pixels (64 frames of 160x120), on the CPU in float32. Returns one
+    (N_i, 128) float32 array per image (RootSIFT if configured)."""
+    out: list[np.ndarray] = [np.zeros((0, SIFT_DIM), np.float32)] * len(grays)
+    by_shape: dict[tuple[int, int], list[int]] = {}
+    for i, g in enumerate(grays):
+        by_shape.setdefault(g.shape, []).append(i)
+    for shape, idx in by_shape.items():
+        keep = torch.from_numpy(keep_evenly(len(grid_keypoints(*shape, config.dense_sizes, config.dense_step)),
+                                            config.max_keypoints))
+        chunk = max(1, DENSE_BATCH_PIXELS // max(1, shape[0] * shape[1]))
+        for c in range(0, len(idx), chunk):
+            part = idx[c : c + chunk]
+            x = torch.from_numpy(np.stack([grays[i] for i in part])).float()
+            d = dense_sift_conv(x, config.dense_sizes, config.dense_step, root_sift=config.root_sift)[:, keep]
+            for i, di in zip(part, d.numpy()):
+                out[i] = np.ascontiguousarray(di, np.float32)
+    return out
+
+
 def _root(des: np.ndarray) -> np.ndarray:
     """RootSIFT of (N, 128) descriptors: L1-normalise, then the element-wise square root."""
     return np.sqrt(des / np.maximum(des.sum(axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+
+def prepare_gray(image: str | os.PathLike | np.ndarray, config: SIFTConfig,
+                 color_order: Literal["rgb", "bgr"] | None = None) -> np.ndarray:
+    """The (H, W) uint8 image SIFT describes: read (paths), made gray, resized per ``config``."""
+    if isinstance(image, (str, os.PathLike)):
+        arr, order = read_image(image), color_order or "bgr"
+    else:
+        arr, order = image, color_order or "rgb"
+    return _resize(to_gray_uint8(arr, color_order=order), config.resize)
 
 
 def extract_sift(
@@ -235,12 +287,11 @@ def extract_sift(
         keypoints. With ``return_keypoints``, ``(descriptors, keypoints)``.
     """
     config = config or SIFTConfig()
-    if isinstance(image, (str, os.PathLike)):
-        arr, order = read_image(image), color_order or "bgr"
-    else:
-        arr, order = image, color_order or "rgb"
-    gray = _resize(to_gray_uint8(arr, color_order=order), config.resize)
+    gray = prepare_gray(image, config, color_order)
     if config.detector == "dense":
+        if config.dense_backend == "torch":
+            des, kp = describe_grays([gray], config)[0], dense_keypoints(gray.shape, config)
+            return (des, kp) if return_keypoints else des
         des, kp = dense_sift(gray, config.dense_sizes, config.dense_step, config.max_keypoints)
         if config.root_sift:
             des = _root(des)
