@@ -1,20 +1,25 @@
-"""Dense multi-scale SIFT: OpenCV ``compute`` at grid keypoints vs batched torch (kornia), side by side.
+"""Dense multi-scale SIFT: OpenCV ``compute`` at grid keypoints vs the batched torch descriptor, side by side.
 
     python eval/bench_features.py [--device cpu|cuda] [--sizes 8 12 16] [--step 0.5] [--batch 64]
-                                  [--seeds 0 1 2] [--k 64] [--no-recall]
+                                  [--reps 3] [--seeds 0 1 2] [--k 64] [--no-recall]
 
-On the Corridor images (ref + query, 160x120): images/s of each extractor in the same run (OpenCV in
-this process, one image at a time, as the sweep's workers call it; torch in batches of ``--batch``),
+On the Corridor images (ref + query, 160x120): images/s of each extractor in the same run, best of
+``--reps`` interleaved repetitions (OpenCV in this process, one image at a time, as the sweep's
+workers call it; torch (``features/dense_conv.py``) in batches of ``--batch``, float32), the load
+average before and after, how far the torch descriptors are from OpenCV's (mean / max absolute
+difference of the 0-255 entries, the share of differing entries, the worst per-descriptor cosine),
 and, unless ``--no-recall``, the hard-VLAD (intra-normalised, K = ``--k``) recall@1 of each on
-Corridor, codebook trained on the reference images only, mean over ``--seeds``.
+Corridor, codebook trained on the reference images only, per seed of ``--seeds`` and their mean.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -23,27 +28,37 @@ from ssavlad_torch.datasets import load_corridor
 from ssavlad_torch.encoders import VLAD
 from ssavlad_torch.features import read_image, to_gray_uint8
 from ssavlad_torch.features.dense import dense_sift
-from ssavlad_torch.features.dense_torch import dense_sift_torch
+from ssavlad_torch.features.dense_conv import dense_sift_conv
 from ssavlad_torch.retrieval import KeyframeDatabase, correct_by_frames, recall_at_k
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "corridor"
 
 
-def opencv_all(grays: list[np.ndarray], sizes: list[int], step: float) -> list[np.ndarray]:
-    out = []
-    for g in grays:
-        d, _ = dense_sift(g, sizes, step)
-        out.append(np.sqrt(d / np.maximum(d.sum(1, keepdims=True), 1e-12)))  # RootSIFT
-    return out
+def opencv_all(grays: list[np.ndarray], sizes: list[int], step: float) -> np.ndarray:
+    """(B, N, 128) plain OpenCV SIFT (0-255 integers) of each image, one image at a time."""
+    return np.stack([dense_sift(g, sizes, step)[0] for g in grays])
 
 
 def torch_all(batch: torch.Tensor, sizes: list[int], step: float, chunk: int,
               dev: torch.device) -> torch.Tensor:
-    res = [dense_sift_torch(batch[i:i + chunk].to(dev), sizes, step)
-           for i in range(0, len(batch), chunk)]
+    """(B, N, 128) plain SIFT of the (B, H, W) batch, ``chunk`` images at a time on ``dev``."""
+    res = [dense_sift_conv(batch[i:i + chunk].to(dev), sizes, step) for i in range(0, len(batch), chunk)]
     if dev.type == "cuda":
         torch.cuda.synchronize()
     return torch.cat([r.cpu() for r in res])
+
+
+def root(d: np.ndarray) -> list[np.ndarray]:
+    """RootSIFT, one (N, 128) array per image (as ``SIFTConfig(root_sift=True)`` gives)."""
+    return list(np.sqrt(d / np.maximum(d.sum(-1, keepdims=True), 1e-12)).astype(np.float32))
+
+
+def difference(a: np.ndarray, b: np.ndarray) -> str:
+    """How far descriptors ``a`` are from ``b`` (both (B, N, 128), 0-255 scale)."""
+    diff = np.abs(a - b)
+    cos = (a * b).sum(-1) / np.maximum(np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1), 1e-12)
+    return (f"mean |diff| {diff.mean():.5f}, max {diff.max():.0f}, differing entries {(diff > 0).mean():.4%}, "
+            f"min cosine {cos.min():.6f}")
 
 
 def recall(descs: list[np.ndarray], n_ref: int, ds, k: int, seeds: list[int]) -> list[float]:
@@ -65,7 +80,7 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[8, 12, 16])
     ap.add_argument("--step", type=float, default=0.5)
     ap.add_argument("--batch", type=int, default=64)
-    ap.add_argument("--reps", type=int, default=2)
+    ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--k", type=int, default=64)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--no-recall", action="store_true")
@@ -74,9 +89,11 @@ def main() -> None:
     ds = load_corridor(args.data)
     db, q = ds.robots[0].frames.image, ds.robots[1].frames.image
     grays = [to_gray_uint8(read_image(p), color_order="bgr") for p in [*db, *q]]
-    batch = torch.from_numpy(np.stack(grays)).float().div(255).unsqueeze(1)
-    print(f"device={dev} torch={torch.__version__} threads={torch.get_num_threads()} images={len(grays)} "
-          f"{grays[0].shape[1]}x{grays[0].shape[0]} sizes={args.sizes} step={args.step}")
+    batch = torch.from_numpy(np.stack(grays)).float()
+    print(f"device={dev} torch={torch.__version__} threads={torch.get_num_threads()} "
+          f"opencv={cv2.__version__} threads={cv2.getNumThreads()} images={len(grays)} "
+          f"{grays[0].shape[1]}x{grays[0].shape[0]} sizes={args.sizes} step={args.step} "
+          f"load={os.getloadavg()[0]:.1f}")
     t_cv, t_th = [], []
     for _ in range(args.reps):  # interleaved, best of reps: the machine may be shared
         t = time.perf_counter()
@@ -86,12 +103,14 @@ def main() -> None:
         d_th = torch_all(batch, args.sizes, args.step, args.batch, dev)
         t_th.append(time.perf_counter() - t)
     ips_cv, ips_th = len(grays) / min(t_cv), len(grays) / min(t_th)
-    print(f"  opencv compute (grid keypoints, per image) {ips_cv:8.1f} img/s  ({d_cv[0].shape[0]} desc/img)")
-    print(f"  torch/kornia (batch {args.batch})            {ips_th:8.1f} img/s  ({d_th.shape[1]} desc/img)  "
-          f"{ips_th / ips_cv:.2f}x opencv")
+    print(f"  opencv compute (grid keypoints, per image) {ips_cv:8.1f} img/s  ({d_cv.shape[1]} desc/img)  "
+          f"reps {', '.join(f'{len(grays) / t:.1f}' for t in t_cv)}")
+    print(f"  torch dense_conv (batch {args.batch})         {ips_th:8.1f} img/s  ({d_th.shape[1]} desc/img)  "
+          f"{ips_th / ips_cv:.2f}x opencv  reps {', '.join(f'{len(grays) / t:.1f}' for t in t_th)}")
+    print(f"  load after {os.getloadavg()[0]:.1f}; torch vs opencv: {difference(d_th.numpy(), d_cv)}")
     if not args.no_recall:
         n = len(db)
-        for name, descs in (("opencv", d_cv), ("torch/kornia", list(d_th.numpy()))):
+        for name, descs in (("opencv", root(d_cv)), ("torch", root(d_th.numpy()))):
             r = recall(descs, n, ds, args.k, args.seeds)
             print(f"  R@1 VLAD K={args.k} map-only, {name:12s}: {np.mean(r):.3f} (seeds {args.seeds}: "
                   f"{', '.join(f'{v:.3f}' for v in r)})")

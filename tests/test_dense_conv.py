@@ -130,7 +130,7 @@ def test_sift_config_torch_backend_extract_and_folder(corridor_dir: Path, tmp_pa
     want = dense_sift_conv(torch.from_numpy(grays).float(), cfg.dense_sizes, cfg.dense_step, root_sift=True)
     one = extract_sift(paths[1], cfg)
     np.testing.assert_allclose(one, want[1].numpy(), rtol=0, atol=1e-6)
-    fs = extract_folder(paths, cfg, num_workers=0, cache=tmp_path, progress=False)
+    fs = extract_folder(paths, cfg, num_workers=2, cache=tmp_path, progress=False)  # described in workers
     assert fs.n_cached == 0 and len(fs) == 5
     for d, w in zip(fs.descriptors, want):
         np.testing.assert_allclose(d, w.numpy(), rtol=0, atol=1e-6)

@@ -3,8 +3,9 @@
 Sparse DoG keypoints give 100-300 descriptors on a 160x120 frame and miss textureless-looking but
 still informative regions; a dense grid describes every part of the image at every scale
 (Lazebnik 2006; Torii et al. 2015, "denseVLAD"). Here OpenCV's SIFT describes upright keypoints
-placed on the grid (``cv2.SIFT.compute``): chosen by measurement over a batched torch (kornia)
-implementation, see ``eval/bench_features.py`` and docs/benchmarks.md.
+placed on the grid (``cv2.SIFT.compute``); :mod:`~ssavlad_torch.features.dense_conv` computes the
+same descriptor batched over images in torch (``SIFTConfig(dense_backend="torch")``), compared in
+``eval/bench_features.py`` and docs/benchmarks.md.
 
 For each patch size ``s`` the grid step is ``max(1, round(dense_step * s))`` pixels and the first
 centre sits ``s / 2`` from the border, so every patch centre lies inside the image. Keypoints are

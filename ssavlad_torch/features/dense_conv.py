@@ -10,7 +10,9 @@ OpenCV's ``SIFT.compute`` at an upright keypoint of size ``s`` on octave 0 (what
 3. at every pixel ``(cx + j, cy + i)`` strictly inside the image: the gradient
    ``dx = I[r, c+1] - I[r, c-1]``, ``dy = I[r-1, c] - I[r+1, c]`` (y up), its magnitude and its angle
    in degrees, and the Gaussian window ``exp(-(i^2 + j^2) / (8 hw^2))`` (sigma = 2 cells = half the
-   4-cell descriptor width);
+   4-cell descriptor width); OpenCV's square window of radius ``round(2.5 sqrt(2) hw)`` (room for
+   any rotation) is wider than the ``|i|, |j| < 2.5 hw`` an upright keypoint's cells reach, so its
+   integer rounding changes nothing at angle 0;
 4. trilinear interpolation into 4 x 4 cells x 8 orientations: the sample's row coordinate
    ``i / hw + 1.5`` (cell centres at 0..3) spreads over the two nearest rows with weights
    ``1 - |distance|``, the same for columns (``j``), and the angle ``/ 45`` over two neighbouring

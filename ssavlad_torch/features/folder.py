@@ -32,9 +32,7 @@ from .._checks import check_choice
 from .._io import stable_hash
 from ..threads import cpu_budget
 from .cache import FeatureCache
-from .sift import (
-    DENSE_BATCH_PIXELS, SIFT_DIM, ImageReadError, SIFTConfig, describe_grays, extract_sift, prepare_gray,
-)
+from .sift import SIFT_DIM, ImageReadError, SIFTConfig, describe_grays, extract_sift, prepare_gray
 
 __all__ = ["IMAGE_EXTENSIONS", "list_images", "FeatureSet", "extract_folder", "pad_descriptors"]
 
@@ -124,7 +122,7 @@ class _ImageFiles(Dataset):
     """Item i: ``(i, descriptors or None, cached, error or None, gray or None)``. Errors are values,
     not exceptions, so a worker's failure reaches the main process with the file's name intact.
     With the batched dense backend (``dense_backend="torch"``) a miss returns the prepared gray
-    image instead of descriptors: the main process describes such images in batches."""
+    image instead of descriptors, for :class:`_Collate` to describe with the rest of its batch."""
 
     def __init__(self, paths: Sequence[str], config: SIFTConfig, cache: FeatureCache | None) -> None:
         self.paths, self.config, self.cache = list(paths), config, cache
@@ -159,9 +157,24 @@ def _worker_init(_: int) -> None:  # the worker part of the thread policy (ssavl
     torch.set_num_threads(1)
 
 
-def _collate(batch: list) -> list:
-    """Keep a batch as its list of items: descriptor arrays are ragged, nothing is stacked."""
-    return batch
+class _Collate:
+    """Keep a batch as its list of ``(i, descriptors or None, cached, error or None)`` items:
+    descriptor arrays are ragged, nothing is stacked. Gray images waiting for the batched dense
+    backend are described here, all of the batch in one call, in the worker that read them."""
+
+    def __init__(self, paths: list[str], config: SIFTConfig, cache: FeatureCache | None) -> None:
+        self.paths, self.config, self.cache = paths, config, cache
+
+    def __call__(self, batch: list) -> list:
+        todo = [k for k, item in enumerate(batch) if item[4] is not None]
+        des = describe_grays([batch[k][4] for k in todo], self.config) if todo else []
+        out = [item[:4] for item in batch]
+        for k, d in zip(todo, des):
+            i = batch[k][0]
+            if self.cache is not None:
+                self.cache.put(self.paths[i], self.config, d)
+            out[k] = (i, d, False, None)
+        return out
 
 
 def extract_folder(
@@ -204,39 +217,27 @@ def extract_folder(
     if num_workers is None:
         # Forking workers costs more than it saves on a handful of images.
         num_workers = 0 if len(paths) < 16 else cpu_budget()
+    files = _ImageFiles(paths, config, cache)
     loader = DataLoader(
-        _ImageFiles(paths, config, cache), batch_size=4, shuffle=False,
-        num_workers=num_workers, collate_fn=_collate,
+        # the batched dense backend describes a whole batch at once (_Collate): larger batches
+        files, batch_size=16 if files.batched else 4, shuffle=False,
+        num_workers=num_workers, collate_fn=_Collate(paths, config, cache),
         worker_init_fn=_worker_init if num_workers > 0 else None,
     )
     descs: list[np.ndarray | None] = [None] * len(paths)
     skipped: list[tuple[str, str]] = []
     n_cached = 0
-    pending: dict[int, np.ndarray] = {}  # gray images for the batched dense backend
-
-    def describe_pending() -> None:
-        for i, des in zip(pending, describe_grays(list(pending.values()), config)):
-            descs[i] = des
-            if cache is not None:
-                cache.put(paths[i], config, des)
-        pending.clear()
-
     with tqdm(total=len(paths), desc=desc, unit="img", disable=not progress, leave=False) as bar:
         for batch in loader:
-            for i, des, cached, err, gray in batch:
+            for i, des, cached, err in batch:
                 if err is not None:
                     if on_error == "raise":
                         raise ImageReadError(paths[i], err)
                     skipped.append((paths[i], err))
-                elif gray is not None:
-                    pending[i] = gray
                 else:
                     descs[i] = des
                     n_cached += int(cached)
-            if sum(g.size for g in pending.values()) >= DENSE_BATCH_PIXELS:
-                describe_pending()
             bar.update(len(batch))
-        describe_pending()
     if skipped:
         log.warning(
             "skipped %d unreadable image(s) of %d: %s%s", len(skipped), len(paths),
