@@ -1,7 +1,8 @@
 """Dense multi-scale SIFT: OpenCV ``compute`` at grid keypoints vs the batched torch descriptor, side by side.
 
     python eval/bench_features.py [--device cpu|cuda] [--sizes 8 12 16] [--step 0.5] [--batch 64]
-                                  [--reps 3] [--seeds 0 1 2] [--k 64] [--no-recall]
+                                  [--reps 3] [--seeds 0 1 2] [--k 64] [--no-recall] [--folder]
+                                  [--recall-only opencv|torch]
 
 On the Corridor images (ref + query, 160x120): images/s of each extractor in the same run, best of
 ``--reps`` interleaved repetitions (OpenCV in this process, one image at a time, as the sweep's
@@ -10,6 +11,10 @@ average before and after, how far the torch descriptors are from OpenCV's (mean 
 difference of the 0-255 entries, the share of differing entries, the worst per-descriptor cosine),
 and, unless ``--no-recall``, the hard-VLAD (intra-normalised, K = ``--k``) recall@1 of each on
 Corridor, codebook trained on the reference images only, per seed of ``--seeds`` and their mean.
+With ``--folder``, also what the sweep's feature stage runs: ``extract_folder`` of the same files
+(decoding included, RootSIFT, no cache) under the thread policy's workers, one backend after the
+other, interleaved, best of ``--reps``. ``--recall-only NAME`` skips the timing and measures one
+extractor's recall (each takes minutes on a busy machine: a run per extractor keeps commands short).
 """
 
 from __future__ import annotations
@@ -23,10 +28,11 @@ import cv2
 import numpy as np
 import torch
 
+from ssavlad_torch import threads
 from ssavlad_torch.codebook import train_codebook
 from ssavlad_torch.datasets import load_corridor
 from ssavlad_torch.encoders import VLAD
-from ssavlad_torch.features import read_image, to_gray_uint8
+from ssavlad_torch.features import SIFTConfig, extract_folder, read_image, to_gray_uint8
 from ssavlad_torch.features.dense import dense_sift
 from ssavlad_torch.features.dense_conv import dense_sift_conv
 from ssavlad_torch.retrieval import KeyframeDatabase, correct_by_frames, recall_at_k
@@ -46,6 +52,19 @@ def torch_all(batch: torch.Tensor, sizes: list[int], step: float, chunk: int,
     if dev.type == "cuda":
         torch.cuda.synchronize()
     return torch.cat([r.cpu() for r in res])
+
+
+def folder_rates(paths: list[str], sizes: list[int], step: float, reps: int) -> dict[str, float]:
+    """Images/s of ``extract_folder`` with each dense backend (the sweep's call), best of ``reps``."""
+    cfgs = {b: SIFTConfig(detector="dense", dense_sizes=tuple(sizes), dense_step=step, root_sift=True,
+                          dense_backend=b) for b in ("opencv", "torch")}
+    best = dict.fromkeys(cfgs, float("inf"))
+    for _ in range(reps):
+        for b, cfg in cfgs.items():
+            t = time.perf_counter()
+            extract_folder(paths, cfg, progress=False)
+            best[b] = min(best[b], time.perf_counter() - t)
+    return {b: len(paths) / t for b, t in best.items()}
 
 
 def root(d: np.ndarray) -> list[np.ndarray]:
@@ -84,6 +103,8 @@ def main() -> None:
     ap.add_argument("--k", type=int, default=64)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--no-recall", action="store_true")
+    ap.add_argument("--folder", action="store_true", help="also time extract_folder with each backend")
+    ap.add_argument("--recall-only", choices=["opencv", "torch"])
     args = ap.parse_args()
     dev = torch.device(args.device)
     ds = load_corridor(args.data)
@@ -94,6 +115,13 @@ def main() -> None:
           f"opencv={cv2.__version__} threads={cv2.getNumThreads()} images={len(grays)} "
           f"{grays[0].shape[1]}x{grays[0].shape[0]} sizes={args.sizes} step={args.step} "
           f"load={os.getloadavg()[0]:.1f}")
+    if args.recall_only:
+        d = (opencv_all(grays, args.sizes, args.step) if args.recall_only == "opencv"
+             else torch_all(batch, args.sizes, args.step, args.batch, dev).numpy())
+        r = recall(root(d), len(db), ds, args.k, args.seeds)
+        print(f"  R@1 VLAD K={args.k} map-only, {args.recall_only}: {np.mean(r):.3f} (seeds {args.seeds}: "
+              f"{', '.join(f'{v:.3f}' for v in r)})")
+        return
     t_cv, t_th = [], []
     for _ in range(args.reps):  # interleaved, best of reps: the machine may be shared
         t = time.perf_counter()
@@ -108,6 +136,11 @@ def main() -> None:
     print(f"  torch dense_conv (batch {args.batch})         {ips_th:8.1f} img/s  ({d_th.shape[1]} desc/img)  "
           f"{ips_th / ips_cv:.2f}x opencv  reps {', '.join(f'{len(grays) / t:.1f}' for t in t_th)}")
     print(f"  load after {os.getloadavg()[0]:.1f}; torch vs opencv: {difference(d_th.numpy(), d_cv)}")
+    if args.folder:
+        threads.apply_thread_policy()
+        r = folder_rates([*db, *q], args.sizes, args.step, args.reps)
+        print(f"  extract_folder, {threads.cpu_budget()} workers: opencv {r['opencv']:.1f} img/s, torch "
+              f"{r['torch']:.1f} img/s ({r['torch'] / r['opencv']:.2f}x); load {os.getloadavg()[0]:.1f}")
     if not args.no_recall:
         n = len(db)
         for name, descs in (("opencv", root(d_cv)), ("torch", root(d_th.numpy()))):

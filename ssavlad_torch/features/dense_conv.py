@@ -149,14 +149,14 @@ def oriented_gradients(img: torch.Tensor) -> torch.Tensor:
     """
     dx = F.pad(img[:, 1:-1, 2:] - img[:, 1:-1, :-2], (1, 1, 1, 1))
     dy = F.pad(img[:, :-2, 1:-1] - img[:, 2:, 1:-1], (1, 1, 1, 1))
-    mag = torch.sqrt(dx * dx + dy * dy).unsqueeze(1)
-    t = torch.remainder(torch.rad2deg(torch.atan2(dy, dx)) / (360.0 / _N), _N).unsqueeze(1)  # [0, 8]
+    mag = torch.hypot(dx, dy).unsqueeze(1)
+    t = (torch.atan2(dy, dx) * (_N / (2 * math.pi))).unsqueeze(1)  # angle in bins, [-4, 4]
     o0 = t.floor()
     f = t - o0
-    o0 = o0.long() % _N
+    o0 = o0.long() & (_N - 1)  # bins mod 8 (also for negative angles)
     out = torch.zeros(img.shape[0], _N, *img.shape[1:], dtype=img.dtype, device=img.device)
-    out.scatter_add_(1, o0, mag * (1 - f))
-    return out.scatter_add_(1, (o0 + 1) % _N, mag * f)
+    out.scatter_(1, o0, mag * (1 - f))  # o0 and o0 + 1 differ: no addition needed
+    return out.scatter_(1, (o0 + 1) & (_N - 1), mag * f)
 
 
 def _conv_axis(x: torch.Tensor, kern: torch.Tensor, centres: np.ndarray, *, left: bool = False) -> torch.Tensor:
