@@ -7,7 +7,9 @@
 #   ssavlad eval --config configs/corridor.yaml --out runs/corridor_trans \
 #       --set 'codebook.train_on=[db, query]' --set codebook.transductive=true
 # Features: dense multi-scale RootSIFT (patch sizes 8/12/16 px, step half the size), the setting of the
-# issue that asked for it, fixed before any query was looked at (docs/results.md, "Corridor").
+# issue that asked for it, fixed before any query was looked at (docs/results.md, "Corridor"). OpenCV's
+# descriptor computed by the batched torch backend (features/dense_conv.py: 8.6x OpenCV's grid compute,
+# R@1 within 0.02 of it; docs/benchmarks.md); dense_backend: opencv gives cv2.SIFT.compute itself.
 name: corridor
 datasets:
   - {name: corridor, kind: corridor, path: ../../shared/data/corridor}
@@ -15,7 +17,7 @@ methods: [VLAD, RNN-VLAD, SSA-VLAD]
 ks: [16, 32, 64, 128]
 sigma_scales: [0.1, 0.15, 0.25, 0.5, 1.0]
 seeds: [0, 1, 2]
-sift: {detector: dense, dense_sizes: [8, 12, 16], dense_step: 0.5, root_sift: true}
+sift: {detector: dense, dense_sizes: [8, 12, 16], dense_step: 0.5, root_sift: true, dense_backend: torch}
 # SSA-VLAD's sigma: the map-split rule (evaluation/map_split.py: pseudo-queries from the map traversal
 # alone, gaps 4/6/8 frames, ties to the default 0.25) picks one of sigma_scales per K and seed; its rows
 # are scenario retrieval-sigma-map (the headline). Every sigma's rows are kept (scenario retrieval).
