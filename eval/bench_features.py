@@ -76,7 +76,8 @@ def difference(a: np.ndarray, b: np.ndarray) -> str:
     """How far descriptors ``a`` are from ``b`` (both (B, N, 128), 0-255 scale)."""
     diff = np.abs(a - b)
     cos = (a * b).sum(-1) / np.maximum(np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1), 1e-12)
-    return (f"mean |diff| {diff.mean():.5f}, max {diff.max():.0f}, differing entries {(diff > 0).mean():.4%}, "
+    return (f"mean |diff| {diff.mean():.5f}, max {diff.max():.0f}, "
+            f"differing entries {(diff > 0).mean():.4%}, "
             f"min cosine {cos.min():.6f}")
 
 

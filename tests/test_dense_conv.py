@@ -11,8 +11,14 @@ import numpy as np
 import pytest
 import torch
 
-from ssavlad_torch.features import SIFTConfig, extract_folder, extract_sift, read_image, to_gray_uint8
-from ssavlad_torch.features import dense_conv
+from ssavlad_torch.features import (
+    SIFTConfig,
+    dense_conv,
+    extract_folder,
+    extract_sift,
+    read_image,
+    to_gray_uint8,
+)
 from ssavlad_torch.features.dense import dense_sift, grid_keypoints
 from ssavlad_torch.features.dense_conv import dense_sift_conv, presmooth
 
@@ -20,7 +26,8 @@ from ssavlad_torch.features.dense_conv import dense_sift_conv, presmooth
 def _smooth_cv(gray: np.ndarray) -> np.ndarray:
     """OpenCV's octave-0 base image, by OpenCV (float64: no rounding in the reference)."""
     sig = math.sqrt(1.6**2 - 0.5**2)
-    return cv2.GaussianBlur(gray.astype(np.float64), (0, 0), sig, sigmaY=sig, borderType=cv2.BORDER_REFLECT_101)
+    return cv2.GaussianBlur(gray.astype(np.float64), (0, 0), sig, sigmaY=sig,
+                            borderType=cv2.BORDER_REFLECT_101)
 
 
 def _loop_descriptor(img: np.ndarray, x: float, y: float, size: float) -> np.ndarray:
@@ -135,6 +142,7 @@ def test_sift_config_torch_backend_extract_and_folder(corridor_dir: Path, tmp_pa
     for d, w in zip(fs.descriptors, want):
         np.testing.assert_allclose(d, w.numpy(), rtol=0, atol=1e-6)
     again = extract_folder(paths, cfg, num_workers=0, cache=tmp_path, progress=False)
-    assert again.n_cached == 5 and all(np.array_equal(a, b) for a, b in zip(again.descriptors, fs.descriptors))
+    assert again.n_cached == 5
+    assert all(np.array_equal(a, b) for a, b in zip(again.descriptors, fs.descriptors))
     capped = extract_sift(paths[1], SIFTConfig(detector="dense", dense_backend="torch", max_keypoints=50))
     assert capped.shape == (50, 128)

@@ -159,7 +159,8 @@ def oriented_gradients(img: torch.Tensor) -> torch.Tensor:
     return out.scatter_(1, (o0 + 1) & (_N - 1), mag * f)
 
 
-def _conv_axis(x: torch.Tensor, kern: torch.Tensor, centres: np.ndarray, *, left: bool = False) -> torch.Tensor:
+def _conv_axis(x: torch.Tensor, kern: torch.Tensor, centres: np.ndarray, *,
+               left: bool = False) -> torch.Tensor:
     """The 4 cell kernels along the last axis of ``x`` (or the last but one with ``left``, see
     :func:`_windows`), evaluated at the integer ``centres`` only."""
     r = (kern.shape[1] - 1) // 2

@@ -26,8 +26,8 @@ import numpy as np
 import torch
 
 from .._checks import check_choice
-from .dense_conv import dense_sift_conv
 from .dense import dense_sift, grid_keypoints, keep_evenly
+from .dense_conv import dense_sift_conv
 
 __all__ = ["SIFT_DIM", "ImageReadError", "SIFTConfig", "read_image", "to_gray_uint8", "extract_sift"]
 
@@ -238,8 +238,8 @@ def describe_grays(grays: list[np.ndarray], config: SIFTConfig) -> list[np.ndarr
     for i, g in enumerate(grays):
         by_shape.setdefault(g.shape, []).append(i)
     for shape, idx in by_shape.items():
-        keep = torch.from_numpy(keep_evenly(len(grid_keypoints(*shape, config.dense_sizes, config.dense_step)),
-                                            config.max_keypoints))
+        n = len(grid_keypoints(*shape, config.dense_sizes, config.dense_step))
+        keep = torch.from_numpy(keep_evenly(n, config.max_keypoints))
         chunk = max(1, DENSE_BATCH_PIXELS // max(1, shape[0] * shape[1]))
         for c in range(0, len(idx), chunk):
             part = idx[c : c + chunk]
