@@ -34,7 +34,6 @@ from ssavlad_torch.datasets import load_corridor
 from ssavlad_torch.encoders import VLAD
 from ssavlad_torch.features import SIFTConfig, extract_folder, read_image, to_gray_uint8
 from ssavlad_torch.features.dense import dense_sift
-from ssavlad_torch.features.dense_conv import dense_sift_conv
 from ssavlad_torch.retrieval import KeyframeDatabase, correct_by_frames, recall_at_k
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "corridor"
@@ -48,6 +47,9 @@ def opencv_all(grays: list[np.ndarray], sizes: list[int], step: float) -> np.nda
 def torch_all(batch: torch.Tensor, sizes: list[int], step: float, chunk: int,
               dev: torch.device) -> torch.Tensor:
     """(B, N, 128) plain SIFT of the (B, H, W) batch, ``chunk`` images at a time on ``dev``."""
+    # imported where used, so that `--help` works with an installed package older than the module
+    from ssavlad_torch.features.dense_conv import dense_sift_conv
+
     res = [dense_sift_conv(batch[i:i + chunk].to(dev), sizes, step) for i in range(0, len(batch), chunk)]
     if dev.type == "cuda":
         torch.cuda.synchronize()
