@@ -35,8 +35,8 @@ entries differ by about 1 of 255, from OpenCV's approximations: ``fastAtan2``'s 
 
 >>> import torch
 >>> g = torch.rand(2, 48, 64) * 255
->>> dense_sift_conv(g, (8, 16), 0.5).shape          # (B, N, 128), N = grid_keypoints rows
-torch.Size([2, 117, 128])
+>>> dense_sift_conv(g, (8, 16), 0.5).shape   # (B, N, 128), N = len(grid_keypoints(48, 64, (8, 16), 0.5))
+torch.Size([2, 200, 128])
 >>> dense_sift_conv(g, (8,), 0.5, root_sift=True).pow(2).sum(-1)[0, :3]   # RootSIFT: unit L2 norm
 tensor([1.0000, 1.0000, 1.0000])
 """
