@@ -34,11 +34,12 @@ entries differ by about 1 of 255, from OpenCV's approximations: ``fastAtan2``'s 
 ``exp32f``, its Gaussian blur's and float32 summation order; see docs/benchmarks.md).
 
 >>> import torch
->>> g = torch.rand(2, 48, 64) * 255
+>>> g = torch.rand(2, 48, 64, generator=torch.Generator().manual_seed(0)) * 255
 >>> dense_sift_conv(g, (8, 16), 0.5).shape   # (B, N, 128), N = len(grid_keypoints(48, 64, (8, 16), 0.5))
 torch.Size([2, 200, 128])
->>> dense_sift_conv(g, (8,), 0.5, root_sift=True).pow(2).sum(-1)[0, :3]   # RootSIFT: unit L2 norm
-tensor([1.0000, 1.0000, 1.0000])
+>>> r = dense_sift_conv(g, (8,), 0.5, root_sift=True)          # RootSIFT: unit L2 norms
+>>> bool(torch.allclose(r.square().sum(-1), torch.ones(r.shape[:2]), atol=1e-5))
+True
 """
 
 from __future__ import annotations
