@@ -3,8 +3,9 @@
 Sparse DoG keypoints give 100-300 descriptors on a 160x120 frame and miss textureless-looking but
 still informative regions; a dense grid describes every part of the image at every scale
 (Lazebnik 2006; Torii et al. 2015, "denseVLAD"). Here OpenCV's SIFT describes upright keypoints
-placed on the grid (``cv2.SIFT.compute``): chosen by measurement over a batched torch (kornia)
-implementation, see ``eval/bench_features.py`` and docs/benchmarks.md.
+placed on the grid (``cv2.SIFT.compute``); :mod:`~ssavlad_torch.features.dense_conv` computes the
+same descriptor batched over images in torch (``SIFTConfig(dense_backend="torch")``), compared in
+``eval/bench_features.py`` and docs/benchmarks.md.
 
 For each patch size ``s`` the grid step is ``max(1, round(dense_step * s))`` pixels and the first
 centre sits ``s / 2`` from the border, so every patch centre lies inside the image. Keypoints are
@@ -25,7 +26,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-__all__ = ["grid_keypoints", "dense_sift"]
+__all__ = ["grid_keypoints", "keep_evenly", "dense_sift"]
 
 _DENSE_SIFT: list = []
 
@@ -51,6 +52,14 @@ def grid_keypoints(height: int, width: int, sizes: Sequence[int], step: float) -
     return np.concatenate(out).astype(np.float32) if out else np.zeros((0, 3), np.float32)
 
 
+def keep_evenly(n: int, max_keypoints: int) -> np.ndarray:
+    """Indices of at most ``max_keypoints`` of ``n`` grid points, evenly spaced over the list
+    (deterministic); all of them when ``max_keypoints`` is 0 or not below ``n``."""
+    if max_keypoints and n > max_keypoints:
+        return np.linspace(0, n - 1, max_keypoints).round().astype(np.int64)
+    return np.arange(n, dtype=np.int64)
+
+
 def _describer() -> cv2.SIFT:
     """One OpenCV SIFT used only to describe (no detection), created once per process."""
     if not _DENSE_SIFT:
@@ -74,8 +83,7 @@ def dense_sift(gray: np.ndarray, sizes: Sequence[int], step: float,
         every patch.
     """
     kp = grid_keypoints(gray.shape[0], gray.shape[1], sizes, step)
-    if max_keypoints and len(kp) > max_keypoints:
-        kp = kp[np.linspace(0, len(kp) - 1, max_keypoints).round().astype(np.int64)]
+    kp = kp[keep_evenly(len(kp), max_keypoints)]
     if len(kp) == 0:
         return np.zeros((0, 128), np.float32), np.zeros((0, 4), np.float32)
     kps = [cv2.KeyPoint(float(x), float(y), float(s), 0.0) for x, y, s in kp]

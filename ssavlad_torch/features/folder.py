@@ -32,7 +32,7 @@ from .._checks import check_choice
 from .._io import stable_hash
 from ..threads import cpu_budget
 from .cache import FeatureCache
-from .sift import SIFT_DIM, ImageReadError, SIFTConfig, extract_sift
+from .sift import SIFT_DIM, ImageReadError, SIFTConfig, describe_grays, extract_sift, prepare_gray
 
 __all__ = ["IMAGE_EXTENSIONS", "list_images", "FeatureSet", "extract_folder", "pad_descriptors"]
 
@@ -119,30 +119,35 @@ class FeatureSet:
 
 
 class _ImageFiles(Dataset):
-    """Item i: ``(i, descriptors or None, cached, error or None)``. Errors are values, not
-    exceptions, so a worker's failure reaches the main process with the file's name intact."""
+    """Item i: ``(i, descriptors or None, cached, error or None, gray or None)``. Errors are values,
+    not exceptions, so a worker's failure reaches the main process with the file's name intact.
+    With the batched dense backend (``dense_backend="torch"``) a miss returns the prepared gray
+    image instead of descriptors, for :class:`_Collate` to describe with the rest of its batch."""
 
     def __init__(self, paths: Sequence[str], config: SIFTConfig, cache: FeatureCache | None) -> None:
         self.paths, self.config, self.cache = list(paths), config, cache
+        self.batched = config.detector == "dense" and config.dense_backend == "torch"
 
     def __len__(self) -> int:
         return len(self.paths)
 
-    def __getitem__(self, i: int) -> tuple[int, np.ndarray | None, bool, str | None]:
+    def __getitem__(self, i: int) -> tuple[int, np.ndarray | None, bool, str | None, np.ndarray | None]:
         p = self.paths[i]
         if self.cache is not None:
             hit = self.cache.get(p, self.config)
             if hit is not None:
-                return i, hit, True, None
+                return i, hit, True, None, None
         try:
+            if self.batched:
+                return i, None, False, None, prepare_gray(p, self.config)
             des = extract_sift(p, self.config)
         except ImageReadError as e:
-            return i, None, False, e.reason
+            return i, None, False, e.reason, None
         except (ValueError, cv2.error) as e:  # e.g. an image array of an unsupported layout
-            return i, None, False, str(e)
+            return i, None, False, str(e), None
         if self.cache is not None:
             self.cache.put(p, self.config, des)
-        return i, des, False, None
+        return i, des, False, None, None
 
 
 def _worker_init(_: int) -> None:  # the worker part of the thread policy (ssavlad_torch.threads)
@@ -152,9 +157,24 @@ def _worker_init(_: int) -> None:  # the worker part of the thread policy (ssavl
     torch.set_num_threads(1)
 
 
-def _collate(batch: list) -> list:
-    """Keep a batch as its list of items: descriptor arrays are ragged, nothing is stacked."""
-    return batch
+class _Collate:
+    """Keep a batch as its list of ``(i, descriptors or None, cached, error or None)`` items:
+    descriptor arrays are ragged, nothing is stacked. Gray images waiting for the batched dense
+    backend are described here, all of the batch in one call, in the worker that read them."""
+
+    def __init__(self, paths: list[str], config: SIFTConfig, cache: FeatureCache | None) -> None:
+        self.paths, self.config, self.cache = paths, config, cache
+
+    def __call__(self, batch: list) -> list:
+        todo = [k for k, item in enumerate(batch) if item[4] is not None]
+        des = describe_grays([batch[k][4] for k in todo], self.config) if todo else []
+        out = [item[:4] for item in batch]
+        for k, d in zip(todo, des):
+            i = batch[k][0]
+            if self.cache is not None:
+                self.cache.put(self.paths[i], self.config, d)
+            out[k] = (i, d, False, None)
+        return out
 
 
 def extract_folder(
@@ -197,9 +217,11 @@ def extract_folder(
     if num_workers is None:
         # Forking workers costs more than it saves on a handful of images.
         num_workers = 0 if len(paths) < 16 else cpu_budget()
+    files = _ImageFiles(paths, config, cache)
     loader = DataLoader(
-        _ImageFiles(paths, config, cache), batch_size=4, shuffle=False,
-        num_workers=num_workers, collate_fn=_collate,
+        # the batched dense backend describes a whole batch at once (_Collate): larger batches
+        files, batch_size=16 if files.batched else 4, shuffle=False,
+        num_workers=num_workers, collate_fn=_Collate(paths, config, cache),
         worker_init_fn=_worker_init if num_workers > 0 else None,
     )
     descs: list[np.ndarray | None] = [None] * len(paths)
