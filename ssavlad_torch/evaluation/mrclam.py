@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from ..datasets.mrclam import load_mrclam
-from ..datasets.types import Dataset
+from ..datasets.types import Dataset, RobotLog
 from ..ekf.smoother import smooth_poses
 from ..fusion import FilterResult, Reacquire, Stream, TimeGrid, dead_reckoning, make_grid, run_filter
 from ..motion import DiffDrive
@@ -43,6 +43,10 @@ __all__ = [
     "COOP_VARIANTS",
     "OPT_IN_VARIANTS",
     "MrclamSetup",
+    "filter_robots",
+    "robot_starts",
+    "truth_on_grid",
+    "odometry_grid",
     "prepare_mrclam",
     "run_variant",
     "evaluate_mrclam",
@@ -185,23 +189,44 @@ def _pad_rows(rows: Sequence[np.ndarray], fill: float, dtype: torch.dtype) -> to
     return out
 
 
-def prepare_mrclam(dataset: Dataset, cfg: MrclamConfig) -> MrclamSetup:
-    """Grid, initial poses, ground truth and padded sightings for every robot of ``dataset``."""
-    robots = [r for r in dataset.robots if r.odometry is not None and r.ground_truth is not None]
-    if not robots:
-        raise ValueError(f"{dataset.name}: no robot has both odometry and ground truth")
-    wheel_base = cfg.motion.wheel_base or float(dataset.meta.get("wheel_base", 0.26))
-    t_start = [max(float(r.odometry.t[0]), float(r.ground_truth.t[0])) for r in robots]
-    grid = make_grid([r.odometry for r in robots], dt=cfg.grid.dt, wheel_base=wheel_base, t_start=t_start,
-                     max_hold=cfg.grid.max_hold, stamp=cfg.grid.odometry_stamp)
+def filter_robots(dataset: Dataset) -> list[RobotLog]:
+    """The robots of ``dataset`` the experiment runs: those with both odometry and ground truth."""
+    return [r for r in dataset.robots if r.odometry is not None and r.ground_truth is not None]
+
+
+def robot_starts(robots: Sequence[RobotLog]) -> list[float]:
+    """Each robot's start (s): its first time with both odometry and ground truth."""
+    return [max(float(r.odometry.t[0]), float(r.ground_truth.t[0])) for r in robots]
+
+
+def truth_on_grid(robots: Sequence[RobotLog], grid: TimeGrid) -> tuple[torch.Tensor, torch.Tensor]:
+    """Ground truth at the grid's steps: (B, T, 3) float64 poses (NaN where none) and (B, T) valid."""
     B, T = grid.batch_size, grid.num_steps
     truth = torch.full((B, T, 3), float("nan"), dtype=torch.float64)
     tv = torch.zeros(B, T, dtype=torch.bool)
-    for b, r in enumerate(robots):
+    for b, r in enumerate(robots):  # B robots (5 in MRCLAM), once per run
         n = int(grid.valid[b].sum())
         pose, ok = r.ground_truth.interp(grid.t[b, :n].numpy())
         truth[b, :n] = torch.from_numpy(pose)
         tv[b, :n] = torch.from_numpy(ok)
+    return truth, tv
+
+
+def odometry_grid(robots: Sequence[RobotLog], cfg: MrclamConfig, wheel_base: float, t_start: Sequence[float],
+                  t_end: Sequence[float] | None = None) -> TimeGrid:
+    """The robots' odometry on the experiment's time grid (``cfg.grid``: dt, max_hold, stamp)."""
+    return make_grid([r.odometry for r in robots], dt=cfg.grid.dt, wheel_base=wheel_base, t_start=t_start,
+                     t_end=t_end, max_hold=cfg.grid.max_hold, stamp=cfg.grid.odometry_stamp)
+
+
+def prepare_mrclam(dataset: Dataset, cfg: MrclamConfig) -> MrclamSetup:
+    """Grid, initial poses, ground truth and padded sightings for every robot of ``dataset``."""
+    robots = filter_robots(dataset)
+    if not robots:
+        raise ValueError(f"{dataset.name}: no robot has both odometry and ground truth")
+    wheel_base = cfg.motion.wheel_base or float(dataset.meta.get("wheel_base", 0.26))
+    grid = odometry_grid(robots, cfg, wheel_base, robot_starts(robots))
+    truth, tv = truth_on_grid(robots, grid)
     if not bool(tv[:, 0].all()):
         raise ValueError(f"{dataset.name}: no ground truth at the grid start of some robot")
     m = cfg.motion
@@ -229,7 +254,7 @@ SLAM_VARIANTS = ("ekf_slam", "ekf_slam_fused", "ekf_slam_shared")
 VARIANTS = VARIANTS + SLAM_VARIANTS
 # Cooperative variants (the robots' sightings of each other, one joint state): evaluation/mrclam_coop.py.
 # ekf_range_bearing_coop is a default: it lowers the held-out RMSE (docs/results.md, "Cooperative
-# sightings"); ekf_slam_shared_coop is opt-in (--variants): its map is worse than ekf_slam_shared's.
+# sightings"); ekf_slam_shared_coop is opt-in (--variants; it costs a second joint run).
 COOP_VARIANTS = ("ekf_range_bearing_coop", "ekf_slam_shared_coop")
 VARIANTS = VARIANTS + ("ekf_range_bearing_coop",)
 OPT_IN_VARIANTS = ("ekf_slam_shared_coop",)

@@ -31,16 +31,20 @@ import dataclasses
 import numpy as np
 import torch
 
-from ..fusion import Reacquire, Stream, make_grid
+from ..fusion import Reacquire, Stream
 from ..fusion.joint_slam import JointSLAMResult, run_joint_slam
 from ..observation import RangeBearing
-from .mrclam import COOP_VARIANTS, MrclamSetup, _range_bearing_stream
+from .mrclam import (
+    COOP_VARIANTS,
+    MrclamSetup,
+    _range_bearing_stream,
+    filter_robots,
+    odometry_grid,
+    robot_starts,
+    truth_on_grid,
+)
 
 __all__ = ["common_clock", "robot_sighting_stream", "coop_stream", "run_coop_variant"]
-
-
-def _robots(setup: MrclamSetup) -> list:
-    return [r for r in setup.dataset.robots if r.odometry is not None and r.ground_truth is not None]
 
 
 def common_clock(setup: MrclamSetup) -> MrclamSetup:
@@ -51,13 +55,12 @@ def common_clock(setup: MrclamSetup) -> MrclamSetup:
         travels are zero, its ``truth_valid`` False and its sightings invalid before its first step
         ``k_b`` (its own start rounded up to the grid); ``x0[b]`` is the ground truth at ``k_b``.
     """
-    robots, cfg = _robots(setup), setup.cfg
-    start = np.array([max(float(r.odometry.t[0]), float(r.ground_truth.t[0])) for r in robots])
+    robots = filter_robots(setup.dataset)
+    start = np.array(robot_starts(robots))
     t0, dt = float(start.min()), setup.grid.dt
     first = np.ceil((start - t0) / dt - 1e-9).astype(np.int64)  # each robot's first step
-    grid = make_grid([r.odometry for r in robots], dt=dt, wheel_base=setup.grid.wheel_base,
-                     t_start=[t0] * len(robots), t_end=[float(r.odometry.t[-1]) for r in robots],
-                     max_hold=cfg.grid.max_hold)
+    grid = odometry_grid(robots, setup.cfg, setup.grid.wheel_base, [t0] * len(robots),
+                         t_end=[float(r.odometry.t[-1]) for r in robots])
     B, T = grid.batch_size, grid.num_steps
     steps = torch.arange(T)[None, :]
     kb = torch.as_tensor(first)[:, None]
@@ -65,12 +68,8 @@ def common_clock(setup: MrclamSetup) -> MrclamSetup:
         raise ValueError(f"{setup.dataset.name}: a robot starts after another's grid ends")
     u = torch.where((steps <= kb)[..., None], torch.zeros((), dtype=grid.u.dtype), grid.u)
     grid = dataclasses.replace(grid, u=u)
-    truth = torch.full((B, T, 3), float("nan"), dtype=torch.float64)
-    for b, r in enumerate(robots):  # B <= 5 robots, once per run
-        n = int(grid.valid[b].sum())
-        pose, ok = r.ground_truth.interp(grid.t[b, :n].numpy())
-        truth[b, :n] = torch.from_numpy(np.where(ok[:, None], pose, np.nan))
-    tv = ~torch.isnan(truth[..., 0]) & (steps >= kb) & grid.valid
+    truth, ok = truth_on_grid(robots, grid)
+    tv = ok & (steps >= kb) & grid.valid
     x0 = truth[torch.arange(B), kb[:, 0]]
     if bool(torch.isnan(x0).any()):
         raise ValueError(f"{setup.dataset.name}: no ground truth at some robot's first step")
@@ -88,12 +87,12 @@ def robot_sighting_stream(setup: MrclamSetup) -> tuple[Stream, dict[str, torch.T
     its grid's end) are used; the rest are counted per sighting robot (B,): ``unknown_robot`` (a
     subject not among the setup's robots, e.g. under ``--robots``), ``not_running``.
     """
-    robots, c = _robots(setup), setup.cfg.range_bearing
+    robots, c = filter_robots(setup.dataset), setup.cfg.range_bearing
     names = [r.name for r in robots]
     L = len(setup.dataset.landmarks)
     index = {int(s): names.index(n) for s, n in setup.dataset.meta.get("robot_subjects", {}).items()
              if n in names}
-    start = torch.as_tensor([max(float(r.odometry.t[0]), float(r.ground_truth.t[0])) for r in robots])
+    start = torch.as_tensor(robot_starts(robots))
     n = setup.grid.valid.sum(1)
     end = setup.grid.t[torch.arange(len(robots)), n - 1]
     ts, zs, tg, Rs = [], [], [], []
