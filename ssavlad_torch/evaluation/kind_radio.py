@@ -182,6 +182,7 @@ class RadioRunner:
                                 for m, tk in fit["track"].items()}}
         for m in ("multilateration", "rss-posterior"):
             pl = fit["trained"][m]
+            pl = pl[0] if isinstance(pl, tuple) else pl  # multilateration: (path loss, its start)
             info[f"pathloss:{m}"] = {"p0": pl.p0.tolist(), "n": pl.n.tolist(), "sigma": pl.sigma.tolist(),
                                      "height": pl.height}
         info["grid_points"] = len(area)

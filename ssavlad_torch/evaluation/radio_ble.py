@@ -3,9 +3,13 @@ over time (``EKF-<fix>``), each run with the settings and trained parts fitted o
 segments by :mod:`.radio_fit` (never on the evaluation segments).
 
 - ``centroid``: Eq. 7 over the anchors connected in the window (mean RSS >= threshold);
-- ``weighted-centroid``: the ``k`` strongest anchors heard, weights ``P_mW^p``;
+- ``weighted-centroid``: one of three weight forms (``form``): ``power``, the ``k`` strongest anchors
+  heard, weights ``P_mW^p``; ``offset``, the same on the RSS less each anchor's path-loss intercept
+  (per-anchor intercepts, one common slope, fitted on calibration data: the anchors' gain
+  differences removed); ``range``, the ``k`` nearest by the range of the per-anchor path loss
+  fitted on calibration data, weights ``d^-p``;
 - ``multilateration``: LM on the ranges from the path loss fitted on calibration data (per anchor
-  or global), least squares or Huber loss, started at the weighted centroid;
+  or global), least squares or Huber loss, started at the fitted weighted centroid;
 - ``rss-posterior`` (beyond the issue's list): the posterior mean of the position on a grid over
   the area (the floor plan where the recording has one) under the same fitted path loss
   (:mod:`~ssavlad_torch.wsn.rss_grid`): the RSS likelihood itself, without ranges or a start point;
@@ -27,12 +31,12 @@ import torch
 from ..wsn.fingerprint import RadioMap, build_radio_map, fingerprint_knn
 from ..wsn.multilateration import multilaterate
 from ..wsn.pathloss_fit import fit_path_loss
-from ..wsn.rss_centroid import centroid, connected, weighted_centroid
+from ..wsn.rss_centroid import centroid, connected, range_weighted_centroid, weighted_centroid
 from ..wsn.rss_grid import rss_posterior
 from ..wsn.rss_window import window_rss
 from ..wsn.track_filter import kalman_track
 
-__all__ = ["RadioConfig", "Segment", "FIXES", "train", "fixes", "track", "run_methods"]
+__all__ = ["RadioConfig", "Segment", "FIXES", "train", "train_key", "fixes", "track", "run_methods"]
 
 FIXES = ("centroid", "weighted-centroid", "multilateration", "rss-posterior", "fingerprint")
 
@@ -41,10 +45,12 @@ FIXES = ("centroid", "weighted-centroid", "multilateration", "rss-posterior", "f
 class RadioConfig:
     """Candidate grids and fixed settings of the BLE experiment (rules: :mod:`.radio_fit`).
 
-    ``robust``: the losses tried for multilateration / rss-posterior, ``0`` = least squares (Gaussian),
-    ``c > 0`` = Huber at ``c`` (1.345: the usual 95 %-efficiency constant). ``cv_folds``: contiguous
-    blocks in time of a single calibration run (several runs: one fold per run). ``grid_step``: the
-    rss-posterior grid (m); ``grid_margin``: around the anchors where there is no floor plan.
+    ``wc_forms``: the weighted centroid's weight forms tried (:mod:`.radio_ble`), each with the
+    exponents ``wc_power`` (``P^p`` or ``d^-p``). ``robust``: the losses tried for multilateration /
+    rss-posterior, ``0`` = least squares (Gaussian), ``c > 0`` = Huber at ``c`` (1.345: the usual
+    95 %-efficiency constant). ``cv_folds``: contiguous blocks in time of a single calibration run
+    (several runs: one fold per run). ``grid_step``: the rss-posterior grid (m); ``grid_margin``:
+    around the anchors where there is no floor plan.
     ``models``: the filter's motion models tried (``heading`` only where the recording has one).
     """
 
@@ -56,6 +62,7 @@ class RadioConfig:
     min_coverage: float = 0.9
     wc_k: list[int] = field(default_factory=lambda: [1, 2, 3, 4, 5, 6, 8, 12])
     wc_power: list[float] = field(default_factory=lambda: [0.25, 0.5, 1.0, 2.0, 4.0])
+    wc_forms: list[str] = field(default_factory=lambda: ["power", "offset", "range"])
     heights: list[float] = field(default_factory=lambda: [0.0, 0.5, 1.0, 1.5, 2.0, 2.5])
     robust: list[float] = field(default_factory=lambda: [0.0, 1.345])
     fp_k: list[int] = field(default_factory=lambda: [1, 2, 5, 10, 20, 50])
@@ -97,25 +104,69 @@ class Segment:
                        gt_ok=self.gt_ok[sel], heading=None if self.heading is None else self.heading[sel])
 
 
+def _path_loss(segs: list[Segment], window: float, axy: torch.Tensor, cfg: RadioConfig,
+               per_anchor: bool | str) -> Any:
+    A = len(axy)
+    d, r, a = [], [], []
+    for s in segs:
+        rss = s.rss(window, A)
+        i = torch.nonzero(torch.isfinite(rss) & s.gt_ok[:, None], as_tuple=True)
+        d.append((s.gt[:, None] - axy[None]).norm(dim=-1)[i])
+        r.append(rss[i])
+        a.append(i[1])
+    return fit_path_loss(torch.cat(d), torch.cat(r), torch.cat(a), A, per_anchor=per_anchor,
+                         heights=cfg.heights)
+
+
+def train_key(method: str, st: dict) -> tuple:
+    """The settings that :func:`train` depends on (the CV trains once per key and fold)."""
+    if method == "weighted-centroid":
+        form = st.get("form", "power")
+        return (method, form, st["window"] if form != "power" else None)
+    if method in ("multilateration", "rss-posterior"):
+        wc = st.get("start")
+        start = None if wc is None else train_key("weighted-centroid", wc)
+        return (method, st["window"], st["per_anchor"], start)
+    return (method, st.get("window"))
+
+
 def train(method: str, st: dict, segs: list[Segment], axy: torch.Tensor, cfg: RadioConfig) -> Any:
     """The part of ``method`` learnt from data with ground truth (``segs``) at settings ``st``: the
-    path loss (:func:`fit_path_loss`, anchor height by its residual rule) for multilateration and
-    rss-posterior, the radio map for the fingerprint, nothing for the centroids."""
-    A = len(axy)
-    if method in ("multilateration", "rss-posterior"):
-        d, r, a = [], [], []
-        for s in segs:
-            rss = s.rss(st["window"], A)
-            i = torch.nonzero(torch.isfinite(rss) & s.gt_ok[:, None], as_tuple=True)
-            d.append((s.gt[:, None] - axy[None]).norm(dim=-1)[i])
-            r.append(rss[i])
-            a.append(i[1])
-        return fit_path_loss(torch.cat(d), torch.cat(r), torch.cat(a), A, per_anchor=st["per_anchor"],
-                             heights=cfg.heights)
+    path loss (:func:`fit_path_loss`, anchor height by its residual rule) for multilateration
+    (with its start's trained part: ``(path loss, start)``), rss-posterior and the weighted
+    centroid's ``offset`` / ``range`` forms, the radio map for the fingerprint, nothing for Eq. 7
+    and the ``power`` form."""
+    if method == "weighted-centroid":
+        form = st.get("form", "power")
+        if form == "power":
+            return None
+        return _path_loss(segs, st["window"], axy, cfg, "offset" if form == "offset" else True)
+    if method == "multilateration":
+        return (_path_loss(segs, st["window"], axy, cfg, st["per_anchor"]),
+                train("weighted-centroid", st["start"], segs, axy, cfg))
+    if method == "rss-posterior":
+        return _path_loss(segs, st["window"], axy, cfg, st["per_anchor"])
     if method == "fingerprint":
+        A = len(axy)
         return build_radio_map(torch.cat([s.rss(st["window"], A) for s in segs]),
                                torch.cat([s.gt for s in segs]), torch.cat([s.gt_ok for s in segs]))
     return None
+
+
+def _weighted_centroid(st: dict, trained: Any, seg: Segment,
+                       axy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The weighted centroid of form ``st["form"]`` (the module docstring) with its trained path loss."""
+    rss = seg.rss(st["window"], len(axy))
+    form = st.get("form", "power")
+    if form == "power":
+        return weighted_centroid(axy, rss, connected(rss, -1e9), k=st["k"], power=st["power"])
+    if form == "offset":
+        rn = rss - trained.p0.to(rss)
+        return weighted_centroid(axy, rn, connected(rn, -1e9), k=st["k"], power=st["power"])
+    if form == "range":
+        d = trained.distance(rss).clamp_min(0.1)  # the path loss's own near-field clamp
+        return range_weighted_centroid(axy, d, k=st["k"], power=st["power"])
+    raise ValueError(f"weighted-centroid form: expected power, offset or range, got {form!r}")
 
 
 def fixes(method: str, st: dict, trained: Any, seg: Segment, axy: torch.Tensor,
@@ -127,13 +178,12 @@ def fixes(method: str, st: dict, trained: Any, seg: Segment, axy: torch.Tensor,
     if method == "centroid":
         return centroid(axy, connected(rss, st["threshold"]))
     if method == "weighted-centroid":
-        return weighted_centroid(axy, rss, connected(rss, -1e9), k=st["k"], power=st["power"])
+        return _weighted_centroid(st, trained, seg, axy)
     huber = st.get("robust") or None
     if method == "multilateration":
-        wc = st["start"]
-        x0, _ = weighted_centroid(axy, seg.rss(wc["window"], A), connected(seg.rss(wc["window"], A), -1e9),
-                                  k=wc["k"], power=wc["power"])
-        rng, sd = trained.ranges(rss)
+        pl, start = trained
+        x0, _ = _weighted_centroid(st["start"], start, seg, axy)
+        rng, sd = pl.ranges(rss)
         xy, _, ok = multilaterate(axy, rng, sd, x0, huber=huber)
         return xy, ok
     if method == "rss-posterior":

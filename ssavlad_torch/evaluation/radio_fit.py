@@ -11,7 +11,8 @@ Rules, each a grid search minimising that CV error (the grids are :class:`.radio
 
 - ``centroid``: window and connectivity threshold, among the pairs that give a fix at
   >= ``min_coverage`` of the fixes (nothing is trained, so its CV error is its calibration error);
-- ``weighted-centroid``: window, k strongest anchors and exponent p (nothing trained either);
+- ``weighted-centroid``: weight form (``power`` / ``offset`` / ``range``), window, k anchors and
+  exponent p; ``power`` trains nothing, ``offset`` / ``range`` their path loss on the other folds;
 - ``multilateration``, ``rss-posterior``: window, path loss per anchor or global, loss (least squares
   or Huber); multilateration starts at the fitted weighted centroid;
 - ``fingerprint``: window and k (the map of the other folds for each fold);
@@ -29,7 +30,7 @@ import itertools
 import torch
 
 from ..wsn.calibration import calibrate_fix_covariance
-from .radio_ble import FIXES, RadioConfig, Segment, _err, fixes, track, train
+from .radio_ble import FIXES, RadioConfig, Segment, _err, fixes, track, train, train_key
 
 __all__ = ["cv_folds", "fit_methods"]
 
@@ -51,9 +52,18 @@ def cv_folds(segs: list[Segment], n_blocks: int) -> Folds:
     return [([b for j, b in enumerate(blocks) if j != i], blocks[i]) for i in range(n_blocks)]
 
 
-def _oof(method: str, st: dict, folds: Folds, axy, area, cfg) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """Out-of-fold fixes, one (xy, valid) per fold."""
-    return [fixes(method, st, train(method, st, tr, axy, cfg), te, axy, area) for tr, te in folds]
+def _oof(method: str, st: dict, folds: Folds, axy, area, cfg,
+         cache: dict | None = None) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Out-of-fold fixes, one (xy, valid) per fold; ``cache`` keeps each fold's trained part per
+    :func:`.radio_ble.train_key` (settings that train nothing new reuse it)."""
+    cache = {} if cache is None else cache
+    out = []
+    for i, (tr, te) in enumerate(folds):
+        key = (i, train_key(method, st))
+        if key not in cache:
+            cache[key] = train(method, st, tr, axy, cfg)
+        out.append(fixes(method, st, cache[key], te, axy, area))
+    return out
 
 
 def _score(fx: list[tuple[torch.Tensor, torch.Tensor]], folds: Folds) -> tuple[float, float]:
@@ -69,7 +79,8 @@ def _grid(method: str, cfg: RadioConfig, wc: dict | None) -> list[dict]:
     if method == "centroid":
         return [{"window": w, "threshold": t} for w, t in itertools.product(W, cfg.thresholds)]
     if method == "weighted-centroid":
-        return [{"window": w, "k": k, "power": p} for w, k, p in itertools.product(W, cfg.wc_k, cfg.wc_power)]
+        return [{"form": f, "window": w, "k": k, "power": p}
+                for f, w, k, p in itertools.product(cfg.wc_forms, W, cfg.wc_k, cfg.wc_power)]
     if method in ("multilateration", "rss-posterior"):
         g = [{"window": w, "per_anchor": pa, "robust": c}
              for w, pa, c in itertools.product(W, (True, False), cfg.robust)]
@@ -79,8 +90,9 @@ def _grid(method: str, cfg: RadioConfig, wc: dict | None) -> list[dict]:
 
 def _select(method: str, folds: Folds, axy, area, cfg, wc: dict | None) -> tuple[dict, float, list]:
     best: tuple = (float("inf"), None, None)
+    cache: dict = {}
     for st in _grid(method, cfg, wc):  # a small grid of settings; each runs all fixes batched
-        fx = _oof(method, st, folds, axy, area, cfg)
+        fx = _oof(method, st, folds, axy, area, cfg, cache)
         sc, cov = _score(fx, folds)
         if method == "centroid" and cov < cfg.min_coverage:
             continue
