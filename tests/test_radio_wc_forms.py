@@ -134,3 +134,21 @@ def test_blocked_cv_picks_offset_where_gains_differ():
     only_power = RadioConfig(**grid, wc_forms=["power"])
     _, sc_power, _ = _select("weighted-centroid", folds, AXY, None, only_power, None)
     assert sc < sc_power - 0.5  # measured 0.62 m against 2.21 m: the gains mislead P_mW^p
+
+
+def test_hull_distance_against_brute_force():
+    from scipy.spatial import ConvexHull, Delaunay
+
+    from eval.ble_flat_hull import hull_distance
+
+    rng = np.random.default_rng(4)
+    v = rng.uniform(0, 8, (7, 2))
+    p = rng.uniform(-3, 11, (100, 2))
+    d = hull_distance(p, v)
+    inside = Delaunay(v).find_simplex(p) >= 0
+    hv = v[ConvexHull(v).vertices]
+    s = np.linspace(0, 1, 2001)[:, None]
+    edge = np.concatenate([a + s * (b - a) for a, b in zip(hv, np.roll(hv, -1, 0))])  # the boundary, densely
+    brute = np.linalg.norm(p[:, None] - edge[None], axis=-1).min(-1)
+    assert np.array_equal(d == 0, inside)
+    assert np.allclose(d[~inside], brute[~inside], atol=5e-3)
