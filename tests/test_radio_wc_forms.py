@@ -139,7 +139,7 @@ def test_blocked_cv_picks_offset_where_gains_differ():
 def test_hull_distance_against_brute_force():
     from scipy.spatial import ConvexHull, Delaunay
 
-    from eval.ble_flat_hull import hull_distance
+    from eval.ble_flat_wc import hull_distance
 
     rng = np.random.default_rng(4)
     v = rng.uniform(0, 8, (7, 2))
