@@ -25,8 +25,8 @@ from scipy.spatial import ConvexHull
 
 from ssavlad_torch.datasets import load_ble_flat
 from ssavlad_torch.evaluation.kind_radio import ble_segment
-from ssavlad_torch.evaluation.radio_ble import RadioConfig, Segment, _weighted_centroid, train
-from ssavlad_torch.evaluation.radio_fit import _select, cv_folds
+from ssavlad_torch.evaluation.radio_ble import RadioConfig, Segment, train, weighted_centroid_fix
+from ssavlad_torch.evaluation.radio_fit import cv_folds, select_setting
 
 
 def hull_distance(points: np.ndarray, vertices: np.ndarray) -> np.ndarray:
@@ -49,7 +49,7 @@ def cv_by_form(head: Segment, axy: torch.Tensor, cfg: RadioConfig) -> None:
     print("|---|---|---|---|---|")
     for form in cfg.wc_forms:
         one = RadioConfig(wc_forms=[form])
-        st, sc, _ = _select("weighted-centroid", folds, axy, None, one, None)
+        st, sc, _ = select_setting("weighted-centroid", folds, axy, None, one, None)
         print(f"| {form} | {st['window']} | {st['k']} | {st['power']} | {sc:.3f} |")
 
 
@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
         ok = seg.gt_ok.numpy()
         gt = seg.gt.numpy()[ok]
         lb = hull_distance(gt, ds.anchors.xy)
-        xy, _ = _weighted_centroid(st, trained, seg, axy)
+        xy, _ = weighted_centroid_fix(st, trained, seg, axy)
         e = np.linalg.norm(xy.numpy()[ok] - gt, axis=-1)
         out = lb > 0
         print(f"| {part} | {len(gt)} | {out.mean():.1%} | {lb.mean():.2f} | {e.mean():.2f} | "

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from ssavlad_torch.evaluation.radio_ble import RadioConfig, Segment, _weighted_centroid, train
-from ssavlad_torch.evaluation.radio_fit import _select, cv_folds
+from ssavlad_torch.evaluation.radio_ble import RadioConfig, Segment, train, weighted_centroid_fix
+from ssavlad_torch.evaluation.radio_fit import cv_folds, select_setting
 from ssavlad_torch.wsn.pathloss_fit import fit_path_loss
 from ssavlad_torch.wsn.rss_centroid import range_weighted_centroid
 
@@ -103,7 +103,7 @@ def test_weight_forms_against_loop_and_bad_input():
     for form in ("power", "offset", "range"):
         st = {"form": form, "window": 2.0, "k": 3, "power": 0.5 if form != "range" else 2.0}
         tr = train("weighted-centroid", st, [seg], AXY, cfg)
-        xy, ok = _weighted_centroid(st, tr, seg, AXY)
+        xy, ok = weighted_centroid_fix(st, tr, seg, AXY)
         assert ok.all()
         for q in range(0, len(seg.tq), 7):
             r = rss[q].tolist()
@@ -115,7 +115,7 @@ def test_weight_forms_against_loop_and_bad_input():
                 ref = _loop_centroid(AXY, rn, [(10 ** (v / 10)) ** 0.5 for v in rn], 3)
             assert torch.allclose(xy[q], ref, atol=1e-10), (form, q)
     with pytest.raises(ValueError, match="form: expected power, offset or range"):
-        _weighted_centroid({"form": "mean", "window": 2.0, "k": 3, "power": 1.0}, None, seg, AXY)
+        weighted_centroid_fix({"form": "mean", "window": 2.0, "k": 3, "power": 1.0}, None, seg, AXY)
     nan_rss = Segment("bad", seg.t, seg.anchor, seg.rssi.clone(), seg.tq, seg.gt, seg.gt_ok)
     nan_rss.rssi[11] = math.nan
     with pytest.raises(ValueError, match="beacon 11 has a non-finite RSS"):
@@ -123,16 +123,16 @@ def test_weight_forms_against_loop_and_bad_input():
     unknown = Segment("bad", seg.t, seg.anchor.clone(), seg.rssi, seg.tq, seg.gt, seg.gt_ok)
     unknown.anchor[5] = 9
     with pytest.raises(ValueError, match="beacon 5 names anchor 9"):
-        _weighted_centroid({"form": "power", "window": 2.0, "k": 3, "power": 0.5}, None, unknown, AXY)
+        weighted_centroid_fix({"form": "power", "window": 2.0, "k": 3, "power": 0.5}, None, unknown, AXY)
 
 
 def test_blocked_cv_picks_offset_where_gains_differ():
     folds = cv_folds([_simulate([-9.0, 0.0, 9.0, 6.0, -9.0, 3.0], seconds=400.0, seed=1)], 4)
     grid = {"windows": [2.0], "wc_k": [3, 6], "wc_power": [0.5, 1.0, 2.0], "heights": [2.0]}
-    st, sc, _ = _select("weighted-centroid", folds, AXY, None, RadioConfig(**grid), None)
+    st, sc, _ = select_setting("weighted-centroid", folds, AXY, None, RadioConfig(**grid), None)
     assert st["form"] == "offset"
     only_power = RadioConfig(**grid, wc_forms=["power"])
-    _, sc_power, _ = _select("weighted-centroid", folds, AXY, None, only_power, None)
+    _, sc_power, _ = select_setting("weighted-centroid", folds, AXY, None, only_power, None)
     assert sc < sc_power - 0.5  # measured 0.62 m against 2.21 m: the gains mislead P_mW^p
 
 

@@ -36,7 +36,8 @@ from ..wsn.rss_grid import rss_posterior
 from ..wsn.rss_window import window_rss
 from ..wsn.track_filter import kalman_track
 
-__all__ = ["RadioConfig", "Segment", "FIXES", "train", "train_key", "fixes", "track", "run_methods"]
+__all__ = ["RadioConfig", "Segment", "FIXES", "train", "train_key", "weighted_centroid_fix", "fixes", "track",
+           "run_methods"]
 
 FIXES = ("centroid", "weighted-centroid", "multilateration", "rss-posterior", "fingerprint")
 
@@ -153,7 +154,7 @@ def train(method: str, st: dict, segs: list[Segment], axy: torch.Tensor, cfg: Ra
     return None
 
 
-def _weighted_centroid(st: dict, trained: Any, seg: Segment,
+def weighted_centroid_fix(st: dict, trained: Any, seg: Segment,
                        axy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The weighted centroid of form ``st["form"]`` (the module docstring) with its trained path loss."""
     rss = seg.rss(st["window"], len(axy))
@@ -178,11 +179,11 @@ def fixes(method: str, st: dict, trained: Any, seg: Segment, axy: torch.Tensor,
     if method == "centroid":
         return centroid(axy, connected(rss, st["threshold"]))
     if method == "weighted-centroid":
-        return _weighted_centroid(st, trained, seg, axy)
+        return weighted_centroid_fix(st, trained, seg, axy)
     huber = st.get("robust") or None
     if method == "multilateration":
         pl, start = trained
-        x0, _ = _weighted_centroid(st["start"], start, seg, axy)
+        x0, _ = weighted_centroid_fix(st["start"], start, seg, axy)
         rng, sd = pl.ranges(rss)
         xy, _, ok = multilaterate(axy, rng, sd, x0, huber=huber)
         return xy, ok

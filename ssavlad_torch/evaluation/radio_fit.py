@@ -32,7 +32,7 @@ import torch
 from ..wsn.calibration import calibrate_fix_covariance
 from .radio_ble import FIXES, RadioConfig, Segment, _err, fixes, track, train, train_key
 
-__all__ = ["cv_folds", "fit_methods"]
+__all__ = ["cv_folds", "fit_methods", "select_setting"]
 
 Folds = list[tuple[list[Segment], Segment]]
 
@@ -88,7 +88,9 @@ def _grid(method: str, cfg: RadioConfig, wc: dict | None) -> list[dict]:
     return [{"window": w, "k": k} for w, k in itertools.product(W, cfg.fp_k)]
 
 
-def _select(method: str, folds: Folds, axy, area, cfg, wc: dict | None) -> tuple[dict, float, list]:
+def select_setting(method: str, folds: Folds, axy, area, cfg, wc: dict | None) -> tuple[dict, float, list]:
+    """The setting of ``method`` on its grid (``cfg``) with the smallest CV error over ``folds``:
+    ``(setting, CV mean error (m), out-of-fold fixes per fold)``; ``wc``: multilateration's start."""
     best: tuple = (float("inf"), None, None)
     cache: dict = {}
     for st in _grid(method, cfg, wc):  # a small grid of settings; each runs all fixes batched
@@ -145,7 +147,7 @@ def fit_methods(cal: list[Segment], axy: torch.Tensor, cfg: RadioConfig, area: t
     folds = cv_folds(cal, cfg.cv_folds)
     fit: dict = {"settings": {}, "cv_mean": {}, "trained": {}, "track": {}}
     for m in FIXES:
-        st, sc, fx = _select(m, folds, axy, area, cfg, fit["settings"].get("weighted-centroid"))
+        st, sc, fx = select_setting(m, folds, axy, area, cfg, fit["settings"].get("weighted-centroid"))
         fit["settings"][m], fit["cv_mean"][m] = st, sc
         fit["trained"][m] = train(m, st, cal, axy, cfg)
         fit["track"][m] = _fit_track(fx, folds, cfg)
