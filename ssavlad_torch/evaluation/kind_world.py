@@ -174,6 +174,7 @@ def prepare_world(ds: Dataset, cfg: SweepConfig, cache: Path, progress: bool, ti
     P0 = torch.diag(torch.tensor([i.sigma_xy**2, i.sigma_xy**2, i.sigma_theta**2], dtype=torch.float64))
     noise = dict(f.motion.noise) if f.motion.noise else {
         k: v * f.motion.noise_scale for k, v in ds.meta["noise"]["odometry"]["eq19"].items()}
+    motion = DiffDrive(wheel_base, **noise, alpha=f.motion.alpha)
     adaptive = AdaptiveNoise(window=f.adaptive_window) if f.adaptive_window else None
     cal = [r for r in _robots_with(ds, "cal") if r.ground_truth is not None]
     wsn, wsn_cal = _wsn_stream(queries, cal or dbs, ds, cfg, adaptive)
@@ -183,7 +184,7 @@ def prepare_world(ds: Dataset, cfg: SweepConfig, cache: Path, progress: bool, ti
     fp = stable_hash(ds.name, ds.meta,
                      [(r.name, len(r.frames) if r.frames is not None else 0) for r in ds.robots])
     return WorldContext(ds, sets, dbs[0].name, [q.name for q in queries], train, int(train.shape[1]), grid,
-                        truth, tvalid, truth[:, 0].clone(), P0, DiffDrive(wheel_base, **noise), wsn,
+                        truth, tvalid, truth[:, 0].clone(), P0, motion, wsn,
                         lm_stream, torch.as_tensor(ds.landmarks.xy), adaptive, t_mid, fp,
                         {"wsn": wsn_cal, "landmarks": lm_cal},
                         [r.name for r in cal], list(train_on))

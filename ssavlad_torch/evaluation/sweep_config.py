@@ -166,10 +166,21 @@ class InitSpec:
 class MotionSpec:
     """Motion noise: the dataset's Eq. 19 constants (``meta.noise.odometry.eq19``) times
     ``noise_scale`` (a filter is usually tuned a little pessimistic), or explicit ``noise`` values
-    (keyword arguments of :class:`~ssavlad_torch.motion.DiffDrive`)."""
+    (float keyword arguments of :class:`~ssavlad_torch.motion.DiffDrive`); plus the velocity
+    model's control-space noise per grid step, ``alpha = (a1, a2, a3, a4)`` (DiffDrive's
+    ``alpha``; not scaled by ``noise_scale``; ``--set filter.motion.alpha=[a1,a2,a3,a4]``). The
+    default, all zero, is the Eq. 19 model alone."""
 
     noise_scale: float = 2.0      # chosen on the tuning worlds by docs/results.md's written rule (was 4)
     noise: dict[str, float] | None = None
+    alpha: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        if not all(a >= 0 and math.isfinite(a) for a in self.alpha):
+            raise ValueError(f"alpha: expected four finite values >= 0 (a1, a2, a3, a4), "
+                             f"got {list(self.alpha)}")
+        if self.noise and "alpha" in self.noise:
+            raise ValueError("noise: 'alpha' is not a float noise term; set motion.alpha = [a1, a2, a3, a4]")
 
 
 @dataclass
