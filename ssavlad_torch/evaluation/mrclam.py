@@ -83,19 +83,21 @@ class MotionConfig:
     ``alpha``; per step, so they scale with ``grid.dt``: a filter predicting every odometry
     message of period p has the same noise per second with its alphas times ``p / dt``)."""
 
-    # Defaults (issue 13, docs/results.md "The velocity motion model ...", chosen on the first
-    # half of Dataset6 and checked on its second half): the velocity model's alphas, Eq. 19 off.
-    # The hand-set Eq. 19 values before them: configs/mrclam_filter_eq19.yaml.
+    # Defaults (issue 13, docs/results.md "The velocity motion model ...", stage 4): the velocity
+    # model's alphas, Eq. 19 off, fitted by `ssavlad mrclam tune --objective rmse` on the first half
+    # of Dataset6 and adopted because they were better on its second half. Before them: the
+    # FilterPy reference's alphas (stage 2, configs/mrclam_filter_stage2.yaml); before those the
+    # hand-set Eq. 19 values (configs/mrclam_filter_eq19.yaml).
     k_x: float = 0.0
     k_y: float = 0.0
     k_s_theta: float = 0.0
     k_theta_theta: float = 0.0
     input_var: float = 0.0
     input_var_per_m: float = 0.0
-    alpha1: float = 2.0
-    alpha2: float = 0.05
-    alpha3: float = 5.0
-    alpha4: float = 2.0
+    alpha1: float = 2.898
+    alpha2: float = 0.05977
+    alpha3: float = 1.535
+    alpha4: float = 2.438
     wheel_base: float | None = None  # None: the dataset's meta (iRobot Create, 0.26 m)
 
 
@@ -107,9 +109,9 @@ class InitConfig:
 
 @dataclass
 class RangeBearingConfig:
-    sigma_range: float = 1.2           # m (with the alphas above; issue 13)
+    sigma_range: float = 1.332         # m (with the alphas above; issue 13, stage 4)
     sigma_range_per_m: float = 0.0     # m of range std per m of range
-    sigma_bearing: float = 0.01        # rad
+    sigma_bearing: float = 0.008926    # rad (stage 4)
     gate: float | None = 0.999         # chi-square gate probability (NIS 13.8 for 2 dof)
     max_range: float | None = None     # ignore sightings beyond (m)
 
