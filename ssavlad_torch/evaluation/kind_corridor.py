@@ -17,7 +17,9 @@ import torch
 
 from .._io import stable_hash
 from ..datasets.types import Dataset
+from ..features.sift import prepare_gray
 from ..rerank import RerankConfig, fuse_order, inlier_count, local_features, order_by_inliers
+from ..rerank_dense import DenseGridConfig, grid_layout, image_grids, pair_scores
 from ..retrieval import KeyframeDatabase, correct_by_frames, recall_at_k
 from ..sequence import normalize_rows, sequence_scores
 from .kind_world_vision import full_dim, variants
@@ -65,21 +67,43 @@ class CorridorRunner:
         self.fingerprint = stable_hash(ds.name, [(n, s.features.files_hash()) for n, s in self.sets.items()])
         self.calibration: dict = {}
         self._local: dict[str, list] = {}       # re-ranking: local features per set, extracted once
-        self._inliers: dict[tuple[int, int], int] = {}  # (query, db) -> inliers, shared by variants
+        self._grids: dict[str, list] = {}       # dense-grid re-ranking: descriptor grids per set
+        self._inliers: dict[tuple[int, int], float] = {}  # (query, db) -> inliers or dense score
         self._map_inliers: dict[tuple[int, int], int] = {}  # (db, db) -> inliers, for the map split
         self._samples: dict[str, np.ndarray] = {}  # the current unit's figure samples
         self._split: list | None = None            # the current unit's map split (_map_split)
         self._variant, self._strip_now = 0, False
         r = cfg.retrieval
-        self.rerank_cfg = RerankConfig(k=r.rerank_k, model=r.rerank_model, threshold=r.rerank_threshold,
-                                       mutual=r.rerank_mutual)
+        self.dense = r.rerank_model == "dense-grid"
+        self.rerank_cfg = RerankConfig(k=r.rerank_k, model="fundamental" if self.dense else r.rerank_model,
+                                       threshold=r.rerank_threshold, mutual=r.rerank_mutual)
+        self.dense_cfg = DenseGridConfig(k=max(1, r.rerank_k), radius_px=r.rerank_radius)
         if cfg.retrieval.rerank_k > 0:
             t0 = time.perf_counter()
             rc = self.rerank_cfg
-            self._local = {n: [local_features(p, rc) for p in s.frames.image] for n, s in self.sets.items()}
+            if self.dense:
+                self._grids = self._dense_grids()
+            else:
+                self._local = {n: [local_features(p, rc) for p in s.frames.image] for n, s in self.sets.items()}
             timer.add("rerank features", t0)
         self._units = [Unit.make(spec.name, f"K{K}_seed{sd}", self.fingerprint, unit_config, K, sd,
                                  self.train_on, K=K, seed=sd) for K in cfg.ks for sd in cfg.seeds]
+
+    def _dense_grids(self) -> dict[str, list]:
+        """Every set's dense descriptors as grids (:func:`~ssavlad_torch.rerank_dense.image_grids`);
+        the images must share one size and carry the full grid (an error names the first file that
+        does not)."""
+        sift, grids = self.cfg.sift, {}
+        shape = prepare_gray(next(iter(self.sets.values())).frames.image[0], sift).shape
+        self._layout = grid_layout(*shape, sift.dense_sizes, sift.dense_step)
+        n = sum(g.ny * g.nx for g in self._layout)
+        for name, s in self.sets.items():
+            for p, d in zip(s.frames.image, s.features.descriptors):
+                if len(d) != n:
+                    raise ValueError(f"{p}: {len(d)} dense descriptors where the {shape[1]}x{shape[0]} "
+                                     f"images have {n}; rerank_model dense-grid needs one image size")
+            grids[name] = image_grids(s.features.descriptors, self._layout)
+        return grids
 
     def units(self) -> list[Unit]:
         return list(self._units)
@@ -187,11 +211,7 @@ class CorridorRunner:
             t0 = time.perf_counter()
             k = min(r.rerank_k, sim.shape[1])
             short = sim.topk(k, dim=1).indices.cpu().numpy()
-            missing = {(i, int(j)) for i in range(len(short)) for j in short[i]} - self._inliers.keys()
-            rc = self.rerank_cfg
-            for i, j in sorted(missing):
-                self._inliers[(i, j)] = inlier_count(self._local[q][i], self._local[db][j], rc)
-            inl = np.array([[self._inliers[(i, int(j))] for j in row] for i, row in enumerate(short)])
+            inl = self._verify(short, db, q)
             orders = {"recall@1_rerank_inliers": order_by_inliers(short, inl)}
             if r.rerank_fusion == "map-split":
                 w, _ = map_split_rerank(self._split, self._variant, lambda a, b: self._map_pair(db, a, b))
@@ -210,8 +230,7 @@ class CorridorRunner:
             if self._strip_now:
                 self._strip(short[:, 0], orders["recall@1_rerank"][:, 0],
                             np.stack([oks["top"], oks["recall@1_rerank"]], 1), db, q)
-            self.timer.add("rerank (RANSAC)", t0)
-            self.n_verified = len(self._inliers)
+            self.timer.add("rerank (dense grid)" if self.dense else "rerank (RANSAC)", t0)
         if r.seq_length > 0:
             for mode in ("causal", "lag"):
                 sc = sequence_scores(sim, r.seq_length, mode, velocities=r.seq_velocities)
@@ -219,6 +238,20 @@ class CorridorRunner:
                 ok = correct_by_frames(top, corr, tol) & valid.unsqueeze(1)
                 out[f"recall@1_seq_{mode}"] = recall_at_k(ok, (1,))[1]
         return out
+
+    def _verify(self, short: np.ndarray, db: str, q: str) -> np.ndarray:
+        """(Q, k) verification scores of the shortlists ``short``: RANSAC inliers (one OpenCV call per
+        pair) or the dense score (all new pairs in one batch); each (query, map) pair is computed
+        once for all variants of the run."""
+        missing = sorted({(i, int(j)) for i in range(len(short)) for j in short[i]} - self._inliers.keys())
+        if not self.dense:
+            for i, j in missing:
+                self._inliers[(i, j)] = inlier_count(self._local[q][i], self._local[db][j], self.rerank_cfg)
+        elif missing:
+            qi, dj = np.array(missing).T
+            sc = pair_scores(self._grids[q], self._grids[db], qi, dj, self._layout, self.dense_cfg)
+            self._inliers.update(zip(missing, sc.tolist()))
+        return np.array([[self._inliers[(i, int(j))] for j in row] for i, row in enumerate(short)])
 
     def _ranks(self, sim: torch.Tensor, vq: torch.Tensor) -> np.ndarray:
         """(Q,) rank (1-based) of each query's first correct map frame; ``inf`` without features."""

@@ -145,13 +145,25 @@ class RetrievalSpec:
     rerank_k: int = 0             # corridor: spatially verify the top-k (0: off), ssavlad_torch.rerank
     seq_length: int = 0           # corridor: SeqSLAM window L in frames (0: off), ssavlad_torch.sequence
     seq_velocities: list[float] = field(default_factory=lambda: [0.8, 1.0, 1.25])
-    # corridor re-ranking (ssavlad_torch.rerank.RerankConfig): the model and its RANSAC threshold (px),
-    # mutual nearest neighbours, and the re-sort: "inliers" alone, or "map-split" (retrieval score
-    # fused with the inliers, the weight fitted on map pseudo-queries, evaluation.map_split)
-    rerank_model: Literal["fundamental", "homography", "similarity"] = "fundamental"
+    # corridor re-ranking: the model, "fundamental" / "homography" / "similarity" (RANSAC inliers of
+    # sparse DoG matches, ssavlad_torch.rerank.RerankConfig: threshold in px, mutual nearest
+    # neighbours) or "dense-grid" (the dense descriptor grids compared cell by cell within a shift of
+    # rerank_radius px, ssavlad_torch.rerank_dense; needs sift.detector dense); and the re-sort:
+    # "inliers" by the verification score alone (inliers, or the dense score), or "map-split"
+    # (retrieval score fused with the inliers, the weight fitted on map pseudo-queries,
+    # evaluation.map_split; RANSAC models only)
+    rerank_model: Literal["fundamental", "homography", "similarity", "dense-grid"] = "fundamental"
     rerank_threshold: float = 1.0
     rerank_mutual: bool = False
     rerank_fusion: Literal["inliers", "map-split"] = "inliers"
+    rerank_radius: float = 16.0   # dense-grid: fixed a priori (docs/results.md, "Dense spatial re-ranking")
+
+    def __post_init__(self) -> None:
+        if self.rerank_model == "dense-grid" and self.rerank_fusion == "map-split":
+            raise ValueError("rerank_fusion: 'map-split' fits a weight of the RANSAC inliers; the "
+                             "'dense-grid' model re-sorts by its score alone (rerank_fusion: inliers)")
+        if not 0 <= self.rerank_radius < math.inf:
+            raise ValueError(f"rerank_radius: expected a shift >= 0 px, got {self.rerank_radius}")
 
 
 @dataclass
@@ -323,6 +335,11 @@ class SweepConfig:
             raise ValueError(f"ks: expected positive codebook sizes, got {self.ks}")
         if any(s <= 0 for s in self.sigma_scales):
             raise ValueError(f"sigma_scales: expected positive sigma scales, got {self.sigma_scales}")
+        r = self.retrieval
+        if r.rerank_k > 0 and r.rerank_model == "dense-grid" and (self.sift.detector != "dense"
+                                                                   or self.sift.max_keypoints):
+            raise ValueError("retrieval.rerank_model: 'dense-grid' compares the dense descriptor grids; "
+                             "it needs sift.detector: dense and sift.max_keypoints: 0 (the full grid)")
         for i, d in enumerate(self.datasets):
             key = f"datasets.{i}.train_on" if d.train_on else "codebook.train_on"
             if QUERY_TRAVERSAL in (d.train_on or self.codebook.train_on) and not self.codebook.transductive:
