@@ -67,6 +67,17 @@ def test_score_equals_a_plain_loop_and_batched_equals_per_query() -> None:
                                pair_scores(q, db, [0], [4], layout).numpy(), rtol=1e-5)
 
 
+def test_device_agrees_with_cpu_float64(device: torch.device) -> None:
+    layout = grid_layout(40, 56, SIZES, STEP)
+    qd, dd = _random_descriptors(2, layout, 2), _random_descriptors(4, layout, 3)
+    ref = pair_scores(image_grids(qd, layout, dtype=torch.float64), image_grids(dd, layout, dtype=torch.float64),
+                      [0, 1, 1], [3, 0, 2], layout)
+    got = pair_scores(image_grids(qd, layout, device=device), image_grids(dd, layout, device=device),
+                      [0, 1, 1], [3, 0, 2], layout)
+    assert got.device.type == device.type and got.dtype == torch.float32
+    np.testing.assert_allclose(got.cpu().double().numpy(), ref.numpy(), rtol=1e-5)
+
+
 def _texture(seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     img = cv2.GaussianBlur(rng.integers(0, 256, (120, 160)).astype(np.uint8), (0, 0), 1.5)
@@ -102,3 +113,58 @@ def test_bad_grids_are_named() -> None:
         image_grids([np.zeros((n, 128), np.float32), np.zeros((100, 128), np.float32)], layout)
     with pytest.raises(ValueError, match="radius_px"):
         DenseGridConfig(radius_px=-1.0)
+
+
+def _corridor_subset(src, dst, n: int, gt_of) -> None:
+    """The first ``n`` frames of each Corridor traversal (symlinks), ground truth ``gt_of(i)``."""
+    for sub in ("ref", "query"):
+        (dst / sub).mkdir(parents=True)
+        for p in sorted((src / sub).iterdir())[:n]:
+            (dst / sub / p.name).symlink_to(p)
+    gt = np.empty((n, 2), dtype=object)
+    for i in range(n):
+        gt[i] = [i, gt_of(i)]
+    np.save(dst / "ground_truth_new.npy", gt, allow_pickle=True)
+
+
+def test_sweep_reranks_by_the_dense_score_of_query_against_map(corridor_dir, tmp_path, monkeypatch,
+                                                               capsys) -> None:
+    """``retrieval.rerank_model: dense-grid`` on real frames: with the whole map (8 frames) as the
+    shortlist, the re-ranked top-1 is the map frame of the best dense score whatever the codebook; a
+    ground truth made of exactly those frames gives recall@1_rerank 1. No RANSAC feature is computed."""
+    import yaml
+
+    import ssavlad_torch.evaluation.kind_corridor as kc
+    from ssavlad_torch.cli import main as cli_main
+    from ssavlad_torch.evaluation.results import read_rows
+    from ssavlad_torch.features import SIFTConfig, extract_folder
+
+    n, sift = 8, {"detector": "dense", "root_sift": True, "dense_backend": "torch"}
+    grab = lambda sub: extract_folder(sorted((corridor_dir / sub).iterdir())[:n],  # noqa: E731
+                                      SIFTConfig(**sift), num_workers=0, progress=False).descriptors
+    layout = grid_layout(120, 160, SIZES, STEP)
+    q, db = image_grids(grab("query"), layout), image_grids(grab("ref"), layout)
+    sc = pair_scores(q, db, np.repeat(np.arange(n), n), np.tile(np.arange(n), n), layout).reshape(n, n)
+    best = sc.argmax(1).tolist()
+    _corridor_subset(corridor_dir, tmp_path / "c", n, lambda i: [best[i]])
+    monkeypatch.setattr(kc, "local_features", lambda *a, **k: pytest.fail("RANSAC features computed"))
+
+    def run(retrieval: dict, extra: dict | None = None) -> int:
+        cfg = {"name": "c", "datasets": [{"name": "corridor", "kind": "corridor", "path": str(tmp_path / "c")}],
+               "ks": [4], "methods": ["VLAD"], "seeds": [0], "cache_dir": str(tmp_path / "cache"),
+               "sift": sift, "retrieval": retrieval, **(extra or {})}
+        (tmp_path / "c.yaml").write_text(yaml.safe_dump(cfg))
+        return cli_main(["eval", "--config", str(tmp_path / "c.yaml"), "--out", str(tmp_path / "run"),
+                         "--no-progress", "--force"])
+
+    assert run({"rerank_k": n, "rerank_model": "dense-grid"}) == 0
+    m = {r.metric: r.value for r in read_rows(tmp_path / "run" / "results.csv")}
+    assert m["recall@1_rerank"] == 1.0 and m["recall@1"] < 1.0, m
+    capsys.readouterr()
+    # user errors: one line naming the key
+    assert run({"rerank_k": 3, "rerank_model": "dense-grid", "rerank_fusion": "map-split"}) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "rerank_fusion" in err[0], err
+    assert run({"rerank_k": 3, "rerank_model": "dense-grid"}, {"sift": {"detector": "dog"}}) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "sift.detector: dense" in err[0], err
