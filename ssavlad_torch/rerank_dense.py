@@ -149,7 +149,8 @@ def pair_scores(queries: Sequence[torch.Tensor], database: Sequence[torch.Tensor
         (P,) scores, in the grids' dtype.
     """
     config = config or DenseGridConfig()
-    qi, dj = torch.as_tensor(np.asarray(qi), dtype=torch.long), torch.as_tensor(np.asarray(dj), dtype=torch.long)
+    qi = torch.as_tensor(np.asarray(qi), dtype=torch.long)
+    dj = torch.as_tensor(np.asarray(dj), dtype=torch.long)
     cells = sum(g.ny * g.nx for g in layout)
     dim = queries[0].shape[-1] if queries else 128
     out = queries[0].new_zeros(len(qi)) if queries else torch.zeros(len(qi))

@@ -47,7 +47,8 @@ def test_score_equals_a_plain_loop_and_batched_equals_per_query() -> None:
     for radius in (0.0, 6.0, 16.0):
         cfg = DenseGridConfig(k=3, radius_px=radius)
         _, sc = dense_rerank(index, q, db, layout, cfg)
-        ref = np.array([[_loop_score(qd[i], dd[j], layout, radius) for j in row] for i, row in enumerate(index)])
+        ref = np.array([[_loop_score(qd[i], dd[j], layout, radius) for j in row]
+                        for i, row in enumerate(index)])
         np.testing.assert_allclose(sc, ref, rtol=1e-12, atol=1e-12)
         # per query (one query's grids at a time), and chunked down to one pair per block
         per = np.concatenate([dense_rerank(index[i:i + 1], [t[i:i + 1] for t in q], db, layout, cfg)[1]
@@ -70,8 +71,9 @@ def test_score_equals_a_plain_loop_and_batched_equals_per_query() -> None:
 def test_device_agrees_with_cpu_float64(device: torch.device) -> None:
     layout = grid_layout(40, 56, SIZES, STEP)
     qd, dd = _random_descriptors(2, layout, 2), _random_descriptors(4, layout, 3)
-    ref = pair_scores(image_grids(qd, layout, dtype=torch.float64), image_grids(dd, layout, dtype=torch.float64),
-                      [0, 1, 1], [3, 0, 2], layout)
+    f64 = torch.float64
+    ref = pair_scores(image_grids(qd, layout, dtype=f64), image_grids(dd, layout, dtype=f64), [0, 1, 1],
+                      [3, 0, 2], layout)
     got = pair_scores(image_grids(qd, layout, device=device), image_grids(dd, layout, device=device),
                       [0, 1, 1], [3, 0, 2], layout)
     assert got.device.type == device.type and got.dtype == torch.float32
@@ -150,7 +152,8 @@ def test_sweep_reranks_by_the_dense_score_of_query_against_map(corridor_dir, tmp
     monkeypatch.setattr(kc, "local_features", lambda *a, **k: pytest.fail("RANSAC features computed"))
 
     def run(retrieval: dict, extra: dict | None = None) -> int:
-        cfg = {"name": "c", "datasets": [{"name": "corridor", "kind": "corridor", "path": str(tmp_path / "c")}],
+        ds = {"name": "corridor", "kind": "corridor", "path": str(tmp_path / "c")}
+        cfg = {"name": "c", "datasets": [ds],
                "ks": [4], "methods": ["VLAD"], "seeds": [0], "cache_dir": str(tmp_path / "cache"),
                "sift": sift, "retrieval": retrieval, **(extra or {})}
         (tmp_path / "c.yaml").write_text(yaml.safe_dump(cfg))

@@ -84,7 +84,8 @@ class CorridorRunner:
             if self.dense:
                 self._grids = self._dense_grids()
             else:
-                self._local = {n: [local_features(p, rc) for p in s.frames.image] for n, s in self.sets.items()}
+                self._local = {n: [local_features(p, rc) for p in s.frames.image]
+                               for n, s in self.sets.items()}
             timer.add("rerank features", t0)
         self._units = [Unit.make(spec.name, f"K{K}_seed{sd}", self.fingerprint, unit_config, K, sd,
                                  self.train_on, K=K, seed=sd) for K in cfg.ks for sd in cfg.seeds]
