@@ -23,7 +23,12 @@ sift: {detector: dense, dense_sizes: [8, 12, 16], dense_step: 0.5, root_sift: tr
 # are scenario retrieval-sigma-map (the headline). Every sigma's rows are kept (scenario retrieval).
 encoder: {intra: true, sigma_rule: map-split}
 codebook: {train_on: [db], backend: faiss}
-# top-10 verified (MAGSAC fundamental matrix), the re-sort fusing the retrieval score with the inliers
-# by a weight fitted on the same map split; SeqSLAM L = 10 (its published default)
-retrieval: {rerank_k: 10, rerank_fusion: map-split, seq_length: 10}
+# top-10 re-ranked by dense spatial scoring (ssavlad_torch/rerank_dense.py: the dense RootSIFT grids
+# compared cell by cell within a 16 px shift, re-sorted by that score alone; radius and re-sort fixed
+# a priori, and the model made the default by the rule written before its run: docs/results.md,
+# "Dense spatial re-ranking"). The earlier model, MAGSAC fundamental-matrix inliers fused with the
+# retrieval score by a weight fitted on the map split, is
+#   --set retrieval.rerank_model=fundamental --set retrieval.rerank_fusion=map-split
+# SeqSLAM L = 10 (its published default)
+retrieval: {rerank_k: 10, rerank_model: dense-grid, rerank_radius: 16.0, seq_length: 10}
 report: {table_sigma: 0.25}

@@ -21,9 +21,9 @@ grid of step ``t_l`` it is ``r_l = round(radius_px / t_l)`` cells. This is the "
 window" idea of Patch-NetVLAD's spatial scoring (Hausler et al. 2021) on the same route's aligned
 views, without its mutual nearest neighbours (every query cell votes).
 
-**Batched**: the pairs (query, candidate) are one batch; the loop runs over the ``(2 r + 1)^2``
-shifts of the window (at most 81 here), never over images or cells; the batch is chunked so a
-block holds at most ``max_elements`` numbers.
+**Batched**: the pairs (query, candidate) are one batch; each query row meets the ``2 r + 1``
+candidate rows around it in one matmul (:func:`window_score`), no loop over images, cells or
+shifts; the batch is chunked so a block holds at most about ``max_elements`` numbers.
 
 >>> import torch
 >>> a = torch.zeros(1, 2, 3, 2); a[0, 0, 0, 0] = 1.0   # one query cell at (0, 0)
@@ -118,21 +118,31 @@ def image_grids(descriptors: Sequence[np.ndarray], layout: Sequence[GridLevel], 
     return [x[:, g.start:g.start + g.ny * g.nx].reshape(len(x), g.ny, g.nx, -1) for g in layout]
 
 
+def _window_penalty(ny: int, nx: int, r: int, like: torch.Tensor) -> torch.Tensor:
+    """(ny, nx, (2r + 1) nx): 0 where candidate row ``y + w - r`` (w = 0 .. 2r) lies in the grid and
+    column ``x'`` is within ``r`` of ``x``, else ``-inf`` (:func:`window_score`'s column order)."""
+    y, w, x = (torch.arange(n, device=like.device) for n in (ny, 2 * r + 1, nx))
+    row_ok = (y[:, None] + w[None] - r >= 0) & (y[:, None] + w[None] - r < ny)     # (ny, W)
+    col_ok = (x[:, None] - x[None]).abs() <= r                                     # (nx, nx')
+    ok = row_ok[:, None, :, None] & col_ok[None, :, None, :]                       # (ny, nx, W, nx')
+    return like.new_zeros(ok.shape).masked_fill(~ok, -torch.inf).reshape(ny, nx, -1)
+
+
 def window_score(a: torch.Tensor, b: torch.Tensor, r: int) -> torch.Tensor:
     """(P,) sum over the query cells of ``a`` (P, ny, nx, D) of the best dot product with ``b``'s
     (P, ny, nx, D) cells within ``r`` cells (Chebyshev), divided by ``ny * nx``: one level's term
-    of the module docstring's score, per pair."""
-    p, ny, nx, _ = a.shape
-    best = a.new_full((p, ny, nx), -torch.inf)
-    for dy in range(-r, r + 1):          # the window's shifts, not images or cells
-        y0, y1 = max(0, -dy), min(ny, ny - dy)
-        for dx in range(-r, r + 1):
-            x0, x1 = max(0, -dx), min(nx, nx - dx)
-            if y0 >= y1 or x0 >= x1:
-                continue
-            s = (a[:, y0:y1, x0:x1] * b[:, y0 + dy:y1 + dy, x0 + dx:x1 + dx]).sum(-1)
-            best[:, y0:y1, x0:x1] = torch.maximum(best[:, y0:y1, x0:x1], s)
-    return best.mean((1, 2))
+    of the module docstring's score, per pair.
+
+    One matmul per query row against the ``2r + 1`` candidate rows around it (zero rows padded
+    outside the grid, then masked): ``S[p, y, x, w nx + x'] = <a[y, x], b[y + w - r, x']>``, the
+    columns outside the window set to ``-inf`` before the max. No loop in Python.
+    """
+    p, ny, nx, d = a.shape
+    wide = 2 * r + 1
+    rows = torch.nn.functional.pad(b, (0, 0, 0, 0, r, r)).unfold(1, wide, 1)     # (P, ny, nx, D, W)
+    rows = rows.permute(0, 1, 3, 4, 2).reshape(p, ny, d, wide * nx)             # (P, ny, D, W nx)
+    s = a @ rows + _window_penalty(ny, nx, r, a)                                 # (P, ny, nx, W nx)
+    return s.amax(-1).mean((1, 2))
 
 
 def pair_scores(queries: Sequence[torch.Tensor], database: Sequence[torch.Tensor], qi: np.ndarray,
@@ -152,14 +162,14 @@ def pair_scores(queries: Sequence[torch.Tensor], database: Sequence[torch.Tensor
     qi = torch.as_tensor(np.asarray(qi), dtype=torch.long)
     dj = torch.as_tensor(np.asarray(dj), dtype=torch.long)
     cells = sum(g.ny * g.nx for g in layout)
-    dim = queries[0].shape[-1] if queries else 128
     out = queries[0].new_zeros(len(qi)) if queries else torch.zeros(len(qi))
-    chunk = max(1, config.max_elements // max(1, 3 * cells * dim))   # a, b and one product per pair
-    for c in range(0, len(qi), chunk):
-        a_idx, b_idx = qi[c:c + chunk], dj[c:c + chunk]
-        for g, qa, db in zip(layout, queries, database):
-            r = int(round(config.radius_px / g.step))
-            out[c:c + chunk] += window_score(qa[a_idx], db[b_idx], r) * (g.ny * g.nx)
+    for g, qa, db in zip(layout, queries, database):
+        r, dim = int(round(config.radius_px / g.step)), qa.shape[-1]
+        wide = (2 * r + 1) * g.nx
+        per_pair = g.ny * g.nx * dim * 2 + g.ny * dim * wide * 2 + g.ny * g.nx * wide   # a, b, rows, s
+        chunk = max(1, config.max_elements // per_pair)
+        for c in range(0, len(qi), chunk):
+            out[c:c + chunk] += window_score(qa[qi[c:c + chunk]], db[dj[c:c + chunk]], r) * (g.ny * g.nx)
     return out / max(1, cells)
 
 
