@@ -68,6 +68,7 @@ class CorridorRunner:
         self.calibration: dict = {}
         self._local: dict[str, list] = {}       # re-ranking: local features per set, extracted once
         self._grids: dict[str, list] = {}       # dense-grid re-ranking: descriptor grids per set
+        self._layout: list = []                  # ... and their grid layout (rerank_dense.grid_layout)
         self._inliers: dict[tuple[int, int], float] = {}  # (query, db) -> inliers or dense score
         self._map_inliers: dict[tuple[int, int], int] = {}  # (db, db) -> inliers, for the map split
         self._samples: dict[str, np.ndarray] = {}  # the current unit's figure samples
