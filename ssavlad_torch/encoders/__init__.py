@@ -23,6 +23,8 @@ The package is a functional core with thin ``nn.Module``s over it:
 - :mod:`.assignment`: the rules :class:`Hard`, :class:`Ranked`, :class:`Sphere` (Eqs. 2-4);
 - :mod:`.functional`: :func:`vlad`, :func:`rnn_vlad`, :func:`ssa_vlad`;
 - :mod:`.pca`: :func:`fit_pca`;
+- :mod:`.sigma_spread`: the "spread" sigma rule, :func:`spread_sigma_scale` (the map descriptors' mean
+  weight perplexity at a target);
 - :mod:`.modules`: :class:`VLAD`, :class:`RNNVLAD`, :class:`SSAVLAD`, :func:`build_encoder`,
   :func:`encoder_options`, :func:`save_encoder`, :func:`load_encoder`.
 
@@ -66,6 +68,7 @@ from .modules import (
     save_encoder,
 )
 from .pca import fit_pca
+from .sigma_spread import mean_perplexity, spread_sigma_scale, weight_perplexity
 
 __all__ = [
     "Encoding",
@@ -94,4 +97,7 @@ __all__ = [
     "SpherePrep",
     "sphere_prepare",
     "sphere_weights",
+    "weight_perplexity",
+    "mean_perplexity",
+    "spread_sigma_scale",
 ]

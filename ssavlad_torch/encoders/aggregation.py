@@ -7,7 +7,9 @@ clamped at 0, :func:`squared_distances`). This module turns any such weights int
 
 .. math::  V_k = \sum_n W_{nk} (x_n - c_k) = (W^\top X)_k - (W^\top 1)_k \, c_k
 
-(:func:`aggregate`). Sparse weights (VLAD: 1 center, RNN-VLAD: r) are aggregated by ``index_add_``
+(:func:`aggregate`). With ``residual_norm`` (Delhumeau et al. 2013) each residual is scaled to unit
+length first, :math:`V_k = \sum_n W_{nk} (x_n - c_k) / \lVert x_n - c_k \rVert`: the same sums with
+the weights :math:`W_{nk} / d_{nk}` (the mass stays :math:`\sum_n W_{nk}`). Sparse weights (VLAD: 1 center, RNN-VLAD: r) are aggregated by ``index_add_``
 (a gather, no dense :math:`W`); SSA-VLAD's weights are dense and aggregated by ``bmm``. Nothing of
 shape (B, N, K, D) is ever built, and :func:`encode_multi` chunks the work over images and
 descriptors so at most ``max_elems`` distance entries exist at once.
@@ -16,7 +18,8 @@ descriptors so at most ``max_elems`` distance entries exist at once.
 
 1. ``mass``: divide each :math:`V_k` by its assigned weight :math:`\sum_n W_{nk}` (if > 0);
 2. ``power``: signed power :math:`\text{sign}(v)|v|^\alpha` (``0.5`` = signed square root; ``None``: off);
-3. ``intra``: L2-normalise each center's block :math:`V_k`;
+3. ``intra``: L2-normalise each center's block :math:`V_k` (``power_after_intra``: step 2 comes after
+   this one instead, so the power acts on unit blocks);
 4. ``l2``: L2-normalise the whole (K D) vector;
 5. optional PCA (with whitening) to the paper's "dimension length" ``d``, then L2 again
    (:func:`~ssavlad_torch.encoders.pca.fit_pca`, applied by the modules).
@@ -97,6 +100,7 @@ def aggregate(
     centers: torch.Tensor,
     weights: torch.Tensor | tuple[float, ...],
     index: torch.Tensor | None = None,
+    scale: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     r"""The shared core: :math:`V = W^\top X - (W^\top 1) \odot C` and the mass :math:`W^\top 1`.
 
@@ -107,12 +111,16 @@ def aggregate(
             weight per slot, ``(w_0, .., w_{T-1})``: slot t of every descriptor carries ``w_t``.
         index: (B, N, T) int64: the center of each descriptor's slot t, or ``K`` (a discarded bin)
             for masked descriptors; None for dense ``weights``.
+        scale: optional factors of the residuals, shaped like the weights: (B, N, K) for dense
+            ones, (B, N, T) (one per slot) for sparse ones; ``1 / |x - c|`` for residual
+            normalisation. The mass stays the unscaled :math:`\sum_n W_{nk}`.
 
     Returns:
         V (B, K, D) residual sums and mass (B, K).
 
     The sparse form is a gather: one ``index_add_`` of the descriptor rows per slot, scaled by the
-    slot's weight, into B*(K+1) bins; a dense W and any multiply over (B, N, D) are never formed.
+    slot's weight, into B*(K+1) bins; a dense W is never formed, and a multiply over (B, N, D) only
+    with ``scale`` (one per slot).
 
     >>> x, c = torch.tensor([[[1.0, 0.0], [3.0, 0.0]]]), torch.zeros(2, 2)
     >>> V, mass = aggregate(x, c, (1.0,), torch.tensor([[[0], [0]]]))   # both to center 0
@@ -125,8 +133,10 @@ def aggregate(
     B, N, D = x.shape
     K = centers.shape[0]
     if index is None:
-        V = torch.bmm(weights.transpose(1, 2), x)
+        ws = weights if scale is None else weights * scale
+        V = torch.bmm(ws.transpose(1, 2), x)
         mass = weights.sum(1)
+        coef = mass if scale is None else ws.sum(1)
     else:
         T, bins = len(weights), B * (K + 1)
         flat = (index + (torch.arange(B, device=x.device) * (K + 1)).view(B, 1, 1)).reshape(B * N, T)
@@ -135,13 +145,17 @@ def aggregate(
         # index_add_ with alpha != 1 takes a slow path on CPU: each slot adds unscaled rows into its own
         # bins, then one weighted sum over the slots.
         Vt = x.new_zeros(T, bins, D)
+        a = None if scale is None else scale.reshape(B * N, T).T.to(x.dtype)  # (T, B*N)
         for t in range(T):
-            Vt[t].index_add_(0, flat[t], xf)
+            Vt[t].index_add_(0, flat[t], xf if a is None else xf * a[t].unsqueeze(-1))
         w = torch.tensor(weights, dtype=x.dtype, device=x.device)
         Vf = Vt[0] if weights == (1.0,) else torch.tensordot(w, Vt, 1)
-        mass = torch.bincount(flat.view(-1), weights=w.repeat_interleave(B * N), minlength=bins)
-        V, mass = Vf.view(B, K + 1, D)[:, :K], mass.to(x.dtype).view(B, K + 1)[:, :K]
-    return V - mass.unsqueeze(-1) * centers, mass
+        wflat = w.repeat_interleave(B * N)
+        mass = torch.bincount(flat.view(-1), weights=wflat, minlength=bins).to(x.dtype).view(B, K + 1)[:, :K]
+        coef = mass if a is None else torch.bincount(flat.view(-1), weights=wflat * a.reshape(-1),
+                                                     minlength=bins).to(x.dtype).view(B, K + 1)[:, :K]
+        V = Vf.view(B, K + 1, D)[:, :K]
+    return V - coef.unsqueeze(-1) * centers, mass
 
 
 def normalize_vlad(
@@ -152,9 +166,11 @@ def normalize_vlad(
     intra: bool = False,
     mass_norm: bool = False,
     l2: bool = True,
+    power_after_intra: bool = False,
     eps: float = 1e-12,
 ) -> torch.Tensor:
-    """Post-processing in VLFeat's order: mass, signed power, intra L2, global L2.
+    """Post-processing in VLFeat's order: mass, signed power, intra L2, global L2
+    (``power_after_intra``: mass, intra L2, signed power, global L2).
 
     Args:
         V: (B, K, D) residual sums; mass: (B, K).
@@ -162,6 +178,7 @@ def normalize_vlad(
         intra: L2-normalise each center's block.
         mass_norm: divide each block by its mass (where the mass is > 0).
         l2: L2-normalise the flattened vector.
+        power_after_intra: apply the power law after the intra normalisation instead of before.
 
     Returns:
         (B, K*D). A zero input row stays zero.
@@ -171,10 +188,13 @@ def normalize_vlad(
     """
     if mass_norm:
         V = V / torch.where(mass > 0, mass, torch.ones_like(mass)).unsqueeze(-1)
-    if power is not None:
-        V = V.sign() * (V.abs().sqrt() if power == 0.5 else V.abs().pow(power))
+    signed_power = lambda v: v.sign() * (v.abs().sqrt() if power == 0.5 else v.abs().pow(power))  # noqa: E731
+    if power is not None and not power_after_intra:
+        V = signed_power(V)
     if intra:
         V = V / V.norm(dim=-1, keepdim=True).clamp_min(eps)
+    if power is not None and power_after_intra:
+        V = signed_power(V)
     V = V.flatten(1)
     if l2:
         V = V / V.norm(dim=-1, keepdim=True).clamp_min(eps)
@@ -230,16 +250,19 @@ def _chunk_sizes(B: int, N: int, K: int, max_elems: int) -> tuple[int, int]:
 def _chunk_sums(
     xc: torch.Tensor, mc: torch.Tensor, centers: torch.Tensor, assignments: Sequence[Assignment],
     plan: tuple[list[int], list[object], object, dict[object, int]], full_d2: bool,
-    block: torch.Tensor | None, scratch: torch.Tensor | None,
+    block: torch.Tensor | None, scratch: torch.Tensor | None, residual_norm: bool = False,
 ) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
     """One chunk's (V (b, K, D), mass (b, K), no-sphere count (b,)) per assignment, in order.
 
     The distances (or, when no assignment needs d2, the scores) of ``xc`` (b, n, D) are computed
     once into ``block``; the assignments then read them in :func:`_plan`'s order, the block's last
-    reader overwriting it, each hypersphere preparation shared by its sigmas.
+    reader overwriting it, each hypersphere preparation shared by its sigmas. ``residual_norm``
+    (``full_d2`` then holds) reads ``1 / d`` from the block before any assignment changes it.
     """
     order, keys, last_reader, last_of_key = plan
     s = _distances(xc, centers, block) if full_d2 else _scores(xc, centers, block)
+    # 1/|x - c|: a residual of length 0 (a descriptor on its center) adds nothing, whatever its factor
+    inv = s.clamp_min(torch.finfo(s.dtype).tiny).rsqrt() if residual_norm else None
     preps: dict[object, SpherePrep] = {}  # SSA-VLAD at several sigmas: attribution once
     sums: list = [None] * len(assignments)
     for i in order:
@@ -249,9 +272,11 @@ def _chunk_sums(
                 preps[keys[i]] = a.prepare(s, own, scratch)
             prep = preps[keys[i]]
             w, idx, miss = a(s, mc, prep, out=prep.base if last_of_key[keys[i]] == i else None)
+            scale = inv
         else:
             w, idx, miss = a(s.clone() if a.in_place and not own else s, mc, scratch)
-        sums[i] = (*aggregate(xc, centers, w, idx), miss)
+            scale = None if inv is None else torch.gather(inv, -1, idx.clamp_max(inv.shape[-1] - 1))
+        sums[i] = (*aggregate(xc, centers, w, idx, scale), miss)
     return sums
 
 
@@ -265,6 +290,8 @@ def encode_multi(
     intra: bool = False,
     mass: bool = False,
     l2: bool = True,
+    residual_norm: bool = False,
+    power_after_intra: bool = False,
     max_elems: int = DEFAULT_MAX_ELEMS,
     check: bool = True,
 ) -> list[Encoding]:
@@ -279,7 +306,8 @@ def encode_multi(
         x: (B, N, D) descriptors; mask: (B, N) bool (True = real) or None (all real).
         centers: (K, D).
         assignments: :class:`Hard`, :class:`Ranked` and/or :class:`Sphere` instances.
-        power, intra, mass, l2: post-processing, see :func:`normalize_vlad`.
+        power, intra, mass, l2, power_after_intra: post-processing, see :func:`normalize_vlad`.
+        residual_norm: scale each residual to unit length before it is weighted (module docstring).
         max_elems: distance entries alive at once (memory bound).
         check: raise on NaN/inf in real descriptors (a host sync; off for ``torch.compile(fullgraph)``).
 
@@ -299,7 +327,7 @@ def encode_multi(
     # Padding rows get zero weight; they only need zeroing when they hold NaN/inf (0 * inf = NaN).
     if not check or not bool(_finite_rows(x, mask).all()):
         x = x.masked_fill(~mask.unsqueeze(-1), 0)
-    full_d2 = any(a.needs_d2 for a in assignments)
+    full_d2 = residual_norm or any(a.needs_d2 for a in assignments)
     plan = _plan(assignments)
     b_chunk, n_chunk = _chunk_sizes(B, N, K, max_elems)
     # Eager: two (b, n, K) blocks reused by every chunk, the distances and a scratch (no allocation
@@ -317,10 +345,11 @@ def encode_multi(
             size = xc.shape[0] * xc.shape[1] * K
             block, scratch = ((buf[:size].view(-1, K), spare[:size].view(*xc.shape[:2], K)) if reuse
                               else (None, None))
-            sums = _chunk_sums(xc, mc, centers, assignments, plan, full_d2, block, scratch)
+            sums = _chunk_sums(xc, mc, centers, assignments, plan, full_d2, block, scratch, residual_norm)
             acc = [(V + v, M + m, ns + miss) for (V, M, ns), (v, m, miss) in zip(acc, sums)]
         for i, (V, M, ns) in enumerate(acc):
-            outs[i].append(normalize_vlad(V, M, power=power, intra=intra, mass_norm=mass, l2=l2))
+            outs[i].append(normalize_vlad(V, M, power=power, intra=intra, mass_norm=mass, l2=l2,
+                                          power_after_intra=power_after_intra))
             misses[i].append(ns)
     n_desc = mask.sum(1)
     return [

@@ -45,6 +45,8 @@ class _VLADBase(nn.Module):
         intra: bool = False,
         mass: bool = False,
         l2: bool = True,
+        residual_norm: bool = False,
+        power_after_intra: bool = False,
         max_elems: int = DEFAULT_MAX_ELEMS,
         check_inputs: bool = True,
     ) -> None:
@@ -53,6 +55,7 @@ class _VLADBase(nn.Module):
             raise TypeError(f"codebook: expected a Codebook, got {type(codebook).__name__}")
         self.register_buffer("centers", codebook.centers.detach().clone())
         self.power, self.intra, self.mass, self.l2 = power, intra, mass, l2
+        self.residual_norm, self.power_after_intra = bool(residual_norm), bool(power_after_intra)
         self.max_elems, self.check_inputs = int(max_elems), bool(check_inputs)
         self.register_buffer("pca_mean", None)
         self.register_buffer("pca_proj", None)
@@ -78,6 +81,7 @@ class _VLADBase(nn.Module):
     def norm_kwargs(self) -> dict[str, Any]:
         """The post-processing and chunking options, as :func:`encode_multi` takes them."""
         return {"power": self.power, "intra": self.intra, "mass": self.mass, "l2": self.l2,
+                "residual_norm": self.residual_norm, "power_after_intra": self.power_after_intra,
                 "max_elems": self.max_elems, "check": self.check_inputs}
 
     def assignment(self) -> Assignment:
@@ -165,7 +169,8 @@ class _VLADBase(nn.Module):
         """The options, shown by ``repr``."""
         pca = f", pca={self.out_dim}" if self.pca_proj is not None else ""
         return (f"K={self.K}, D={self.D}, power={self.power}, intra={self.intra}, mass={self.mass}, "
-                f"l2={self.l2}{pca}")
+                f"l2={self.l2}{', residual_norm=True' if self.residual_norm else ''}"
+                f"{', power_after_intra=True' if self.power_after_intra else ''}{pca}")
 
 
 class VLAD(_VLADBase):
@@ -174,6 +179,8 @@ class VLAD(_VLADBase):
     Args:
         codebook: the :class:`~ssavlad_torch.codebook.Codebook` (its centers become a buffer).
         power, intra, mass, l2: post-processing (see the module docstring; ``power=None``: off).
+        residual_norm, power_after_intra: each residual scaled to unit length before it is summed;
+            the power law after the intra normalisation (:mod:`~ssavlad_torch.encoders.aggregation`).
         max_elems: distance-matrix entries alive at once (memory bound).
 
     Shape:
@@ -291,6 +298,7 @@ def build_encoder(method: str, codebook: Codebook, **options: Any) -> _VLADBase:
 def encoder_options(method: str, *, power: float | None = 0.5, intra: bool = False, mass: bool = False,
                     rnn_r: int = 3, rnn_decay: float = 0.5, sigma_scale: float | None = None,
                     radius: Literal["max"] | float = "max", no_sphere: Literal["drop", "nearest"] = "drop",
+                    residual_norm: bool = False, power_after_intra: bool = False,
                     ) -> dict[str, Any]:
     """The :func:`build_encoder` options of ``method`` from one flat set of settings (a sweep's
     encoder section): post-processing for all, ``r``/``decay`` for RNN-VLAD, and for SSA-VLAD the
@@ -301,7 +309,8 @@ def encoder_options(method: str, *, power: float | None = 0.5, intra: bool = Fal
     'auto'
     """
     check_choice(method, "method", list(ENCODERS))
-    opts: dict[str, Any] = {"power": power, "intra": intra, "mass": mass}
+    opts: dict[str, Any] = {"power": power, "intra": intra, "mass": mass, "residual_norm": residual_norm,
+                            "power_after_intra": power_after_intra}
     if method == "RNN-VLAD":
         opts |= {"r": rnn_r, "decay": rnn_decay}
     elif method == "SSA-VLAD":

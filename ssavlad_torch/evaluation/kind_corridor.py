@@ -17,6 +17,7 @@ import torch
 
 from .._io import stable_hash
 from ..datasets.types import Dataset
+from ..encoders import spread_sigma_scale
 from ..rerank import RerankConfig, fuse_order, inlier_count, local_features, order_by_inliers
 from ..retrieval import KeyframeDatabase, correct_by_frames, recall_at_k
 from ..sequence import normalize_rows, sequence_scores
@@ -25,9 +26,11 @@ from .map_split import SIGMA_GAPS, map_split_rerank, pick_near_prior, runs_recal
 from .parts import Part, Unit
 from .results import Row
 from .sweep_config import QUERY_TRAVERSAL, DatasetSpec, SweepConfig
-from .vision import cached_codebook, encode_variants, load_features, project_pca, variant_encoders
+from .vision import Variant, cached_codebook, encode_variants, load_features, project_pca, variant_encoders
 
-__all__ = ["CorridorRunner", "map_traversals"]
+__all__ = ["CorridorRunner", "map_traversals", "SPREAD_SCENARIO"]
+
+SPREAD_SCENARIO = "retrieval-sigma-spread"  # SSA-VLAD's rows at the spread rule's sigma (encoder.sigma_rule)
 
 
 def map_traversals(spec: DatasetSpec, cfg: SweepConfig, present: set[str]) -> list[str]:
@@ -100,7 +103,11 @@ class CorridorRunner:
                              feature_type=cfg.sift.feature_type)
         db = next(n for n, s in sets.items() if "db" in set(s.frames.traversal))
         q = next(n for n, s in sets.items() if "query" in set(s.frames.traversal))
-        vs = variants(cfg)
+        vs, spread = variants(cfg), None
+        if cfg.encoder.sigma_rule == "spread" and "SSA-VLAD" in cfg.methods:
+            # the spread rule: a sigma scale from the map's (training) descriptors alone
+            spread = spread_sigma_scale(cb, self.train, cfg.encoder.sigma_spread, radius=cfg.encoder.radius)
+            vs.append(Variant("SSA-VLAD", spread[0]))
         encs = variant_encoders(cb, vs, cfg.encoder)
         vecs = encode_variants(encs, {db: sets[db], q: sets[q]})
         self._split = self._map_split(vs, K, seed, db)
@@ -115,11 +122,18 @@ class CorridorRunner:
                                                           reg=cfg.encoder.pca_reg)
                 dim = full_dim(K, cb.D) if pdim is None else pdim
                 self._strip_now = pdim is None and n == 0 and seed == cfg.seeds[0]
-                rows += self._variant_rows(v, K, dim, seed, vv, db, q)
+                vrows = self._variant_rows(v, K, dim, seed, vv, db, q)
+                is_spread = spread is not None and n == len(vs) - 1
+                rows += [dataclasses.replace(r, scenario=SPREAD_SCENARIO) for r in vrows] if is_spread else vrows
                 if pdim is None:
-                    self._samples[f"rank:K{K}:{v.label}"] = self._ranks(vv[q] @ vv[db].T, vv[q])
+                    label = f"SSA-VLAD (sigma by spread {cfg.encoder.sigma_spread:g})" if is_spread else v.label
+                    self._samples[f"rank:K{K}:{label}"] = self._ranks(vv[q] @ vv[db].T, vv[q])
         if cfg.encoder.sigma_rule == "map-split" and "SSA-VLAD" in cfg.methods:
             rows += self._sigma_map_rows(rows, vs, K, seed)
+        if spread is not None:
+            row = lambda m, val: Row(self.spec.name, "SSA-VLAD", "sigma-spread", K,  # noqa: E731
+                                     full_dim(K, cb.D), math.nan, seed, m, val)
+            rows += [row("sigma_spread_factor", spread[0]), row("sigma_spread_centers_count", spread[1])]
         return rows
 
     def _map_split(self, vs: list, K: int, seed: int, db: str) -> list | None:
@@ -129,9 +143,7 @@ class CorridorRunner:
         if e.sigma_rule != "map-split" and not (cfg.retrieval.rerank_fusion == "map-split"
                                                  and cfg.retrieval.rerank_k > 0):
             return None
-        opts = {"power": e.power, "intra": e.intra, "mass": e.mass, "rnn_r": e.rnn_r,
-                "rnn_decay": e.rnn_decay,
-                "radius": e.radius, "no_sphere": e.no_sphere}
+        opts = e.flat_options()
         return split_shortlists(self.sets[db].features.descriptors, [(v.method, v.sigma) for v in vs], k=K,
                                 seed=seed, encoder=opts, backend=cfg.codebook.backend, gap=list(SIGMA_GAPS),
                                 shifts=True, shortlist=max(1, cfg.retrieval.rerank_k))

@@ -358,20 +358,25 @@ def _table_corridor(rows: Sequence[Row], dataset: str, methods: list[str], sig: 
                 if r1[2]:
                     lines.append(f"| {name} | {K} | {r1[0]:.3f} ± {r1[1]:.3f} | "
                                  f"{r5[0]:.3f} ± {r5[1]:.3f} | {fe[0]:.1f} |")
-        lines += _corridor_sigma_map(rows, dataset, K)
+        lines += _corridor_sigma_rule(rows, dataset, K, "retrieval-sigma-map", "map-split",
+                                      "sigma_map_split_factor", "the map split")
+        lines += _corridor_sigma_rule(rows, dataset, K, "retrieval-sigma-spread", "sigma-spread",
+                                      "sigma_spread_factor", "the spread rule")
     return lines + [""]
 
 
-def _corridor_sigma_map(rows: Sequence[Row], dataset: str, K: int) -> list[str]:
-    """The SSA-VLAD line at the sigma the map-split rule picked per seed (``encoder.sigma_rule``)."""
-    r = select(rows, dataset=dataset, scenario="retrieval-sigma-map", K=K)
-    picks = [x.value for x in select(rows, dataset=dataset, scenario="map-split", K=K,
-                                     metric="sigma_map_split_factor")]
+def _corridor_sigma_rule(rows: Sequence[Row], dataset: str, K: int, scenario: str, pick_scenario: str,
+                         pick_metric: str, rule: str) -> list[str]:
+    """The SSA-VLAD line at the sigma a rule picked per seed (``encoder.sigma_rule``): its rows are
+    ``scenario``, its picks ``pick_metric`` rows of ``pick_scenario``."""
+    r = select(rows, dataset=dataset, scenario=scenario, K=K)
+    r = [x for x in r if x.dim == _full(r, K)]  # without PCA
+    picks = [x.value for x in select(rows, dataset=dataset, scenario=pick_scenario, K=K, metric=pick_metric)]
     if not r or not picks:
         return []
     at = lambda metric: seed_stats(select(r, metric=metric))  # noqa: E731
     r1, r5, fe = at("recall@1"), at("recall@5"), at("frame_err_mean")
-    return [f"| SSA-VLAD (sigma by the map split: {', '.join(f'{p:g}x' for p in picks)}) | {K} | "
+    return [f"| SSA-VLAD (sigma by {rule}: {', '.join(f'{p:.3g}x' for p in picks)}) | {K} | "
             f"{r1[0]:.3f} ± {r1[1]:.3f} | {r5[0]:.3f} ± {r5[1]:.3f} | {fe[0]:.1f} |"]
 
 

@@ -128,8 +128,23 @@ class EncoderSpec:
     pca_whiten: bool = True
     pca_reg: float = 0.0          # whitening eigenvalue regularisation (encoders.fit_pca's reg)
     # corridor: "map-split" also reports SSA-VLAD at the sigma scale of sigma_scales that the map
-    # traversal alone picks (evaluation.map_split.map_split_sigma), as scenario retrieval-sigma-map
-    sigma_rule: Literal["fixed", "map-split"] = "fixed"
+    # traversal alone picks (evaluation.map_split.map_split_sigma), as scenario retrieval-sigma-map;
+    # "spread" at the scale where the map descriptors' mean weight perplexity is sigma_spread
+    # (encoders.sigma_spread.spread_sigma_scale), as scenario retrieval-sigma-spread
+    sigma_rule: Literal["fixed", "map-split", "spread"] = "fixed"
+    sigma_spread: float = 3.0     # the spread rule's target: centers a descriptor's weight covers
+    residual_norm: bool = False   # each residual x - c scaled to unit length (Delhumeau et al. 2013)
+    power_after_intra: bool = False  # the signed power after the intra normalisation, not before
+
+    def __post_init__(self) -> None:
+        if not self.sigma_spread >= 1:
+            raise ValueError(f"sigma_spread: expected a number of centers >= 1, got {self.sigma_spread}")
+
+    def flat_options(self) -> dict[str, Any]:
+        """The settings :func:`~ssavlad_torch.encoders.encoder_options` takes (every method's)."""
+        return {"power": self.power, "intra": self.intra, "mass": self.mass, "rnn_r": self.rnn_r,
+                "rnn_decay": self.rnn_decay, "radius": self.radius, "no_sphere": self.no_sphere,
+                "residual_norm": self.residual_norm, "power_after_intra": self.power_after_intra}
 
 
 @dataclass

@@ -121,8 +121,7 @@ def cached_codebook(
 
 def variant_encoders(codebook: Codebook, variants: list[Variant], spec: EncoderSpec) -> list[_VLADBase]:
     """The public ``nn.Module`` encoder of every variant (:func:`~ssavlad_torch.encoders.build_encoder`)."""
-    common = {"power": spec.power, "intra": spec.intra, "mass": spec.mass, "rnn_r": spec.rnn_r,
-              "rnn_decay": spec.rnn_decay, "radius": spec.radius, "no_sphere": spec.no_sphere}
+    common = spec.flat_options()
     reading = lambda v: {} if v.rnn is None else {"rnn_r": v.rnn[0], "rnn_decay": v.rnn[1]}  # noqa: E731
     return [build_encoder(v.method, codebook,
                           **encoder_options(v.method, sigma_scale=v.sigma, **(common | reading(v))))
