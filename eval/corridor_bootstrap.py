@@ -2,7 +2,11 @@
 codebook seeds (map-only codebook, the features and encoder settings of configs/corridor.yaml).
 
     python eval/corridor_bootstrap.py [--k 64] [--seeds 0 1 2] [--sigma 0.25] [--n-boot 10000]
-                                      [--cache DIR]
+                                      [--cache DIR] [--set KEY=VALUE ...]
+
+``--set`` overrides the config as ``ssavlad eval`` does (e.g. ``encoder.residual_norm=true``); with
+``encoder.sigma_rule=spread`` an SSA-VLAD row at the spread rule's sigma (per seed, from the map's
+descriptors: :func:`~ssavlad_torch.encoders.spread_sigma_scale`) is added.
 
 Per (method, seed) the per-query recall@1 hits; then ``n_boot`` resamples, each drawing the seeds
 and the queries with replacement (the same draw for every method, so differences are paired). Prints
@@ -19,7 +23,7 @@ import torch
 
 from ssavlad_torch.codebook import train_codebook
 from ssavlad_torch.datasets import load_corridor
-from ssavlad_torch.encoders import build_encoder, encoder_options
+from ssavlad_torch.encoders import build_encoder, encoder_options, spread_sigma_scale
 from ssavlad_torch.evaluation.sweep_config import load_sweep_config
 from ssavlad_torch.features import extract_folder, pad_descriptors
 from ssavlad_torch.retrieval import KeyframeDatabase, correct_by_frames
@@ -32,15 +36,18 @@ def hits(cfg, ds, K: int, seeds: list[int], sigma: float, cache: str | None) -> 
     sets = [extract_folder(r.frames.image, cfg.sift, cache=cache, progress=False) for r in ds.robots]
     (xd, md), (xq, mq) = (pad_descriptors(s.descriptors) for s in sets)
     e = cfg.encoder
-    common = {"power": e.power, "intra": e.intra, "mass": e.mass, "rnn_r": e.rnn_r, "rnn_decay": e.rnn_decay,
-              "radius": e.radius, "no_sphere": e.no_sphere}
+    common = e.flat_options()
     out: dict[str, list] = {"VLAD": [], "RNN-VLAD": [], f"SSA-VLAD {sigma}": []}
+    if e.sigma_rule == "spread":
+        out["SSA-VLAD spread"] = []
     for sd in seeds:
         cb = train_codebook(sets[0].stack(), K, seed=sd, backend=cfg.codebook.backend)
         for name in out:
-            m = name.split()[0]
-            enc = build_encoder(m, cb, **encoder_options(m, sigma_scale=sigma if m == "SSA-VLAD" else None,
-                                                         **common))
+            m, tag = name.split()[0], name.split()[-1]
+            sig = None if m != "SSA-VLAD" else (
+                spread_sigma_scale(cb, sets[0].stack(), e.sigma_spread, radius=e.radius)[0] if tag == "spread"
+                else sigma)
+            enc = build_encoder(m, cb, **encoder_options(m, sigma_scale=sig, **common))
             with torch.inference_mode():
                 _, idx = KeyframeDatabase(enc(xd, md)).search(enc(xq, mq), 1)
             out[name].append(correct_by_frames(idx, ds.correspondences)[:, 0].numpy())
@@ -55,8 +62,9 @@ def main() -> None:
     ap.add_argument("--sigma", type=float, default=0.25)
     ap.add_argument("--n-boot", type=int, default=10000)
     ap.add_argument("--cache", default=None, help="feature cache folder")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     args = ap.parse_args()
-    cfg = load_sweep_config(args.config)
+    cfg = load_sweep_config(args.config, overrides=args.overrides)
     ds = load_corridor(cfg.datasets[0].path)
     h = hits(cfg, ds, args.k, args.seeds, args.sigma, args.cache)
     rng = np.random.default_rng(0)

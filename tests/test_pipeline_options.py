@@ -53,8 +53,9 @@ def ref_encode(x: np.ndarray, C: np.ndarray, w_of, *, residual_norm: bool, power
 def toy() -> tuple[torch.Tensor, torch.Tensor, Codebook]:
     g = torch.Generator().manual_seed(3)
     C = torch.randn(8, 5, generator=g, dtype=torch.float64) * 2
-    train = C[torch.randint(0, 8, (2000,), generator=g)] + torch.randn(2000, 5, generator=g, dtype=torch.float64)
-    x = C[torch.randint(0, 8, (4, 30), generator=g)] + 1.2 * torch.randn(4, 30, 5, generator=g, dtype=torch.float64)
+    f64 = dict(generator=g, dtype=torch.float64)
+    train = C[torch.randint(0, 8, (2000,), generator=g)] + torch.randn(2000, 5, **f64)
+    x = C[torch.randint(0, 8, (4, 30), generator=g)] + 1.2 * torch.randn(4, 30, 5, **f64)
     mask = torch.rand(4, 30, generator=g) > 0.2
     return x, mask, Codebook(C).fit_stats(train)
 

@@ -90,7 +90,8 @@ def test_corridor_spread_rule_reads_the_map_only(corridor_dir: Path, tmp_path: P
         root = _small_corridor(corridor_dir, tmp_path / f"c{flip}", flip_queries=flip)
         cfg = {"name": "c", "datasets": [{"name": "corridor", "kind": "corridor", "path": str(root)}],
                "ks": [4], "methods": ["VLAD", "SSA-VLAD"], "sigma_scales": [0.25], "seeds": [0],
-               "cache_dir": str(tmp_path / f"cache{flip}"), "encoder": {"sigma_rule": "spread", "sigma_spread": 2.0}}
+               "cache_dir": str(tmp_path / f"cache{flip}"),
+               "encoder": {"sigma_rule": "spread", "sigma_spread": 2.0}}
         p = tmp_path / f"c{flip}.yaml"
         p.write_text(yaml.safe_dump(cfg))
         out = tmp_path / f"run{flip}"

@@ -9,10 +9,10 @@ clamped at 0, :func:`squared_distances`). This module turns any such weights int
 
 (:func:`aggregate`). With ``residual_norm`` (Delhumeau et al. 2013) each residual is scaled to unit
 length first, :math:`V_k = \sum_n W_{nk} (x_n - c_k) / \lVert x_n - c_k \rVert`: the same sums with
-the weights :math:`W_{nk} / d_{nk}` (the mass stays :math:`\sum_n W_{nk}`). Sparse weights (VLAD: 1 center, RNN-VLAD: r) are aggregated by ``index_add_``
-(a gather, no dense :math:`W`); SSA-VLAD's weights are dense and aggregated by ``bmm``. Nothing of
-shape (B, N, K, D) is ever built, and :func:`encode_multi` chunks the work over images and
-descriptors so at most ``max_elems`` distance entries exist at once.
+the weights :math:`W_{nk} / d_{nk}` (the mass stays :math:`\sum_n W_{nk}`). Sparse weights (VLAD:
+1 center, RNN-VLAD: r) are aggregated by ``index_add_`` (a gather, no dense :math:`W`); SSA-VLAD's
+weights are dense and aggregated by ``bmm``. Nothing of shape (B, N, K, D) is ever built, and
+:func:`encode_multi` chunks the work over images and descriptors so at most ``max_elems`` distance entries exist at once.
 
 **Post-processing** (:func:`normalize_vlad`) follows VLFeat's ``vl_vlad`` order, each step switchable:
 

@@ -89,7 +89,8 @@ def spread_sigma_scale(
     """
     med = codebook.stats.get("nn_dist_median")
     if med is None:
-        raise ValueError("spread_sigma_scale: the codebook has no stats['nn_dist_median']: call fit_stats() first")
+        raise ValueError("spread_sigma_scale: the codebook has no stats['nn_dist_median']: "
+                         "call fit_stats() first")
     if not target >= 1:
         raise ValueError(f"sigma_spread: expected a number of centers >= 1, got {target}")
     x = torch.as_tensor(descriptors)

@@ -124,9 +124,12 @@ class CorridorRunner:
                 self._strip_now = pdim is None and n == 0 and seed == cfg.seeds[0]
                 vrows = self._variant_rows(v, K, dim, seed, vv, db, q)
                 is_spread = spread is not None and n == len(vs) - 1
-                rows += [dataclasses.replace(r, scenario=SPREAD_SCENARIO) for r in vrows] if is_spread else vrows
+                if is_spread:
+                    vrows = [dataclasses.replace(r, scenario=SPREAD_SCENARIO) for r in vrows]
+                rows += vrows
                 if pdim is None:
-                    label = f"SSA-VLAD (sigma by spread {cfg.encoder.sigma_spread:g})" if is_spread else v.label
+                    label = (f"SSA-VLAD (sigma by spread {cfg.encoder.sigma_spread:g})" if is_spread
+                             else v.label)
                     self._samples[f"rank:K{K}:{label}"] = self._ranks(vv[q] @ vv[db].T, vv[q])
         if cfg.encoder.sigma_rule == "map-split" and "SSA-VLAD" in cfg.methods:
             rows += self._sigma_map_rows(rows, vs, K, seed)
