@@ -12,7 +12,8 @@ length first, :math:`V_k = \sum_n W_{nk} (x_n - c_k) / \lVert x_n - c_k \rVert`:
 the weights :math:`W_{nk} / d_{nk}` (the mass stays :math:`\sum_n W_{nk}`). Sparse weights (VLAD:
 1 center, RNN-VLAD: r) are aggregated by ``index_add_`` (a gather, no dense :math:`W`); SSA-VLAD's
 weights are dense and aggregated by ``bmm``. Nothing of shape (B, N, K, D) is ever built, and
-:func:`encode_multi` chunks the work over images and descriptors so at most ``max_elems`` distance entries exist at once.
+:func:`encode_multi` chunks the work over images and descriptors so at most ``max_elems`` distance
+entries exist at once.
 
 **Post-processing** (:func:`normalize_vlad`) follows VLFeat's ``vl_vlad`` order, each step switchable:
 
