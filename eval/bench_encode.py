@@ -1,7 +1,7 @@
 """Encoding throughput: VLAD, RNN-VLAD, SSA-VLAD vs a numpy + faiss one-image-at-a-time baseline.
 
     python eval/bench_encode.py [--device cpu|cuda] [--ks 64 256] [--n 1000] [--batch 64] [--reps 5]
-                                [--compile] [--real DIR] [--threads T] [--cpu-time]
+                                [--compile] [--real DIR] [--threads T] [--cpu-time] [--residual-norm]
 
 Prints images/s of each encoder, its speed-up over the baseline measured in the same run, and its share
 of the FLOP bound (4*N*K*D FLOPs per image: the distance GEMM plus a dense aggregation GEMM, at the
@@ -12,6 +12,7 @@ folder (``DIR/ref`` trains the codebook, Eq. 1 radii included; ``DIR/query`` is 
 batch, the baseline runs on each image's unpadded descriptors). ``--cpu-time``: time by process CPU
 time instead of wall time (steadier on a shared machine; with one thread both measure the same work).
 The load average at the start is printed: the figures of a busy machine are not quiet figures.
+``--residual-norm``: each encoder again with ``residual_norm=True`` (its cost, in the same run).
 """
 
 from __future__ import annotations
@@ -103,6 +104,7 @@ def main() -> None:
     ap.add_argument("--real", type=Path, default=None, help="a Corridor-style folder with ref/ and query/")
     ap.add_argument("--threads", type=int, default=None, help="torch and faiss threads (default: torch's)")
     ap.add_argument("--cpu-time", action="store_true", help="time by process CPU time, not wall time")
+    ap.add_argument("--residual-norm", action="store_true", help="also each encoder with residual_norm")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -164,6 +166,10 @@ def bench_k(x: torch.Tensor, mask: torch.Tensor, cb: Codebook, args, dev: torch.
         "RNN-VLAD (r=3)": RNNVLAD(cb, r=3),
         "SSA-VLAD (sigma auto)": SSAVLAD(cb),
     }
+    if args.residual_norm:
+        encs |= {"VLAD, residual norm": VLAD(cb, residual_norm=True),
+                 "RNN-VLAD, residual norm": RNNVLAD(cb, r=3, residual_norm=True),
+                 "SSA-VLAD, residual norm": SSAVLAD(cb, residual_norm=True)}
     if args.compile:
         for name, cls in (("VLAD", VLAD), ("RNN-VLAD (r=3)", RNNVLAD),
                           ("SSA-VLAD (sigma auto)", SSAVLAD)):
