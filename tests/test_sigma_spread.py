@@ -107,3 +107,15 @@ def test_corridor_spread_rule_reads_the_map_only(corridor_dir: Path, tmp_path: P
         picks.append(pick)
         heads.append(head["recall@1"])
     assert picks[0] == picks[1]  # the queries changed, the rule's sigma did not
+
+
+def test_corridor_spread_target_out_of_reach_is_one_line(corridor_dir: Path, tmp_path: Path, capsys) -> None:
+    root = _small_corridor(corridor_dir, tmp_path / "c")
+    cfg = {"name": "c", "datasets": [{"name": "corridor", "kind": "corridor", "path": str(root)}],
+           "ks": [4], "methods": ["SSA-VLAD"], "seeds": [0], "cache_dir": str(tmp_path / "cache"),
+           "encoder": {"sigma_rule": "spread", "sigma_spread": 50.0}}   # 4 centers: at most 4
+    p = tmp_path / "c.yaml"
+    p.write_text(yaml.safe_dump(cfg))
+    assert cli_main(["eval", "--config", str(p), "--out", str(tmp_path / "run"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "encoder.sigma_spread (K = 4, seed 0): " in err[0] and "target 50" in err[0], err

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from .._io import stable_hash
+from ..config import ConfigError
 from ..datasets.types import Dataset
 from ..encoders import spread_sigma_scale
 from ..rerank import RerankConfig, fuse_order, inlier_count, local_features, order_by_inliers
@@ -103,10 +104,8 @@ class CorridorRunner:
                              feature_type=cfg.sift.feature_type)
         db = next(n for n, s in sets.items() if "db" in set(s.frames.traversal))
         q = next(n for n, s in sets.items() if "query" in set(s.frames.traversal))
-        vs, spread = variants(cfg), None
-        if cfg.encoder.sigma_rule == "spread" and "SSA-VLAD" in cfg.methods:
-            # the spread rule: a sigma scale from the map's (training) descriptors alone
-            spread = spread_sigma_scale(cb, self.train, cfg.encoder.sigma_spread, radius=cfg.encoder.radius)
+        vs, spread = variants(cfg), self._spread(cb, K, seed)
+        if spread is not None:
             vs.append(Variant("SSA-VLAD", spread[0]))
         encs = variant_encoders(cb, vs, cfg.encoder)
         vecs = encode_variants(encs, {db: sets[db], q: sets[q]})
@@ -138,6 +137,17 @@ class CorridorRunner:
                                      full_dim(K, cb.D), math.nan, seed, m, val)
             rows += [row("sigma_spread_factor", spread[0]), row("sigma_spread_centers_count", spread[1])]
         return rows
+
+    def _spread(self, cb: Any, K: int, seed: int) -> tuple[float, float] | None:
+        """The spread sigma rule (``encoder.sigma_rule: spread``): ``(scale, mean perplexity)`` from
+        the codebook's training (map) descriptors alone, or None when the rule is off."""
+        e = self.cfg.encoder
+        if e.sigma_rule != "spread" or "SSA-VLAD" not in self.cfg.methods:
+            return None
+        try:
+            return spread_sigma_scale(cb, self.train, e.sigma_spread, radius=e.radius)
+        except ValueError as err:  # a target this codebook cannot reach: the config's value
+            raise ConfigError(f"encoder.sigma_spread (K = {K}, seed {seed}): {err}") from None
 
     def _map_split(self, vs: list, K: int, seed: int, db: str) -> list | None:
         """The map traversal's split retrieval (:func:`~.map_split.split_shortlists`) of every variant,
