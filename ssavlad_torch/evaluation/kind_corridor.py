@@ -16,7 +16,9 @@ import numpy as np
 import torch
 
 from .._io import stable_hash
+from ..config import ConfigError
 from ..datasets.types import Dataset
+from ..encoders import spread_sigma_scale
 from ..features.sift import prepare_gray
 from ..rerank import RerankConfig, fuse_order, inlier_count, local_features, order_by_inliers
 from ..rerank_dense import DenseGridConfig, grid_layout, image_grids, pair_scores
@@ -27,9 +29,11 @@ from .map_split import SIGMA_GAPS, map_split_rerank, pick_near_prior, runs_recal
 from .parts import Part, Unit
 from .results import Row
 from .sweep_config import QUERY_TRAVERSAL, DatasetSpec, SweepConfig
-from .vision import cached_codebook, encode_variants, load_features, project_pca, variant_encoders
+from .vision import Variant, cached_codebook, encode_variants, load_features, project_pca, variant_encoders
 
-__all__ = ["CorridorRunner", "map_traversals"]
+__all__ = ["CorridorRunner", "map_traversals", "SPREAD_SCENARIO"]
+
+SPREAD_SCENARIO = "retrieval-sigma-spread"  # SSA-VLAD's rows at the spread rule's sigma (encoder.sigma_rule)
 
 
 def map_traversals(spec: DatasetSpec, cfg: SweepConfig, present: set[str]) -> list[str]:
@@ -126,7 +130,9 @@ class CorridorRunner:
                              feature_type=cfg.sift.feature_type)
         db = next(n for n, s in sets.items() if "db" in set(s.frames.traversal))
         q = next(n for n, s in sets.items() if "query" in set(s.frames.traversal))
-        vs = variants(cfg)
+        vs, spread = variants(cfg), self._spread(cb, K, seed)
+        if spread is not None:
+            vs.append(Variant("SSA-VLAD", spread[0]))
         encs = variant_encoders(cb, vs, cfg.encoder)
         vecs = encode_variants(encs, {db: sets[db], q: sets[q]})
         self._split = self._map_split(vs, K, seed, db)
@@ -141,12 +147,33 @@ class CorridorRunner:
                                                           reg=cfg.encoder.pca_reg)
                 dim = full_dim(K, cb.D) if pdim is None else pdim
                 self._strip_now = pdim is None and n == 0 and seed == cfg.seeds[0]
-                rows += self._variant_rows(v, K, dim, seed, vv, db, q)
+                vrows = self._variant_rows(v, K, dim, seed, vv, db, q)
+                is_spread = spread is not None and n == len(vs) - 1
+                if is_spread:
+                    vrows = [dataclasses.replace(r, scenario=SPREAD_SCENARIO) for r in vrows]
+                rows += vrows
                 if pdim is None:
-                    self._samples[f"rank:K{K}:{v.label}"] = self._ranks(vv[q] @ vv[db].T, vv[q])
+                    label = (f"SSA-VLAD (sigma by spread {cfg.encoder.sigma_spread:g})" if is_spread
+                             else v.label)
+                    self._samples[f"rank:K{K}:{label}"] = self._ranks(vv[q] @ vv[db].T, vv[q])
         if cfg.encoder.sigma_rule == "map-split" and "SSA-VLAD" in cfg.methods:
             rows += self._sigma_map_rows(rows, vs, K, seed)
+        if spread is not None:
+            row = lambda m, val: Row(self.spec.name, "SSA-VLAD", "sigma-spread", K,  # noqa: E731
+                                     full_dim(K, cb.D), math.nan, seed, m, val)
+            rows += [row("sigma_spread_factor", spread[0]), row("sigma_spread_centers_count", spread[1])]
         return rows
+
+    def _spread(self, cb: Any, K: int, seed: int) -> tuple[float, float] | None:
+        """The spread sigma rule (``encoder.sigma_rule: spread``): ``(scale, mean perplexity)`` from
+        the codebook's training (map) descriptors alone, or None when the rule is off."""
+        e = self.cfg.encoder
+        if e.sigma_rule != "spread" or "SSA-VLAD" not in self.cfg.methods:
+            return None
+        try:
+            return spread_sigma_scale(cb, self.train, e.sigma_spread, radius=e.radius)
+        except ValueError as err:  # a target this codebook cannot reach: the config's value
+            raise ConfigError(f"encoder.sigma_spread (K = {K}, seed {seed}): {err}") from None
 
     def _map_split(self, vs: list, K: int, seed: int, db: str) -> list | None:
         """The map traversal's split retrieval (:func:`~.map_split.split_shortlists`) of every variant,
@@ -155,9 +182,7 @@ class CorridorRunner:
         if e.sigma_rule != "map-split" and not (cfg.retrieval.rerank_fusion == "map-split"
                                                  and cfg.retrieval.rerank_k > 0):
             return None
-        opts = {"power": e.power, "intra": e.intra, "mass": e.mass, "rnn_r": e.rnn_r,
-                "rnn_decay": e.rnn_decay,
-                "radius": e.radius, "no_sphere": e.no_sphere}
+        opts = e.flat_options()
         return split_shortlists(self.sets[db].features.descriptors, [(v.method, v.sigma) for v in vs], k=K,
                                 seed=seed, encoder=opts, backend=cfg.codebook.backend, gap=list(SIGMA_GAPS),
                                 shifts=True, shortlist=max(1, cfg.retrieval.rerank_k))
