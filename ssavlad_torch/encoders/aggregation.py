@@ -75,12 +75,20 @@ def squared_distances(x: torch.Tensor, centers: torch.Tensor,
     return _distances(x, centers, out).clamp_min_(0)
 
 
-def _distances(x: torch.Tensor, centers: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
-    """:func:`squared_distances` without the clamp (what the driver uses: a tiny negative d2 from
-    rounding changes no weight). One write of |x|^2 + |c|^2 into ``out``, then the GEMM adds into it."""
+def _row_sq(x: torch.Tensor) -> torch.Tensor:
+    """(B, N) |x_bn|^2 of ``x`` (B, N, D), by ``vector_norm``: no (B, N, D) temporary (x * x measured
+    4x slower). NaN or inf in a row makes its entry non-finite."""
     B, N, D = x.shape
-    # |x|^2 by vector_norm: no (B, N, D) temporary (x * x measured 4x slower)
-    x_sq = torch.linalg.vector_norm(x.reshape(B * N, D), dim=-1, keepdim=True).square_()
+    return torch.linalg.vector_norm(x.reshape(B * N, D), dim=-1).square_().view(B, N)
+
+
+def _distances(x: torch.Tensor, centers: torch.Tensor, out: torch.Tensor | None = None,
+               x_sq: torch.Tensor | None = None) -> torch.Tensor:
+    """:func:`squared_distances` without the clamp (what the driver uses: a tiny negative d2 from
+    rounding changes no weight). One write of |x|^2 + |c|^2 into ``out``, then the GEMM adds into it;
+    ``x_sq`` (B, N): |x|^2 when the caller has it (the driver's finite check computes it)."""
+    B, N, D = x.shape
+    x_sq = (_row_sq(x) if x_sq is None else x_sq).reshape(B * N, 1)
     d2 = torch.add(x_sq, (centers * centers).sum(1), out=out)
     return d2.addmm_(x.reshape(B * N, D), centers.T, alpha=-2.0).view(B, N, -1)
 
@@ -196,10 +204,15 @@ def _check_inputs(x: torch.Tensor, mask: torch.Tensor | None, centers: torch.Ten
     return mask
 
 
-def _finite_rows(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """(B, N) bool: rows free of NaN/inf (one reduction: a NaN or inf makes the row sum non-finite).
-    Raises naming the images whose real descriptors are not finite."""
-    finite = torch.isfinite(x.sum(-1))
+def _finite_rows(x: torch.Tensor, mask: torch.Tensor, x_sq: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, N) bool: rows free of NaN/inf (one reduction: a NaN or inf makes the row sum non-finite;
+    ``x_sq`` (B, N), |x|^2 computed anyway for the distances, serves as that reduction when it is all
+    finite). Raises naming the images whose real descriptors are not finite."""
+    if x_sq is not None:
+        finite = torch.isfinite(x_sq)
+        if bool(finite.all()):
+            return finite
+    finite = torch.isfinite(x.sum(-1))  # (|x|^2 can overflow where the row is finite)
     bad = mask & ~finite
     if bool(bad.any()):
         rows = torch.nonzero(bad.any(-1)).flatten().tolist()
@@ -227,19 +240,34 @@ def _chunk_sizes(B: int, N: int, K: int, max_elems: int) -> tuple[int, int]:
     return b_chunk, n_chunk
 
 
+def _finite_input(x: torch.Tensor, mask: torch.Tensor, check: bool, full_d2: bool,
+                  ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """``x`` with its padding rows zeroed where needed, and (B, N) |x|^2 when the distances need it.
+
+    Padding rows get zero weight; they only need zeroing when they hold NaN/inf (0 * inf = NaN). The
+    check reads |x|^2 (which the distances need anyway) instead of a separate row sum."""
+    x_sq = _row_sq(x) if full_d2 else None
+    if check and bool(_finite_rows(x, mask, x_sq).all()):
+        return x, x_sq
+    x = x.masked_fill(~mask.unsqueeze(-1), 0)
+    return x, None if x_sq is None else x_sq.masked_fill(~mask, 0)
+
+
 def _chunk_sums(
-    xc: torch.Tensor, mc: torch.Tensor, centers: torch.Tensor, assignments: Sequence[Assignment],
+    xc: torch.Tensor, mc: torch.Tensor, xs: torch.Tensor | None, centers: torch.Tensor,
+    assignments: Sequence[Assignment],
     plan: tuple[list[int], list[object], object, dict[object, int]], full_d2: bool,
     block: torch.Tensor | None, scratch: torch.Tensor | None,
 ) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
     """One chunk's (V (b, K, D), mass (b, K), no-sphere count (b,)) per assignment, in order.
 
     The distances (or, when no assignment needs d2, the scores) of ``xc`` (b, n, D) are computed
-    once into ``block``; the assignments then read them in :func:`_plan`'s order, the block's last
-    reader overwriting it, each hypersphere preparation shared by its sigmas.
+    once into ``block`` (``xs`` (b, n): its |x|^2, or None); the assignments then read them in
+    :func:`_plan`'s order, the block's last reader overwriting it, each hypersphere preparation
+    shared by its sigmas.
     """
     order, keys, last_reader, last_of_key = plan
-    s = _distances(xc, centers, block) if full_d2 else _scores(xc, centers, block)
+    s = _distances(xc, centers, block, xs) if full_d2 else _scores(xc, centers, block)
     preps: dict[object, SpherePrep] = {}  # SSA-VLAD at several sigmas: attribution once
     sums: list = [None] * len(assignments)
     for i in order:
@@ -295,11 +323,8 @@ def encode_multi(
     mask = _check_inputs(x, mask, centers)
     B, N, D = x.shape
     K = centers.shape[0]
-    x = x.to(centers.dtype)
-    # Padding rows get zero weight; they only need zeroing when they hold NaN/inf (0 * inf = NaN).
-    if not check or not bool(_finite_rows(x, mask).all()):
-        x = x.masked_fill(~mask.unsqueeze(-1), 0)
     full_d2 = any(a.needs_d2 for a in assignments)
+    x, x_sq = _finite_input(x.to(centers.dtype), mask, check, full_d2)
     plan = _plan(assignments)
     b_chunk, n_chunk = _chunk_sizes(B, N, K, max_elems)
     # Eager: two (b, n, K) blocks reused by every chunk, the distances and a scratch (no allocation
@@ -317,7 +342,8 @@ def encode_multi(
             size = xc.shape[0] * xc.shape[1] * K
             block, scratch = ((buf[:size].view(-1, K), spare[:size].view(*xc.shape[:2], K)) if reuse
                               else (None, None))
-            sums = _chunk_sums(xc, mc, centers, assignments, plan, full_d2, block, scratch)
+            xs = None if x_sq is None else x_sq[b0 : b0 + b, n0 : n0 + n_chunk]
+            sums = _chunk_sums(xc, mc, xs, centers, assignments, plan, full_d2, block, scratch)
             acc = [(V + v, M + m, ns + miss) for (V, M, ns), (v, m, miss) in zip(acc, sums)]
         for i, (V, M, ns) in enumerate(acc):
             outs[i].append(normalize_vlad(V, M, power=power, intra=intra, mass_norm=mass, l2=l2))

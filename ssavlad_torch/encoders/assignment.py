@@ -30,7 +30,6 @@ from dataclasses import dataclass
 from typing import ClassVar, Literal, NamedTuple, Union
 
 import torch
-import torch.nn.functional as F
 
 from .._checks import check_choice
 
@@ -165,9 +164,10 @@ def sphere_prepare(
     ``inplace`` (then it becomes ``base``); ``radii`` (K,); ``scratch``: an optional buffer of
     ``d2``'s shape, overwritten.
 
-    Four passes over (B, N, K): the outside indicator as ``sign(d2 - limit)`` clamped at 0 (float
-    arithmetic: on CPU a bool mask with ``where``/``masked_fill_`` measured 10x slower), the
-    penalty added with ``alpha``, and ``amin``.
+    Three passes over (B, N, K): the outside indicator ``d2 > limit`` written as 0/1 floats by
+    ``torch.gt(..., out=)`` (one pass; a bool mask with ``where``/``masked_fill_`` measured 10x
+    slower, and ``sub``/``sign``/``clamp`` three passes), the penalty added with ``alpha``, and
+    ``amin``.
 
     >>> prep = sphere_prepare(torch.tensor([[[1.0, 4.0, 9.0]]]), torch.tensor([2.0, 2.0, 2.0]))
     >>> prep.base[..., :2], prep.shift           # inside spheres 0 and 1; the nearest d2 is 1
@@ -177,17 +177,12 @@ def sphere_prepare(
     # The training point that set a radius (Eq. 1) lies exactly on its sphere; the GEMM expansion of
     # d2 rounds (~1e-6 relative in float32), so without a little slack such points would fall out.
     limit = radii * radii * (1.0 + 32.0 * torch.finfo(d2.dtype).eps)
-    outside = torch.sub(d2, limit, out=scratch).sign_().clamp_min_(0.0)  # 1 where d2 > limit, else 0
+    outside = torch.gt(d2, limit, out=torch.empty_like(d2) if scratch is None else scratch)  # 1: d2 > limit
     big = _big(d2.dtype)
     base = d2.add_(outside, alpha=big) if inplace else torch.add(d2, outside, alpha=big)
     m = base.amin(-1, keepdim=True)  # smallest attributed d2
     covered = m < big / 2
     return SpherePrep(base, m * covered.to(d2.dtype), covered, nearest)
-
-
-def _floor(dtype: torch.dtype) -> float:
-    """The exponent floor: exp() below it takes a slow path on CPU (~12x, denormals and underflow)."""
-    return math.log(torch.finfo(dtype).tiny) + 1.0
 
 
 def sphere_weights(
@@ -203,17 +198,23 @@ def sphere_weights(
     Returns:
         W (B, N, K) and the per-image count (B,) of real descriptors inside no hypersphere.
 
-    Passes over (B, N, K): subtract the shift, scale, clamp, ``exp``, threshold, sum, normalise.
-    exp() of very negative arguments takes a slow path on CPU, so the exponent is clamped at the
-    floor ``log(tiny) + 1``. Every entry outside the spheres sits far below it, so its exp is exactly
-    ``exp(floor)``, and one ``threshold`` at twice that zeroes it exactly (and the attributed entries
-    with weight below ``2 exp(floor)``, ~6e-38 of the largest in float32: nothing measurable).
+    Passes over (B, N, K): the scaled, shifted exponent (one ``add``), ``exp2``, sum,
+    normalise. The exponent is taken base 2 (``gamma / ln 2``): ``exp2`` measured about 2x faster than
+    ``exp`` here and has no slow path for very negative arguments (``exp`` is ~12x slower there), so
+    the entries outside the spheres, ``-gamma (d2 + finfo.max / 4 - m)``, come out exactly 0 without a
+    clamp or threshold pass (for any ``sigma`` below ~1e17 in float32). An attributed entry whose
+    weight falls below ``tiny`` (~1e-38 of the largest) becomes a denormal or 0: nothing measurable.
     """
     base = prep.base
-    gamma = 0.5 / torch.as_tensor(sigma, dtype=base.dtype, device=base.device) ** 2
-    floor = _floor(base.dtype)
-    W = torch.sub(base, prep.shift, out=out).mul_(-gamma).clamp_min_(floor).exp_()
-    F.threshold_(W, 2.0 * math.exp(floor), 0.0)
+    g2 = (0.5 / math.log(2.0)) / torch.as_tensor(sigma, dtype=base.dtype, device=base.device) ** 2
+    # the exponent g2 (m - base) <= 0 in one pass: add(g2 m, base, alpha=-g2) with a Python scalar
+    # (addcmul with a tensor scalar measured 3x slower in eager); a compiled graph keeps the tensor
+    # (no host sync) and fuses the passes anyway
+    if torch.compiler.is_compiling():
+        W = torch.addcmul(prep.shift * g2, base, -g2, out=out)
+    else:
+        W = torch.add(prep.shift * g2, base, alpha=-float(g2), out=out)
+    W.exp2_()
     total = W.sum(-1, keepdim=True)
     W.mul_(mask.unsqueeze(-1).to(W.dtype) / total.clamp_min(torch.finfo(W.dtype).tiny))
     uncovered = mask.unsqueeze(-1) & ~prep.covered
