@@ -55,9 +55,9 @@ def argmin_first(s: torch.Tensor, scratch: torch.Tensor | None = None) -> torch.
     as ``torch.min``), ``s`` finite or +inf; ``scratch`` an optional buffer of ``s``'s shape.
 
     ``torch.min(dim)`` and ``argmin`` run a scalar index reduction on CPU (measured 3.4 ms for
-    32000 x 64 floats); this takes the vectorised ``amin``, marks the minima by
-    ``sign(s - min)`` (exactly 0 there, 1 elsewhere), and reads the first one as the ``amin`` of
-    ``k + K sign`` (integers, exact in floating point for K < 2^24): about 2 ms.
+    32000 x 64 floats); this takes the vectorised ``amin``, marks the minima by ``s != min``
+    written as floats (exactly 0 there, 1 elsewhere, one pass), and reads the first one as the
+    ``amin`` of ``k + K marks`` (integers, exact in floating point for K < 2^24): about 2 ms.
 
     >>> argmin_first(torch.tensor([[3.0, 1.0, 2.0, 1.0], [0.0, 5.0, 0.0, 7.0]]))
     tensor([[1],
@@ -65,7 +65,8 @@ def argmin_first(s: torch.Tensor, scratch: torch.Tensor | None = None) -> torch.
     """
     K = s.shape[-1]
     m = s.amin(-1, keepdim=True)
-    marks = torch.sub(s, m, out=scratch).sign_()  # inf - inf (a row of inf) cannot occur: r <= K
+    # 0 at the minima, 1 elsewhere, written as floats in one pass (sub + sign measured as two)
+    marks = torch.ne(s, m, out=torch.empty_like(s) if scratch is None else scratch)
     k = torch.arange(K, dtype=s.dtype, device=s.device)
     return torch.add(k, marks, alpha=K, out=marks).amin(-1, keepdim=True).long()
 
