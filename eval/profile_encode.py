@@ -118,7 +118,8 @@ def main() -> None:
                   f"addmm rate would take {gemm_s * 1e3:.1f} ms ({gemm_s / t:.0%})")
             rows = op_table(enc, x, mask, args.reps, b * N * args.k)
             n_pass = sum(r[2] for r in rows)
-            print(f"    {'op':28s} {'calls':>6s} {'passes':>6s} {'share':>6s}   ({n_pass:.0f} passes per batch)")
+            print(f"    {'op':28s} {'calls':>6s} {'passes':>6s} {'share':>6s}   "
+                  f"({n_pass:.0f} passes over a block per batch)")
             for op, c, p, share in rows[: args.top]:
                 print(f"    {op:28s} {c:6.0f} {p:6.0f} {share:6.1%}")
 
