@@ -7,7 +7,8 @@ For each encoder and thread count, on the benchmark's batch (``bench_encode.py``
 SIFT-like images of N = 1000 descriptors, D = 128, float32; or ``--real DIR`` as there), it runs
 ``torch.profiler`` over ``--reps`` forwards and prints, per aten op, the calls per forward, how many
 of them touch a (b, n, K) block (``passes``: an op whose input or output has a chunk's b*n*K
-entries), and its share of the self time. It also times the chunk's two GEMMs alone (the distance
+entries; views and allocations excluded), and its share of the time (a top-level op with its
+children's time). It also times the chunk's two GEMMs alone (the distance
 ``addmm`` and the aggregation ``bmm``, best of ``--reps``) and a 2048^2 ``mm``, as GFLOP/s, so
 their efficiency is stated against what this machine reaches. Profiler times include its overhead
 (a few percent) and, on a shared machine, other jobs: the shares, not the milliseconds, are what
@@ -59,8 +60,16 @@ def gemm_rates(x: torch.Tensor, centers: torch.Tensor, reps: int) -> dict[str, f
             "mm 2048^2": 2 * 2048**3 / _best(lambda: sq @ sq, reps)}
 
 
+# views and allocations: no pass over memory
+_NO_PASS = {f"aten::{n}" for n in ("view", "reshape", "_reshape_alias", "as_strided", "transpose", "t",
+                                   "permute", "expand", "slice", "select", "unbind", "alias", "empty",
+                                   "empty_like", "new_empty", "empty_strided", "unsqueeze", "squeeze",
+                                   "detach", "lift_fresh", "_unsafe_view", "resolve_conj", "resolve_neg")}
+
+
 def op_table(enc, x: torch.Tensor, mask: torch.Tensor, reps: int, block: int) -> list[tuple]:
-    """(op, calls per forward, passes per forward, share of self time) sorted by share."""
+    """(op, calls per forward, passes per forward, share of op time) sorted by share: top-level aten
+    ops with their children's time; ``passes``: calls whose arguments include a (b, n, K) block."""
     with torch.inference_mode():
         enc(x, mask)
         with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
@@ -69,11 +78,11 @@ def op_table(enc, x: torch.Tensor, mask: torch.Tensor, reps: int, block: int) ->
     calls, passes, self_us = defaultdict(int), defaultdict(int), defaultdict(float)
     for ev in prof.events():
         if ev.cpu_parent is not None and ev.cpu_parent.name.startswith("aten::"):
-            continue  # count top-level aten ops only (their children are inside them)
-        if not ev.name.startswith("aten::"):
+            continue  # top-level aten ops only, with their children's time (index_add_ -> scatter_add_)
+        if not ev.name.startswith("aten::") or ev.name in _NO_PASS:
             continue
         calls[ev.name] += 1
-        self_us[ev.name] += ev.self_cpu_time_total
+        self_us[ev.name] += ev.cpu_time_total
         sizes = [int(torch.Size(s).numel()) for s in (ev.input_shapes or []) if isinstance(s, list) and s]
         passes[ev.name] += any(n == block for n in sizes)
     total = sum(self_us.values())
