@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from corridor_subset import small_corridor
 
 from ssavlad_torch.features.dense_conv import dense_sift_conv
 from ssavlad_torch.rerank_dense import DenseGridConfig, dense_rerank, grid_layout, image_grids, pair_scores
@@ -117,17 +118,6 @@ def test_bad_grids_are_named() -> None:
         DenseGridConfig(radius_px=-1.0)
 
 
-def _corridor_subset(src, dst, n: int, gt_of) -> None:
-    """The first ``n`` frames of each Corridor traversal (symlinks), ground truth ``gt_of(i)``."""
-    for sub in ("ref", "query"):
-        (dst / sub).mkdir(parents=True)
-        for p in sorted((src / sub).iterdir())[:n]:
-            (dst / sub / p.name).symlink_to(p)
-    gt = np.empty((n, 2), dtype=object)
-    for i in range(n):
-        gt[i] = [i, gt_of(i)]
-    np.save(dst / "ground_truth_new.npy", gt, allow_pickle=True)
-
 
 def test_sweep_reranks_by_the_dense_score_of_query_against_map(corridor_dir, tmp_path, monkeypatch,
                                                                capsys) -> None:
@@ -148,7 +138,7 @@ def test_sweep_reranks_by_the_dense_score_of_query_against_map(corridor_dir, tmp
     q, db = image_grids(grab("query"), layout), image_grids(grab("ref"), layout)
     sc = pair_scores(q, db, np.repeat(np.arange(n), n), np.tile(np.arange(n), n), layout).reshape(n, n)
     best = sc.argmax(1).tolist()
-    _corridor_subset(corridor_dir, tmp_path / "c", n, lambda i: [best[i]])
+    small_corridor(corridor_dir, tmp_path / "c", n, lambda i: [best[i]])
     monkeypatch.setattr(kc, "local_features", lambda *a, **k: pytest.fail("RANSAC features computed"))
 
     def run(retrieval: dict, extra: dict | None = None) -> int:

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from corridor_subset import small_corridor
 
 from ssavlad_torch.cli import main as cli_main
 from ssavlad_torch.codebook import Codebook
@@ -67,27 +68,11 @@ def test_spread_rule_hits_its_target_and_names_bad_targets(toy) -> None:
         spread_sigma_scale(cb, x[:, :5], 2.0)
 
 
-def _small_corridor(src: Path, dst: Path, n: int = 8, flip_queries: bool = False) -> Path:
-    import cv2
-
-    for sub in ("ref", "query"):
-        (dst / sub).mkdir(parents=True)
-        for p in sorted((src / sub).iterdir())[:n]:
-            if sub == "query" and flip_queries:  # other query images, the same map
-                cv2.imwrite(str(dst / sub / p.name), cv2.flip(cv2.imread(str(p)), 1))
-            else:
-                (dst / sub / p.name).symlink_to(p)
-    gt = np.empty((n, 2), dtype=object)
-    for i in range(n):
-        gt[i] = [i, [j for j in (i - 1, i, i + 1) if 0 <= j < n]]
-    np.save(dst / "ground_truth_new.npy", gt, allow_pickle=True)
-    return dst
-
 
 def test_corridor_spread_rule_reads_the_map_only(corridor_dir: Path, tmp_path: Path) -> None:
     picks, heads = [], []
     for flip in (False, True):
-        root = _small_corridor(corridor_dir, tmp_path / f"c{flip}", flip_queries=flip)
+        root = small_corridor(corridor_dir, tmp_path / f"c{flip}", flip_queries=flip)
         cfg = {"name": "c", "datasets": [{"name": "corridor", "kind": "corridor", "path": str(root)}],
                "ks": [4], "methods": ["VLAD", "SSA-VLAD"], "sigma_scales": [0.25], "seeds": [0],
                "cache_dir": str(tmp_path / f"cache{flip}"),
@@ -110,7 +95,7 @@ def test_corridor_spread_rule_reads_the_map_only(corridor_dir: Path, tmp_path: P
 
 
 def test_corridor_spread_target_out_of_reach_is_one_line(corridor_dir: Path, tmp_path: Path, capsys) -> None:
-    root = _small_corridor(corridor_dir, tmp_path / "c")
+    root = small_corridor(corridor_dir, tmp_path / "c")
     cfg = {"name": "c", "datasets": [{"name": "corridor", "kind": "corridor", "path": str(root)}],
            "ks": [4], "methods": ["SSA-VLAD"], "seeds": [0], "cache_dir": str(tmp_path / "cache"),
            "encoder": {"sigma_rule": "spread", "sigma_spread": 50.0}}   # 4 centers: at most 4

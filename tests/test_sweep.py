@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from corridor_subset import small_corridor
 
 from ssavlad_torch.cli import main as cli_main
 from ssavlad_torch.config import apply_overrides
@@ -361,17 +362,6 @@ def test_an_interrupt_keeps_the_finished_filter_units(tiny_sweep, monkeypatch) -
     m = json.loads((out / "manifest.json").read_text())
     assert m["units"] == {"done": 1, "resumed": 2}
 
-def _small_corridor(src: Path, dst: Path, n: int = 8) -> Path:
-    for sub in ("ref", "query"):
-        (dst / sub).mkdir(parents=True)
-        for p in sorted((src / sub).iterdir())[:n]:
-            (dst / sub / p.name).symlink_to(p)
-    gt = np.empty((n, 2), dtype=object)
-    for i in range(n):
-        gt[i] = [i, [j for j in (i - 1, i, i + 1) if 0 <= j < n]]
-    np.save(dst / "ground_truth_new.npy", gt, allow_pickle=True)
-    return dst
-
 
 def test_map_only_protocol_never_trains_on_queries(corridor_dir: Path, tmp_path: Path, monkeypatch,
                                                    capsys) -> None:
@@ -381,7 +371,7 @@ def test_map_only_protocol_never_trains_on_queries(corridor_dir: Path, tmp_path:
     import ssavlad_torch.evaluation.vision as vision
     from ssavlad_torch.features import extract_folder
 
-    root = _small_corridor(corridor_dir, tmp_path / "c")
+    root = small_corridor(corridor_dir, tmp_path / "c")
     seen: list[np.ndarray] = []
     real = vision.train_codebook
     monkeypatch.setattr(vision, "train_codebook",
@@ -418,7 +408,7 @@ def test_map_only_protocol_never_trains_on_queries(corridor_dir: Path, tmp_path:
 def test_corridor_query_without_features_is_a_miss_not_index_0(corridor_dir: Path, tmp_path: Path) -> None:
     import cv2
 
-    root = _small_corridor(corridor_dir, tmp_path / "c")
+    root = small_corridor(corridor_dir, tmp_path / "c")
     first = sorted((root / "query").iterdir())[0]
     first.unlink()
     cv2.imwrite(str(first), np.full((120, 160, 3), 128, np.uint8))   # flat: no DoG keypoint
@@ -443,7 +433,7 @@ def test_corridor_map_split_rules_report_their_picks(corridor_dir: Path, tmp_pat
     from the map traversal alone and the headline SSA-VLAD rows repeat the retrieval rows at the pick."""
     from ssavlad_torch.evaluation.map_split import RERANK_WEIGHTS
 
-    root = _small_corridor(corridor_dir, tmp_path / "c", n=12)
+    root = small_corridor(corridor_dir, tmp_path / "c", n=12)
     cfg = {"name": "c", "datasets": [{"name": "corridor", "kind": "corridor", "path": str(root)}],
            "ks": [4], "methods": ["VLAD", "SSA-VLAD"], "sigma_scales": [0.1, 1.0], "seeds": [0],
            "cache_dir": str(tmp_path / "cache"), "encoder": {"sigma_rule": "map-split"},
