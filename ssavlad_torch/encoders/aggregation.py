@@ -164,7 +164,8 @@ def aggregate(
         coef = mass if a is None else torch.bincount(flat.view(-1), weights=wflat * a.reshape(-1),
                                                      minlength=bins).to(x.dtype).view(B, K + 1)[:, :K]
         V = Vf.view(B, K + 1, D)[:, :K]
-    return V - coef.unsqueeze(-1) * centers, mass
+    # V is a fresh tensor here (bmm's output or a view of the bins): subtract in place, one pass
+    return V.addcmul_(coef.unsqueeze(-1), centers, value=-1), mass
 
 
 def normalize_vlad(
@@ -197,7 +198,8 @@ def normalize_vlad(
     """
     if mass_norm:
         V = V / torch.where(mass > 0, mass, torch.ones_like(mass)).unsqueeze(-1)
-    signed_power = lambda v: v.sign() * (v.abs().sqrt() if power == 0.5 else v.abs().pow(power))  # noqa: E731
+    # |v|^alpha with v's sign: abs, power in place, copysign (three passes; sign * pow measured four)
+    signed_power = lambda v: torch.copysign(v.abs().sqrt_() if power == 0.5 else v.abs().pow_(power), v)  # noqa: E731
     if power is not None and not power_after_intra:
         V = signed_power(V)
     if intra:
@@ -364,8 +366,7 @@ def encode_multi(
     misses: list[list[torch.Tensor]] = [[] for _ in assignments]
     for b0 in range(0, B, b_chunk):
         b = min(b_chunk, B - b0)
-        acc = [(x.new_zeros(b, K, D), x.new_zeros(b, K), _zeros_per_image(mask[b0 : b0 + b]))
-               for _ in assignments]
+        acc: list | None = None  # the first descriptor chunk's sums (no zeros + add when it is the only one)
         for n0 in range(0, N, n_chunk):
             xc, mc = x[b0 : b0 + b, n0 : n0 + n_chunk], mask[b0 : b0 + b, n0 : n0 + n_chunk]
             size = xc.shape[0] * xc.shape[1] * K
@@ -374,7 +375,11 @@ def encode_multi(
             xs = None if x_sq is None else x_sq[b0 : b0 + b, n0 : n0 + n_chunk]
             sums = _chunk_sums(xc, mc, xs, centers, assignments, plan, full_d2, block, scratch,
                                residual_norm)
-            acc = [(V + v, M + m, ns + miss) for (V, M, ns), (v, m, miss) in zip(acc, sums)]
+            acc = sums if acc is None else [(V + v, M + m, ns + miss) for (V, M, ns), (v, m, miss)
+                                            in zip(acc, sums)]
+        if acc is None:  # N = 0: no descriptor chunk
+            acc = [(x.new_zeros(b, K, D), x.new_zeros(b, K), _zeros_per_image(mask[b0 : b0 + b]))
+                   for _ in assignments]
         for i, (V, M, ns) in enumerate(acc):
             outs[i].append(normalize_vlad(V, M, power=power, intra=intra, mass_norm=mass, l2=l2,
                                           power_after_intra=power_after_intra))
