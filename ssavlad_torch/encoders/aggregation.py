@@ -311,6 +311,17 @@ def _chunk_sums(
     return sums
 
 
+def _blocks(x: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Two flat blocks of ``size`` entries like ``x`` (the distances and a scratch), in one allocation.
+
+    The scratch begins 2112 bytes after the block's end: with a block of a 4 KB multiple (2^21
+    entries) the two would share their low 12 address bits entry by entry, and that (4K aliasing)
+    measured up to 1.5x slower for the passes that read one and write the other at two threads."""
+    pad = 2112 // x.element_size() if size else 0
+    flat = x.new_empty(2 * size + pad)
+    return flat[:size], flat[size + pad :]
+
+
 def encode_multi(
     x: torch.Tensor,
     mask: torch.Tensor | None,
@@ -361,12 +372,7 @@ def encode_multi(
     # Eager: two (b, n, K) blocks reused by every chunk, the distances and a scratch (no allocation
     # per chunk). Compiled: none, inductor plans the memory (writes into views of a buffer fused worse).
     reuse = not torch.compiler.is_compiling()
-    # The scratch begins 2112 bytes after the block's end: with a block of a 4 KB multiple (2^21
-    # entries) the two would share their low 12 address bits entry by entry, and that (4K aliasing)
-    # measured up to 1.5x slower for the passes that read one and write the other at two threads.
-    size, pad = min(b_chunk, B) * min(n_chunk, N) * K if reuse else 0, 2112 // x.element_size()
-    flat = x.new_empty(2 * size + pad if reuse else 0)
-    buf, spare = flat[:size], flat[size + pad :]
+    buf, spare = _blocks(x, min(b_chunk, B) * min(n_chunk, N) * K if reuse else 0)
     outs: list[list[torch.Tensor]] = [[] for _ in assignments]
     misses: list[list[torch.Tensor]] = [[] for _ in assignments]
     for b0 in range(0, B, b_chunk):
