@@ -152,3 +152,12 @@ def test_hull_distance_against_brute_force():
     brute = np.linalg.norm(p[:, None] - edge[None], axis=-1).min(-1)
     assert np.array_equal(d == 0, inside)
     assert np.allclose(d[~inside], brute[~inside], atol=5e-3)
+
+
+def test_unknown_weight_form_in_a_config_names_the_key():
+    from ssavlad_torch.config import ConfigError, from_dict
+    from ssavlad_torch.evaluation.kind_radio import RadioSpec
+
+    assert from_dict(RadioSpec, {"ble": {"wc_forms": ["range"]}}).ble.wc_forms == ["range"]
+    with pytest.raises(ConfigError, match=r"ble\.wc_forms\.1: expected one of \['power', 'offset'"):
+        from_dict(RadioSpec, {"ble": {"wc_forms": ["power", "powr"]}})

@@ -161,3 +161,11 @@ def test_sweep_reranks_by_the_dense_score_of_query_against_map(corridor_dir, tmp
     assert run({"rerank_k": 3, "rerank_model": "dense-grid"}, {"sift": {"detector": "dog"}}) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "sift.detector: dense" in err[0], err
+    # a query frame of another size: one line naming that file, not a traceback
+    odd = sorted((tmp_path / "c" / "query").iterdir())[2]
+    img = cv2.imread(str(odd))
+    odd.unlink()
+    cv2.imwrite(str(odd), cv2.resize(img, (200, 150)))
+    assert run({"rerank_k": 3, "rerank_model": "dense-grid"}) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and odd.name in err[0] and "one image size" in err[0], err

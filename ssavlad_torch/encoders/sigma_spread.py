@@ -20,6 +20,7 @@ tensor([[1., 2., nan]])
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
@@ -41,20 +42,31 @@ def weight_perplexity(W: torch.Tensor) -> torch.Tensor:
     return torch.where(W.sum(-1) > 0, ent.exp(), torch.full_like(ent, math.nan))
 
 
+def _perplexity_at(x: torch.Tensor, codebook: Codebook, radius: Literal["max"] | float
+                   ) -> Callable[[float], float]:
+    """``sigma -> mean weight perplexity`` of descriptors ``x`` (N, D), over those inside at least one
+    hypersphere (Eq. 2, the codebook's ``radius``); the distances and the attribution are computed
+    once here, each call only reweights (float64)."""
+    c = codebook.centers.to(torch.float64)
+    d2 = squared_distances(x.to(c.device, torch.float64)[None], c)
+    prep = sphere_prepare(d2, codebook.radius(radius).to(c), "drop", inplace=True)
+    mask = torch.ones(d2.shape[:2], dtype=torch.bool, device=c.device)
+
+    def at(sigma: float) -> float:
+        pp = weight_perplexity(sphere_weights(prep, mask, sigma)[0])
+        return float(pp[~pp.isnan()].mean()) if bool((~pp.isnan()).any()) else math.nan
+
+    return at
+
+
 def mean_perplexity(x: torch.Tensor, codebook: Codebook, sigmas: torch.Tensor | list[float], *,
                     radius: Literal["max"] | float = "max") -> torch.Tensor:
     """Mean weight perplexity of descriptors ``x`` (N, D) at each absolute ``sigma`` (S,) -> (S,),
     over the descriptors inside at least one hypersphere (Eq. 2, the codebook's ``radius``). One
     distance pass and one attribution; each sigma only reweights (float64)."""
-    c = codebook.centers.to(torch.float64)
-    d2 = squared_distances(x.to(c.device, torch.float64)[None], c)
-    prep = sphere_prepare(d2, codebook.radius(radius).to(c), "drop", inplace=True)
-    mask = torch.ones(d2.shape[:2], dtype=torch.bool, device=c.device)
-    out = []
-    for s in torch.as_tensor(sigmas, dtype=torch.float64).reshape(-1).tolist():  # (S,) sigmas, not data
-        pp = weight_perplexity(sphere_weights(prep, mask, s)[0])
-        out.append(pp[~pp.isnan()].mean() if bool((~pp.isnan()).any()) else torch.tensor(math.nan))
-    return torch.stack(out).to(torch.float64)
+    at = _perplexity_at(x, codebook, radius)
+    sig = torch.as_tensor(sigmas, dtype=torch.float64).reshape(-1).tolist()  # (S,) sigmas, not data
+    return torch.tensor([at(s) for s in sig], dtype=torch.float64)
 
 
 def spread_sigma_scale(
@@ -99,7 +111,8 @@ def spread_sigma_scale(
     if x.shape[0] > sample:
         pick = np.sort(np.random.default_rng(seed).choice(x.shape[0], sample, replace=False))
         x = x[torch.from_numpy(pick)]
-    at = lambda s: float(mean_perplexity(x, codebook, [s * med], radius=radius)[0])  # noqa: E731
+    pp_at = _perplexity_at(x, codebook, radius)  # one distance pass for the whole bisection
+    at = lambda s: pp_at(s * med)  # noqa: E731
     f_lo, f_hi = at(lo), at(hi)
     if not f_lo <= target <= f_hi:
         raise ValueError(f"sigma_spread: target {target:g} is outside the mean perplexity "

@@ -17,6 +17,7 @@ import torch
 
 from .._io import stable_hash
 from ..config import ConfigError
+from ..datasets import DatasetFormatError
 from ..datasets.types import Dataset
 from ..encoders import spread_sigma_scale
 from ..features.sift import prepare_gray
@@ -105,9 +106,10 @@ class CorridorRunner:
         n = sum(g.ny * g.nx for g in self._layout)
         for name, s in self.sets.items():
             for p, d in zip(s.frames.image, s.features.descriptors):
-                if len(d) != n:
-                    raise ValueError(f"{p}: {len(d)} dense descriptors where the {shape[1]}x{shape[0]} "
-                                     f"images have {n}; rerank_model dense-grid needs one image size")
+                if len(d) != n:  # a user's data: one line in the CLI (DatasetFormatError)
+                    raise DatasetFormatError(f"{p}: {len(d)} dense descriptors where the "
+                                             f"{shape[1]}x{shape[0]} images have {n}; rerank_model "
+                                             f"dense-grid needs one image size")
             grids[name] = image_grids(s.features.descriptors, self._layout)
         return grids
 

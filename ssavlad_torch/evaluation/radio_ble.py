@@ -24,7 +24,7 @@ segments by :mod:`.radio_fit` (never on the evaluation segments).
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, Literal
 
 import torch
 
@@ -63,7 +63,8 @@ class RadioConfig:
     min_coverage: float = 0.9
     wc_k: list[int] = field(default_factory=lambda: [1, 2, 3, 4, 5, 6, 8, 12])
     wc_power: list[float] = field(default_factory=lambda: [0.25, 0.5, 1.0, 2.0, 4.0])
-    wc_forms: list[str] = field(default_factory=lambda: ["power", "offset", "range"])
+    wc_forms: list[Literal["power", "offset", "range"]] = field(
+        default_factory=lambda: ["power", "offset", "range"])
     heights: list[float] = field(default_factory=lambda: [0.0, 0.5, 1.0, 1.5, 2.0, 2.5])
     robust: list[float] = field(default_factory=lambda: [0.0, 1.345])
     fp_k: list[int] = field(default_factory=lambda: [1, 2, 5, 10, 20, 50])
