@@ -6,8 +6,9 @@ out-of-sample check of ``ssavlad mrclam tune --time-fraction`` / ``--robots``.
 
 Each config is a YAML for ``--config`` (``default``: the built-in defaults). Prints per config the
 gated innovation NLL per sighting and the range-bearing EKF's position RMSE (m) on the part given
-(the filter of ``ssavlad mrclam``'s ``ekf_range_bearing``; grid, gate and the rest are the first
-config's).
+(the filter of ``ssavlad mrclam``'s ``ekf_range_bearing``). Configs that differ only in the
+tuner's noise parameters (``PARAMETERS``) share one batched run; each group of configs that differ
+elsewhere (grid, gate, ``range_bearing.update``, ...) gets its own.
 """
 
 from __future__ import annotations
@@ -33,11 +34,28 @@ def main() -> None:
     robots = a.robots.split(",") if a.robots else None
     ds = subset_dataset(load_mrclam(a.dataset_dir), robots, frac)
     settings = [{k: getattr(getattr(c, sec), keys[0]) for k, (sec, keys) in PARAMETERS.items()} for c in cfgs]
-    scores = evaluate_settings(prepare_mrclam(ds, cfgs[0]), settings)
+    groups: dict[str, list[int]] = {}
+    for i, c in enumerate(cfgs):
+        groups.setdefault(repr(_rest(c)), []).append(i)
+    scores: dict[int, tuple[float, float]] = {}
+    for idx in groups.values():
+        sc = evaluate_settings(prepare_mrclam(ds, cfgs[idx[0]]), [settings[i] for i in idx])
+        scores.update(zip(idx, zip(sc["nll"].tolist(), sc["rmse"].tolist())))
     print(f"{ds.name}: robots {', '.join(r.name for r in ds.robots)}")
-    for name, s, nll, rmse in zip(a.configs, settings, scores["nll"].tolist(), scores["rmse"].tolist()):
+    for i, (name, s) in enumerate(zip(a.configs, settings)):
         vals = ", ".join(f"{k}={v:.4g}" for k, v in s.items())
-        print(f"{name}: nll {nll:.4f}  rmse {rmse:.4f} m  ({vals})")
+        rb = cfgs[i].range_bearing
+        print(f"{name}: nll {scores[i][0]:.4f}  rmse {scores[i][1]:.4f} m  ({vals}; update {rb.update}, "
+              f"huber_k {rb.huber_k:.4g}, iterations {rb.update_iterations}, gate {rb.gate})")
+
+
+def _rest(cfg: MrclamConfig) -> dict:
+    """The config without the tuner's noise parameters: what one batched run must share."""
+    d = cfg.to_dict()
+    for sec, keys in PARAMETERS.values():
+        for k in keys:
+            d[sec].pop(k, None)
+    return d
 
 
 if __name__ == "__main__":

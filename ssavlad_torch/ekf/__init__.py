@@ -57,9 +57,14 @@ Per-event model input
     (:mod:`.slam`). Any other model gets ``event`` (B, ...), e.g. a body-frame offset per
     trajectory, so one model object serves a whole stream of events.
 
+Robust and iterated updates
+    ``update(..., method=UpdateMethod(kind))`` with ``kind`` ``"huber"`` (Huber M-estimation of
+    the innovation by iteratively reweighted R), ``"iekf"`` (the iterated EKF, Gauss-Newton on the
+    measurement) or ``"iekf-huber"``; :mod:`.robust`.
+
 Modules: :mod:`.filter` (the class), :mod:`.batch_last` and :mod:`.batch_first` (the kernels of
 the two storage layouts, :mod:`.storage`), :mod:`.compiled` (``torch.compile``), :mod:`.gating`,
-:mod:`.slam`, :mod:`.state`, :mod:`.motion_adapter`, :mod:`.inputs`, :mod:`.diagnostics`.
+:mod:`.robust`, :mod:`.slam`, :mod:`.state`, :mod:`.motion_adapter`, :mod:`.inputs`, :mod:`.diagnostics`.
 
 >>> import torch
 >>> from ssavlad_torch.motion import DiffDrive
@@ -77,5 +82,6 @@ the two storage layouts, :mod:`.storage`), :mod:`.compiled` (``torch.compile``),
 from .diagnostics import UpdateDiagnostics
 from .filter import BatchedEKF
 from .gating import chi2_quantile
+from .robust import UpdateMethod
 
-__all__ = ["BatchedEKF", "UpdateDiagnostics", "chi2_quantile"]
+__all__ = ["BatchedEKF", "UpdateDiagnostics", "UpdateMethod", "chi2_quantile"]

@@ -7,7 +7,7 @@ import torch
 from .._checks import as_tensor, check_choice, check_shape
 from ..geometry import POSE_DIM
 from ..observation import ObservationModel
-from . import batch_first, batch_last, inputs, slam, state
+from . import batch_first, batch_last, inputs, robust, slam, state
 from .compiled import compiled
 from .diagnostics import UpdateDiagnostics, diagnose
 from .gating import gate_thresholds
@@ -203,7 +203,8 @@ class BatchedEKF(StateStorage):
     def update(self, z: torch.Tensor, model: ObservationModel, R: torch.Tensor,
                mask: torch.Tensor | None = None, *, gate: float | None = None,
                landmark: torch.Tensor | None = None, event: torch.Tensor | None = None,
-               diagnostics: bool = False) -> UpdateDiagnostics | None:
+               diagnostics: bool = False, method: robust.UpdateMethod | None = None
+               ) -> UpdateDiagnostics | None:
         """Measurement update (Eq. 13) in Joseph form, with gating, masks and NaN handling.
 
         Args:
@@ -222,13 +223,17 @@ class BatchedEKF(StateStorage):
                 ``model.jacobian``, so one model object serves a whole stream. Floating-point
                 values must be finite and take the filter's dtype.
             diagnostics: return an :class:`UpdateDiagnostics`.
+            method: a robust or iterated update (:class:`~ssavlad_torch.ekf.robust.UpdateMethod`:
+                Huber IRLS, iterated EKF, both), run on the batch-first view of either layout;
+                None or ``"standard"``: Eq. 13. The gate and the diagnostics are Eq. 13's at the prior.
 
         Returns:
             The diagnostics if asked, else None.
         """
         B, m, dt, dev = self.batch_size, model.dim, self.dtype, self.device
         z, R, mask, thr, aux = self._update_inputs(z, model, R, mask, gate, landmark, event)
-        if self._fuses(model):
+        method = None if method is None or method.standard else method
+        if method is None and self._fuses(model):
             return self._fused_update(model, aux, z, R, mask, thr, diagnostics)
         finite = ~torch.isnan(z)
         act = finite if mask is None else finite & mask
@@ -240,12 +245,17 @@ class BatchedEKF(StateStorage):
             if model.in_state:
                 init, act = slam.first_sightings(self.initialized, aux, act)
         dense = bool(act.all())  # the common case skips every masking product; one reduction
-        if self._batch_last:
+        if self._batch_last and method is None:
             x_new, P_new, y, nis, ok, accepted, S, L = self._kernel(batch_last.update)(
                 model, aux, self._x, self._P, z, R, act, dense, thr, False, diagnostics)
         else:
-            x_new, P_new, y, nis, ok, S, L = batch_first.update(
-                model, aux, self._x, self._P, z, R, None if dense else act.to(dt))
+            a = None if dense else act.to(dt)
+            if method is None:
+                x_new, P_new, y, nis, ok, S, L = batch_first.update(model, aux, self._x, self._P, z, R, a)
+            else:
+                x_new, P_new, y, nis, ok, S, L = robust.update(model, aux, self.x, self.P, z, R, a, method)
+                if self._batch_last:  # back to the stored layout
+                    x_new, P_new = x_new.T.contiguous(), P_new.permute(1, 2, 0).contiguous()
             accepted = act.any(-1) & ok
             if thr is not None:
                 accepted = accepted & (nis <= thr[act.sum(-1)])

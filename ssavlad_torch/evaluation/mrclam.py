@@ -23,6 +23,7 @@ import torch
 
 from ..datasets.mrclam import load_mrclam
 from ..datasets.types import Dataset, RobotLog
+from ..ekf import UpdateMethod
 from ..ekf.smoother import smooth_poses
 from ..fusion import FilterResult, Reacquire, Stream, TimeGrid, dead_reckoning, make_grid, run_filter
 from ..motion import DiffDrive
@@ -114,6 +115,18 @@ class RangeBearingConfig:
     sigma_bearing: float = 0.008926    # rad (stage 4)
     gate: float | None = 0.999         # chi-square gate probability (NIS 13.8 for 2 dof)
     max_range: float | None = None     # ignore sightings beyond (m)
+    # The measurement update (ekf.robust): Eq. 13, Huber M-estimation of each innovation (IRLS on
+    # R, threshold huber_k innovation stds), the iterated EKF, or both; update_iterations IRLS /
+    # Gauss-Newton iterations. The gate (above) applies to each of them at the prior.
+    update: Literal["standard", "huber", "iekf", "iekf-huber"] = "standard"
+    huber_k: float = 1.345
+    update_iterations: int = 3
+
+    def method(self) -> UpdateMethod | None:
+        """The :class:`~ssavlad_torch.ekf.UpdateMethod` of these settings (None: Eq. 13)."""
+        if self.update == "standard":
+            return None
+        return UpdateMethod(self.update, float(self.huber_k), int(self.update_iterations))
 
 
 @dataclass
@@ -275,7 +288,7 @@ def _range_bearing_stream(setup: MrclamSetup) -> Stream:
     t = torch.where(valid, setup.s_t, torch.full_like(setup.s_t, float("nan")))
     model = RangeBearing(torch.as_tensor(setup.dataset.landmarks.xy))
     return Stream(name="landmarks", t=t, z=z, R=R, valid=valid, model=model,
-                  landmark=setup.s_landmark.clamp_min(0), gate=c.gate)
+                  landmark=setup.s_landmark.clamp_min(0), gate=c.gate, update=c.method())
 
 
 def _centroid_stride(setup: MrclamSetup) -> int:

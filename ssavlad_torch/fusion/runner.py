@@ -150,7 +150,7 @@ class _StreamRun:
 
         def apply(R_: torch.Tensor) -> UpdateDiagnostics:
             return ekf.update(b.z[:, k, s], self.model, R_, b.has[:, k, s], gate=b.stream.gate, landmark=lm,
-                              event=event, diagnostics=True)
+                              event=event, diagnostics=True, method=b.stream.update)
 
         for h in self.hooks:
             apply = functools.partial(h.update, ekf, apply=apply)

@@ -25,6 +25,7 @@ import torch
 
 from .._checks import as_tensor, check_shape
 from ..datasets.types import Sightings
+from ..ekf import UpdateMethod
 from ..observation import ObservationModel, PositionFix
 from .grid import TimeGrid, bin_times
 from .policies import AdaptiveNoise, GaussMarkov
@@ -88,6 +89,8 @@ class Stream:
             :class:`~ssavlad_torch.observation.OffsetPositionFix`. None: the fixes are of the robot.
         bias: the fixes' time-correlated error as a state (:class:`~ssavlad_torch.fusion.GaussMarkov`,
             position fixes only), or None (R covers the whole error).
+        update: a robust or iterated measurement update for this stream
+            (:class:`~ssavlad_torch.ekf.UpdateMethod`), or None (Eq. 13).
 
     >>> s = Stream.from_lists("fix", [[0.5, 1.0], [2.0]], [[[0, 0], [1, 0]], [[2, 1]]], 0.1 * np.eye(2),
     ...                       PositionFix())
@@ -106,6 +109,7 @@ class Stream:
     adaptive: AdaptiveNoise | None = None
     offset: torch.Tensor | None = None
     bias: GaussMarkov | None = None
+    update: UpdateMethod | None = None
 
     def __post_init__(self) -> None:
         if self.bias is not None and not isinstance(self.model, PositionFix):
