@@ -273,3 +273,64 @@ def test_config_and_method_errors():
         UpdateMethod("iekf", iterations=0)
     with pytest.raises(ValueError, match="update"):
         UpdateMethod("robust")
+
+
+def test_stream_update_reaches_the_filter():
+    """``Stream.update`` is what run_filter's updates use: one IEKF iteration is Eq. 13 (to rounding),
+    and Huber gives another run, the same as a hand loop of ``BatchedEKF.update(method=)``."""
+    from ssavlad_torch.datasets.types import Odometry
+    from ssavlad_torch.fusion import Stream, make_grid, run_filter
+
+    WB, dt = 0.26, 0.1
+    ts = np.arange(0.0, 3.0 + 1e-9, 0.01)
+    od = [Odometry(t=ts, v=np.full(len(ts), 0.3), omega=np.full(len(ts), w)) for w in (0.2, -0.3)]
+    grid = make_grid(od, dt=dt, wheel_base=WB)
+    motion = DiffDrive(WB, k_x=1e-3, k_y=1e-3, k_s_theta=1e-3, k_theta_theta=1e-3)
+    g = np.random.default_rng(8)
+    st = [np.arange(0.25, 3.0, 0.5) for _ in range(2)]  # one sighting between grid steps
+    zs = [np.c_[g.uniform(1, 3, len(s)), g.uniform(-1, 1, len(s))] for s in st]
+    lms = [g.integers(0, len(LANDMARKS), len(s)) for s in st]
+    R = np.diag([0.05**2, 0.02**2])
+    x0 = torch.zeros(2, 3, dtype=torch.float64)
+    P0 = 0.01 * torch.eye(3, dtype=torch.float64)
+    model = RangeBearing(t(LANDMARKS))
+
+    def run(method):
+        s = Stream.from_lists("landmarks", st, zs, R, model, landmark=lms)  # random z: no gate
+        s.update = method
+        return run_filter(grid, motion, x0, P0, [s], record_cov=False).x
+
+    torch.testing.assert_close(run(UpdateMethod("iekf", iterations=1)), run(None), rtol=0, atol=1e-12)
+    huber = run(UpdateMethod("huber"))
+    assert float((huber - run(None)).abs().max()) > 1e-4
+    ekf = BatchedEKF(x0, P0)  # the hand loop: predict each step, update at the step after a sighting
+    xs = [ekf.x.clone()]
+    for k in range(1, grid.num_steps):
+        ekf.predict(motion, grid.u[:, k])
+        for b in range(2):
+            hit = np.nonzero((st[b] > grid.t[b, k - 1].item()) & (st[b] <= grid.t[b, k].item()))[0]
+            for e in hit:
+                zb = torch.full((2, 2), float("nan"), dtype=torch.float64)
+                zb[b] = t(zs[b][e])
+                lmb = torch.zeros(2, dtype=torch.long)
+                lmb[b] = int(lms[b][e])
+                ekf.update(zb, model, t(R), landmark=lmb, method=UpdateMethod("huber"))
+        xs.append(ekf.x.clone())
+    torch.testing.assert_close(huber, torch.stack(xs, 1), rtol=0, atol=1e-9)
+
+
+def test_slam_mode_one_iteration_is_the_standard_update():
+    """In EKF-SLAM mode (landmark columns in the state) the update is the same code on n = 3 + 2 L."""
+    x0, P, z, R, lm = problem(5, seed=9)
+    model = RangeBearing()
+    outs = []
+    for method in (None, UpdateMethod("iekf", iterations=1), UpdateMethod("iekf-huber")):
+        ekf = BatchedEKF(t(x0), t(P), num_landmarks=len(LANDMARKS))
+        first = ekf.update(t(z), model, t(R), landmark=torch.as_tensor(lm), diagnostics=True)  # initialise
+        assert bool(first.initialized.all())
+        d = ekf.update(t(z) + 0.01, model, t(R), landmark=torch.as_tensor(lm), diagnostics=True, method=method)
+        assert bool(d.accepted.all())
+        outs.append((ekf.x.clone(), ekf.P.clone()))
+    for r_, g_ in zip(outs[0], outs[1]):
+        torch.testing.assert_close(g_, r_, rtol=0, atol=1e-12)
+    assert float((outs[2][0] - outs[0][0]).abs().max()) > 1e-6
