@@ -328,7 +328,8 @@ def test_slam_mode_one_iteration_is_the_standard_update():
         ekf = BatchedEKF(t(x0), t(P), num_landmarks=len(LANDMARKS))
         first = ekf.update(t(z), model, t(R), landmark=torch.as_tensor(lm), diagnostics=True)  # initialise
         assert bool(first.initialized.all())
-        d = ekf.update(t(z) + 0.01, model, t(R), landmark=torch.as_tensor(lm), diagnostics=True, method=method)
+        d = ekf.update(t(z) + 0.01, model, t(R), landmark=torch.as_tensor(lm), diagnostics=True,
+                       method=method)
         assert bool(d.accepted.all())
         outs.append((ekf.x.clone(), ekf.P.clone()))
     for r_, g_ in zip(outs[0], outs[1]):
