@@ -45,7 +45,7 @@ def main() -> None:
     for i, (name, s) in enumerate(zip(a.configs, settings)):
         vals = ", ".join(f"{k}={v:.4g}" for k, v in s.items())
         rb = cfgs[i].range_bearing
-        print(f"{name}: nll {scores[i][0]:.4f}  rmse {scores[i][1]:.4f} m  ({vals}; update {rb.update}, "
+        print(f"{name}: nll {scores[i][0]:.4f}  rmse {scores[i][1]:.5f} m  ({vals}; update {rb.update}, "
               f"huber_k {rb.huber_k:.4g}, iterations {rb.update_iterations}, gate {rb.gate})")
 
 
