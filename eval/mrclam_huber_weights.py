@@ -16,7 +16,6 @@ import torch
 
 from ssavlad_torch.config import load_config
 from ssavlad_torch.datasets.mrclam import load_mrclam
-from ssavlad_torch.ekf import robust
 from ssavlad_torch.ekf.gating import chi2_quantile
 from ssavlad_torch.evaluation.mrclam import MrclamConfig, prepare_mrclam
 from ssavlad_torch.evaluation.mrclam_tune import evaluate_settings, subset_dataset
@@ -28,6 +27,8 @@ def main() -> None:
     p.add_argument("--config", default="configs/mrclam_update_huber.yaml")
     p.add_argument("--time-fraction", default="0,1")
     a = p.parse_args()
+    from ssavlad_torch.ekf import robust  # after --help: the module is newer than some installs
+
     cfg = load_config(MrclamConfig, a.config)
     rec: list[tuple[torch.Tensor, torch.Tensor]] = []
     inner = robust.update
