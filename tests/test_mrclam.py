@@ -141,6 +141,17 @@ def test_real_data_ekf_range_bearing_all_robots_one_batched_call(setup6) -> None
     assert dr > 2.0  # the odometry alone is poor (about 2.85 m)
 
 
+def test_range_bearing_update_setting_reaches_the_stream(setup6) -> None:
+    """``range_bearing.update`` (ekf.robust) is the landmark stream's update; the default is Eq. 13."""
+    from ssavlad_torch.ekf import UpdateMethod
+    from ssavlad_torch.evaluation.mrclam import _range_bearing_stream
+
+    assert _range_bearing_stream(setup6).update is None
+    cfg = load_config(MrclamConfig, overrides=["range_bearing.update=iekf-huber", "range_bearing.huber_k=2"])
+    stream = _range_bearing_stream(dataclasses.replace(setup6, cfg=cfg))
+    assert stream.update == UpdateMethod("iekf-huber", 2.0, 3)
+
+
 def test_real_data_ekf_centroid(setup6) -> None:
     """Issue 4 floor: EKF with the landmark-centroid fix alone (landmarks as anchors) <= 2.0 m."""
     cen, _ = _rmse(setup6, "centroid")
