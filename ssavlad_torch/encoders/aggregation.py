@@ -298,7 +298,10 @@ def _chunk_sums(
     sums: list = [None] * len(assignments)
     for i in order:
         a, own = assignments[i], keys[i] == last_reader  # the last reader may overwrite s
-        if isinstance(a, Sphere):
+        if isinstance(a, Sphere) and a.compiled:  # one fused kernel per block; s left intact
+            w, idx, miss = a(s, mc)
+            scale = inv
+        elif isinstance(a, Sphere):
             if keys[i] not in preps:
                 preps[keys[i]] = a.prepare(s, own, scratch)
             prep = preps[keys[i]]

@@ -265,13 +265,20 @@ class Sphere:
 
     Called with squared distances ``d2`` (B, N, K) and ``mask`` (B, N) (and optionally a shared
     :class:`SpherePrep`); returns ``(W (B, N, K), None, no_sphere (B,))``. ``radii``: (K,).
+    ``compiled``: the same weights from one ``torch.compile``'d kernel per block
+    (:func:`~ssavlad_torch.encoders.sphere_fused.sphere_weights_compiled`; no shared preparation).
     """
 
     radii: torch.Tensor
     sigma: float | torch.Tensor
     no_sphere: Literal["drop", "nearest"] = "drop"
+    compiled: bool = False  # the weights in one compiled kernel (encoders/sphere_fused.py)
     needs_d2: ClassVar[bool] = True  # attribution compares true distances with the radii
-    in_place: ClassVar[bool] = True  # prepare(inplace=True) overwrites d2 (the driver decides)
+
+    @property
+    def in_place(self) -> bool:
+        """Eager: prepare(inplace=True) overwrites d2 (the driver decides); compiled: d2 is left intact."""
+        return not self.compiled
 
     def __post_init__(self) -> None:
         check_choice(self.no_sphere, "no_sphere", ("drop", "nearest"))
@@ -297,6 +304,14 @@ class Sphere:
     ) -> tuple[torch.Tensor, None, torch.Tensor]:
         """W from ``d2`` (left intact) or from a shared ``prep``; ``out``: W's buffer (may be
         ``prep.base`` for the last sigma of a preparation)."""
+        if self.compiled:
+            from .sphere_fused import sphere_weights_compiled  # (it imports this module)
+
+            if self.radii.shape != d2.shape[-1:]:
+                raise ValueError(f"radii: expected shape (K={d2.shape[-1]},), got {tuple(self.radii.shape)}")
+            W, miss = sphere_weights_compiled(d2, mask, self.radii.to(d2.dtype), self.sigma,
+                                              self.no_sphere == "nearest")
+            return W, None, miss
         W, miss = sphere_weights(self.prepare(d2) if prep is None else prep, mask, self.sigma, out)
         return W, None, miss
 

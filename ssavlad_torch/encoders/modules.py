@@ -227,6 +227,9 @@ class SSAVLAD(_VLADBase):
             was worse than VLAD. The sweep scans ``sigma_scale`` to find the best value for a dataset.
         no_sphere: ``"drop"`` (the paper's rule) or ``"nearest"`` for descriptors inside no hypersphere.
         radius: ``"max"`` (Eq. 1) or a stored quantile level (e.g. 0.9) of each center's distances.
+        compile_weights: regional compilation: the weights (Eqs. 2-4) of each distance block in one
+            ``torch.compile``'d kernel, the GEMMs and the rest eager (:mod:`.sphere_fused`; eager
+            where compiling fails, with one logged warning). The same vectors to float rounding.
         **kwargs: post-processing options as :class:`VLAD`.
 
     Coverage: :attr:`last` ``.no_sphere`` counts, per image of the last call, the descriptors inside
@@ -244,10 +247,12 @@ class SSAVLAD(_VLADBase):
         sigma_scale: float = 0.25,
         no_sphere: Literal["drop", "nearest"] = "drop",
         radius: Literal["max"] | float = "max",
+        compile_weights: bool = False,
         **kwargs: Any,
     ) -> None:
         super().__init__(codebook, **kwargs)
         check_choice(no_sphere, "no_sphere", ("drop", "nearest"))
+        self.compile_weights = bool(compile_weights)
         if sigma == "auto":
             med = codebook.stats.get("nn_dist_median")
             if med is None:
@@ -267,7 +272,7 @@ class SSAVLAD(_VLADBase):
         self.descriptors_total = torch.zeros((), dtype=torch.long)
 
     def assignment(self) -> Assignment:
-        return Sphere(self.radii, self.sigma, self.no_sphere)
+        return Sphere(self.radii, self.sigma, self.no_sphere, self.compile_weights)
 
     def encode(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> Encoding:
         enc = super().encode(x, mask)

@@ -1,0 +1,76 @@
+"""Regional ``torch.compile``: one pure function compiled once per process, with an eager fallback.
+
+:func:`compiled` wraps a pure tensor function (no side effects, no host syncs) so that inductor emits
+one fused loop for it (a C++/OpenMP loop on CPU, a Triton kernel on CUDA), while the code around it
+(GEMMs, chunking, checks) stays eager. The dims listed in ``dynamic`` are marked dynamic on every
+call, so a smaller last chunk reuses the kernel instead of compiling a new one per size.
+
+Where compiling fails (no C++ compiler, no Triton, an unsupported backend) one warning is logged per
+function, :data:`FALLBACKS` counts it, and the function runs eagerly from then on, with the same
+results up to float rounding. An error that is not about compiling is raised again by the eager call.
+
+>>> double = compiled(torch.square, dynamic={0: (0,)})   # compiles on its first call
+>>> double is compiled(torch.square, dynamic={0: (0,)})  # one runner per function and dims
+True
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from typing import Callable, Mapping, Sequence
+
+import torch
+
+__all__ = ["compiled", "FALLBACKS", "recompiles"]
+
+logger = logging.getLogger(__name__)
+
+# (function, dynamic dims) -> its runner; FALLBACKS: function name -> times compiling it failed
+_RUNNERS: dict[tuple[Callable, tuple], Callable] = {}
+FALLBACKS: Counter[str] = Counter()
+
+
+def recompiles() -> int:
+    """Frames dynamo compiled so far in this process (``torch._dynamo`` counters): a recompile of a
+    regional kernel (e.g. per chunk size) shows up as a rise by more than one per kernel."""
+    from torch._dynamo.utils import counters
+
+    return int(counters["stats"]["unique_graphs"])
+
+
+def compiled(fn: Callable, *, dynamic: Mapping[int, Sequence[int]] | None = None) -> Callable:
+    """``fn`` under ``torch.compile`` (inductor, ``fullgraph``), built once per process and ``dynamic``.
+
+    ``dynamic``: {argument position: dims}, marked dynamic before every call (one kernel for every
+    chunk size; every argument sharing such a size must be listed, or dynamo specialises it);
+    other sizes stay static (e.g. K). If compiling fails the failure is logged once, counted in
+    :data:`FALLBACKS`, and ``fn`` runs eagerly from then on.
+    """
+    if torch.compiler.is_compiling():  # called while a whole graph is traced: inline fn
+        return fn
+    dyn = tuple(sorted((int(a), tuple(d)) for a, d in (dynamic or {}).items()))
+    key = (fn, dyn)
+    if key not in _RUNNERS:
+        compiled_fn = torch.compile(fn, fullgraph=True)
+        state = {"eager": False}
+
+        def run(*args):
+            if state["eager"]:
+                return fn(*args)
+            for a, dims in dyn:
+                for d in dims:
+                    if args[a].shape[d] > 1:  # sizes 0 and 1 are always specialised by dynamo
+                        torch._dynamo.mark_dynamic(args[a], d)
+            try:
+                return compiled_fn(*args)
+            except Exception as e:  # noqa: BLE001 - any compile-stack failure means: run eagerly
+                name = getattr(fn, "__name__", repr(fn))
+                logger.warning("torch.compile failed for %s (%s: %s); running eagerly", name,
+                               type(e).__name__, str(e).splitlines()[0] if str(e) else "")
+                FALLBACKS[name] += 1
+                state["eager"] = True
+                return fn(*args)
+
+        _RUNNERS[key] = run
+    return _RUNNERS[key]
