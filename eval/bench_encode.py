@@ -100,7 +100,8 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--compile", action="store_true",
-                    help="also time torch.compile'd encoders (inductor, check_inputs=False: one graph)")
+                    help="also time torch.compile'd encoders (inductor, check_inputs=False: one graph) and "
+                         "SSA-VLAD's regional compilation (compile_weights=True)")
     ap.add_argument("--real", type=Path, default=None, help="a Corridor-style folder with ref/ and query/")
     ap.add_argument("--threads", type=int, default=None, help="torch and faiss threads (default: torch's)")
     ap.add_argument("--cpu-time", action="store_true", help="time by process CPU time, not wall time")
@@ -174,10 +175,17 @@ def bench_k(x: torch.Tensor, mask: torch.Tensor, cb: Codebook, args, dev: torch.
         for name, cls in (("VLAD", VLAD), ("RNN-VLAD (r=3)", RNNVLAD),
                           ("SSA-VLAD (sigma auto)", SSAVLAD)):
             encs[name + " compiled"] = torch.compile(cls(cb, check_inputs=False).to(dev), fullgraph=True)
+        # regional: only the weight passes compiled, the GEMMs and the checks eager
+        encs["SSA-VLAD (sigma auto) regional compiled"] = SSAVLAD(cb, compile_weights=True)
     ref = torch.from_numpy(np.stack([baseline_vlad(v, cn, index) for v in xn]))
     for name, enc in encs.items():
         enc = enc.to(dev)
         with torch.inference_mode():
+            if "compiled" in name:  # the first call compiles (or loads inductor's cache): its time
+                t0 = time.perf_counter()
+                enc(xs, ms)
+                sync(dev)
+                print(f"  ({name}: first call {time.perf_counter() - t0:.1f} s, compiling included)")
             t = timeit(lambda: enc(xs, ms), args.reps, dev, clock)
             if name == "VLAD":
                 err = float((enc(xs, ms).cpu() - ref).abs().max())
@@ -185,9 +193,9 @@ def bench_k(x: torch.Tensor, mask: torch.Tensor, cb: Codebook, args, dev: torch.
         extra = f"  (max |diff| vs baseline {err:.1e})" if name == "VLAD" else ""
         if name.endswith("compiled"):
             with torch.inference_mode():
-                extra = (f"  (max |diff| vs eager "
-                         f"{float((enc(xs, ms) - encs[name[:-9]](xs, ms)).abs().max()):.1e})")
-        print(f"  {name:24s} {ips:8.0f} img/s  {ips / base:5.2f}x baseline  "
+                eager = encs[name.split(" regional")[0] if "regional" in name else name[:-9]]
+                extra = f"  (max |diff| vs eager {float((enc(xs, ms) - eager(xs, ms)).abs().max()):.1e})"
+        print(f"  {name:39s} {ips:8.0f} img/s  {ips / base:5.2f}x baseline  "
               f"{ips / scat:5.2f}x np.add.at  {ips / bound:5.1%} of FLOP bound{extra}")
 
 

@@ -6,7 +6,8 @@
 The package of ``REV`` (``git archive``) is imported under another name beside the working tree's,
 on the data of ``bench_encode.py`` (synthetic SIFT-like B = 64, N = 1000, or ``--real DIR``). Each
 round runs the numpy + faiss baseline of ``bench_encode.py`` once, then every encoder of both trees
-once (VLAD, RNN-VLAD, SSA-VLAD; ``--compile`` adds SSA-VLAD under ``torch.compile``); the best of
+once (VLAD, RNN-VLAD, SSA-VLAD; ``--compile`` adds SSA-VLAD under whole-graph ``torch.compile``
+and the tree's regional ``compile_weights=True``); the best of
 ``--rounds`` rounds is kept. Interleaving gives the old code, the new code and the baseline the
 same machine load, which is what makes these ratios usable on a shared machine. One thread is
 timed by process CPU time, more by wall time.
@@ -88,6 +89,8 @@ def main() -> None:
         for tag, mod, book in ((args.rev, old_encoders, old_cb), ("tree", new_encoders, cb)):
             enc = torch.compile(mod.SSAVLAD(book, check_inputs=False), fullgraph=True)
             fns[f"SSAVLAD compiled {tag}"] = (lambda e: lambda: e(x, mask))(enc)
+        regional = new_encoders.SSAVLAD(cb, compile_weights=True)  # the weight passes compiled
+        fns["SSAVLAD regional tree"] = lambda: regional(x, mask)
     clock = time.process_time if args.threads == 1 else time.perf_counter
     best = dict.fromkeys(fns, float("inf"))
     with torch.inference_mode():

@@ -150,32 +150,34 @@ def test_compile_weights_falls_back_to_eager_once(sift_like, monkeypatch, caplog
     assert compiling.FALLBACKS == Counter({"sphere_weights_region": 1})
 
 
-@pytest.mark.slow
-def test_compile_weights_equals_eager_with_one_kernel_for_every_chunk_size(sift_like) -> None:
-    """The compiled kernel: vectors equal eager's to 1e-6 for chunks of several sizes (one compiled
-    graph for all of them), W to the float64 loop, outside entries exactly 0."""
+def test_compile_weights_equals_eager_with_one_kernel_for_every_chunk_size(sift_like, device, request) -> None:
+    """The compiled kernel (C++ on CPU, Triton on CUDA): vectors equal eager's to 1e-6 for chunks of
+    several sizes (one compiled graph for all of them), W to the float64 loop, outside entries 0."""
+    if device.type == "cpu" and not request.config.getoption("--runslow"):
+        pytest.skip("slow on CPU (compiles a C++ kernel, 6-10 s): run with --runslow (eval/gpu_check.sh runs it)")
     from ssavlad_torch import compiling
     from ssavlad_torch.encoders.sphere_fused import sphere_weights_compiled
 
     x, C, radii, med = sift_like
     cb = Codebook(C.float(), radii.float(), stats={"nn_dist_median": med})
-    x32 = x.float()
-    mask = torch.ones(2, 300, dtype=torch.bool)
+    x32 = x.float().to(device)
+    mask = torch.ones(2, 300, dtype=torch.bool, device=device)
     mask[1, 200:] = False
     graphs = [compiling.recompiles()]
     for max_elems, no_sphere in ((1 << 21, "drop"), (2000, "drop"), (1300, "nearest"), (600, "drop")):
-        comp = SSAVLAD(cb, compile_weights=True, max_elems=max_elems, no_sphere=no_sphere)
-        eager = SSAVLAD(cb, max_elems=max_elems, no_sphere=no_sphere)
+        comp = SSAVLAD(cb, compile_weights=True, max_elems=max_elems, no_sphere=no_sphere).to(device)
+        eager = SSAVLAD(cb, max_elems=max_elems, no_sphere=no_sphere).to(device)
         torch.testing.assert_close(comp(x32, mask), eager(x32, mask), rtol=0, atol=1e-6)
         assert torch.equal(comp.last.no_sphere, eager.last.no_sphere)
         graphs.append(compiling.recompiles())
     # chunks of 600, 166, 108 and 50 rows (and the smaller last ones): one graph per no_sphere mode
     assert graphs[1] - graphs[0] <= 1 and graphs[2] == graphs[1] and graphs[4] == graphs[3]
-    d2 = squared_distances(x32, C.float())
-    W, miss = sphere_weights_compiled(d2, torch.ones(2, 300, dtype=torch.bool), radii.float(), med)
+    d2 = squared_distances(x32, C.float().to(device))
+    W, miss = sphere_weights_compiled(d2, torch.ones_like(mask), radii.float().to(device), med)
+    W = W.cpu()
     ref = np.stack([loop_weights(x[b].numpy(), C.numpy(), radii.numpy(), med) for b in range(2)])
-    d2_64 = squared_distances(x32.double(), C.double().float().double())
-    near = ((d2_64 - radii.float().double() ** 2).abs() <= 1e-5 * radii.float().double() ** 2).any(-1).numpy()
+    r2 = radii.float().double() ** 2
+    d2_64 = squared_distances(x.float().double(), C.float().double())
+    near = ((d2_64 - r2).abs() <= 1e-5 * r2).any(-1).numpy()
     np.testing.assert_allclose(W.double().numpy()[~near], ref[~near], rtol=0, atol=2e-5)
-    outside = (d2_64 > (radii.float().double() ** 2) * (1 + 1e-5)).numpy()
-    assert np.all(W.numpy()[outside] == 0.0)
+    assert np.all(W.numpy()[(d2_64 > r2 * (1 + 1e-5)).numpy()] == 0.0)
