@@ -150,11 +150,12 @@ def test_compile_weights_falls_back_to_eager_once(sift_like, monkeypatch, caplog
     assert compiling.FALLBACKS == Counter({"sphere_weights_region": 1})
 
 
-def test_compile_weights_equals_eager_with_one_kernel_for_every_chunk_size(sift_like, device, request) -> None:
+def test_compile_weights_equals_eager_with_one_kernel_for_every_chunk_size(sift_like, device,
+                                                                           request) -> None:
     """The compiled kernel (C++ on CPU, Triton on CUDA): vectors equal eager's to 1e-6 for chunks of
     several sizes (one compiled graph for all of them), W to the float64 loop, outside entries 0."""
     if device.type == "cpu" and not request.config.getoption("--runslow"):
-        pytest.skip("slow on CPU (compiles a C++ kernel, 6-10 s): run with --runslow (eval/gpu_check.sh runs it)")
+        pytest.skip("slow on CPU (compiles a C++ kernel, 6-10 s): run with --runslow (gpu_check.sh runs it)")
     from ssavlad_torch import compiling
     from ssavlad_torch.encoders.sphere_fused import sphere_weights_compiled
 

@@ -3,12 +3,14 @@ r"""SSA-VLAD's weights (Eqs. 2-4) as one pure function of a distance block, for 
 :func:`sphere_weights_region` computes what :func:`~ssavlad_torch.encoders.assignment.sphere_prepare`
 and :func:`~ssavlad_torch.encoders.assignment.sphere_weights` compute (the same formulas, in the same
 order: outside indicator, penalty, smallest attributed d2, shifted base-2 exponent, row sum,
-normalisation), but as one function with no ``out=`` buffers and no host sync. Eager, that is 11
-passes over each (rows, K) block; under :func:`~ssavlad_torch.compiling.compiled` inductor fuses it
-into one kernel that reads the block twice (the row minimum; the weights, written once, and their
-row sums), and one eager in-place pass normalises W. The two GEMMs around it (distances, aggregation) stay eager
-(MKL/oneDNN), which is what regional compilation means here: whole-graph compilation fused the same
-passes but ran the GEMMs and the padding mask worse (docs/benchmarks.md).
+normalisation; the penalty is a ``where``), as one function with no ``out=`` buffers and no host
+sync. Eager, those are 7 of the 11 passes over each (rows, K) block; under
+:func:`~ssavlad_torch.compiling.compiled` inductor fuses them into one kernel that reads the block
+twice (the row minimum; the weights, written once, and their row sums), and one eager in-place
+pass normalises W. The two GEMMs around it (distances, aggregation) stay eager (MKL/oneDNN), which
+is what regional compilation means here: whole-graph compilation fused the same passes but ran the
+GEMMs and the padding mask worse. It measured within 2 % of the eager kernel in the encoder
+(``exp2`` dominates, docs/benchmarks.md).
 
 >>> d2, limit = torch.tensor([[1.0, 3.0, 9.0], [9.0, 9.0, 9.0]]), torch.full((3,), 4.0)
 >>> E, f, uncovered, _ = sphere_weights_region(d2, limit, torch.tensor(0.5 / math.log(2.0)),
