@@ -25,9 +25,7 @@ try:
 except ImportError:
     from eval.bench_encode import synthetic
 
-from ssavlad_torch import compiling
 from ssavlad_torch.encoders import DEFAULT_MAX_ELEMS, sphere_prepare, sphere_weights
-from ssavlad_torch.encoders.sphere_fused import sphere_weights_compiled, sphere_weights_region
 
 
 def main() -> None:
@@ -36,6 +34,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--rounds", type=int, default=30)
     args = ap.parse_args()
+    from ssavlad_torch import compiling
+    from ssavlad_torch.encoders.sphere_fused import sphere_weights_compiled, sphere_weights_region
+
     torch.set_num_threads(args.threads)
     clock = time.process_time if args.threads == 1 else time.perf_counter
     g = torch.Generator().manual_seed(0)

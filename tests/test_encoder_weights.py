@@ -182,3 +182,26 @@ def test_compile_weights_equals_eager_with_one_kernel_for_every_chunk_size(sift_
     near = ((d2_64 - r2).abs() <= 1e-5 * r2).any(-1).numpy()
     np.testing.assert_allclose(W.double().numpy()[~near], ref[~near], rtol=0, atol=2e-5)
     assert np.all(W.numpy()[(d2_64 > r2 * (1 + 1e-5)).numpy()] == 0.0)
+
+
+def test_compiled_rules_mixed_with_eager_ones_in_one_pass(sift_like, monkeypatch) -> None:
+    """encode_multi with regional-kernel rules (run eagerly here: torch.compile as the identity)
+    among eager ones sharing the distance block: each equals its own eager encoder."""
+    from ssavlad_torch import compiling
+    from ssavlad_torch.encoders import Hard, Ranked, Sphere, encode_multi
+
+    monkeypatch.setattr(compiling.torch, "compile", lambda fn, **kwargs: fn)
+    monkeypatch.setattr(compiling, "_RUNNERS", {})
+    x, C, radii, med = sift_like
+    x32, C32, r32 = x.float(), C.float(), radii.float()
+    mask = torch.ones(2, 300, dtype=torch.bool)
+    mask[0, 280:] = False
+    rules = [Sphere(r32, med, "drop", True), Ranked(3), Sphere(r32, 0.5 * med), Hard(),
+             Sphere(r32, 2 * med, "nearest", True), Sphere(r32, med)]
+    for max_elems in (700, 1 << 21):  # chunked over descriptors, and one chunk
+        outs = encode_multi(x32, mask, C32, rules, max_elems=max_elems)
+        for o, rule in zip(outs, rules):
+            alone = encode_multi(x32, mask, C32, [rule if not isinstance(rule, Sphere) else
+                                                  Sphere(rule.radii, rule.sigma, rule.no_sphere)])[0]
+            torch.testing.assert_close(o.vlad, alone.vlad, rtol=0, atol=1e-6)
+            assert torch.equal(o.no_sphere, alone.no_sphere)

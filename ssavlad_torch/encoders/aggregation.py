@@ -249,7 +249,9 @@ def _plan(assignments: Sequence[Assignment]) -> tuple[list[int], list[object], o
     block's last reader (a rule, or one hypersphere preparation shared by several sigmas) may
     overwrite it, the others get a copy; the last sigma of a preparation writes W into its base."""
     order = sorted(range(len(assignments)), key=lambda i: assignments[i].in_place)
-    keys: list[object] = [a.prep_key if isinstance(a, Sphere) else i for i, a in enumerate(assignments)]
+    # a compiled Sphere reads the block itself (no shared preparation): a reader of its own, as the others
+    keys: list[object] = [a.prep_key if isinstance(a, Sphere) and not a.compiled else i
+                          for i, a in enumerate(assignments)]
     last_of_key = {keys[i]: i for i in order}
     readers = list(dict.fromkeys(keys[i] for i in order))  # in the order they first read the block
     return order, keys, readers[-1] if readers else None, last_of_key
