@@ -287,7 +287,8 @@ class SSAVLAD(_VLADBase):
 
     def extra_repr(self) -> str:
         return (f"sigma={float(self.sigma):.4g} ({self.sigma_rule}), radius={self.radius_source}, "
-                f"no_sphere={self.no_sphere}, " + super().extra_repr())
+                f"no_sphere={self.no_sphere}, {'compile_weights=True, ' if self.compile_weights else ''}"
+                + super().extra_repr())
 
 
 ENCODERS: dict[str, type[_VLADBase]] = {"VLAD": VLAD, "RNN-VLAD": RNNVLAD, "SSA-VLAD": SSAVLAD}
