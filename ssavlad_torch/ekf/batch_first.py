@@ -13,6 +13,7 @@ import torch
 
 from ..geometry import POSE_DIM, wrap_angle
 from . import _smallmat as sm
+from .first_estimates import shift_transition
 from .motion_adapter import transition_grids
 
 __all__ = ["sym", "add_pose_noise", "predict", "compose", "update"]
@@ -43,16 +44,19 @@ def _with_pose_block(x: torch.Tensor, P: torch.Tensor, pose: torch.Tensor, Ppp: 
 
 
 def predict(motion, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor,
-            Q_add: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+            Q_add: torch.Tensor | None, shift: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Time update (Eq. 12): ``x <- f(x, u)``, ``P_pp <- F P_pp F^T + Q (+ Q_add)``, ``P_p* <- F P_p*``.
 
     Args:
         x: (B, n), P: (B, n, n), u: (B, k).
         Q_add: (3, 3) or (B, 3, 3) extra process noise, or None.
+        shift: (B, 2) first-estimates shift of ``F`` (:func:`.first_estimates.shift_transition`), or None.
     """
     pose, Fe, Qe = transition_grids(motion, x, u)
     like = x[:, 0]
     F, Q = sm.batch_matrix(Fe, like), sm.batch_matrix(Qe, like)
+    if shift is not None:
+        F = shift_transition(F, shift)
     if Q_add is not None:
         Q = Q + Q_add
     Ppp = sym(F @ P[:, :POSE_DIM, :POSE_DIM] @ F.transpose(1, 2) + Q)
@@ -76,7 +80,7 @@ def compose(x: torch.Tensor, P: torch.Tensor, pose: torch.Tensor, Phi: torch.Ten
 
 
 def update(model, aux, x: torch.Tensor, P: torch.Tensor, z: torch.Tensor, R: torch.Tensor,
-           a: torch.Tensor | None):
+           a: torch.Tensor | None, x_lin: torch.Tensor | None = None):
     """Measurement update (Eq. 13) in Joseph form.
 
     Args:
@@ -84,6 +88,8 @@ def update(model, aux, x: torch.Tensor, P: torch.Tensor, z: torch.Tensor, R: tor
         x: (B, n), P: (B, n, n), z: (B, m), R: (m, m) or (B, m, m).
         a: (B, m) presence weights (1 present, 0 missing), or None when every component is present.
             Missing components get zero rows of ``H`` and of the residual and a unit block of R.
+        x_lin: (B, n) where ``H`` is evaluated (first-estimates Jacobians, :mod:`.first_estimates`);
+            None: at ``x``. The residual is always at ``x``.
 
     Returns:
         new x, new P, innovation y (B, m), nis (B,), Cholesky ok (B,), S and its factor L (B, m, m)
@@ -93,7 +99,7 @@ def update(model, aux, x: torch.Tensor, P: torch.Tensor, z: torch.Tensor, R: tor
     m = model.dim
     R = R.expand(B, m, m) if R.ndim == 2 else R
     zhat = model.h(x, aux)
-    H = model.jacobian(x, aux)
+    H = model.jacobian(x if x_lin is None else x_lin, aux)
     if a is None:
         y = model.residual(z, zhat)
         Rm = R

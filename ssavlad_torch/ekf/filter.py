@@ -7,7 +7,7 @@ import torch
 from .._checks import as_tensor, check_choice, check_shape
 from ..geometry import POSE_DIM
 from ..observation import ObservationModel
-from . import batch_first, batch_last, inputs, slam, state
+from . import batch_first, batch_last, first_estimates, inputs, slam, state
 from .compiled import compiled
 from .diagnostics import UpdateDiagnostics, diagnose
 from .gating import gate_thresholds
@@ -53,6 +53,10 @@ class BatchedEKF(StateStorage):
             components stay "missing", counted in ``nan_components``). Each check is vectorised
             with one host sync; ``validate=False`` (or setting the attribute) skips them in a tight
             loop whose inputs are known good (cost: ``eval/bench_ekf.py``).
+        first_estimates: SLAM mode only: linearise at first estimates (FEJ-EKF,
+            :mod:`.first_estimates`): each landmark sighting's ``H`` at the step's prior pose and
+            the landmark's first estimate, the time update's Jacobian shifted to match, so the
+            filter gains no information about its absolute heading and position.
 
     Attributes:
         x: (B, n) state estimate; ``x[:, 2]`` is kept wrapped to (-pi, pi].
@@ -67,7 +71,7 @@ class BatchedEKF(StateStorage):
     def __init__(self, x0: torch.Tensor, P0: torch.Tensor, *, num_landmarks: int = 0,
                  bias_cov: torch.Tensor | None = None, dtype: torch.dtype = torch.float64,
                  device: torch.device | str | None = None, compile: bool = False,
-                 layout: str = "auto", validate: bool = True) -> None:
+                 layout: str = "auto", validate: bool = True, first_estimates: bool = False) -> None:
         check_choice(layout, "layout", ("auto", "batch_last", "batch_first"))
         x, P, self.bias_start = state.initial_state(x0, P0, num_landmarks, bias_cov, dtype, device,
                                                     bool(validate))
@@ -84,6 +88,9 @@ class BatchedEKF(StateStorage):
         self.x, self.P = x, P
         self.initialized = torch.zeros(B, self.num_landmarks, dtype=torch.bool, device=x.device)
         self.nan_components = torch.zeros(B, dtype=torch.long, device=x.device)
+        if first_estimates and not self.num_landmarks:
+            raise ValueError("first_estimates: needs SLAM mode (num_landmarks > 0)")
+        self._x_lin = x.clone() if first_estimates else None  # (B, n) the linearisation state
 
     def __repr__(self) -> str:
         return (f"BatchedEKF(B={self.batch_size}, n={self.state_dim}, num_landmarks={self.num_landmarks}, "
@@ -131,7 +138,13 @@ class BatchedEKF(StateStorage):
             self._x, self._P = self._kernel(batch_last.predict)(
                 motion, self._x, self._P, batch_last.to_batch_last(u) if self.compile else u, Q_add, mask)
             return
-        self._commit(*batch_first.predict(motion, self._x, self._P, u, Q_add), mask)
+        self._commit(*batch_first.predict(motion, self._x, self._P, u, Q_add, self._fej_shift()), mask)
+        if self._x_lin is not None:
+            self._x_lin = first_estimates.advance_prior(self._x_lin, self._x, mask)
+
+    def _fej_shift(self) -> torch.Tensor | None:
+        """(B, 2) posterior minus prior position, for the first-estimates time update; None without."""
+        return None if self._x_lin is None else self._x[:, :POSE_DIM - 1] - self._x_lin[:, :POSE_DIM - 1]
 
     def _predict_inputs(self, u, mask, Q_add):
         """:meth:`predict`'s inputs converted and (with ``validate``) checked; counts the step."""
@@ -178,7 +191,11 @@ class BatchedEKF(StateStorage):
         if mask is not None:  # a masked step's input is unused: keep a NaN there out of the products
             u = u.masked_fill(~mask[..., None], 0.0)
         poses, Phi, Qc = motion.propagate(self.x, u, mask)
+        if self._x_lin is not None:  # a window's shifts add up: one shift of its composite Jacobian
+            Phi = first_estimates.shift_transition(Phi, self._fej_shift())
         self.x, self.P = batch_first.compose(self.x, self.P, poses[:, -1], Phi, Qc)
+        if self._x_lin is not None:
+            self._x_lin = first_estimates.advance_prior(self._x_lin, self._x, None)
         return poses
 
     def markov_step(self, phi: torch.Tensor, q: torch.Tensor, columns: slice | None = None) -> None:
@@ -244,8 +261,9 @@ class BatchedEKF(StateStorage):
             x_new, P_new, y, nis, ok, accepted, S, L = self._kernel(batch_last.update)(
                 model, aux, self._x, self._P, z, R, act, dense, thr, False, diagnostics)
         else:
+            x_lin = self._x_lin if init is not None else None  # first estimates: SLAM sightings only
             x_new, P_new, y, nis, ok, S, L = batch_first.update(
-                model, aux, self._x, self._P, z, R, None if dense else act.to(dt))
+                model, aux, self._x, self._P, z, R, None if dense else act.to(dt), x_lin)
             accepted = act.any(-1) & ok
             if thr is not None:
                 accepted = accepted & (nis <= thr[act.sum(-1)])
@@ -308,6 +326,8 @@ class BatchedEKF(StateStorage):
                     init: torch.Tensor) -> None:
         """Append-on-first-sighting (:func:`.slam.initialize`) where ``init`` (B,) is True."""
         self._commit(*slam.initialize(model, self._x, self._P, z, R, landmark), init)
+        if self._x_lin is not None:
+            self._x_lin = first_estimates.place_landmarks(self._x_lin, self._x, landmark, init)
         onehot = torch.nn.functional.one_hot(landmark, self.num_landmarks).bool()
         self.initialized = self.initialized | (onehot & init[:, None])
 

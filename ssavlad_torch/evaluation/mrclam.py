@@ -38,6 +38,7 @@ __all__ = [
     "RangeBearingConfig",
     "CentroidConfig",
     "ReacquireConfig",
+    "SlamConfig",
     "VARIANTS",
     "SLAM_VARIANTS",
     "COOP_VARIANTS",
@@ -138,6 +139,16 @@ class ReacquireConfig:
 
 
 @dataclass
+class SlamConfig:
+    """The per-robot EKF-SLAM filter (``ekf_slam``, ``ekf_slam_fused``; ``ekf_slam_shared`` is
+    another filter). ``jacobians``: where the sightings and time updates are linearised, at the
+    current estimates (the plain EKF) or at first estimates (FEJ-EKF,
+    :mod:`ssavlad_torch.ekf.first_estimates`; docs/results.md, "Per-robot EKF-SLAM")."""
+
+    jacobians: Literal["current", "first_estimates"] = "current"
+
+
+@dataclass
 class MrclamConfig:
     """Everything the experiment uses. The defaults are the values tuned on MRCLAM Dataset6 only
     and used unchanged on every other MRCLAM dataset; they exist only here (``ssavlad mrclam
@@ -150,6 +161,7 @@ class MrclamConfig:
     range_bearing: RangeBearingConfig = field(default_factory=RangeBearingConfig)
     centroid: CentroidConfig = field(default_factory=CentroidConfig)
     reacquire: ReacquireConfig = field(default_factory=ReacquireConfig)
+    slam: SlamConfig = field(default_factory=SlamConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -146,7 +146,8 @@ def run_slam_variant(
         res = _LAST_PER_ROBOT[1]  # ekf_slam's run, for ekf_slam_fused
     else:
         res = run_filter(setup.grid, setup.motion, setup.x0, setup.P0, [stream], num_landmarks=L,
-                         reacquire=_reacquire(setup), record_cov=False, progress=progress)
+                         reacquire=_reacquire(setup), record_cov=False, progress=progress,
+                         first_estimates=setup.cfg.slam.jacobians == "first_estimates")
         _LAST_PER_ROBOT[:] = [setup, res]
     if variant == "ekf_slam_fused":
         m, P, ok = fuse_maps(res.landmarks, res.landmark_cov, res.landmark_initialized)

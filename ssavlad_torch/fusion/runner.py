@@ -251,6 +251,7 @@ def run_filter(
     layout: str = "auto",
     compile: bool = False,
     progress: bool = False,
+    first_estimates: bool = False,
 ) -> FilterResult:
     """Run the batched EKF over every trajectory of ``grid`` with the given measurement streams.
 
@@ -276,6 +277,8 @@ def run_filter(
             :meth:`~ssavlad_torch.ekf.BatchedEKF.predict_steps`, and several times faster).
         dtype, device, layout, compile: of the filter (:class:`~ssavlad_torch.ekf.BatchedEKF`).
         progress: show a tqdm bar over time steps.
+        first_estimates: EKF-SLAM with first-estimates Jacobians (FEJ-EKF,
+            :mod:`ssavlad_torch.ekf.first_estimates`); needs ``num_landmarks``.
 
     Returns:
         :class:`FilterResult`.
@@ -289,7 +292,7 @@ def run_filter(
     bias_start = x0.shape[1] + 2 * int(num_landmarks)  # bias columns follow the pose and the landmarks
     runs, bias_cov, re_hook = _stream_runs(binned, reacquire, bias_start, B, dtype, dev)
     ekf = BatchedEKF(x0, P0, num_landmarks=num_landmarks, bias_cov=bias_cov, dtype=dtype, device=dev,
-                     layout=layout, compile=compile)
+                     layout=layout, compile=compile, first_estimates=first_estimates)
     schedule = _schedule([bs.n_slots for bs in binned], B, T, record_cov)
     xs, Ps = _execute(schedule, ekf, motion, grid, runs, dtype, dev, record_cov=record_cov, progress=progress)
     return _result(grid, ekf, runs, re_hook, xs, Ps if record_cov else None, dev, num_landmarks=num_landmarks)
