@@ -33,6 +33,10 @@ def _place(pose: np.ndarray, r: float, b: float) -> np.ndarray:
     return pose[:2] + r * np.array([np.cos(a), np.sin(a)])
 
 
+def _wrap(a: float) -> float:
+    return float((a + np.pi) % (2 * np.pi) - np.pi)
+
+
 def first_sightings(setup, res) -> list[dict]:
     """One row per (robot, landmark) sighted: the first sighting and the landmark's outcome."""
     lm_true = np.asarray(setup.dataset.landmarks.xy)
@@ -58,9 +62,9 @@ def first_sightings(setup, res) -> list[dict]:
                 "robot": b, "landmark": int(ids[i]), "t_first": float(t[j] - t_grid[b, 0]),
                 "n_sightings": int(sel.size), "range": float(rng[j]), "bearing": float(brg[j]),
                 "range_err": float(rng[j] - np.hypot(*d)),
-                "bearing_err": float(wrap_angle(torch.tensor(brg[j] - (np.arctan2(d[1], d[0]) - pt[2]))).item()),
+                "bearing_err": _wrap(brg[j] - (np.arctan2(d[1], d[0]) - pt[2])),
                 "pos_err_at_init": float(np.hypot(*(pe[:2] - pt[:2]))),
-                "heading_err_at_init": float(wrap_angle(torch.tensor(pe[2] - pt[2])).item()),
+                "heading_err_at_init": _wrap(pe[2] - pt[2]),
                 "init_err_est_pose": float(np.hypot(*(m_est - lm_true[i]))),
                 "init_err_true_pose": float(np.hypot(*(m_tru - lm_true[i]))),
                 "final_err": float(np.hypot(*(final[b, i] - lm_true[i]))),
@@ -88,7 +92,8 @@ def robot_summary(setup, res, names: list[str]) -> list[dict]:
         nis = res.nis["landmarks"][b].cpu()
         c = {k: int(v[b]) for k, v in res.counts["landmarks"].items()}
         out.append({
-            "robot": name, "landmarks": int(ini.sum()), "raw_mean": float(raw.mean()), "raw_max": float(raw.max()),
+            "robot": name, "landmarks": int(ini.sum()),
+            "raw_mean": float(raw.mean()), "raw_max": float(raw.max()),
             "aligned_mean": float(ali.mean()),
             "align_rotation_deg": float(np.degrees(np.arctan2(Rot[1, 0], Rot[0, 0]))),
             "align_shift": [float(v) for v in tr],
@@ -117,14 +122,17 @@ def main() -> None:
     _, _, _, res, _ = run_slam_variant(setup, "ekf_slam")
     robots, rows = robot_summary(setup, res, names), first_sightings(setup, res)
     for r in robots:
-        print(f"{r['robot']}: map raw {r['raw_mean']:.3f} (max {r['raw_max']:.3f}) aligned {r['aligned_mean']:.3f} m "
+        print(f"{r['robot']}: map raw {r['raw_mean']:.3f} (max {r['raw_max']:.3f}) "
+              f"aligned {r['aligned_mean']:.3f} m "
               f"rot {r['align_rotation_deg']:+.2f} deg; robot RMSE {r['robot_rmse']:.3f} m; "
-              f"acc/rej/first {r['accepted']}/{r['rejected']}/{r['first']}; NIS mean {r['nis_mean_accepted']:.2f} "
-              f"median {r['nis_median_accepted']:.2f}\n  heading err deciles (deg) {r['heading_err_deg_deciles']}"
+              f"acc/rej/first {r['accepted']}/{r['rejected']}/{r['first']}; "
+              f"NIS mean {r['nis_mean_accepted']:.2f} median {r['nis_median_accepted']:.2f}"
+              f"\n  heading err deciles (deg) {r['heading_err_deg_deciles']}"
               f"\n  pos err deciles (m) {r['pos_err_deciles']}")
     print("robot lm  t_first  n  range  r_err  b_err  pos_e  head_e(deg)  init_est init_true final")
     for w in rows:
-        print(f"{names[w['robot']]} {w['landmark']:3d} {w['t_first']:7.1f} {w['n_sightings']:4d} {w['range']:5.2f} "
+        print(f"{names[w['robot']]} {w['landmark']:3d} {w['t_first']:7.1f} {w['n_sightings']:4d} "
+              f"{w['range']:5.2f} "
               f"{w['range_err']:+6.2f} {w['bearing_err']:+6.3f} {w['pos_err_at_init']:6.3f} "
               f"{np.degrees(w['heading_err_at_init']):+7.2f} {w['init_err_est_pose']:8.3f} "
               f"{w['init_err_true_pose']:8.3f} {w['final_err']:6.3f}")

@@ -4,14 +4,12 @@ references (a loop, evo), the landmark report, and the JSON keys on real Dataset
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from evo.core.geometry import umeyama_alignment
 
-from ssavlad_torch.config import load_config
 from ssavlad_torch.datasets.mrclam import load_mrclam
 from ssavlad_torch.datasets.types import Odometry, PoseTrack, Sightings
 from ssavlad_torch.evaluation.mrclam import (
@@ -123,19 +121,17 @@ def test_slam_variants_json_keys_and_landmark_errors_on_dataset6(slice6) -> None
 
 @pytest.mark.slow
 def test_real_data_dataset6_slam_maps(mrclam_dir) -> None:
-    """The full Dataset6 run (minutes; docs/results.md, "EKF-SLAM on MRCLAM"): the shared map and
-    the fused per-robot maps reach the issue's goal (mean landmark error <= 0.30 m, unaligned), the
-    per-robot maps are far worse, and the shared map helps the robots too. With the stage-2 noise
-    these floors were written for (configs/mrclam_filter_stage2.yaml); with stage 4's defaults the
-    fused maps are 0.741 m (docs/results.md, stage 4)."""
-    stage2 = Path(__file__).resolve().parents[1] / "configs" / "mrclam_filter_stage2.yaml"
-    cfg = load_config(MrclamConfig, stage2)
-    out = evaluate_mrclam(mrclam_dir, cfg, variants=SLAM_VARIANTS)
+    """The full Dataset6 run with the defaults (minutes; docs/results.md, "Per-robot EKF-SLAM"):
+    the shared map and the fused per-robot maps reach the issue's goal (mean landmark error <= 0.30
+    m, unaligned; measured 0.074 and 0.215 m), the per-robot maps are within the issue's online
+    target (<= 0.55 m; 0.378 m with first-estimates Jacobians, 1.227 m without) but worse than
+    fused, and the shared map helps the robots too."""
+    out = evaluate_mrclam(mrclam_dir, MrclamConfig(), variants=SLAM_VARIANTS)
     v = out["variants"]
     lm = {name: v[name]["landmarks"] for name in SLAM_VARIANTS}
     assert lm["ekf_slam_shared"]["n"] == 15 and lm["ekf_slam_fused"]["n"] == 15
     assert lm["ekf_slam_shared"]["mean"] <= 0.30 and lm["ekf_slam_fused"]["mean"] <= 0.30, lm
-    assert lm["ekf_slam"]["mean"] > lm["ekf_slam_fused"]["mean"]
+    assert lm["ekf_slam_fused"]["mean"] < lm["ekf_slam"]["mean"] <= 0.55, lm
     assert v["ekf_slam_shared"]["overall"]["rmse"] < v["ekf_slam"]["overall"]["rmse"]
 
 

@@ -5,6 +5,8 @@ heading information) and its effect on the map."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -12,7 +14,7 @@ import torch
 from ssavlad_torch.datasets.mrclam import load_mrclam
 from ssavlad_torch.datasets.types import Odometry
 from ssavlad_torch.ekf import BatchedEKF
-from ssavlad_torch.evaluation.mrclam import MrclamConfig, SlamConfig, prepare_mrclam
+from ssavlad_torch.evaluation.mrclam import MrclamConfig, SlamConfig, _range_bearing_stream, prepare_mrclam
 from ssavlad_torch.evaluation.mrclam_slam import run_slam_variant
 from ssavlad_torch.evaluation.mrclam_tune import subset_dataset
 from ssavlad_torch.fusion import Stream, make_grid, run_filter
@@ -33,8 +35,9 @@ def _simulate(T: int, B: int, seed: int):
     """Wheel travels (B, T, 2) of a robot driving an arc, and per step a sighting of landmark
     ``(k // 4) % 3`` (range-bearing from the true pose, plus noise) on 2 steps of 3."""
     gen = np.random.default_rng(seed)
-    u = np.stack([np.full(T, 0.05), np.full(T, 0.06)], -1)[None].repeat(B, 0) + gen.normal(0, 0.003, (B, T, 2))
-    true = MOTION.pose_trajectory(torch.zeros(B, 3, dtype=f64), torch.as_tensor(u)).numpy()  # (B, T, 3)
+    u = np.stack([np.full(T, 0.05), np.full(T, 0.06)], -1)[None].repeat(B, 0)
+    u = u + gen.normal(0, 0.003, (B, T, 2))
+    true = MOTION.pose_trajectory(torch.zeros(B, 3, dtype=f64), torch.as_tensor(u)).numpy()[:, 1:]  # (B, T)
     z = np.full((B, T, 2), np.nan)
     lm = (np.arange(T) // 4) % 3
     for k in range(T):
@@ -107,7 +110,8 @@ def test_fej_filter_equals_a_plain_fej_ekf_slam_per_trajectory() -> None:
     P0 = np.diag([0.01, 0.01, 0.05])
 
     def run(fej: bool) -> BatchedEKF:
-        ekf = BatchedEKF(torch.zeros(B, 3, dtype=f64), torch.as_tensor(P0), num_landmarks=3, first_estimates=fej)
+        ekf = BatchedEKF(torch.zeros(B, 3, dtype=f64), torch.as_tensor(P0), num_landmarks=3,
+                         first_estimates=fej)
         for k in range(T):
             ekf.predict(MOTION, torch.as_tensor(u[:, k]))
             ekf.update(torch.as_tensor(z[:, k]), RangeBearing(), torch.as_tensor(R_Z),
@@ -149,45 +153,63 @@ def test_first_estimates_need_slam_mode() -> None:
         BatchedEKF(torch.zeros(2, 3, dtype=f64), torch.eye(3, dtype=f64), first_estimates=True)
 
 
-@pytest.fixture(scope="module")
-def robot2_run(mrclam_dir):
+def test_fej_gains_no_heading_information() -> None:
+    """A robot whose heading is uncertain (prior std 0.5 rad, truly 0.45 rad off) maps and re-sights
+    6 landmarks for 200 steps. No sighting says anything about the absolute heading, so its
+    variance cannot fall below the prior's: the FEJ filter's does not; the plain EKF-SLAM's falls
+    to 0.03 rad (spurious information, the failure of docs/results.md "Per-robot EKF-SLAM")."""
+    gen = np.random.default_rng(0)
+    lms, T = gen.uniform(-4, 6, (6, 2)), 200
+    u = torch.as_tensor(np.stack([np.full(T, 0.05), np.full(T, 0.058)], -1)[None])
+    true = MOTION.pose_trajectory(torch.tensor([[0.0, 0.0, 0.45]], dtype=f64), u).numpy()[0, -T:]
+    d = lms[None] - true[:, None, :2]  # (T, 6, 2)
+    z = np.stack([np.hypot(d[..., 0], d[..., 1]) + gen.normal(0, 0.05, (T, 6)),
+                  np.arctan2(d[..., 1], d[..., 0]) - true[:, 2:] + gen.normal(0, 0.02, (T, 6))], -1)
+    lowest = {}
+    for fej in (False, True):
+        P0 = torch.diag(torch.tensor([0.01, 0.01, 0.25], dtype=f64))
+        ekf = BatchedEKF(torch.zeros(1, 3, dtype=f64), P0, num_landmarks=6, first_estimates=fej)
+        var = []
+        for k in range(T):
+            ekf.predict(MOTION, u[:, k])
+            for i in range(6):
+                ekf.update(torch.as_tensor(z[k, i][None]), RangeBearing(), torch.as_tensor(R_Z),
+                           landmark=torch.tensor([i]))
+                var.append(float(ekf.P[0, 2, 2]))
+        lowest[fej] = min(var)
+    assert lowest[True] >= 0.25 * (1 - 1e-9) and lowest[False] < 0.01, lowest
+
+
+def _robot2(mrclam_dir, jacobians: str, frac: float = 0.2):
     """Robot2 of Dataset6, its first 20 % (about 180 s): 47 s without sightings drift its heading by
     26 degrees, then it maps 8 new landmarks, then it re-sights its first ones (docs/results.md,
-    "Per-robot EKF-SLAM")."""
-    ds = subset_dataset(load_mrclam(mrclam_dir), ["Robot2"], (0.0, 0.2))
-    out = {}
+    "Per-robot EKF-SLAM"). Returns the setup, the ekf_slam result and the 15 landmark errors."""
+    ds = subset_dataset(load_mrclam(mrclam_dir), ["Robot2"], (0.0, frac))
+    setup = prepare_mrclam(ds, MrclamConfig(slam=SlamConfig(jacobians=jacobians)))
+    res = run_slam_variant(setup, "ekf_slam")[3]
+    err = (res.landmarks[0] - torch.as_tensor(ds.landmarks.xy)).norm(dim=-1)[res.landmark_initialized[0]]
+    return setup, res, err
+
+
+def test_real_data_fej_map_of_robot2(mrclam_dir) -> None:
+    """That run's map with FEJ: the loop closures correct the drifted frame, mean error below 0.5 m
+    (0.28 m measured). The plain EKF-SLAM locks the drift into the map: 2.32 m on the same run
+    (the slow test below checks both)."""
+    err = _robot2(mrclam_dir, "first_estimates")[2]
+    assert err.numel() == 15 and float(err.mean()) < 0.5, float(err.mean())
+
+
+@pytest.mark.slow
+def test_real_data_fej_against_plain_ekf_slam_robot2(mrclam_dir) -> None:
+    """The same run with both linearisations: the plain EKF-SLAM's map is above 2 m mean and its
+    heading variance falls below the initial prior's (2.0 against 2.9 degrees, its heading error then
+    40-45 degrees); FEJ's map is below 0.5 m and its heading variance never falls below the prior's."""
     for jac in ("current", "first_estimates"):
-        setup = prepare_mrclam(ds, MrclamConfig(slam=SlamConfig(jacobians=jac)))
-        res = run_slam_variant(setup, "ekf_slam")[3]
-        err = (res.landmarks[0] - torch.as_tensor(ds.landmarks.xy)).norm(dim=-1)[res.landmark_initialized[0]]
-        out[jac] = setup, res, err
-    return out
-
-
-def test_real_data_fej_gains_no_heading_information_robot2(robot2_run) -> None:
-    """No sighting carries information about the absolute heading, so its variance cannot fall
-    below the initial pose prior's. The plain EKF-SLAM's falls below it (to 2.1 degrees against
-    the prior's 2.9, while its true heading error is 40-45 degrees); the FEJ filter's does not."""
-    for jac, bound in (("current", False), ("first_estimates", True)):
-        setup, _, _ = robot2_run[jac]
-        ekf = run_filter(setup.grid, setup.motion, setup.x0, setup.P0,
-                         [_slam_stream(setup)], num_landmarks=15, record_cov=True,
-                         first_estimates=jac == "first_estimates")
-        var = ekf.P[0, setup.grid.valid[0], 2, 2]
-        assert bool((var >= setup.P0[2, 2] * (1 - 1e-9)).all()) is bound, (jac, float(var.min().sqrt()))
-
-
-def _slam_stream(setup):
-    import dataclasses
-
-    from ssavlad_torch.evaluation.mrclam import _range_bearing_stream
-    return dataclasses.replace(_range_bearing_stream(setup), model=RangeBearing())
-
-
-def test_real_data_fej_map_of_robot2(robot2_run) -> None:
-    """The map of that run: with the plain EKF-SLAM every landmark ends 0.5-4.6 m off (mean above
-    2 m; the robot's heading drift is locked into the map); with FEJ the loop closures correct
-    it (mean below 0.5 m)."""
-    old, new = robot2_run["current"][2], robot2_run["first_estimates"][2]
-    assert old.numel() == new.numel() == 15
-    assert float(old.mean()) > 2.0 and float(new.mean()) < 0.5, (float(old.mean()), float(new.mean()))
+        setup, _, err = _robot2(mrclam_dir, jac)
+        fej = jac == "first_estimates"
+        assert (float(err.mean()) < 0.5) if fej else (float(err.mean()) > 2.0), (jac, float(err.mean()))
+        stream = dataclasses.replace(_range_bearing_stream(setup), model=RangeBearing())
+        res = run_filter(setup.grid, setup.motion, setup.x0, setup.P0, [stream], num_landmarks=15,
+                         record_cov=True, first_estimates=fej)
+        var = res.P[0, setup.grid.valid[0], 2, 2]
+        assert bool((var >= setup.P0[2, 2] * (1 - 1e-9)).all()) is fej, (jac, float(var.min().sqrt()))

@@ -44,7 +44,8 @@ def _with_pose_block(x: torch.Tensor, P: torch.Tensor, pose: torch.Tensor, Ppp: 
 
 
 def predict(motion, x: torch.Tensor, P: torch.Tensor, u: torch.Tensor,
-            Q_add: torch.Tensor | None, shift: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+            Q_add: torch.Tensor | None,
+            shift: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Time update (Eq. 12): ``x <- f(x, u)``, ``P_pp <- F P_pp F^T + Q (+ Q_add)``, ``P_p* <- F P_p*``.
 
     Args:

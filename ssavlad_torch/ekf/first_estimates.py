@@ -47,7 +47,9 @@ def shift_transition(F: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
 def advance_prior(x_lin: torch.Tensor, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
     """After a prediction: the linearisation state (B, n) with its pose set to the predicted pose of
     ``x`` (B, n) where ``mask`` (B,) is True (None: every trajectory)."""
-    pose = x[:, :POSE_DIM] if mask is None else torch.where(mask[:, None], x[:, :POSE_DIM], x_lin[:, :POSE_DIM])
+    pose = x[:, :POSE_DIM]
+    if mask is not None:
+        pose = torch.where(mask[:, None], pose, x_lin[:, :POSE_DIM])
     return torch.cat([pose, x_lin[:, POSE_DIM:]], 1)
 
 

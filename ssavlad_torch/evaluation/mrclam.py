@@ -145,7 +145,7 @@ class SlamConfig:
     current estimates (the plain EKF) or at first estimates (FEJ-EKF,
     :mod:`ssavlad_torch.ekf.first_estimates`; docs/results.md, "Per-robot EKF-SLAM")."""
 
-    jacobians: Literal["current", "first_estimates"] = "current"
+    jacobians: Literal["current", "first_estimates"] = "first_estimates"
 
 
 @dataclass
