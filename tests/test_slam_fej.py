@@ -37,7 +37,8 @@ def _simulate(T: int, B: int, seed: int):
     gen = np.random.default_rng(seed)
     u = np.stack([np.full(T, 0.05), np.full(T, 0.06)], -1)[None].repeat(B, 0)
     u = u + gen.normal(0, 0.003, (B, T, 2))
-    true = MOTION.pose_trajectory(torch.zeros(B, 3, dtype=f64), torch.as_tensor(u)).numpy()[:, 1:]  # (B, T)
+    # the true poses (B, T, 3) after each step
+    true = MOTION.pose_trajectory(torch.zeros(B, 3, dtype=f64), torch.as_tensor(u)).numpy()[:, 1:]
     z = np.full((B, T, 2), np.nan)
     lm = (np.arange(T) // 4) % 3
     for k in range(T):

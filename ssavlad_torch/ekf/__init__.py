@@ -57,9 +57,15 @@ Per-event model input
     (:mod:`.slam`). Any other model gets ``event`` (B, ...), e.g. a body-frame offset per
     trajectory, so one model object serves a whole stream of events.
 
+First-estimates Jacobians (EKF-SLAM)
+    With ``first_estimates=True`` a SLAM sighting's ``H`` is evaluated at the step's prior pose
+    and the landmark's first estimate, and the time update's ``F`` is shifted to match (FEJ-EKF,
+    :mod:`.first_estimates`): the filter then gains no information about its absolute heading and
+    position, which no sighting carries (docs/results.md, "Per-robot EKF-SLAM").
+
 Modules: :mod:`.filter` (the class), :mod:`.batch_last` and :mod:`.batch_first` (the kernels of
 the two storage layouts, :mod:`.storage`), :mod:`.compiled` (``torch.compile``), :mod:`.gating`,
-:mod:`.slam`, :mod:`.state`, :mod:`.motion_adapter`, :mod:`.inputs`, :mod:`.diagnostics`.
+:mod:`.slam`, :mod:`.first_estimates`, :mod:`.state`, :mod:`.motion_adapter`, :mod:`.inputs`, :mod:`.diagnostics`.
 
 >>> import torch
 >>> from ssavlad_torch.motion import DiffDrive

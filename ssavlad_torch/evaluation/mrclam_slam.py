@@ -5,7 +5,10 @@ Three variants (``SLAM_VARIANTS`` in :mod:`.mrclam`), all with the range-bearing
 re-acquisition of ``ekf_range_bearing`` and every robot's initial pose from Vicon:
 
 - ``ekf_slam``: one map per robot, all robots in one batched filter call
-  (:class:`~ssavlad_torch.ekf.BatchedEKF` in SLAM mode, 3 + 2 L columns per robot);
+  (:class:`~ssavlad_torch.ekf.BatchedEKF` in SLAM mode, 3 + 2 L columns per robot), linearised at
+  first estimates by default (``cfg.slam.jacobians``, :mod:`ssavlad_torch.ekf.first_estimates`: a
+  robot alone cannot observe its map's frame, and the plain EKF-SLAM gains spurious information
+  about it; docs/results.md, "Per-robot EKF-SLAM");
 - ``ekf_slam_fused``: those per-robot maps fused per landmark, information-weighted
   (``P = (sum_b P_b^-1)^-1``, ``m = P sum_b P_b^-1 m_b``; the robots' maps are treated as
   independent, which they are up to the shared initial frame); its trajectories are ``ekf_slam``'s;
