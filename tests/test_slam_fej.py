@@ -129,13 +129,15 @@ def test_fej_filter_equals_a_plain_fej_ekf_slam_per_trajectory() -> None:
 
 def test_fej_composite_windows_equal_step_by_step() -> None:
     """run_filter's composite predictions over steps without sightings (record_cov=False) give the
-    same FEJ run as predicting one step at a time (record_cov=True): the windows' shifts add."""
+    same FEJ run as predicting one step at a time (record_cov=True): the windows' shifts add; also
+    for a trajectory that ends early (masked steps)."""
     B, T = 2, 90
     u, z, lm = _simulate(T, B, seed=1)
     z[:, 20:50] = np.nan  # a long stretch without sightings: one composite window
     t = np.arange(T + 1) * 0.1
-    odo = [Odometry(t, np.r_[0.0, u[b].mean(1) / 0.1], np.r_[0.0, (u[b, :, 1] - u[b, :, 0]) / 0.26 / 0.1])
-           for b in range(B)]
+    ends = (T + 1, 71)  # the second trajectory ends after 70 steps
+    odo = [Odometry(t[:e], np.r_[0.0, u[b].mean(1) / 0.1][:e],
+                    np.r_[0.0, (u[b, :, 1] - u[b, :, 0]) / 0.26 / 0.1][:e]) for b, e in enumerate(ends)]
     grid = make_grid(odo, dt=0.1, wheel_base=0.26, t_start=[0.0] * B)
     has = ~np.isnan(z[..., 0])
     st = torch.as_tensor(np.where(has, t[None, :T] + 0.1, np.nan))
@@ -146,7 +148,7 @@ def test_fej_composite_windows_equal_step_by_step() -> None:
             for rc in (True, False)]
     torch.testing.assert_close(runs[0].filter.x, runs[1].filter.x, rtol=0, atol=1e-10)
     torch.testing.assert_close(runs[0].filter.P, runs[1].filter.P, rtol=0, atol=1e-10)
-    assert runs[0].landmark_initialized.all()
+    assert runs[0].landmark_initialized.all() and not bool(grid.valid[1, -1])
 
 
 def test_first_estimates_need_slam_mode() -> None:

@@ -65,7 +65,8 @@ First-estimates Jacobians (EKF-SLAM)
 
 Modules: :mod:`.filter` (the class), :mod:`.batch_last` and :mod:`.batch_first` (the kernels of
 the two storage layouts, :mod:`.storage`), :mod:`.compiled` (``torch.compile``), :mod:`.gating`,
-:mod:`.slam`, :mod:`.first_estimates`, :mod:`.state`, :mod:`.motion_adapter`, :mod:`.inputs`, :mod:`.diagnostics`.
+:mod:`.slam`, :mod:`.first_estimates`, :mod:`.state`, :mod:`.motion_adapter`, :mod:`.inputs`,
+:mod:`.diagnostics`.
 
 >>> import torch
 >>> from ssavlad_torch.motion import DiffDrive

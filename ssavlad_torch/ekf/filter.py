@@ -191,11 +191,13 @@ class BatchedEKF(StateStorage):
         if mask is not None:  # a masked step's input is unused: keep a NaN there out of the products
             u = u.masked_fill(~mask[..., None], 0.0)
         poses, Phi, Qc = motion.propagate(self.x, u, mask)
+        moved = None if mask is None else mask.any(1)  # as predict(): a still trajectory keeps its prior
         if self._x_lin is not None:  # a window's shifts add up: one shift of its composite Jacobian
-            Phi = first_estimates.shift_transition(Phi, self._fej_shift())
+            shift = self._fej_shift() if moved is None else self._fej_shift() * moved[:, None].to(self.dtype)
+            Phi = first_estimates.shift_transition(Phi, shift)
         self.x, self.P = batch_first.compose(self.x, self.P, poses[:, -1], Phi, Qc)
         if self._x_lin is not None:
-            self._x_lin = first_estimates.advance_prior(self._x_lin, self._x, None)
+            self._x_lin = first_estimates.advance_prior(self._x_lin, self._x, moved)
         return poses
 
     def markov_step(self, phi: torch.Tensor, q: torch.Tensor, columns: slice | None = None) -> None:
