@@ -1,7 +1,7 @@
 """Where the per-robot EKF-SLAM map error of MRCLAM comes from (``ekf_slam``; issue 13).
 
     python -m eval.mrclam_slam_diag ../shared/data/mrclam/Dataset6 [--time-fraction A,B] \\
-        [--config C.yaml] [--set key=value ...] [--out diag.json]
+        [--config C.yaml] [--set key=value ...] [--threads N] [--out diag.json]
 
 Runs ``ekf_slam`` once (all robots, one batched call, exactly as ``ssavlad mrclam``) and prints,
 per robot: the map's raw and SE(2)-aligned landmark errors, the heading error over time, the gate's
@@ -25,6 +25,7 @@ from ssavlad_torch.evaluation.mrclam import MrclamConfig, prepare_mrclam
 from ssavlad_torch.evaluation.mrclam_slam import rigid_align_2d, run_slam_variant
 from ssavlad_torch.evaluation.mrclam_tune import subset_dataset
 from ssavlad_torch.geometry import wrap_angle
+from ssavlad_torch.threads import apply_thread_policy
 
 
 def _place(pose: np.ndarray, r: float, b: float) -> np.ndarray:
@@ -113,7 +114,9 @@ def main() -> None:
     p.add_argument("--config", default=None)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--out", default=None)
+    p.add_argument("--threads", type=int, default=None, help="core budget (ssavlad's thread policy)")
     a = p.parse_args()
+    apply_thread_policy(a.threads)
     cfg = load_config(MrclamConfig, a.config, overrides=a.set)
     frac = tuple(float(v) for v in a.time_fraction.split(","))
     ds = subset_dataset(load_mrclam(a.dataset_dir), None, frac)
