@@ -5,7 +5,10 @@ Three variants (``SLAM_VARIANTS`` in :mod:`.mrclam`), all with the range-bearing
 re-acquisition of ``ekf_range_bearing`` and every robot's initial pose from Vicon:
 
 - ``ekf_slam``: one map per robot, all robots in one batched filter call
-  (:class:`~ssavlad_torch.ekf.BatchedEKF` in SLAM mode, 3 + 2 L columns per robot);
+  (:class:`~ssavlad_torch.ekf.BatchedEKF` in SLAM mode, 3 + 2 L columns per robot), linearised at
+  first estimates by default (``cfg.slam.jacobians``, :mod:`ssavlad_torch.ekf.first_estimates`: a
+  robot alone cannot observe its map's frame, and the plain EKF-SLAM gains spurious information
+  about it; docs/results.md, "Per-robot EKF-SLAM");
 - ``ekf_slam_fused``: those per-robot maps fused per landmark, information-weighted
   (``P = (sum_b P_b^-1)^-1``, ``m = P sum_b P_b^-1 m_b``; the robots' maps are treated as
   independent, which they are up to the shared initial frame); its trajectories are ``ekf_slam``'s;
@@ -135,7 +138,10 @@ def run_slam_variant(
     with M = B (``ekf_slam``) or 1 (fused, shared)."""
     if variant not in SLAM_VARIANTS:
         raise ValueError(f"variant: expected one of {list(SLAM_VARIANTS)}, got {variant!r}")
+    fej = setup.cfg.slam.jacobians == "first_estimates"
     stream = dataclasses.replace(_range_bearing_stream(setup), model=RangeBearing())  # SLAM mode
+    if fej and variant != "ekf_slam_shared":  # FEJ fixes the linearisation: Eq. 13 (SlamConfig)
+        stream = dataclasses.replace(stream, update=None)
     L = len(setup.dataset.landmarks)
     truth = setup.truth[..., :2]
     if variant == "ekf_slam_shared":
@@ -146,7 +152,8 @@ def run_slam_variant(
         res = _LAST_PER_ROBOT[1]  # ekf_slam's run, for ekf_slam_fused
     else:
         res = run_filter(setup.grid, setup.motion, setup.x0, setup.P0, [stream], num_landmarks=L,
-                         reacquire=_reacquire(setup), record_cov=False, progress=progress)
+                         reacquire=_reacquire(setup), record_cov=False, progress=progress,
+                         first_estimates=fej)
         _LAST_PER_ROBOT[:] = [setup, res]
     if variant == "ekf_slam_fused":
         m, P, ok = fuse_maps(res.landmarks, res.landmark_cov, res.landmark_initialized)
