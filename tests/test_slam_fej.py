@@ -156,6 +156,21 @@ def test_first_estimates_need_slam_mode() -> None:
         BatchedEKF(torch.zeros(2, 3, dtype=f64), torch.eye(3, dtype=f64), first_estimates=True)
 
 
+def test_robust_updates_are_refused_with_first_estimates() -> None:
+    """A robust or iterated update relinearises at the estimate, which FEJ forbids: a clear error on
+    a SLAM re-sighting (the first sighting only initialises), and the standard update still runs."""
+    from ssavlad_torch.ekf.robust import UpdateMethod
+
+    ekf = BatchedEKF(torch.zeros(1, 3, dtype=f64), torch.eye(3, dtype=f64) * 0.01, num_landmarks=1,
+                     first_estimates=True)
+    z, R, lm = torch.tensor([[2.0, 0.3]], dtype=f64), torch.as_tensor(R_Z), torch.tensor([0])
+    ekf.update(z, RangeBearing(), R, landmark=lm)  # initialises landmark 0
+    with pytest.raises(ValueError, match="first_estimates"):
+        ekf.update(z, RangeBearing(), R, landmark=lm, method=UpdateMethod("huber"))
+    ekf.update(z, RangeBearing(), R, landmark=lm)
+    assert bool(ekf.initialized.all()) and torch.isfinite(ekf.x).all()
+
+
 def test_fej_gains_no_heading_information() -> None:
     """A robot whose heading is uncertain (prior std 0.5 rad, truly 0.45 rad off) maps and re-sights
     6 landmarks for 200 steps. No sighting says anything about the absolute heading, so its
