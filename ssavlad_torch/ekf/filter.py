@@ -271,7 +271,8 @@ class BatchedEKF(StateStorage):
             a = None if dense else act.to(dt)
             x_lin = self._x_lin if init is not None else None  # first estimates: SLAM sightings only
             if method is None:
-                x_new, P_new, y, nis, ok, S, L = batch_first.update(model, aux, self._x, self._P, z, R, a, x_lin)
+                x_new, P_new, y, nis, ok, S, L = batch_first.update(
+                    model, aux, self._x, self._P, z, R, a, x_lin)
             else:
                 if x_lin is not None:  # the robust / iterated updates relinearise at the estimate
                     raise ValueError(f"method: {method.kind!r} is not defined with first_estimates=True "
