@@ -34,7 +34,7 @@ import torch
 from .._checks import check_choice
 
 __all__ = ["Hard", "Ranked", "Sphere", "Assignment", "SpherePrep", "sphere_prepare", "sphere_weights",
-           "ssa_weights", "argmin_first"]
+           "ssa_weights", "argmin_first", "ranked_picks"]
 
 # What a sparse rule returns: one weight per slot, the (B, N, T) centers of the slots, and (B,) misses.
 SparseSlots = tuple[tuple[float, ...], torch.Tensor, torch.Tensor]
@@ -69,6 +69,59 @@ def argmin_first(s: torch.Tensor, scratch: torch.Tensor | None = None) -> torch.
     marks = torch.ne(s, m, out=torch.empty_like(s) if scratch is None else scratch)
     k = torch.arange(K, dtype=s.dtype, device=s.device)
     return torch.add(k, marks, alpha=K, out=marks).amin(-1, keepdim=True).long()
+
+
+def _ranked_by_argmin(s: torch.Tensor, r: int, scratch: torch.Tensor | None = None) -> torch.Tensor:
+    """(..., r) int64: :func:`ranked_picks` by r passes of :func:`argmin_first` (4 passes each), with
+    no host sync: the form ``torch.compile`` traces (inductor fuses the passes)."""
+    K = s.shape[-1]
+    flat = s.view(-1)
+    rows = torch.arange(0, flat.numel(), K, device=s.device).view(*s.shape[:-1], 1)
+    scratch = torch.empty_like(s) if scratch is None else scratch
+    picks = []
+    for j in range(r):
+        i = argmin_first(s, scratch)
+        picks.append(i)
+        if j + 1 < r:
+            flat.index_fill_(0, (i + rows).view(-1), math.inf)
+    return torch.cat(picks, -1)
+
+
+def ranked_picks(s: torch.Tensor, r: int, scratch: torch.Tensor | None = None) -> torch.Tensor:
+    """(..., r) int64: the ``r`` smallest entries of each row of ``s`` (..., K), smallest first, ties
+    to the lower index (as r passes of ``torch.min``, each sending its pick to +inf); ``s`` is
+    overwritten (its picks become +inf), ``scratch`` an optional buffer of its shape.
+
+    Each pass is ``amin``, the minima marked as 0/1 floats (``torch.le(s, min, out=)``), and one
+    matrix-vector product of the marks with the keys ``K + k``: a row with one minimum gives
+    ``K + k`` exactly, a row with a tie ``>= 2K`` (and a row without any, NaN, ``< K``). Only such
+    rows, checked by one ``aminmax`` per pass, go through :func:`argmin_first`. That is 3 passes
+    over the block where ``argmin_first`` takes 4, and no index reduction. The result is slot-major
+    in memory (``.permute`` of an (r, ...) tensor), the layout ``index_add_`` reads.
+
+    >>> ranked_picks(torch.tensor([[3.0, 1.0, 2.0, 1.0], [0.0, 5.0, 4.0, 7.0]]), 3)   # a tie: 1, 3
+    tensor([[1, 3, 2],
+            [0, 2, 1]])
+    """
+    K = s.shape[-1]
+    rows2 = s.view(-1, K)
+    M = rows2.shape[0]
+    flat = s.view(-1)
+    marks = (torch.empty_like(s) if scratch is None else scratch).view(M, K)
+    keys = torch.arange(K, 2 * K, dtype=s.dtype, device=s.device)  # integers below 2 / eps are exact: K eps <= 1
+    row0 = torch.arange(-K, M * K - K, K, device=s.device)  # each row's flat offset, minus the key base
+    picks = s.new_empty(r, M)
+    for j in range(r):
+        m = rows2.amin(-1, keepdim=True)
+        torch.le(rows2, m, out=marks)
+        v = torch.mv(marks, keys, out=picks[j])
+        lo, hi = torch.aminmax(v)
+        if lo < K or hi >= 2 * K:  # exact ties (or NaN rows): the first minimum, as torch.min
+            odd = torch.nonzero((v < K) | (v >= 2 * K)).squeeze(1)
+            v[odd] = argmin_first(rows2[odd]).squeeze(1).to(v.dtype) + K
+        if j + 1 < r:
+            flat.index_fill_(0, v.long().add_(row0), math.inf)
+    return picks.sub_(K).long().view(r, *s.shape[:-1]).movedim(0, -1)
 
 
 @dataclass(frozen=True)
@@ -120,19 +173,10 @@ class Ranked:
                  scratch: torch.Tensor | None = None) -> SparseSlots:
         if self.r > s.shape[-1]:
             raise ValueError(f"r: expected 1 <= r <= K={s.shape[-1]}, got {self.r}")
-        # r passes of a first-argmin (argmin_first: amin and float passes, no index reduction; topk
-        # and min() are slower on CPU), each pass sending its winner to +inf through a flat index.
-        K = s.shape[-1]
-        flat = s.view(-1)
-        rows = torch.arange(0, flat.numel(), K, device=s.device).view(*s.shape[:-1], 1)
-        scratch = torch.empty_like(s) if scratch is None else scratch
-        picks = []
-        for j in range(self.r):
-            i = argmin_first(s, scratch)
-            picks.append(i)
-            if j + 1 < self.r:
-                flat.index_fill_(0, (i + rows).view(-1), math.inf)
-        idx = torch.cat(picks, -1)
+        if torch.compiler.is_compiling() or s.shape[-1] * torch.finfo(s.dtype).eps > 1:
+            idx = _ranked_by_argmin(s, self.r, scratch)  # no host sync (fullgraph); or keys inexact
+        else:
+            idx = ranked_picks(s, self.r, scratch)
         return self.slot_weights, _discard_masked(idx, mask, s.shape[-1]), _zeros_per_image(mask)
 
     @property
