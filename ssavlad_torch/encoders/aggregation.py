@@ -44,6 +44,10 @@ __all__ = [
 # Distance-matrix entries alive at once: 2M (8 MB in float32) keeps a chunk's several passes over
 # its (b, n, K) weights in cache, which measured faster than larger chunks on CPU.
 DEFAULT_MAX_ELEMS = 1 << 21
+# The cap when every rule is sparse (VLAD, RNN-VLAD): their r passes over the block and r
+# ``index_add_`` of the chunk's descriptor rows find both in cache at 2^19 entries (2 MB; the rows
+# 4 MB at K = 64). RNN-VLAD measured 1.2x faster than at 2^21 on one thread (docs/benchmarks.md).
+SPARSE_MAX_ELEMS = 1 << 19
 
 
 class Encoding(NamedTuple):
@@ -350,7 +354,8 @@ def encode_multi(
         assignments: :class:`Hard`, :class:`Ranked` and/or :class:`Sphere` instances.
         power, intra, mass, l2, power_after_intra: post-processing, see :func:`normalize_vlad`.
         residual_norm: scale each residual to unit length before it is weighted (module docstring).
-        max_elems: distance entries alive at once (memory bound).
+        max_elems: distance entries alive at once (memory bound); at most ``SPARSE_MAX_ELEMS``
+            (2^19) when no rule is :class:`Sphere` (cache-sized chunks for the sparse rules).
         check: raise on NaN/inf in real descriptors (a host sync; off for ``torch.compile(fullgraph)``).
 
     Returns:
@@ -368,7 +373,8 @@ def encode_multi(
     full_d2 = residual_norm or any(a.needs_d2 for a in assignments)
     x, x_sq = _finite_input(x.to(centers.dtype), mask, check, full_d2)
     plan = _plan(assignments)
-    b_chunk, n_chunk = _chunk_sizes(B, N, K, max_elems)
+    sparse_only = not any(isinstance(a, Sphere) for a in assignments)
+    b_chunk, n_chunk = _chunk_sizes(B, N, K, min(max_elems, SPARSE_MAX_ELEMS) if sparse_only else max_elems)
     # Eager: two (b, n, K) blocks reused by every chunk, the distances and a scratch (no allocation
     # per chunk). Compiled: none, inductor plans the memory (writes into views of a buffer fused worse).
     reuse = not torch.compiler.is_compiling()
