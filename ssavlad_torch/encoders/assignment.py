@@ -108,7 +108,7 @@ def ranked_picks(s: torch.Tensor, r: int, scratch: torch.Tensor | None = None) -
     M = rows2.shape[0]
     flat = s.view(-1)
     marks = (torch.empty_like(s) if scratch is None else scratch).view(M, K)
-    keys = torch.arange(K, 2 * K, dtype=s.dtype, device=s.device)  # integers below 2 / eps are exact: K eps <= 1
+    keys = torch.arange(K, 2 * K, dtype=s.dtype, device=s.device)  # exact integers: K eps <= 1
     row0 = torch.arange(-K, M * K - K, K, device=s.device)  # each row's flat offset, minus the key base
     picks = s.new_empty(r, M)
     for j in range(r):
