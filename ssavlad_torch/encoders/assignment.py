@@ -124,6 +124,14 @@ def ranked_picks(s: torch.Tensor, r: int, scratch: torch.Tensor | None = None) -
     return picks.sub_(K).long().view(r, *s.shape[:-1]).movedim(0, -1)
 
 
+def _nearest(s: torch.Tensor, r: int, scratch: torch.Tensor | None = None) -> torch.Tensor:
+    """:func:`ranked_picks` in eager mode; the sync-free :func:`_ranked_by_argmin` under
+    ``torch.compile`` (``fullgraph``) or where the keys ``K + k`` are not exact (``K eps > 1``)."""
+    if torch.compiler.is_compiling() or s.shape[-1] * torch.finfo(s.dtype).eps > 1:
+        return _ranked_by_argmin(s, r, scratch)
+    return ranked_picks(s, r, scratch)
+
+
 @dataclass(frozen=True)
 class Hard:
     """VLAD's assignment: the one-hot of the nearest center (as sparse (index, weight) slots).
@@ -173,10 +181,7 @@ class Ranked:
                  scratch: torch.Tensor | None = None) -> SparseSlots:
         if self.r > s.shape[-1]:
             raise ValueError(f"r: expected 1 <= r <= K={s.shape[-1]}, got {self.r}")
-        if torch.compiler.is_compiling() or s.shape[-1] * torch.finfo(s.dtype).eps > 1:
-            idx = _ranked_by_argmin(s, self.r, scratch)  # no host sync (fullgraph); or keys inexact
-        else:
-            idx = ranked_picks(s, self.r, scratch)
+        idx = _nearest(s, self.r, scratch)
         return self.slot_weights, _discard_masked(idx, mask, s.shape[-1]), _zeros_per_image(mask)
 
     @property
