@@ -116,7 +116,7 @@ def ranked_picks(s: torch.Tensor, r: int, scratch: torch.Tensor | None = None) -
         torch.le(rows2, m, out=marks)
         v = torch.mv(marks, keys, out=picks[j])
         lo, hi = torch.aminmax(v)
-        if lo < K or hi >= 2 * K:  # exact ties (or NaN rows): the first minimum, as torch.min
+        if lo.item() < K or hi.item() >= 2 * K:  # exact ties (or NaN rows): the first minimum, as torch.min
             odd = torch.nonzero((v < K) | (v >= 2 * K)).squeeze(1)
             v[odd] = argmin_first(rows2[odd]).squeeze(1).to(v.dtype) + K
         if j + 1 < r:
