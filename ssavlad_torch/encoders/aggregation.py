@@ -357,8 +357,7 @@ def encode_multi(
         assignments: :class:`Hard`, :class:`Ranked` and/or :class:`Sphere` instances.
         power, intra, mass, l2, power_after_intra: post-processing, see :func:`normalize_vlad`.
         residual_norm: scale each residual to unit length before it is weighted (module docstring).
-        max_elems: distance entries alive at once (memory bound); at most ``SPARSE_MAX_ELEMS``
-            (2^19) when no rule is :class:`Sphere` (cache-sized chunks for the sparse rules).
+        max_elems: distance entries alive at once (memory bound; 2^19 at most if no rule is Sphere).
         check: raise on NaN/inf in real descriptors (a host sync; off for ``torch.compile(fullgraph)``).
 
     Returns:
