@@ -8,7 +8,8 @@ weight per slot and an (B, N, T) ``index`` of centers, the dense rule a (B, N, K
 - :class:`Hard` (VLAD, Jegou et al. 2010): the one-hot of the nearest center.
 - :class:`Ranked` (RNN-VLAD): the ``r`` nearest centers with rank-decaying weights
   :math:`w_j \propto \text{decay}^j` (j = 0 for the nearest), normalised to sum to 1. The paper does
-  not define RNN-VLAD precisely; this multiple-assignment reading is ours. ``r=1`` is VLAD.
+  not define RNN-VLAD precisely; this multiple-assignment reading is ours. ``r=1`` is VLAD. The r
+  picks are :func:`ranked_picks` (ties to the lower index, as r passes of ``torch.min``).
 - :class:`Sphere` (SSA-VLAD, Eqs. 2-4): a descriptor is attributed to center ``i`` when it lies
   inside that center's hypersphere, :math:`d_{ni} \le r_i` (Eq. 2, with the Eq. 1 radii or a stored
   quantile), and weighted by a Gaussian (Eq. 3), normalised over its attributed centers (Eq. 4):
@@ -169,7 +170,7 @@ class Ranked:
     r: int = 3
     decay: float = 0.5
     needs_d2: ClassVar[bool] = False
-    in_place: ClassVar[bool] = True  # overwrites its input (r passes of min, each masking the winner)
+    in_place: ClassVar[bool] = True  # overwrites its input (ranked_picks sends each pick to +inf)
 
     def __post_init__(self) -> None:
         if self.r < 1:
