@@ -405,6 +405,7 @@ def test_ranked_picks_are_the_stable_sort_with_ties_inf_and_nan() -> None:
                 ok = torch.from_numpy(np.isfinite(rows).sum(1) >= r - 1)
                 assert ok.sum() > 100 and torch.equal(got[ok], torch.from_numpy(want)[ok]), (dtype, K, r)
                 assert torch.equal(got, _ranked_by_argmin(s.clone(), r).reshape(-1, r))  # compiled form
+    assert ranked_picks(torch.empty(0, 5, 4), 2).shape == (0, 5, 2)  # no rows
     # a NaN row (possible only with check=False) picks what the torch.min passes pick
     s = torch.randn(2, 5, 6, generator=g)
     s[1, 2, 3] = float("nan")

@@ -107,6 +107,8 @@ def ranked_picks(s: torch.Tensor, r: int, scratch: torch.Tensor | None = None) -
     K = s.shape[-1]
     rows2 = s.view(-1, K)
     M = rows2.shape[0]
+    if M == 0:  # no rows: nothing to pick (aminmax needs an entry)
+        return torch.empty(*s.shape[:-1], r, dtype=torch.long, device=s.device)
     flat = s.view(-1)
     marks = (torch.empty_like(s) if scratch is None else scratch).view(M, K)
     keys = torch.arange(K, 2 * K, dtype=s.dtype, device=s.device)  # exact integers: K eps <= 1
