@@ -97,8 +97,9 @@ def ranked_picks(s: torch.Tensor, r: int, scratch: torch.Tensor | None = None) -
     matrix-vector product of the marks with the keys ``K + k``: a row with one minimum gives
     ``K + k`` exactly, a row with a tie ``>= 2K`` (and a row without any, NaN, ``< K``). Only such
     rows, checked by one ``aminmax`` per pass, go through :func:`argmin_first`. That is 3 passes
-    over the block where ``argmin_first`` takes 4, and no index reduction. The result is slot-major
-    in memory (``.permute`` of an (r, ...) tensor), the layout ``index_add_`` reads.
+    over the block where ``argmin_first`` takes 4, and no index reduction. The keys must be exact
+    integers in ``s``'s dtype, ``K eps <= 1`` (float32: K <= 2^23). The result is slot-major in memory
+    (``movedim`` of an (r, ...) tensor), the layout ``index_add_`` reads.
 
     >>> ranked_picks(torch.tensor([[3.0, 1.0, 2.0, 1.0], [0.0, 5.0, 4.0, 7.0]]), 3)   # a tie: 1, 3
     tensor([[1, 3, 2],
