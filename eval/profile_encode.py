@@ -32,8 +32,7 @@ except ImportError:
     from eval.bench_encode import load_real, synthetic  # python -m eval.profile_encode
 
 from ssavlad_torch.codebook import Codebook, train_codebook
-from ssavlad_torch.encoders import DEFAULT_MAX_ELEMS, build_encoder
-from ssavlad_torch.encoders.aggregation import SPARSE_MAX_ELEMS
+from ssavlad_torch.encoders import DEFAULT_MAX_ELEMS, aggregation, build_encoder
 
 
 def _best(fn, reps: int) -> float:
@@ -126,7 +125,7 @@ def main() -> None:
             gemm_s = (2 if name == "SSA-VLAD" else 1) * 2 * B * N * args.k * D / rates["distance addmm"]
             print(f"  {name}: {t * 1e3:.1f} ms per batch ({B / t:.0f} img/s); its GEMM FLOPs at the "
                   f"addmm rate would take {gemm_s * 1e3:.1f} ms ({gemm_s / t:.0%})")
-            elems = DEFAULT_MAX_ELEMS if name == "SSA-VLAD" else SPARSE_MAX_ELEMS  # sparse rules' cap
+            elems = DEFAULT_MAX_ELEMS if name == "SSA-VLAD" else aggregation.SPARSE_MAX_ELEMS  # their cap
             rows = op_table(enc, x, mask, args.reps, min(B, max(1, elems // (N * args.k))) * N * args.k)
             n_pass = sum(r[2] for r in rows)
             print(f"    {'op':28s} {'calls':>6s} {'passes':>6s} {'share':>6s}   "
