@@ -1,7 +1,7 @@
 """The working tree's encoders against a git revision's, and both against the per-image baseline.
 
     python eval/bench_encode_ab.py --rev REV [--k 64] [--threads 1] [--rounds 15] [--compile]
-                                   [--real DIR]
+                                   [--real DIR] [--sparse-cap E]
 
 The package of ``REV`` (``git archive``) is imported under another name beside the working tree's,
 on the data of ``bench_encode.py`` (synthetic SIFT-like B = 64, N = 1000, or ``--real DIR``). Each
@@ -9,7 +9,8 @@ round runs the numpy + faiss baseline of ``bench_encode.py`` once, then every en
 once (VLAD, RNN-VLAD, SSA-VLAD; ``--compile`` adds SSA-VLAD under ``torch.compile``); the best of
 ``--rounds`` rounds is kept. Interleaving gives the old code, the new code and the baseline the
 same machine load, which is what makes these ratios usable on a shared machine. One thread is
-timed by process CPU time, more by wall time.
+timed by process CPU time, more by wall time. ``--sparse-cap E`` sets the working tree's chunk cap
+for encodings without SSA-VLAD (``SPARSE_MAX_ELEMS``, VLAD and RNN-VLAD) to 2^E entries.
 """
 
 from __future__ import annotations
@@ -62,7 +63,12 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=15)
     ap.add_argument("--compile", action="store_true")
     ap.add_argument("--real", type=Path, default=None)
+    ap.add_argument("--sparse-cap", type=int, default=None, help="the tree's SPARSE_MAX_ELEMS as 2^E")
     args = ap.parse_args()
+    if args.sparse_cap is not None:
+        import ssavlad_torch.encoders.aggregation as agg
+
+        agg.SPARSE_MAX_ELEMS = 1 << args.sparse_cap
     torch.set_num_threads(args.threads)
     faiss.omp_set_num_threads(args.threads)
     tmp = Path(tempfile.mkdtemp())
