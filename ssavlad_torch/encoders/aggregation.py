@@ -45,9 +45,10 @@ __all__ = [
 # its (b, n, K) weights in cache, which measured faster than larger chunks on CPU.
 DEFAULT_MAX_ELEMS = 1 << 21
 # The cap when every rule is sparse (VLAD, RNN-VLAD): their r passes over the block and r
-# ``index_add_`` of the chunk's descriptor rows find both in cache at 2^19 entries (2 MB; the rows
-# 4 MB at K = 64). RNN-VLAD measured 1.2x faster than at 2^21 on one thread (docs/benchmarks.md).
-SPARSE_MAX_ELEMS = 1 << 19
+# ``index_add_`` of the chunk's descriptor rows find more of both in cache. RNN-VLAD on one thread:
+# 1.11x at 2^19, 1.07x at 2^20 against 2^21. On two threads 2^18 lost to the per-op costs, 2^19
+# did not win, 2^20 was as fast as 2^21 or faster (noisy; docs/benchmarks.md, branch rnnfast).
+SPARSE_MAX_ELEMS = 1 << 20
 
 
 class Encoding(NamedTuple):
@@ -357,7 +358,7 @@ def encode_multi(
         assignments: :class:`Hard`, :class:`Ranked` and/or :class:`Sphere` instances.
         power, intra, mass, l2, power_after_intra: post-processing, see :func:`normalize_vlad`.
         residual_norm: scale each residual to unit length before it is weighted (module docstring).
-        max_elems: distance entries alive at once (memory bound; 2^19 at most if no rule is Sphere).
+        max_elems: distance entries alive at once (memory bound; 2^20 at most if no rule is Sphere).
         check: raise on NaN/inf in real descriptors (a host sync; off for ``torch.compile(fullgraph)``).
 
     Returns:
