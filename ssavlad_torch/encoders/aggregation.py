@@ -44,6 +44,11 @@ __all__ = [
 # Distance-matrix entries alive at once: 2M (8 MB in float32) keeps a chunk's several passes over
 # its (b, n, K) weights in cache, which measured faster than larger chunks on CPU.
 DEFAULT_MAX_ELEMS = 1 << 21
+# The cap when every rule is sparse (VLAD, RNN-VLAD): their r passes over the block and r
+# ``index_add_`` of the chunk's descriptor rows find more of both in cache. RNN-VLAD on one thread:
+# 1.11x at 2^19, 1.07x at 2^20 against 2^21. On two threads 2^18 lost to the per-op costs, 2^19
+# did not win, 2^20 was as fast as 2^21 or faster (noisy; docs/benchmarks.md, branch rnnfast).
+SPARSE_MAX_ELEMS = 1 << 20
 
 
 class Encoding(NamedTuple):
@@ -227,21 +232,24 @@ def _check_inputs(x: torch.Tensor, mask: torch.Tensor | None, centers: torch.Ten
     return mask
 
 
-def _finite_rows(x: torch.Tensor, mask: torch.Tensor, x_sq: torch.Tensor | None = None) -> torch.Tensor:
-    """(B, N) bool: rows free of NaN/inf (one reduction: a NaN or inf makes the row sum non-finite;
-    ``x_sq`` (B, N), |x|^2 computed anyway for the distances, serves as that reduction when it is all
-    finite). Raises naming the images whose real descriptors are not finite."""
+def _all_finite(x: torch.Tensor, mask: torch.Tensor, x_sq: torch.Tensor | None = None) -> bool:
+    """Whether every row of ``x`` (B, N, D) is free of NaN/inf; raises naming the images whose real
+    (``mask``) descriptors are not. One reduction: ``x_sq`` (B, N), |x|^2 computed anyway for the
+    distances, when it is all finite; else the sum of all of ``x`` (a NaN or inf makes it non-finite,
+    and a scalar sum measured 1.4x faster than row sums); only when that is not finite (or overflows)
+    the row sums that find the culprits."""
     if x_sq is not None:
-        finite = torch.isfinite(x_sq)
-        if bool(finite.all()):
-            return finite
-    finite = torch.isfinite(x.sum(-1))  # (|x|^2 can overflow where the row is finite)
+        if bool(torch.isfinite(x_sq).all()):
+            return True
+    elif bool(torch.isfinite(x.sum())):
+        return True
+    finite = torch.isfinite(x.sum(-1))  # (|x|^2 and the total can overflow where the rows are finite)
     bad = mask & ~finite
     if bool(bad.any()):
         rows = torch.nonzero(bad.any(-1)).flatten().tolist()
         more = " ..." if len(rows) > 10 else ""
         raise ValueError(f"x: descriptors of image(s) {rows[:10]}{more} hold NaN or inf")
-    return finite
+    return bool(finite.all())
 
 
 def _plan(assignments: Sequence[Assignment]) -> tuple[list[int], list[object], object, dict[object, int]]:
@@ -272,7 +280,7 @@ def _finite_input(x: torch.Tensor, mask: torch.Tensor, check: bool, full_d2: boo
     Padding rows get zero weight; they only need zeroing when they hold NaN/inf (0 * inf = NaN). The
     check reads |x|^2 (which the distances need anyway) instead of a separate row sum."""
     x_sq = _row_sq(x) if full_d2 else None
-    if check and bool(_finite_rows(x, mask, x_sq).all()):
+    if check and _all_finite(x, mask, x_sq):
         return x, x_sq
     x = x.masked_fill(~mask.unsqueeze(-1), 0)
     return x, None if x_sq is None else x_sq.masked_fill(~mask, 0)
@@ -355,7 +363,7 @@ def encode_multi(
         assignments: :class:`Hard`, :class:`Ranked` and/or :class:`Sphere` instances.
         power, intra, mass, l2, power_after_intra: post-processing, see :func:`normalize_vlad`.
         residual_norm: scale each residual to unit length before it is weighted (module docstring).
-        max_elems: distance entries alive at once (memory bound).
+        max_elems: distance entries alive at once (memory bound; 2^20 at most if no rule is Sphere).
         check: raise on NaN/inf in real descriptors (a host sync; off for ``torch.compile(fullgraph)``).
 
     Returns:
@@ -373,7 +381,8 @@ def encode_multi(
     full_d2 = residual_norm or any(a.needs_d2 for a in assignments)
     x, x_sq = _finite_input(x.to(centers.dtype), mask, check, full_d2)
     plan = _plan(assignments)
-    b_chunk, n_chunk = _chunk_sizes(B, N, K, max_elems)
+    sparse_only = not any(isinstance(a, Sphere) for a in assignments)
+    b_chunk, n_chunk = _chunk_sizes(B, N, K, min(max_elems, SPARSE_MAX_ELEMS) if sparse_only else max_elems)
     # Eager: two (b, n, K) blocks reused by every chunk, the distances and a scratch (no allocation
     # per chunk). Compiled: none, inductor plans the memory (writes into views of a buffer fused worse).
     reuse = not torch.compiler.is_compiling()
