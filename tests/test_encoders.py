@@ -384,13 +384,12 @@ def test_argmin_first_is_min_with_ties_and_inf() -> None:
         assert torch.equal(got, torch.from_numpy(np.argmin(s.numpy(), -1))[..., None])
 
 
-def test_ranked_picks_are_the_stable_sort_with_ties_inf_and_nan() -> None:
-    # ranked_picks (amin + le + mv per pass, ties sent to argmin_first) against a plain loop: per row,
-    # np.argsort(kind="stable")[:r], i.e. the r smallest, ties to the lower index, as r passes of
-    # torch.min. Small integers make many exact ties; +inf entries and rows; every r up to K. (A row
-    # with fewer than r - 1 finite entries repeats the first +inf, as the torch.min passes do: a
-    # pick sent to +inf is one of them; scores of finite descriptors are finite.)
-    from ssavlad_torch.encoders.assignment import _ranked_by_argmin, ranked_picks
+def test_ranked_by_argmin_is_the_stable_sort_with_ties_and_inf() -> None:
+    # RNN-VLAD's r picks against a plain loop: per row, np.argsort(kind="stable")[:r], i.e. the r
+    # smallest, ties to the lower index, as r passes of torch.min. Small integers make many exact
+    # ties; +inf entries and rows; every r up to K. (A row with fewer than r - 1 finite entries
+    # repeats the first +inf, as the torch.min passes do; scores of finite descriptors are finite.)
+    from ssavlad_torch.encoders.assignment import ranked_by_argmin
 
     g = torch.Generator().manual_seed(7)
     for dtype, K in itertools.product((torch.float32, torch.float64), (1, 2, 9, 64)):
@@ -401,20 +400,10 @@ def test_ranked_picks_are_the_stable_sort_with_ties_inf_and_nan() -> None:
             for r in sorted({1, min(2, K), min(3, K), K}):
                 rows = s.reshape(-1, K).numpy()
                 want = np.stack([np.argsort(row, kind="stable")[:r] for row in rows])
-                got = ranked_picks(s.clone(), r, torch.empty_like(s)).reshape(-1, r)
+                got = ranked_by_argmin(s.clone(), r, torch.empty_like(s)).reshape(-1, r)
                 ok = torch.from_numpy(np.isfinite(rows).sum(1) >= r - 1)
                 assert ok.sum() > 100 and torch.equal(got[ok], torch.from_numpy(want)[ok]), (dtype, K, r)
-                assert torch.equal(got, _ranked_by_argmin(s.clone(), r).reshape(-1, r))  # compiled form
-    assert ranked_picks(torch.empty(0, 5, 4), 2).shape == (0, 5, 2)  # no rows
-    # a NaN row (possible only with check=False) picks what the torch.min passes pick
-    s = torch.randn(2, 5, 6, generator=g)
-    s[1, 2, 3] = float("nan")
-    assert torch.equal(ranked_picks(s.clone(), 1), _ranked_by_argmin(s.clone(), 1))
-    # keys K + k must be exact integers: float16 at K = 4096 takes the argmin_first form
-    s16 = torch.randn(2, 3, 4096, generator=g).half()
-    from ssavlad_torch.encoders import Ranked
-    assert torch.equal(Ranked(2)(s16.clone(), torch.ones(2, 3, dtype=torch.bool))[1],
-                       _ranked_by_argmin(s16.clone(), 2))
+    assert ranked_by_argmin(torch.empty(0, 5, 4), 2).shape == (0, 5, 2)  # no rows
 
 
 def test_rnn_and_vlad_ties_follow_the_stable_loop() -> None:

@@ -9,7 +9,7 @@ weight per slot and an (B, N, T) ``index`` of centers, the dense rule a (B, N, K
 - :class:`Ranked` (RNN-VLAD): the ``r`` nearest centers with rank-decaying weights
   :math:`w_j \propto \text{decay}^j` (j = 0 for the nearest), normalised to sum to 1. The paper does
   not define RNN-VLAD precisely; this multiple-assignment reading is ours. ``r=1`` is VLAD. The r
-  picks are :func:`ranked_picks` (ties to the lower index, as r passes of ``torch.min``).
+  picks are :func:`ranked_by_argmin` (ties to the lower index, as r passes of ``torch.min``).
 - :class:`Sphere` (SSA-VLAD, Eqs. 2-4): a descriptor is attributed to center ``i`` when it lies
   inside that center's hypersphere, :math:`d_{ni} \le r_i` (Eq. 2, with the Eq. 1 radii or a stored
   quantile), and weighted by a Gaussian (Eq. 3), normalised over its attributed centers (Eq. 4):
@@ -35,7 +35,7 @@ import torch
 from .._checks import check_choice
 
 __all__ = ["Hard", "Ranked", "Sphere", "Assignment", "SpherePrep", "sphere_prepare", "sphere_weights",
-           "ssa_weights", "argmin_first", "ranked_picks"]
+           "ssa_weights", "argmin_first", "ranked_by_argmin"]
 
 # What a sparse rule returns: one weight per slot, the (B, N, T) centers of the slots, and (B,) misses.
 SparseSlots = tuple[tuple[float, ...], torch.Tensor, torch.Tensor]
@@ -72,9 +72,20 @@ def argmin_first(s: torch.Tensor, scratch: torch.Tensor | None = None) -> torch.
     return torch.add(k, marks, alpha=K, out=marks).amin(-1, keepdim=True).long()
 
 
-def _ranked_by_argmin(s: torch.Tensor, r: int, scratch: torch.Tensor | None = None) -> torch.Tensor:
-    """(..., r) int64: :func:`ranked_picks` by r passes of :func:`argmin_first` (4 passes each), with
-    no host sync: the form ``torch.compile`` traces (inductor fuses the passes)."""
+def ranked_by_argmin(s: torch.Tensor, r: int, scratch: torch.Tensor | None = None) -> torch.Tensor:
+    """(..., r) int64: the ``r`` smallest entries of each row of ``s`` (..., K), smallest first, ties
+    to the lower index, as r passes of ``torch.min``; ``s`` is overwritten (each pick but the last
+    becomes +inf), ``scratch`` an optional buffer of its shape.
+
+    r passes of :func:`argmin_first` (no index reduction), each sending its winner to +inf through
+    a flat index; no host sync, so ``torch.compile`` traces it. CPU ``topk`` / ``sort`` /
+    ``kthvalue`` and a matrix-vector marking of the minima were measured slower at two threads
+    (docs/benchmarks.md).
+
+    >>> ranked_by_argmin(torch.tensor([[3.0, 1.0, 2.0, 1.0], [0.0, 5.0, 4.0, 7.0]]), 3)   # a tie: 1, 3
+    tensor([[1, 3, 2],
+            [0, 2, 1]])
+    """
     K = s.shape[-1]
     flat = s.view(-1)
     rows = torch.arange(0, flat.numel(), K, device=s.device).view(*s.shape[:-1], 1)
@@ -86,54 +97,6 @@ def _ranked_by_argmin(s: torch.Tensor, r: int, scratch: torch.Tensor | None = No
         if j + 1 < r:
             flat.index_fill_(0, (i + rows).view(-1), math.inf)
     return torch.cat(picks, -1)
-
-
-def ranked_picks(s: torch.Tensor, r: int, scratch: torch.Tensor | None = None) -> torch.Tensor:
-    """(..., r) int64: the ``r`` smallest entries of each row of ``s`` (..., K), smallest first, ties
-    to the lower index (as r passes of ``torch.min``, each sending its pick to +inf); ``s`` is
-    overwritten (its picks become +inf), ``scratch`` an optional buffer of its shape.
-
-    Each pass is ``amin``, the minima marked as 0/1 floats (``torch.le(s, min, out=)``), and one
-    matrix-vector product of the marks with the keys ``K + k``: a row with one minimum gives
-    ``K + k`` exactly, a row with a tie ``>= 2K`` (and a row without any, NaN, ``< K``). Only such
-    rows, checked by one ``aminmax`` per pass, go through :func:`argmin_first`. That is 3 passes
-    over the block where ``argmin_first`` takes 4, and no index reduction. The keys must be exact
-    integers in ``s``'s dtype, ``K eps <= 1`` (float32: K <= 2^23). The result is slot-major in memory
-    (``movedim`` of an (r, ...) tensor), the layout ``index_add_`` reads.
-
-    >>> ranked_picks(torch.tensor([[3.0, 1.0, 2.0, 1.0], [0.0, 5.0, 4.0, 7.0]]), 3)   # a tie: 1, 3
-    tensor([[1, 3, 2],
-            [0, 2, 1]])
-    """
-    K = s.shape[-1]
-    rows2 = s.view(-1, K)
-    M = rows2.shape[0]
-    if M == 0:  # no rows: nothing to pick (aminmax needs an entry)
-        return torch.empty(*s.shape[:-1], r, dtype=torch.long, device=s.device)
-    flat = s.view(-1)
-    marks = (torch.empty_like(s) if scratch is None else scratch).view(M, K)
-    keys = torch.arange(K, 2 * K, dtype=s.dtype, device=s.device)  # exact integers: K eps <= 1
-    row0 = torch.arange(-K, M * K - K, K, device=s.device)  # each row's flat offset, minus the key base
-    picks = s.new_empty(r, M)
-    for j in range(r):
-        m = rows2.amin(-1, keepdim=True)
-        torch.le(rows2, m, out=marks)
-        v = torch.mv(marks, keys, out=picks[j])
-        lo, hi = torch.aminmax(v)
-        if lo.item() < K or hi.item() >= 2 * K:  # exact ties (or NaN rows): the first minimum, as torch.min
-            odd = torch.nonzero((v < K) | (v >= 2 * K)).squeeze(1)
-            v[odd] = argmin_first(rows2[odd]).squeeze(1).to(v.dtype) + K
-        if j + 1 < r:
-            flat.index_fill_(0, v.long().add_(row0), math.inf)
-    return picks.sub_(K).long().view(r, *s.shape[:-1]).movedim(0, -1)
-
-
-def _nearest(s: torch.Tensor, r: int, scratch: torch.Tensor | None = None) -> torch.Tensor:
-    """:func:`ranked_picks` in eager mode; the sync-free :func:`_ranked_by_argmin` under
-    ``torch.compile`` (``fullgraph``) or where the keys ``K + k`` are not exact (``K eps > 1``)."""
-    if torch.compiler.is_compiling() or s.shape[-1] * torch.finfo(s.dtype).eps > 1:
-        return _ranked_by_argmin(s, r, scratch)
-    return ranked_picks(s, r, scratch)
 
 
 @dataclass(frozen=True)
@@ -173,7 +136,7 @@ class Ranked:
     r: int = 3
     decay: float = 0.5
     needs_d2: ClassVar[bool] = False
-    in_place: ClassVar[bool] = True  # overwrites its input (ranked_picks sends each pick to +inf)
+    in_place: ClassVar[bool] = True  # overwrites its input (each pick is sent to +inf)
 
     def __post_init__(self) -> None:
         if self.r < 1:
@@ -185,7 +148,7 @@ class Ranked:
                  scratch: torch.Tensor | None = None) -> SparseSlots:
         if self.r > s.shape[-1]:
             raise ValueError(f"r: expected 1 <= r <= K={s.shape[-1]}, got {self.r}")
-        idx = _nearest(s, self.r, scratch)
+        idx = ranked_by_argmin(s, self.r, scratch)
         return self.slot_weights, _discard_masked(idx, mask, s.shape[-1]), _zeros_per_image(mask)
 
     @property
