@@ -3,12 +3,15 @@ range-gated connectivity) on one MRCLAM dataset folder, all robots batched; per-
 
 ``ssavlad mrclam tune DATASET_DIR --out tuned.yaml`` fits the motion and range-bearing noise on the
 dataset (:mod:`ssavlad_torch.evaluation.mrclam_tune`) and writes the config with the fitted values,
-loadable with ``--config tuned.yaml``. ``--robots`` and ``--time-fraction`` restrict either mode to
-part of the dataset (tune on one part, evaluate on another)."""
+loadable with ``--config tuned.yaml``. ``ssavlad mrclam calibrate-odometry DATASET_DIR --out
+odometry.yaml`` fits the fleet calibration of the commanded odometry against the ground truth
+(:mod:`ssavlad_torch.evaluation.mrclam_odometry`) and writes the config with it. ``--robots`` and
+``--time-fraction`` restrict every mode to part of the dataset (fit on one part, evaluate on another)."""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import subprocess
 import sys
 import time
@@ -21,6 +24,7 @@ from .._io import atomic_write_json, atomic_write_text
 from ..config import ConfigError, load_config, to_plain
 from ..datasets.mrclam import load_mrclam
 from ..evaluation.mrclam import OPT_IN_VARIANTS, VARIANTS, MrclamConfig, evaluate_mrclam
+from ..evaluation.mrclam_odometry import fit_odometry_calibration
 from ..evaluation.mrclam_tune import PARAMETERS, default_params, subset_dataset, tune_mrclam
 from . import add_config_arguments, show_progress
 
@@ -28,10 +32,12 @@ from . import add_config_arguments, show_progress
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dataset_dir", nargs="?",
                    help="an MRCLAM dataset folder (Barcodes.dat, RobotN_*.dat, ...; "
-                        "required unless --print-config); or 'tune' followed by the folder")
+                        "required unless --print-config); or 'tune' or 'calibrate-odometry' followed by "
+                        "the folder")
     p.add_argument("tune_dir", nargs="?",
-                   help="after 'tune': the dataset folder to fit the noise on (required with 'tune')")
-    p.add_argument("--out", help="output JSON file (tune: the YAML config to write; required)")
+                   help="after 'tune' / 'calibrate-odometry': the dataset folder to fit on (required there)")
+    p.add_argument("--out", help="output JSON file (tune: the YAML config to write, required; "
+                                 "calibrate-odometry: the YAML config to write, optional)")
     p.add_argument("--robots", default=None,
                    help="comma-separated robot names to use, e.g. Robot1,Robot2 (default: all)")
     p.add_argument("--time-fraction", default="0,1", metavar="A,B",
@@ -83,9 +89,12 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.dataset_dir == "tune" and args.tune_dir:
         return _run_tune(args, cfg)
+    if args.dataset_dir == "calibrate-odometry" and args.tune_dir:
+        return _run_calibrate(args, cfg)
     if args.tune_dir:
-        raise ConfigError(f"unexpected argument {args.tune_dir!r} "
-                          "(tuning is 'ssavlad mrclam tune DATASET_DIR')")
+        raise ConfigError(f"unexpected argument {args.tune_dir!r} (tuning is 'ssavlad mrclam tune "
+                          "DATASET_DIR', the odometry calibration 'ssavlad mrclam calibrate-odometry "
+                          "DATASET_DIR')")
     if not args.dataset_dir or not args.out:
         raise ConfigError("give DATASET_DIR and --out (or --print-config)")
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
@@ -162,4 +171,35 @@ def _run_tune(args: argparse.Namespace, cfg: MrclamConfig) -> int:
         raise ConfigError(f"tune: {e}") from None
     print("\n".join(write(res)[2:5]))
     print(f"wrote {args.out}")
+    return 0
+
+
+def _run_calibrate(args: argparse.Namespace, cfg: MrclamConfig) -> int:
+    """``ssavlad mrclam calibrate-odometry DATASET_DIR [--out odometry.yaml]``: fit the fleet
+    calibration of the commanded odometry; print it; write the config with it (4 significant
+    digits, the numbers printed) if ``--out``."""
+    ds = _dataset(args, args.tune_dir)
+    try:
+        cal = fit_odometry_calibration(ds)
+    except ValueError as e:
+        raise ConfigError(f"calibrate-odometry: {e}") from None
+    odo = cal.config(digits=4)
+    command = (f"ssavlad mrclam calibrate-odometry {args.tune_dir}"
+               + (f" --robots {args.robots}" if args.robots else "")
+               + (f" --time-fraction {args.time_fraction}" if args.time_fraction != "0,1" else ""))
+    lines = [f"MRCLAM odometry calibration fitted by: {command}",
+             f"ssavlad_torch {__version__}, git {_git_revision()}; dataset {ds.name}, robots "
+             + ", ".join(cal.robots)
+             + (f"; skipped (no ground truth window): {', '.join(cal.skipped)}" if cal.skipped else ""),
+             f"v_scale {odo.v_scale:.4g}  omega_scale {odo.omega_scale:.4g}  omega_bias "
+             f"{odo.omega_bias:.4g} rad/s ({cal.windows} windows of 2 s, {cal.moving_windows} moving)",
+             f"heading residual std per window: {cal.residual_std_before:.5f} rad before -> "
+             f"{cal.residual_std_after:.5f} rad after",
+             "Load with: ssavlad mrclam DATASET_DIR --config THIS_FILE --out OUT.json"]
+    print("\n".join(lines[2:4]))
+    if args.out:
+        out = dataclasses.replace(cfg, odometry=odo)
+        text = "".join(f"# {h}\n" for h in lines) + yaml.safe_dump(to_plain(out), sort_keys=False)
+        atomic_write_text(args.out, text)
+        print(f"wrote {args.out}")
     return 0

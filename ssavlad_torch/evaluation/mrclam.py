@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,7 +23,7 @@ import numpy as np
 import torch
 
 from ..datasets.mrclam import load_mrclam
-from ..datasets.types import Dataset, RobotLog
+from ..datasets.types import Dataset, Odometry, RobotLog
 from ..ekf import UpdateMethod
 from ..ekf.smoother import smooth_poses
 from ..fusion import FilterResult, Reacquire, Stream, TimeGrid, dead_reckoning, make_grid, run_filter
@@ -40,6 +41,7 @@ __all__ = [
     "CentroidConfig",
     "ReacquireConfig",
     "SlamConfig",
+    "OdometryConfig",
     "VARIANTS",
     "SLAM_VARIANTS",
     "COOP_VARIANTS",
@@ -164,6 +166,43 @@ class SlamConfig:
 
 
 @dataclass
+class OdometryConfig:
+    """A fleet calibration of the commanded odometry (issue 13, stage 6): ``v' = v_scale v``,
+    ``omega' = omega_scale omega + omega_bias`` (rad/s), the bias only on messages that command a
+    motion (``v != 0`` or ``omega != 0``: a robot told to stand still stands still). Applied to every
+    robot's commands before the grid (:func:`odometry_grid`), so every variant and the tuner see it.
+    Fitted by ``ssavlad mrclam calibrate-odometry`` (:mod:`.mrclam_odometry`); 1, 1, 0: as given.
+
+    >>> OdometryConfig(v_scale=0.9).apply(Odometry(np.array([0.0, 1.0]), np.array([1.0, 0.0]),
+    ...                                            np.array([0.0, 0.0]))).v.tolist()
+    [0.9, 0.0]
+    """
+
+    v_scale: float = 1.0
+    omega_scale: float = 1.0
+    omega_bias: float = 0.0
+
+    def __post_init__(self) -> None:
+        for key in ("v_scale", "omega_scale", "omega_bias"):
+            val = float(getattr(self, key))
+            positive = key != "omega_bias"
+            if not math.isfinite(val) or (positive and val <= 0):
+                raise ValueError(f"odometry.{key}: expected a finite number{' > 0' if positive else ''}, "
+                                 f"got {val!r}")
+
+    def is_identity(self) -> bool:
+        return (self.v_scale, self.omega_scale, self.omega_bias) == (1.0, 1.0, 0.0)
+
+    def apply(self, od: Odometry) -> Odometry:
+        """The calibrated commands (``od`` itself with the identity calibration)."""
+        if self.is_identity():
+            return od
+        moving = (od.v != 0) | (od.omega != 0)
+        return Odometry(t=od.t, v=self.v_scale * od.v,
+                        omega=np.where(moving, self.omega_scale * od.omega + self.omega_bias, od.omega))
+
+
+@dataclass
 class MrclamConfig:
     """Everything the experiment uses. The defaults are the values tuned on MRCLAM Dataset6 only
     and used unchanged on every other MRCLAM dataset; they exist only here (``ssavlad mrclam
@@ -177,6 +216,7 @@ class MrclamConfig:
     centroid: CentroidConfig = field(default_factory=CentroidConfig)
     reacquire: ReacquireConfig = field(default_factory=ReacquireConfig)
     slam: SlamConfig = field(default_factory=SlamConfig)
+    odometry: OdometryConfig = field(default_factory=OdometryConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -243,9 +283,10 @@ def truth_on_grid(robots: Sequence[RobotLog], grid: TimeGrid) -> tuple[torch.Ten
 
 def odometry_grid(robots: Sequence[RobotLog], cfg: MrclamConfig, wheel_base: float, t_start: Sequence[float],
                   t_end: Sequence[float] | None = None) -> TimeGrid:
-    """The robots' odometry on the experiment's time grid (``cfg.grid``: dt, max_hold, stamp)."""
-    return make_grid([r.odometry for r in robots], dt=cfg.grid.dt, wheel_base=wheel_base, t_start=t_start,
-                     t_end=t_end, max_hold=cfg.grid.max_hold, stamp=cfg.grid.odometry_stamp)
+    """The robots' odometry, calibrated by ``cfg.odometry``, on the experiment's time grid
+    (``cfg.grid``: dt, max_hold, stamp)."""
+    return make_grid([cfg.odometry.apply(r.odometry) for r in robots], dt=cfg.grid.dt, wheel_base=wheel_base,
+                     t_start=t_start, t_end=t_end, max_hold=cfg.grid.max_hold, stamp=cfg.grid.odometry_stamp)
 
 
 def prepare_mrclam(dataset: Dataset, cfg: MrclamConfig) -> MrclamSetup:
