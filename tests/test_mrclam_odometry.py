@@ -26,6 +26,7 @@ from ssavlad_torch.evaluation.mrclam_odometry import fit_odometry_calibration
 from ssavlad_torch.evaluation.mrclam_tune import subset_dataset
 from ssavlad_torch.fusion import make_grid
 
+REPO = Path(__file__).resolve().parents[1]
 TRUE = (0.93, 0.96, -0.01)  # the simulated robots' (s_v, s_w, b_w): what they do with a command
 
 
@@ -70,7 +71,7 @@ def test_bias_only_on_messages_that_command_a_motion() -> None:
     out = OdometryConfig(v_scale=0.9, omega_scale=0.8, omega_bias=-0.01).apply(od)
     np.testing.assert_array_equal(out.v, [0.0, 0.9 * 0.2, 0.0, 0.0])
     np.testing.assert_array_equal(out.omega, [0.0, -0.01, 0.8 * 0.1 - 0.01, 0.0])  # stand-still: untouched
-    assert OdometryConfig().apply(od) is od
+    assert OdometryConfig(1.0, 1.0, 0.0).apply(od) is od
 
 
 @pytest.fixture(scope="module")
@@ -80,6 +81,7 @@ def part6(mrclam_dir: Path) -> Dataset:
 
 def test_config_equals_hand_scaled_odometry_in_the_filter_inputs(part6: Dataset) -> None:
     c = OdometryConfig(v_scale=0.95, omega_scale=0.9, omega_bias=-0.003)
+    plain = dataclasses.replace(MrclamConfig(), odometry=OdometryConfig(1.0, 1.0, 0.0))
     got = prepare_mrclam(part6, dataclasses.replace(MrclamConfig(), odometry=c))
     hand = []
     for r in part6.robots:  # the reference: each message scaled by hand
@@ -88,18 +90,20 @@ def test_config_equals_hand_scaled_odometry_in_the_filter_inputs(part6: Dataset)
             if v[i] != 0 or w[i] != 0:
                 v[i], w[i] = 0.95 * v[i], 0.9 * w[i] - 0.003
         hand.append(dataclasses.replace(r, odometry=Odometry(r.odometry.t, v, w)))
-    ref = prepare_mrclam(dataclasses.replace(part6, robots=hand), MrclamConfig())
+    ref = prepare_mrclam(dataclasses.replace(part6, robots=hand), plain)
     torch.testing.assert_close(got.grid.u, ref.grid.u, rtol=0, atol=1e-15)
     dr_got, dr_ref = (run_variant(s, "dead_reckoning")[0] for s in (got, ref))
     torch.testing.assert_close(dr_got, dr_ref, rtol=0, atol=1e-12)
-    assert not torch.equal(got.grid.u, prepare_mrclam(part6, MrclamConfig()).grid.u)
+    assert not torch.equal(got.grid.u, prepare_mrclam(part6, plain).grid.u)
 
 
-def test_defaults_give_the_uncalibrated_grid_bit_for_bit(part6: Dataset) -> None:
-    assert MrclamConfig().odometry.is_identity()
-    got = prepare_mrclam(part6, MrclamConfig()).grid
+def test_uncalibrated_config_gives_the_grid_of_before_bit_for_bit(part6: Dataset) -> None:
+    cfg = load_config(MrclamConfig, REPO / "configs" / "mrclam_odometry_uncalibrated.yaml")
+    assert cfg.odometry.is_identity() and not MrclamConfig().odometry.is_identity()
+    assert dataclasses.replace(cfg, odometry=MrclamConfig().odometry) == MrclamConfig()
+    got = prepare_mrclam(part6, cfg).grid
     robots = filter_robots(part6)
-    g = MrclamConfig().grid
+    g = cfg.grid
     before = make_grid([r.odometry for r in robots], dt=g.dt, wheel_base=0.26, t_start=robot_starts(robots),
                        max_hold=g.max_hold, stamp=g.odometry_stamp)  # the grid as built before the section
     assert torch.equal(got.u, before.u) and torch.equal(got.valid, before.valid)

@@ -13,7 +13,7 @@ import torch
 from ssavlad_torch.cli import main
 from ssavlad_torch.config import load_config
 from ssavlad_torch.datasets.mrclam import load_mrclam
-from ssavlad_torch.evaluation.mrclam import MrclamConfig, prepare_mrclam
+from ssavlad_torch.evaluation.mrclam import MrclamConfig, OdometryConfig, prepare_mrclam
 from ssavlad_torch.evaluation.mrclam_tune import (
     PARAMETERS,
     RowwiseDiffDrive,
@@ -45,9 +45,11 @@ def _cfg_recover(values: dict[str, float]) -> MrclamConfig:
 
 
 def _cfg(values: dict[str, float]) -> MrclamConfig:
-    """The filter with the simulation's own noise model: Eq. 19 and these values, no alphas."""
+    """The filter with the simulation's own noise model: Eq. 19 and these values, no alphas, and the
+    commands as given (the simulated robots follow them; Dataset6's calibration is not theirs)."""
     cfg = apply_values(MrclamConfig(), {**{f"alpha{i}": 0.0 for i in range(1, 5)}, **values})
-    return dataclasses.replace(cfg, grid=dataclasses.replace(cfg.grid, dt=0.1))
+    return dataclasses.replace(cfg, grid=dataclasses.replace(cfg.grid, dt=0.1),
+                               odometry=OdometryConfig(1.0, 1.0, 0.0))
 
 
 def test_rowwise_diffdrive_equals_one_model_per_row() -> None:
@@ -194,6 +196,7 @@ def test_tune_command_recovers_simulated_noise_within_20_percent(tmp_path: Path)
     args = ["mrclam", "tune", str(folder), "--out", str(tmp_path / "tuned.yaml"), "--rounds", "12",
             "--set", "grid.dt=0.1", "--set", "reacquire.enabled=false", "--set", "range_bearing.gate=0.99999"]
     args += [a for i in range(1, 5) for a in ("--set", f"motion.alpha{i}=0")]  # the simulation's Eq. 19
+    args += ["--set", "odometry={v_scale: 1, omega_scale: 1, omega_bias: 0}"]  # its robots obey the commands
     for k, v in start.items():
         section, keys = PARAMETERS[k]
         args += [a for key in keys for a in ("--set", f"{section}.{key}={v}")]

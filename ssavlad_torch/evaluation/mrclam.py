@@ -173,14 +173,18 @@ class OdometryConfig:
     robot's commands before the grid (:func:`odometry_grid`), so every variant and the tuner see it.
     Fitted by ``ssavlad mrclam calibrate-odometry`` (:mod:`.mrclam_odometry`); 1, 1, 0: as given.
 
+    Defaults (issue 13, stage 6, docs/results.md "The commanded odometry's scale and bias"): fitted
+    on the first half of Dataset6 (all five robots pooled) and adopted because the range-bearing
+    EKF's RMSE fell on both halves; the commands as given: configs/mrclam_odometry_uncalibrated.yaml.
+
     >>> OdometryConfig(v_scale=0.9).apply(Odometry(np.array([0.0, 1.0]), np.array([1.0, 0.0]),
     ...                                            np.array([0.0, 0.0]))).v.tolist()
     [0.9, 0.0]
     """
 
-    v_scale: float = 1.0
-    omega_scale: float = 1.0
-    omega_bias: float = 0.0
+    v_scale: float = 0.962
+    omega_scale: float = 0.9592
+    omega_bias: float = -0.002766
 
     def __post_init__(self) -> None:
         for key in ("v_scale", "omega_scale", "omega_bias"):
