@@ -302,7 +302,8 @@ def test_coop_variants_json_and_not_in_the_defaults(slice6) -> None:
 def test_real_data_robot_sightings_lower_the_held_out_error(dataset6) -> None:
     """The second half of Dataset6 in time (minutes; docs/results.md, "Cooperative sightings"):
     with the robot sightings the known-map RMSE is at most 0.85x the filter's without them on the
-    same clock (measured 0.143 against 0.176 m), and below the issue's held-out bar of 0.16 m."""
+    same clock (measured 0.130 against 0.159 m with stage 6's odometry calibration, 0.136 against
+    0.173 m with the commands as given), and below the issue's held-out bar of 0.16 m."""
     setup = prepare_mrclam(subset_dataset(dataset6, None, (0.5, 1.0)), MrclamConfig())
     rmse = {}
     for name, s, v in (("coop", setup, "ekf_range_bearing_coop"),
