@@ -267,6 +267,9 @@ def test_config_and_method_errors():
     assert RangeBearingConfig(update="iekf", update_iterations=2).method() == UpdateMethod("iekf", 1.345, 2)
     with pytest.raises(ConfigError, match="update"):
         load_config(MrclamConfig, overrides=["range_bearing.update=hubr"])
+    for bad in ("range_bearing.huber_k=-1", "range_bearing.update_iterations=0"):  # read, not run
+        with pytest.raises(ConfigError, match=bad.split(".")[1].split("=")[0]):
+            load_config(MrclamConfig, overrides=[bad])
     with pytest.raises(ValueError, match="huber_k"):
         UpdateMethod("huber", huber_k=0.0)
     with pytest.raises(ValueError, match="update_iterations"):

@@ -125,6 +125,11 @@ class RangeBearingConfig:
     huber_k: float = 1.345
     update_iterations: int = 3
 
+    def __post_init__(self) -> None:
+        # check huber_k and update_iterations when the config is read (one line naming the key),
+        # not when the first stream is built, whichever update is chosen
+        UpdateMethod(self.update, self.huber_k, self.update_iterations)
+
     def method(self) -> UpdateMethod | None:
         """The :class:`~ssavlad_torch.ekf.UpdateMethod` of these settings (None: Eq. 13)."""
         if self.update == "standard":
