@@ -127,12 +127,14 @@ def kernel_variants(B: int, device: torch.device, dtype: torch.dtype, repeats: i
     """Trajectory-steps/s of one predict + position-fix update at batch size B, per kernel variant,
     interleaved over ``repeats`` rounds (median and best):
 
-    - ``separate, static``: two kernels (predict, update) compiled for B (``compiled.py`` today);
+    - ``separate, static``: two kernels (predict, update) compiled for B (``predict`` then ``update``,
+      ``compile=True``);
     - ``fused, static``: one kernel for both (``predict_update``);
     - ``fused, mark_dynamic``: one kernel with the batch dimension marked dynamic;
     - ``fused, torch default after 1, 1000``: ``torch.compile``'s default shapes (``dynamic=None``:
       static first, recompiled with a symbolic size once a second size is met), called at B = 1
-      and 1000 before B (what ``compiled.py`` did before);
+      and 1000 before B (the filter's kernels before they were compiled
+      with static shapes);
     - ``fused, bucket``: one static kernel for B padded to the next power of two, the state kept
       padded between steps and each step's inputs copied into padded buffers (the copy the filter
       makes anyway to store them batch-last).

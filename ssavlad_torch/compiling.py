@@ -4,6 +4,11 @@
 one fused loop for it (a C++/OpenMP loop on CPU, a Triton kernel on CUDA), while the code around it
 (GEMMs, chunking, checks) stays eager. The dims listed in ``dynamic`` are marked dynamic on every
 call, so a smaller last chunk reuses the kernel instead of compiling a new one per size.
+``dynamic=False`` compiles with static shapes instead: one kernel per input shape, compiled on the
+first call with that shape (the EKF's kernels, one per batch size: a symbolic batch size ran 2.5x
+slower at B = 1e5, ``eval/bench_ekf.py --kernel-variants``, docs/benchmarks.md). torch caches at
+most ``torch._dynamo.config.recompile_limit`` shapes per function; beyond that torch runs it eagerly
+(same results) and warns.
 
 Where compiling fails (no C++ compiler, no Triton, an unsupported backend) one warning is logged per
 function, :data:`FALLBACKS` counts it, and the function runs eagerly from then on, with the same
@@ -12,13 +17,15 @@ results up to float rounding. An error that is not about compiling is raised aga
 >>> double = compiled(torch.square, dynamic={0: (0,)})   # compiles on its first call
 >>> double is compiled(torch.square, dynamic={0: (0,)})  # one runner per function and dims
 True
+>>> double is compiled(torch.square, dynamic=False)      # static shapes: a runner of its own
+False
 """
 
 from __future__ import annotations
 
 import logging
 from collections import Counter
-from typing import Callable, Mapping, Sequence
+from typing import Callable, Literal, Mapping, Sequence
 
 import torch
 
@@ -26,8 +33,8 @@ __all__ = ["compiled", "FALLBACKS", "recompiles"]
 
 logger = logging.getLogger(__name__)
 
-# (function, dynamic dims) -> its runner; FALLBACKS: function name -> times compiling it failed
-_RUNNERS: dict[tuple[Callable, tuple], Callable] = {}
+# (function, dynamic dims or "static") -> its runner; FALLBACKS: function name -> times compiling it failed
+_RUNNERS: dict[tuple[Callable, tuple | str], Callable] = {}
 FALLBACKS: Counter[str] = Counter()
 
 
@@ -39,20 +46,23 @@ def recompiles() -> int:
     return int(counters["stats"]["unique_graphs"])
 
 
-def compiled(fn: Callable, *, dynamic: Mapping[int, Sequence[int]] | None = None) -> Callable:
+def compiled(fn: Callable, *, dynamic: Mapping[int, Sequence[int]] | Literal[False] | None = None,
+             ) -> Callable:
     """``fn`` under ``torch.compile`` (inductor, ``fullgraph``), built once per process and ``dynamic``.
 
     ``dynamic``: {argument position: dims}, marked dynamic before every call (one kernel for every
     chunk size; every argument sharing such a size must be listed, or dynamo specialises it);
-    other sizes stay static (e.g. K). If compiling fails the failure is logged once, counted in
-    :data:`FALLBACKS`, and ``fn`` runs eagerly from then on.
+    other sizes stay static (e.g. K). ``False``: every shape static (``torch.compile(dynamic=False)``,
+    one kernel per shape); ``None``: torch's default. If compiling fails the failure is logged once,
+    counted in :data:`FALLBACKS`, and ``fn`` runs eagerly from then on.
     """
     if torch.compiler.is_compiling():  # called while a whole graph is traced: inline fn
         return fn
-    dyn = tuple(sorted((int(a), tuple(d)) for a, d in (dynamic or {}).items()))
-    key = (fn, dyn)
+    static = dynamic is False
+    dyn = () if static or dynamic is None else tuple(sorted((int(a), tuple(d)) for a, d in dynamic.items()))
+    key = (fn, "static" if static else dyn)
     if key not in _RUNNERS:
-        compiled_fn = torch.compile(fn, fullgraph=True)
+        compiled_fn = torch.compile(fn, fullgraph=True, **({"dynamic": False} if static else {}))
         state = {"eager": False}
 
         def run(*args):

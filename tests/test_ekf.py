@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import math
+from collections import Counter
 
 import numpy as np
 import pytest
 import torch
 from filterpy.kalman import ExtendedKalmanFilter
 
-import ssavlad_torch.ekf.compiled as compiled_mod
+import ssavlad_torch.compiling as compiling
 from ssavlad_torch.ekf import BatchedEKF, chi2_quantile
 from ssavlad_torch.ekf.motion_adapter import transition_grids
 from ssavlad_torch.motion import DiffDrive
@@ -406,26 +407,26 @@ def test_compiled_kernels_match_eager() -> None:
 
 
 def test_compile_failure_falls_back_to_eager(monkeypatch, caplog) -> None:
-    ekf_mod = compiled_mod
-
     def broken_compile(fn, **kwargs):
         def call(*args):
             raise RuntimeError("no C++ compiler")
         return call
 
-    monkeypatch.setattr(ekf_mod.torch, "compile", broken_compile)
-    monkeypatch.setattr(ekf_mod, "_COMPILED", {})
+    monkeypatch.setattr(compiling.torch, "compile", broken_compile)
+    monkeypatch.setattr(compiling, "_RUNNERS", {})
+    monkeypatch.setattr(compiling, "FALLBACKS", Counter())
     B, T = 4, 10
     u, z, mask, landmarks, lm_idx, x0 = _sequence_inputs(B, T, seed=10)
     motion = DiffDrive(B_WHEEL)
     P0 = 0.05 * torch.eye(3, dtype=torch.float64)
-    with caplog.at_level("WARNING", logger="ssavlad_torch.ekf.compiled"):
+    with caplog.at_level("WARNING", logger="ssavlad_torch.compiling"):
         comp = BatchedEKF(x0, P0, layout="batch_last", compile=True)
         xc = _run_sequence(comp, motion, u, z, mask, landmarks, lm_idx)
     xe = _run_sequence(BatchedEKF(x0, P0, layout="batch_last"), motion, u, z, mask, landmarks, lm_idx)
     assert torch.equal(xc[-1], xe[-1])
     warned = [r.message.split()[3] for r in caplog.records if "running eagerly" in r.message]
     assert len(warned) >= 2 and len(set(warned)) == len(warned)  # once per kernel, then eager for good
+    assert set(compiling.FALLBACKS) == set(warned) and set(compiling.FALLBACKS.values()) == {1}  # counted
 
 
 def test_markov_step_is_the_gauss_markov_transition() -> None:
@@ -492,8 +493,8 @@ def test_event_input_equals_offset_fix_on_every_path(mode: str, monkeypatch) -> 
     the batch-first, batch-last and fused (compiled; here eager) paths the result is bit for bit
     that of today's OffsetPositionFix(offset), and equals per-trajectory filters and the other
     layouts to rounding."""
-    monkeypatch.setattr(compiled_mod.torch, "compile", lambda fn, **kwargs: fn)  # the fused kernel, eagerly
-    monkeypatch.setattr(compiled_mod, "_COMPILED", {})
+    monkeypatch.setattr(compiling.torch, "compile", lambda fn, **kwargs: fn)  # the fused kernel, eagerly
+    monkeypatch.setattr(compiling, "_RUNNERS", {})
     B, T = 6, 25
     u, z, mask, _, _, x0 = _sequence_inputs(B, T, seed=11)
     z = z[..., :2]

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-import ssavlad_torch.ekf.compiled as compiled_mod
+import ssavlad_torch.compiling as compiling
 from ssavlad_torch.ekf import BatchedEKF
 from ssavlad_torch.ekf.batch_last import to_batch_last
 from ssavlad_torch.motion import DiffDrive
@@ -47,8 +47,8 @@ def test_predict_update_equals_predict_then_update(layout: str, compile: bool, m
     fused kernel eagerly here), and equal to the batch-first float64 reference to rounding; the
     kernels are compiled with static shapes."""
     calls = []
-    monkeypatch.setattr(compiled_mod.torch, "compile", lambda fn, **kw: calls.append(kw) or fn)
-    monkeypatch.setattr(compiled_mod, "_COMPILED", {})
+    monkeypatch.setattr(compiling.torch, "compile", lambda fn, **kw: calls.append(kw) or fn)
+    monkeypatch.setattr(compiling, "_RUNNERS", {})
     B, T = 5, 12
     u, z, mask, x0 = _inputs(B, T, seed=3)
     P0 = 0.05 * torch.eye(3, dtype=torch.float64)
@@ -74,8 +74,8 @@ def test_to_batch_last_copies_only_what_is_not_batch_last() -> None:
 
 def test_predict_update_takes_batch_last_inputs_as_they_are(monkeypatch) -> None:
     """Inputs given batch-last (no copy) give the same bits as the usual (B, k) ones."""
-    monkeypatch.setattr(compiled_mod.torch, "compile", lambda fn, **kw: fn)
-    monkeypatch.setattr(compiled_mod, "_COMPILED", {})
+    monkeypatch.setattr(compiling.torch, "compile", lambda fn, **kw: fn)
+    monkeypatch.setattr(compiling, "_RUNNERS", {})
     u, z, mask, x0 = _inputs(5, 6, seed=5)
     P0 = 0.05 * torch.eye(3, dtype=torch.float64)
     ub, zb = (a.permute(1, 2, 0).contiguous().permute(2, 0, 1) for a in (u, z))  # each step (2, B)

@@ -70,9 +70,9 @@ First-estimates Jacobians (EKF-SLAM)
     iterated updates relinearise, so they are not combined with it.
 
 Modules: :mod:`.filter` (the class), :mod:`.batch_last` and :mod:`.batch_first` (the kernels of
-the two storage layouts, :mod:`.storage`), :mod:`.compiled` (``torch.compile``), :mod:`.gating`,
-:mod:`.robust`, :mod:`.slam`, :mod:`.first_estimates`, :mod:`.state`, :mod:`.motion_adapter`,
-:mod:`.inputs`, :mod:`.diagnostics`.
+the two storage layouts, :mod:`.storage`; compiled with static shapes by
+:func:`ssavlad_torch.compiling.compiled`), :mod:`.gating`, :mod:`.robust`, :mod:`.slam`,
+:mod:`.first_estimates`, :mod:`.state`, :mod:`.motion_adapter`, :mod:`.inputs`, :mod:`.diagnostics`.
 
 >>> import torch
 >>> from ssavlad_torch.motion import DiffDrive

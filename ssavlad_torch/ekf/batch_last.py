@@ -3,8 +3,9 @@
 Every small product, the Cholesky factor and the triangular solves are written out entry by entry
 (:mod:`._smallmat`): each operation is one vectorised pass over the B trajectories, several times
 faster on CPU than batched BLAS/LAPACK on 3x3 matrices. The kernels are pure functions of tensors
-with no host syncs, so that ``torch.compile`` (:mod:`.compiled`) fuses each into one loop over
-the batch. Trajectories are selected entry by entry (``torch.where``), never by indexing.
+with no host syncs, so that ``torch.compile`` (:func:`ssavlad_torch.compiling.compiled`, static
+shapes) fuses each into one loop over the batch. Trajectories are selected entry by entry
+(``torch.where``), never by indexing.
 
 The second argument of ``model.h`` / ``model.jacobian`` is ``aux``: the landmark index of a
 landmark model, or the per-event input of any other model (None if it takes none).

@@ -5,10 +5,10 @@ from __future__ import annotations
 import torch
 
 from .._checks import as_tensor, check_choice, check_shape
+from ..compiling import compiled
 from ..geometry import POSE_DIM
 from ..observation import ObservationModel
 from . import batch_first, batch_last, first_estimates, inputs, robust, slam, state
-from .compiled import compiled
 from .diagnostics import UpdateDiagnostics, diagnose
 from .gating import gate_thresholds
 from .storage import StateStorage
@@ -98,7 +98,7 @@ class BatchedEKF(StateStorage):
                 f"dtype={self.dtype}, device={self.device}, compile={self.compile})")
 
     def _kernel(self, fn):
-        return compiled(fn) if self.compile else fn
+        return compiled(fn, dynamic=False) if self.compile else fn  # static: one kernel per B
 
     # -- time update --------------------------------------------------------------------------------
     def add_pose_noise(self, Q: torch.Tensor, mask: torch.Tensor | None = None) -> None:
@@ -298,9 +298,9 @@ class BatchedEKF(StateStorage):
         mask = None if mask is None else to_bl(mask)
         args = (model, aux, self._x, self._P, to_bl(z), R, mask, thr, self.nan_components, diagnostics)
         if motion is None:
-            out = compiled(batch_last.fused_update)(*args)
+            out = compiled(batch_last.fused_update, dynamic=False)(*args)
         else:
-            out = compiled(batch_last.predict_fused_update)(motion, u, None, *args)
+            out = compiled(batch_last.predict_fused_update, dynamic=False)(motion, u, None, *args)
         self._x, self._P, self.nan_components = out[:3]
         return diagnose(*out[3:], None) if diagnostics else None
 
