@@ -59,6 +59,14 @@ class Odometry:
     def __len__(self) -> int:
         return len(self.t)
 
+    def moving(self) -> np.ndarray:
+        """(N,) bool: a motion is commanded from ``t[i]`` (``v != 0`` or ``omega != 0``).
+
+        >>> Odometry(t=[0, 1, 2], v=[0, 0.1, 0], omega=[0, 0, -0.2]).moving().tolist()
+        [False, True, True]
+        """
+        return (self.v != 0) | (self.omega != 0)
+
 
 @dataclass
 class PoseTrack:

@@ -206,7 +206,7 @@ class OdometryConfig:
         """The calibrated commands (``od`` itself with the identity calibration)."""
         if self.is_identity():
             return od
-        moving = (od.v != 0) | (od.omega != 0)
+        moving = od.moving()
         return Odometry(t=od.t, v=self.v_scale * od.v,
                         omega=np.where(moving, self.omega_scale * od.omega + self.omega_bias, od.omega))
 

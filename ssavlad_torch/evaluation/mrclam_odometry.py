@@ -107,7 +107,7 @@ def odometry_windows(od: Odometry, truth: PoseTrack, window: float = 2.0,
     if len(edges) < 2:
         return None
     dt = np.minimum(np.diff(np.append(od.t, od.t[-1])), max_dt)
-    moving = ((od.v != 0) | (od.omega != 0)).astype(np.float64)
+    moving = od.moving().astype(np.float64)
     S, W, M = (np.diff(_cumulative(od.t, r, dt, edges)) for r in (od.v, od.omega, moving))
     gx, gy = np.interp(edges, truth.t, truth.x), np.interp(edges, truth.t, truth.y)
     gth = np.interp(edges, truth.t, np.unwrap(truth.theta))
