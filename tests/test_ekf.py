@@ -1,29 +1,20 @@
-"""BatchedEKF against FilterPy, a per-trajectory loop, and its own invariants (Eqs. 10-13)."""
+"""BatchedEKF against FilterPy, a per-trajectory loop, and its own invariants (Eqs. 10-13); EKF-SLAM,
+the known-map landmark update and the Gauss-Markov bias columns. The kernels of the storage layouts,
+the compiled path and the per-event input: test_ekf_kernels.py."""
 
 from __future__ import annotations
 
 import math
-from collections import Counter
 
 import numpy as np
 import pytest
 import torch
+from ekf_inputs import B_WHEEL, K, random_inputs, run_sequence, sequence_inputs
 from filterpy.kalman import ExtendedKalmanFilter
 
-import ssavlad_torch.compiling as compiling
 from ssavlad_torch.ekf import BatchedEKF, chi2_quantile
-from ssavlad_torch.ekf.motion_adapter import transition_grids
 from ssavlad_torch.motion import DiffDrive
-from ssavlad_torch.observation import (
-    LandmarkPose,
-    OffsetPositionFix,
-    PoseFix,
-    PositionFix,
-    RangeBearing,
-)
-
-B_WHEEL = 0.3
-K = (2e-3, 3e-3, 1e-3, 4e-3)
+from ssavlad_torch.observation import LandmarkPose, PoseFix, PositionFix, RangeBearing
 
 
 # -- plain NumPy references -------------------------------------------------------------------------
@@ -88,14 +79,6 @@ class FilterPyDiffDrive(ExtendedKalmanFilter):
         self.x[2, 0] = wrap(self.x[2, 0])
 
 
-def random_inputs(gen: torch.Generator, B: int, T: int) -> torch.Tensor:
-    """Wheel travels (B, T, 2): forward 0-3 cm per step, turning both ways, some exact straights."""
-    s = 0.03 * torch.rand(B, T, generator=gen, dtype=torch.float64)
-    dth = 0.2 * (torch.rand(B, T, generator=gen, dtype=torch.float64) - 0.5)
-    dth[:, ::7] = 0.0
-    return torch.stack([s - 0.5 * B_WHEEL * dth, s + 0.5 * B_WHEEL * dth], -1)
-
-
 # -- tests ------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("layout", ["batch_first", "batch_last"])
 @pytest.mark.parametrize("input_noise", [False, True])
@@ -133,69 +116,20 @@ def test_matches_filterpy_500_steps(input_noise: bool, layout: str) -> None:
         worst_P = max(worst_P, float(np.abs(ekf.P[0].numpy() - ref.P).max()))
     assert worst_x <= 1e-9 and worst_P <= 1e-9, (worst_x, worst_P)
 
-
-def _run_sequence(ekf: BatchedEKF, motion, u, z, mask, landmarks, lm_idx) -> list[torch.Tensor]:
-    rb = RangeBearing(landmarks)
-    out = []
-    for t in range(u.shape[1]):
-        ekf.predict(motion, u[:, t])
-        ekf.update(z[:, t, :2], PositionFix(), 0.04 * torch.eye(2, dtype=torch.float64), mask[:, t],
-                   gate=0.999)
-        ekf.update(z[:, t, 2:], rb, torch.diag(torch.tensor([0.02, 0.01], dtype=torch.float64)), mask[:, t],
-                   landmark=lm_idx[:, t], gate=0.999)
-        out.append(ekf.x.clone())
-    return out
-
-
-def _sequence_inputs(B: int, T: int, seed: int = 2):
-    gen = torch.Generator().manual_seed(seed)
-    u = random_inputs(gen, B, T)
-    landmarks = 5.0 * torch.randn(6, 2, generator=gen, dtype=torch.float64)
-    lm_idx = torch.randint(0, 6, (B, T), generator=gen)
-    z = torch.cat([0.3 * torch.randn(B, T, 2, generator=gen, dtype=torch.float64),
-                   3.0 + torch.rand(B, T, 1, generator=gen, dtype=torch.float64),
-                   torch.rand(B, T, 1, generator=gen, dtype=torch.float64) - 0.5], -1)
-    z[:, 5, 0] = float("nan")
-    mask = torch.rand(B, T, generator=gen) > 0.3
-    x0 = 0.1 * torch.randn(B, 3, generator=gen, dtype=torch.float64)
-    return u, z, mask, landmarks, lm_idx, x0
-
-
 @pytest.mark.parametrize("layout", ["batch_first", "batch_last"])
 def test_batched_equals_per_trajectory_loop(layout: str) -> None:
     B, T = 7, 40
-    u, z, mask, landmarks, lm_idx, x0 = _sequence_inputs(B, T)
+    u, z, mask, landmarks, lm_idx, x0 = sequence_inputs(B, T)
     motion = DiffDrive(B_WHEEL, k_x=K[0], k_y=K[1], k_s_theta=K[2], k_theta_theta=K[3], input_var_per_m=1e-4)
     P0 = 0.05 * torch.eye(3, dtype=torch.float64)
     batched = BatchedEKF(x0, P0, layout=layout)
-    xb = _run_sequence(batched, motion, u, z, mask, landmarks, lm_idx)
+    xb = run_sequence(batched, motion, u, z, mask, landmarks, lm_idx)
     for b in range(B):
         single = BatchedEKF(x0[b:b + 1], P0, layout=layout)
-        xs = _run_sequence(single, motion, u[b:b + 1], z[b:b + 1], mask[b:b + 1], landmarks, lm_idx[b:b + 1])
+        xs = run_sequence(single, motion, u[b:b + 1], z[b:b + 1], mask[b:b + 1], landmarks, lm_idx[b:b + 1])
         for t in range(T):
             torch.testing.assert_close(xb[t][b], xs[t][0], rtol=0, atol=1e-12)
         torch.testing.assert_close(batched.P[b], single.P[0], rtol=0, atol=1e-12)
-
-
-def test_batch_last_kernel_equals_batched_matmul_path() -> None:
-    """The unrolled pose-only kernels and the general (matmul, LAPACK) path give the same filter,
-    also when the state carries extra (here: unused landmark) columns."""
-    B, T = 5, 30
-    u, z, mask, landmarks, lm_idx, x0 = _sequence_inputs(B, T, seed=3)
-    motion = DiffDrive(B_WHEEL, k_x=K[0], k_y=K[1], k_s_theta=K[2], k_theta_theta=K[3], input_var=1e-6)
-    P0 = 0.05 * torch.eye(3, dtype=torch.float64)
-    fast = BatchedEKF(x0, P0, layout="batch_last")
-    general = BatchedEKF(x0, P0, layout="batch_first")
-    augmented = BatchedEKF(x0, P0, num_landmarks=1)
-    xf = _run_sequence(fast, motion, u, z, mask, landmarks, lm_idx)
-    xg = _run_sequence(general, motion, u, z, mask, landmarks, lm_idx)
-    xa = _run_sequence(augmented, motion, u, z, mask, landmarks, lm_idx)
-    for t in range(T):
-        torch.testing.assert_close(xf[t], xg[t], rtol=0, atol=1e-12)
-        torch.testing.assert_close(xf[t], xa[t][:, :3], rtol=0, atol=1e-12)
-    torch.testing.assert_close(fast.P, general.P, rtol=0, atol=1e-12)
-    torch.testing.assert_close(fast.P, augmented.P[:, :3, :3], rtol=0, atol=1e-12)
-
 
 @pytest.mark.parametrize("layout", ["batch_first", "batch_last"])
 def test_covariance_stays_spd_over_1e5_steps(layout: str) -> None:
@@ -382,53 +316,6 @@ def test_device_and_dtype(device: torch.device) -> None:
     ekf.update(torch.zeros(4, 2, device=device), PositionFix(), torch.eye(2, device=device), gate=0.99)
     assert ekf.x.device.type == device.type and ekf.x.dtype == torch.float32
 
-
-@pytest.mark.slow
-def test_compiled_kernels_match_eager() -> None:
-    B, T = 6, 20
-    u, z, mask, landmarks, lm_idx, x0 = _sequence_inputs(B, T, seed=9)
-    motion = DiffDrive(B_WHEEL, k_x=K[0], k_y=K[1], k_s_theta=K[2], k_theta_theta=K[3])
-    P0 = 0.05 * torch.eye(3, dtype=torch.float64)
-    eager = BatchedEKF(x0, P0, layout="batch_last")
-    comp = BatchedEKF(x0, P0, layout="batch_last", compile=True)
-    xe = _run_sequence(eager, motion, u, z, mask, landmarks, lm_idx)
-    xc = _run_sequence(comp, motion, u, z, mask, landmarks, lm_idx)
-    for t in range(T):
-        torch.testing.assert_close(xe[t], xc[t], rtol=0, atol=1e-10)
-    zz = z[:, 0, :2].clone()
-    zz[0, 1] = float("nan")
-    R = 0.04 * torch.eye(2, dtype=torch.float64)
-    de = eager.update(zz, PositionFix(), R, gate=0.99, diagnostics=True)
-    dc = comp.update(zz, PositionFix(), R, gate=0.99, diagnostics=True)
-    for f in ("innovation", "S", "nis", "dof", "active", "accepted", "log_likelihood", "n_nan"):
-        torch.testing.assert_close(getattr(de, f), getattr(dc, f), rtol=0, atol=1e-10, equal_nan=True)
-    torch.testing.assert_close(eager.P, comp.P, rtol=0, atol=1e-10)
-    assert torch.equal(eager.nan_components, comp.nan_components)
-
-
-def test_compile_failure_falls_back_to_eager(monkeypatch, caplog) -> None:
-    def broken_compile(fn, **kwargs):
-        def call(*args):
-            raise RuntimeError("no C++ compiler")
-        return call
-
-    monkeypatch.setattr(compiling.torch, "compile", broken_compile)
-    monkeypatch.setattr(compiling, "_RUNNERS", {})
-    monkeypatch.setattr(compiling, "FALLBACKS", Counter())
-    B, T = 4, 10
-    u, z, mask, landmarks, lm_idx, x0 = _sequence_inputs(B, T, seed=10)
-    motion = DiffDrive(B_WHEEL)
-    P0 = 0.05 * torch.eye(3, dtype=torch.float64)
-    with caplog.at_level("WARNING", logger="ssavlad_torch.compiling"):
-        comp = BatchedEKF(x0, P0, layout="batch_last", compile=True)
-        xc = _run_sequence(comp, motion, u, z, mask, landmarks, lm_idx)
-    xe = _run_sequence(BatchedEKF(x0, P0, layout="batch_last"), motion, u, z, mask, landmarks, lm_idx)
-    assert torch.equal(xc[-1], xe[-1])
-    warned = [r.message.split()[3] for r in caplog.records if "running eagerly" in r.message]
-    assert len(warned) >= 2 and len(set(warned)) == len(warned)  # once per kernel, then eager for good
-    assert set(compiling.FALLBACKS) == set(warned) and set(compiling.FALLBACKS.values()) == {1}  # counted
-
-
 def test_markov_step_is_the_gauss_markov_transition() -> None:
     """markov_step == F P F^T + Q with F = diag(1, .., phi, .., 1) written out, on a SLAM state with
     bias columns; it commutes with the motion's time update."""
@@ -468,96 +355,3 @@ def test_markov_step_is_the_gauss_markov_transition() -> None:
         BatchedEKF(x0[:, :3], P0[0, :3, :3]).markov_step(phi, q)
     with pytest.raises(ValueError, match="bias columns within"):
         one.markov_step(phi, q, columns=slice(2, 4))
-
-
-def _run_offset_fixes(ekf: BatchedEKF, motion, u, z, mask, offsets, per_event: bool) -> list[torch.Tensor]:
-    """Predict, then a gated offset fix per step: with the offset as ``event`` of one model
-    (``per_event``), or as a new OffsetPositionFix per step."""
-    model = OffsetPositionFix()  # its offset comes per update, as event
-    R = torch.tensor([[0.05, 0.01], [0.01, 0.04]], dtype=torch.float64)
-    out = []
-    for t in range(u.shape[1]):
-        ekf.predict(motion, u[:, t])
-        if per_event:
-            d = ekf.update(z[:, t], model, R, mask[:, t], gate=0.999, event=offsets[:, t], diagnostics=True)
-        else:
-            d = ekf.update(z[:, t], OffsetPositionFix(offsets[:, t]), R, mask[:, t], gate=0.999,
-                           diagnostics=True)
-        out += [ekf.x.clone(), ekf.P.clone(), d.nis, d.accepted, d.innovation]
-    return out
-
-
-@pytest.mark.parametrize("mode", ["batch_first", "batch_last", "fused"])
-def test_event_input_equals_offset_fix_on_every_path(mode: str, monkeypatch) -> None:
-    """``update(event=...)`` hands a per-event input to a model that is not a landmark model: on
-    the batch-first, batch-last and fused (compiled; here eager) paths the result is bit for bit
-    that of today's OffsetPositionFix(offset), and equals per-trajectory filters and the other
-    layouts to rounding."""
-    monkeypatch.setattr(compiling.torch, "compile", lambda fn, **kwargs: fn)  # the fused kernel, eagerly
-    monkeypatch.setattr(compiling, "_RUNNERS", {})
-    B, T = 6, 25
-    u, z, mask, _, _, x0 = _sequence_inputs(B, T, seed=11)
-    z = z[..., :2]
-    offsets = torch.randn(B, T, 2, generator=torch.Generator().manual_seed(12), dtype=torch.float64)
-    motion = DiffDrive(B_WHEEL, k_x=K[0], k_y=K[1], k_s_theta=K[2], k_theta_theta=K[3], input_var=1e-6)
-    P0 = 0.05 * torch.eye(3, dtype=torch.float64)
-    kw = dict(layout="batch_first" if mode == "batch_first" else "batch_last", compile=mode == "fused")
-    got = _run_offset_fixes(BatchedEKF(x0, P0, **kw), motion, u, z, mask, offsets, per_event=True)
-    want = _run_offset_fixes(BatchedEKF(x0, P0, **kw), motion, u, z, mask, offsets, per_event=False)
-    for g, w in zip(got, want):
-        assert torch.equal(g.nan_to_num(7.0), w.nan_to_num(7.0))
-    other_layout = "batch_last" if mode == "batch_first" else "batch_first"
-    other = _run_offset_fixes(BatchedEKF(x0, P0, layout=other_layout), motion, u, z, mask, offsets,
-                              per_event=True)
-    for g, o in zip(got, other):
-        torch.testing.assert_close(g, o, rtol=0, atol=1e-12, equal_nan=True)
-    for b in range(B):
-        single = _run_offset_fixes(BatchedEKF(x0[b:b + 1], P0, **kw), motion, u[b:b + 1], z[b:b + 1],
-                                   mask[b:b + 1], offsets[b:b + 1], per_event=True)
-        for g, s1 in zip(got, single):
-            torch.testing.assert_close(g[b:b + 1], s1, rtol=0, atol=1e-12, equal_nan=True)
-
-
-def test_event_and_landmark_arguments_are_checked() -> None:
-    ekf = BatchedEKF(torch.zeros(2, 3), torch.eye(3))
-    z, R = torch.zeros(2, 2), torch.eye(2)
-    with pytest.raises(ValueError, match="event: expected shape"):
-        ekf.update(z, OffsetPositionFix(), R, event=torch.zeros(3, 2))
-    with pytest.raises(ValueError, match="event: 1 of 4 values"):
-        ekf.update(z, OffsetPositionFix(), R, event=torch.tensor([[0.0, float("nan")], [0.0, 0.0]]))
-    with pytest.raises(ValueError, match="event: RangeBearing is a landmark model"):
-        ekf.update(z, RangeBearing(torch.zeros(3, 2)), R, landmark=torch.tensor([0, 1]),
-                   event=torch.zeros(2, 2))
-    with pytest.raises(ValueError, match="landmark: PositionFix is not a landmark model"):
-        ekf.update(z, PositionFix(), R, landmark=torch.tensor([0, 1]))
-
-
-@pytest.mark.parametrize("input_var", [0.0, 1e-6])
-def test_motion_grids_equal_the_motion_models_matrices(input_var: float) -> None:
-    """The batch-last kernels' F and Q (built from DiffDrive.step_terms with the unrolled algebra)
-    equal DiffDrive.jacobians / noise bit for bit, so both layouts and propagate agree."""
-    gen = torch.Generator().manual_seed(13)
-    m = DiffDrive(B_WHEEL, k_x=K[0], k_y=K[1], k_s_theta=K[2], k_theta_theta=K[3], input_var=input_var,
-                  input_var_per_m=1e-4 if input_var else 0.0)
-    x = torch.randn(40, 3, generator=gen, dtype=torch.float64)
-    u = 0.05 * torch.randn(40, 2, generator=gen, dtype=torch.float64)
-    pose, Fe, Qe = transition_grids(m, x, u)
-    assert torch.equal(torch.stack(pose, 1), m.f(x, u))
-    for grid, mat in ((Fe, m.jacobians(x, u)[0]), (Qe, m.noise(x, u))):
-        for i in range(3):
-            for j in range(3):
-                assert torch.equal(torch.as_tensor(grid[i][j], dtype=torch.float64).expand(40), mat[:, i, j])
-
-
-@pytest.mark.slow
-def test_compiled_event_input_matches_eager() -> None:
-    """The compiled fused update receives ``event`` too (with input noise in the compiled predict)."""
-    B, T = 6, 15
-    u, z, mask, _, _, x0 = _sequence_inputs(B, T, seed=14)
-    offsets = torch.randn(B, T, 2, generator=torch.Generator().manual_seed(15), dtype=torch.float64)
-    motion = DiffDrive(B_WHEEL, k_x=K[0], k_y=K[1], k_s_theta=K[2], k_theta_theta=K[3], input_var=1e-6)
-    P0 = 0.05 * torch.eye(3, dtype=torch.float64)
-    runs = [_run_offset_fixes(BatchedEKF(x0, P0, layout="batch_last", compile=c), motion, u, z[..., :2], mask,
-                              offsets, per_event=True) for c in (False, True)]
-    for e, c in zip(*runs):
-        torch.testing.assert_close(e, c, rtol=0, atol=1e-10, equal_nan=True)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -19,6 +21,35 @@ def test_every_public_name_imports() -> None:
         assert getattr(ssavlad_torch, name) is not None, name
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         ssavlad_torch.nope  # noqa: B018
+
+
+def _doc_table(text: str, after: str) -> dict[str, set[str]]:
+    """The first ``| `module` | `name`, ... |`` table after the line starting with ``after``."""
+    rows: dict[str, set[str]] = {}
+    lines = text[text.index("\n" + after) + 1:].splitlines()[1:]
+    for line in lines[next(i for i, s in enumerate(lines) if s.startswith("|")):]:
+        if not line.startswith("|"):
+            break
+        cells = line.split("|")
+        if cells[1].strip().startswith("`"):
+            rows[cells[1].strip(" `")] = set(re.findall(r"`(\w+)`", cells[2]))
+    return rows
+
+
+def test_architecture_lists_the_public_names() -> None:
+    """docs/architecture.md's two tables of public names are those of the code: the first is
+    ``_LAZY`` by module, the second's names import from their modules and are not in ``_LAZY``."""
+    text = (REPO / "docs" / "architecture.md").read_text()
+    lazy: dict[str, set[str]] = {}
+    for name, module in ssavlad_torch._LAZY.items():
+        lazy.setdefault(module, set()).add(name)
+    assert _doc_table(text, "`_LAZY` holds, by module") == lazy
+    others = _doc_table(text, "Public too, imported from their modules")
+    assert others
+    for module, names in others.items():
+        mod = importlib.import_module(f"ssavlad_torch.{module}")
+        for name in names:
+            assert hasattr(mod, name) and name not in ssavlad_torch._LAZY, (module, name)
 
 
 @pytest.mark.parametrize("command", sorted(COMMANDS))
