@@ -33,8 +33,9 @@ __all__ = ["compiled", "FALLBACKS", "recompiles"]
 
 logger = logging.getLogger(__name__)
 
-# (function, dynamic dims or "static") -> its runner; FALLBACKS: function name -> times compiling it failed
-_RUNNERS: dict[tuple[Callable, tuple | str], Callable] = {}
+# (function, dynamic dims or "static", fullgraph) -> its runner;
+# FALLBACKS: function name -> times compiling it failed
+_RUNNERS: dict[tuple[Callable, tuple | str, bool], Callable] = {}
 FALLBACKS: Counter[str] = Counter()
 
 
@@ -47,22 +48,25 @@ def recompiles() -> int:
 
 
 def compiled(fn: Callable, *, dynamic: Mapping[int, Sequence[int]] | Literal[False] | None = None,
-             ) -> Callable:
-    """``fn`` under ``torch.compile`` (inductor, ``fullgraph``), built once per process and ``dynamic``.
+             fullgraph: bool = True) -> Callable:
+    """``fn`` under ``torch.compile`` (inductor), built once per process, ``dynamic`` and ``fullgraph``.
 
     ``dynamic``: {argument position: dims}, marked dynamic before every call (one kernel for every
     chunk size; every argument sharing such a size must be listed, or dynamo specialises it);
     other sizes stay static (e.g. K). ``False``: every shape static (``torch.compile(dynamic=False)``,
-    one kernel per shape); ``None``: torch's default. If compiling fails the failure is logged once,
-    counted in :data:`FALLBACKS`, and ``fn`` runs eagerly from then on.
+    one kernel per shape); ``None``: torch's default. ``fullgraph``: a graph break is a compile
+    failure (so the eager fallback) instead of a split graph; it costs about 10 us a call on CPU, so
+    a function called once per short step (the EKF's kernels) is compiled with ``fullgraph=False``.
+    If compiling fails the failure is logged once, counted in :data:`FALLBACKS`, and ``fn`` runs
+    eagerly from then on.
     """
     if torch.compiler.is_compiling():  # called while a whole graph is traced: inline fn
         return fn
     static = dynamic is False
     dyn = () if static or dynamic is None else tuple(sorted((int(a), tuple(d)) for a, d in dynamic.items()))
-    key = (fn, "static" if static else dyn)
+    key = (fn, "static" if static else dyn, bool(fullgraph))
     if key not in _RUNNERS:
-        compiled_fn = torch.compile(fn, fullgraph=True, **({"dynamic": False} if static else {}))
+        compiled_fn = torch.compile(fn, fullgraph=bool(fullgraph), **({"dynamic": False} if static else {}))
         state = {"eager": False}
 
         def run(*args):

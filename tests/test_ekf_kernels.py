@@ -54,6 +54,8 @@ def test_motion_grids_equal_the_motion_models_matrices(input_var: float) -> None
 
 @pytest.mark.slow
 def test_compiled_kernels_match_eager() -> None:
+    """Compiled (``fullgraph``, static shapes) equals eager; no kernel fell back to eager."""
+    fallbacks = sum(compiling.FALLBACKS.values())
     B, T = 6, 20
     u, z, mask, landmarks, lm_idx, x0 = sequence_inputs(B, T, seed=9)
     motion = DiffDrive(B_WHEEL, k_x=K[0], k_y=K[1], k_s_theta=K[2], k_theta_theta=K[3])
@@ -73,6 +75,7 @@ def test_compiled_kernels_match_eager() -> None:
         torch.testing.assert_close(getattr(de, f), getattr(dc, f), rtol=0, atol=1e-10, equal_nan=True)
     torch.testing.assert_close(eager.P, comp.P, rtol=0, atol=1e-10)
     assert torch.equal(eager.nan_components, comp.nan_components)
+    assert sum(compiling.FALLBACKS.values()) == fallbacks  # the compiled kernels ran
 
 
 def test_compile_failure_falls_back_to_eager(monkeypatch, caplog) -> None:

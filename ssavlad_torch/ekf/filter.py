@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 
 from .._checks import as_tensor, check_choice, check_shape
@@ -18,6 +20,13 @@ __all__ = ["BatchedEKF"]
 # Below this batch size the per-operation overhead of the unrolled kernels outweighs their
 # per-matrix savings, and the batched-matmul path is faster ("auto" layout).
 _BATCH_LAST_MIN_B = 128
+
+
+def _static(fn: Callable) -> Callable:
+    """``fn`` compiled as the EKF's kernels are: static shapes (one kernel per batch size; a symbolic
+    batch size ran 2.5x slower at B = 1e5) and no ``fullgraph`` check (about 10 us a call), with the
+    counted eager fallback of :func:`~ssavlad_torch.compiling.compiled`."""
+    return compiled(fn, dynamic=False, fullgraph=False)
 
 
 class BatchedEKF(StateStorage):
@@ -98,7 +107,7 @@ class BatchedEKF(StateStorage):
                 f"dtype={self.dtype}, device={self.device}, compile={self.compile})")
 
     def _kernel(self, fn):
-        return compiled(fn, dynamic=False) if self.compile else fn  # static: one kernel per B
+        return _static(fn) if self.compile else fn
 
     # -- time update --------------------------------------------------------------------------------
     def add_pose_noise(self, Q: torch.Tensor, mask: torch.Tensor | None = None) -> None:
@@ -298,9 +307,9 @@ class BatchedEKF(StateStorage):
         mask = None if mask is None else to_bl(mask)
         args = (model, aux, self._x, self._P, to_bl(z), R, mask, thr, self.nan_components, diagnostics)
         if motion is None:
-            out = compiled(batch_last.fused_update, dynamic=False)(*args)
+            out = _static(batch_last.fused_update)(*args)
         else:
-            out = compiled(batch_last.predict_fused_update, dynamic=False)(motion, u, None, *args)
+            out = _static(batch_last.predict_fused_update)(motion, u, None, *args)
         self._x, self._P, self.nan_components = out[:3]
         return diagnose(*out[3:], None) if diagnostics else None
 
