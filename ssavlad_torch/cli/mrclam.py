@@ -5,7 +5,9 @@ range-gated connectivity) on one MRCLAM dataset folder, all robots batched; per-
 dataset (:mod:`ssavlad_torch.evaluation.mrclam_tune`) and writes the config with the fitted values,
 loadable with ``--config tuned.yaml``. ``ssavlad mrclam calibrate-odometry DATASET_DIR --out
 odometry.yaml`` fits the fleet calibration of the commanded odometry against the ground truth
-(:mod:`ssavlad_torch.evaluation.mrclam_odometry`) and writes the config with it. ``--robots`` and
+(:mod:`ssavlad_torch.evaluation.mrclam_odometry`) and writes the config with it. ``ssavlad mrclam
+calibrate-sightings DATASET_DIR --out sightings.yaml`` fits the sensor's sighting noise for the per-robot
+EKF-SLAM (:mod:`ssavlad_torch.evaluation.mrclam_sightings`) likewise. ``--robots`` and
 ``--time-fraction`` restrict every mode to part of the dataset (fit on one part, evaluate on another)."""
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from ..config import ConfigError, load_config, to_plain
 from ..datasets.mrclam import load_mrclam
 from ..evaluation.mrclam import OPT_IN_VARIANTS, VARIANTS, MrclamConfig, evaluate_mrclam
 from ..evaluation.mrclam_odometry import fit_odometry_calibration
+from ..evaluation.mrclam_sightings import fit_sighting_noise
 from ..evaluation.mrclam_tune import PARAMETERS, default_params, subset_dataset, tune_mrclam
 from . import add_config_arguments, show_progress
 
@@ -32,12 +35,13 @@ from . import add_config_arguments, show_progress
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dataset_dir", nargs="?",
                    help="an MRCLAM dataset folder (Barcodes.dat, RobotN_*.dat, ...; "
-                        "required unless --print-config); or 'tune' or 'calibrate-odometry' followed by "
-                        "the folder")
+                        "required unless --print-config); or 'tune', 'calibrate-odometry' or "
+                        "'calibrate-sightings' followed by the folder")
     p.add_argument("tune_dir", nargs="?",
-                   help="after 'tune' / 'calibrate-odometry': the dataset folder to fit on (required there)")
+                   help="after 'tune' / 'calibrate-odometry' / 'calibrate-sightings': the dataset "
+                        "folder to fit on (required there)")
     p.add_argument("--out", help="output JSON file (tune: the YAML config to write, required; "
-                                 "calibrate-odometry: the YAML config to write, optional)")
+                                 "calibrate-odometry / -sightings: the YAML config to write, optional)")
     p.add_argument("--robots", default=None,
                    help="comma-separated robot names to use, e.g. Robot1,Robot2 (default: all)")
     p.add_argument("--time-fraction", default="0,1", metavar="A,B",
@@ -87,14 +91,13 @@ def run(args: argparse.Namespace) -> int:
     if args.print_config:
         yaml.safe_dump(to_plain(cfg), sys.stdout, sort_keys=False)
         return 0
-    if args.dataset_dir == "tune" and args.tune_dir:
-        return _run_tune(args, cfg)
-    if args.dataset_dir == "calibrate-odometry" and args.tune_dir:
-        return _run_calibrate(args, cfg)
+    modes = {"tune": _run_tune, "calibrate-odometry": _run_calibrate, "calibrate-sightings": _run_sightings}
+    if args.dataset_dir in modes and args.tune_dir:
+        return modes[args.dataset_dir](args, cfg)
     if args.tune_dir:
         raise ConfigError(f"unexpected argument {args.tune_dir!r} (tuning is 'ssavlad mrclam tune "
-                          "DATASET_DIR', the odometry calibration 'ssavlad mrclam calibrate-odometry "
-                          "DATASET_DIR')")
+                          "DATASET_DIR', the calibrations 'ssavlad mrclam calibrate-odometry DATASET_DIR' "
+                          "and 'calibrate-sightings DATASET_DIR')")
     if not args.dataset_dir or not args.out:
         raise ConfigError("give DATASET_DIR and --out (or --print-config)")
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
@@ -184,9 +187,7 @@ def _run_calibrate(args: argparse.Namespace, cfg: MrclamConfig) -> int:
     except ValueError as e:
         raise ConfigError(f"calibrate-odometry: {e}") from None
     odo = cal.config(digits=4)
-    command = (f"ssavlad mrclam calibrate-odometry {args.tune_dir}"
-               + (f" --robots {args.robots}" if args.robots else "")
-               + (f" --time-fraction {args.time_fraction}" if args.time_fraction != "0,1" else ""))
+    command = _fit_command(args)
     lines = [f"MRCLAM odometry calibration fitted by: {command}",
              f"ssavlad_torch {__version__}, git {_git_revision()}; dataset {ds.name}, robots "
              + ", ".join(cal.robots)
@@ -200,6 +201,43 @@ def _run_calibrate(args: argparse.Namespace, cfg: MrclamConfig) -> int:
     if args.out:
         out = dataclasses.replace(cfg, odometry=odo)
         text = "".join(f"# {h}\n" for h in lines) + yaml.safe_dump(to_plain(out), sort_keys=False)
+        atomic_write_text(args.out, text)
+        print(f"wrote {args.out}")
+    return 0
+
+
+def _fit_command(args: argparse.Namespace) -> str:
+    """The command line of a fit (written into the config it writes)."""
+    return (f"ssavlad mrclam {args.dataset_dir} {args.tune_dir}"
+            + (f" --robots {args.robots}" if args.robots else "")
+            + (f" --time-fraction {args.time_fraction}" if args.time_fraction != "0,1" else ""))
+
+
+def _run_sightings(args: argparse.Namespace, cfg: MrclamConfig) -> int:
+    """``ssavlad mrclam calibrate-sightings DATASET_DIR [--out sightings.yaml]``: fit the sensor's
+    sighting noise (range residuals' robust std as a line in the range, the bearing's pooled) for
+    the per-robot EKF-SLAM; print it; write the config with it in ``slam`` (4 significant digits, the
+    numbers printed) if ``--out``."""
+    ds = _dataset(args, args.tune_dir)
+    try:
+        fit = fit_sighting_noise(ds)
+    except ValueError as e:
+        raise ConfigError(f"calibrate-sightings: {e}") from None
+    sr, srm, sb = fit.rounded(4)
+    dropped = sum(fit.without_truth.values())
+    bins = ", ".join(f"{r:.2f} m: {s:.3f}" for r, s in zip(fit.bin_range, fit.bin_std))
+    lines = [f"MRCLAM sighting noise fitted by: {_fit_command(args)}",
+             f"ssavlad_torch {__version__}, git {_git_revision()}; dataset {ds.name}, robots "
+             + ", ".join(r.name for r in ds.robots),
+             f"slam.sigma_range {sr:.4g} m + slam.sigma_range_per_m {srm:.4g} x range, slam.sigma_bearing "
+             f"{sb:.4g} rad ({fit.sightings} sightings; {dropped} without ground truth, not used)",
+             f"range residual robust std by bin (median true range: std, m): {bins}",
+             "Load with: ssavlad mrclam DATASET_DIR --config THIS_FILE --out OUT.json"]
+    print("\n".join(lines[2:4]))
+    if args.out:
+        slam = dataclasses.replace(cfg.slam, sigma_range=sr, sigma_range_per_m=srm, sigma_bearing=sb)
+        out = to_plain(dataclasses.replace(cfg, slam=slam))
+        text = "".join(f"# {h}\n" for h in lines) + yaml.safe_dump(out, sort_keys=False)
         atomic_write_text(args.out, text)
         print(f"wrote {args.out}")
     return 0

@@ -165,9 +165,46 @@ class SlamConfig:
     current estimates (the plain EKF) or at first estimates (FEJ-EKF,
     :mod:`ssavlad_torch.ekf.first_estimates`; docs/results.md, "Per-robot EKF-SLAM"). With first
     estimates the per-robot filter runs the standard update (Eq. 13) whatever
-    ``range_bearing.update`` says: the robust and iterated updates relinearise at the estimate."""
+    ``range_bearing.update`` says: the robust and iterated updates relinearise at the estimate.
+
+    ``sigma_range``, ``sigma_range_per_m``, ``sigma_bearing``: the per-robot filter's sighting noise
+    (``sigma_range + sigma_range_per_m r`` m, rad); each None takes ``range_bearing``'s. A filter that
+    builds its map from the sightings wants the sensor's noise, which ``ssavlad mrclam
+    calibrate-sightings`` fits from the sightings against the ground truth
+    (:mod:`.mrclam_sightings`; issue 13, stage 8).
+
+    >>> SlamConfig(sigma_bearing=0.01).range_bearing(RangeBearingConfig(sigma_bearing=0.02)).sigma_bearing
+    0.01
+    """
 
     jacobians: Literal["current", "first_estimates"] = "first_estimates"
+    sigma_range: float | None = None
+    sigma_range_per_m: float | None = None
+    sigma_bearing: float | None = None
+
+    def __post_init__(self) -> None:
+        for key in ("sigma_range", "sigma_range_per_m", "sigma_bearing"):
+            val = getattr(self, key)
+            if val is None:
+                continue
+            val = float(val)
+            if not math.isfinite(val) or val < 0 or (key == "sigma_bearing" and val == 0):
+                raise ValueError(f"slam.{key}: expected a finite number "
+                                 f"{'> 0' if key == 'sigma_bearing' else '>= 0'} or null, got {val!r}")
+
+    def range_bearing(self, rb: RangeBearingConfig) -> RangeBearingConfig:
+        """``rb`` with the per-robot filter's noise in place of its own where set.
+
+        Raises:
+            ValueError: the resulting range noise is zero at every range.
+        """
+        keys = ("sigma_range", "sigma_range_per_m", "sigma_bearing")
+        out = dataclasses.replace(rb, **{k: float(getattr(self, k)) for k in keys
+                                         if getattr(self, k) is not None})
+        if out.sigma_range <= 0 and out.sigma_range_per_m <= 0:
+            raise ValueError("slam.sigma_range / slam.sigma_range_per_m: the range noise is zero at every "
+                             "range")
+        return out
 
 
 @dataclass
@@ -339,8 +376,9 @@ VARIANTS = VARIANTS + ("ekf_range_bearing_coop",)
 OPT_IN_VARIANTS = ("ekf_slam_shared_coop",)
 
 
-def _range_bearing_stream(setup: MrclamSetup) -> Stream:
-    c = setup.cfg.range_bearing
+def _range_bearing_stream(setup: MrclamSetup, c: RangeBearingConfig | None = None) -> Stream:
+    """The landmark sightings as a filter stream, with the noise of ``c`` (``cfg.range_bearing``)."""
+    c = setup.cfg.range_bearing if c is None else c
     valid = setup.s_valid.clone()
     if c.max_range is not None:
         valid &= setup.s_range <= c.max_range

@@ -139,7 +139,9 @@ def run_slam_variant(
     if variant not in SLAM_VARIANTS:
         raise ValueError(f"variant: expected one of {list(SLAM_VARIANTS)}, got {variant!r}")
     fej = setup.cfg.slam.jacobians == "first_estimates"
-    stream = dataclasses.replace(_range_bearing_stream(setup), model=RangeBearing())  # SLAM mode
+    cfg = setup.cfg
+    noise = cfg.range_bearing if variant == "ekf_slam_shared" else cfg.slam.range_bearing(cfg.range_bearing)
+    stream = dataclasses.replace(_range_bearing_stream(setup, noise), model=RangeBearing())  # SLAM mode
     if fej and variant != "ekf_slam_shared":  # FEJ fixes the linearisation: Eq. 13 (SlamConfig)
         stream = dataclasses.replace(stream, update=None)
     L = len(setup.dataset.landmarks)
