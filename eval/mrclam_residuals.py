@@ -16,40 +16,33 @@ residual (read off this same dataset's ground truth, so never a setting) and rer
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 import numpy as np
 
 from ssavlad_torch.datasets.mrclam import load_mrclam
 from ssavlad_torch.datasets.types import Dataset
 from ssavlad_torch.evaluation.mrclam import evaluate_mrclam
-
-
-def _rstd(e: np.ndarray) -> float:
-    return float(1.4826 * np.median(np.abs(e - np.median(e)))) if len(e) else float("nan")
+from ssavlad_torch.evaluation.mrclam_sightings import robust_std, sighting_residuals
 
 
 def residuals(ds: Dataset) -> list[float]:
     """Print the residual tables; return each robot's median bearing residual (rad)."""
-    lm = ds.landmarks.xy
     rows, medians = [], []
     print(f"{ds.name}: sightings vs Vicon      n   range median  range rstd  bearing median  bearing rstd")
-    for r in ds.robots:
-        s = r.sightings
-        pose, ok = r.ground_truth.interp(s.t)
-        d = lm[s.landmark] - pose[:, :2]
-        rt = np.hypot(d[:, 0], d[:, 1])
-        er = (s.range - rt)[ok]
-        eb = np.angle(np.exp(1j * (s.bearing - np.arctan2(d[:, 1], d[:, 0]) + pose[:, 2])))[ok]
-        rows.append((rt[ok], er, eb))
+    for r in ds.robots:  # 5 robots; each robot's sightings are vectorised in sighting_residuals
+        res = sighting_residuals(dataclasses.replace(ds, robots=[r]))
+        rt, er, eb = res.true_range, res.range_residual, res.bearing_residual
+        rows.append((rt, er, eb))
         medians.append(float(np.median(eb)))
-        print(f"{r.name:<28}{len(er):7d}  {np.median(er):12.3f}  {_rstd(er):10.3f}  {np.median(eb):14.4f}  "
-              f"{_rstd(eb):12.4f}")
+        print(f"{r.name:<28}{len(er):7d}  {np.median(er):12.3f}  {robust_std(er):10.3f}  "
+              f"{np.median(eb):14.4f}  {robust_std(eb):12.4f}")
     rt, er, eb = (np.concatenate(c) for c in zip(*rows))
     print("true range (m)      n   range median  range rstd  rstd / range  bearing rstd")
     for lo, hi in ((0, 2), (2, 3), (3, 4), (4, 7)):
         m = (rt >= lo) & (rt < hi)
-        print(f"{lo}-{hi}{'':<13}{int(m.sum()):6d}  {np.median(er[m]):12.3f}  {_rstd(er[m]):10.3f}  "
-              f"{_rstd(er[m]) / np.median(rt[m]):12.3f}  {_rstd(eb[m]):12.4f}")
+        print(f"{lo}-{hi}{'':<13}{int(m.sum()):6d}  {np.median(er[m]):12.3f}  {robust_std(er[m]):10.3f}  "
+              f"{robust_std(er[m]) / np.median(rt[m]):12.3f}  {robust_std(eb[m]):12.4f}")
     return medians
 
 

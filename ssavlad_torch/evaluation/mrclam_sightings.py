@@ -135,8 +135,9 @@ def fit_sighting_noise(dataset: Dataset, bins: int = 8, min_per_bin: int = 20) -
     res = sighting_residuals(dataset)
     n = len(res)
     if n < min_per_bin:
-        raise ValueError(f"{dataset.name}: {n} landmark sightings with ground truth; the noise fit needs "
-                         f"at least {min_per_bin}")
+        raise ValueError(f"{dataset.name}: {n} landmark sightings with ground truth "
+                         f"({sum(res.without_truth.values())} without); the noise fit needs at least "
+                         f"{min_per_bin}")
     k = max(1, min(int(bins), n // min_per_bin))
     order = np.argsort(res.true_range, kind="stable")
     groups = np.array_split(order, k)
