@@ -61,3 +61,22 @@ def corridor_dir(shared_data: Path) -> Path:
 @pytest.fixture(scope="session")
 def mrclam_dir(shared_data: Path) -> Path:
     return shared_data / "mrclam" / "Dataset6"
+
+
+@pytest.fixture
+def broken_compile(monkeypatch: pytest.MonkeyPatch):
+    """``ssavlad_torch.compiling`` with a ``torch.compile`` whose result raises (no C++ compiler),
+    no runners yet and fresh :data:`~ssavlad_torch.compiling.FALLBACKS`: the eager fallback's case."""
+    from collections import Counter
+
+    import ssavlad_torch.compiling as compiling
+
+    def broken(fn, **kwargs):
+        def run(*args):
+            raise RuntimeError("no C++ compiler")
+        return run
+
+    monkeypatch.setattr(compiling.torch, "compile", broken)
+    monkeypatch.setattr(compiling, "_RUNNERS", {})
+    monkeypatch.setattr(compiling, "FALLBACKS", Counter())
+    return compiling

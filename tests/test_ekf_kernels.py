@@ -4,8 +4,6 @@ per-event input (``update(event=...)``) on every path. The filter's equations: t
 
 from __future__ import annotations
 
-from collections import Counter
-
 import pytest
 import torch
 from ekf_inputs import B_WHEEL, K, run_sequence, sequence_inputs
@@ -78,15 +76,7 @@ def test_compiled_kernels_match_eager() -> None:
     assert sum(compiling.FALLBACKS.values()) == fallbacks  # the compiled kernels ran
 
 
-def test_compile_failure_falls_back_to_eager(monkeypatch, caplog) -> None:
-    def broken_compile(fn, **kwargs):
-        def call(*args):
-            raise RuntimeError("no C++ compiler")
-        return call
-
-    monkeypatch.setattr(compiling.torch, "compile", broken_compile)
-    monkeypatch.setattr(compiling, "_RUNNERS", {})
-    monkeypatch.setattr(compiling, "FALLBACKS", Counter())
+def test_compile_failure_falls_back_to_eager(broken_compile, caplog) -> None:
     B, T = 4, 10
     u, z, mask, landmarks, lm_idx, x0 = sequence_inputs(B, T, seed=10)
     motion = DiffDrive(B_WHEEL)
@@ -98,7 +88,8 @@ def test_compile_failure_falls_back_to_eager(monkeypatch, caplog) -> None:
     assert torch.equal(xc[-1], xe[-1])
     warned = [r.message.split()[3] for r in caplog.records if "running eagerly" in r.message]
     assert len(warned) >= 2 and len(set(warned)) == len(warned)  # once per kernel, then eager for good
-    assert set(compiling.FALLBACKS) == set(warned) and set(compiling.FALLBACKS.values()) == {1}  # counted
+    counted = broken_compile.FALLBACKS
+    assert set(counted) == set(warned) and set(counted.values()) == {1}  # counted once per kernel
 
 def _run_offset_fixes(ekf: BatchedEKF, motion, u, z, mask, offsets, per_event: bool) -> list[torch.Tensor]:
     """Predict, then a gated offset fix per step: with the offset as ``event`` of one model

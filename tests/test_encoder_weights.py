@@ -123,21 +123,12 @@ def test_regional_weight_function_keeps_the_eager_non_finite_rows(sift_like) -> 
     assert torch.equal(unc.view(1, 300).sum(1), miss)
 
 
-def test_compile_weights_falls_back_to_eager_once(sift_like, monkeypatch, caplog) -> None:
+def test_compile_weights_falls_back_to_eager_once(sift_like, broken_compile, caplog) -> None:
     """Where torch.compile fails (here: a compiler that raises), SSA-VLAD runs eagerly: one warning,
     one count in FALLBACKS, the eager vectors."""
     from collections import Counter
 
-    import ssavlad_torch.compiling as compiling
-
-    def broken(fn, **kwargs):
-        def run(*args):
-            raise RuntimeError("no C++ compiler")
-        return run
-
-    monkeypatch.setattr(compiling.torch, "compile", broken)
-    monkeypatch.setattr(compiling, "_RUNNERS", {})
-    monkeypatch.setattr(compiling, "FALLBACKS", Counter())
+    compiling = broken_compile
     x, C, radii, med = sift_like
     cb = Codebook(C.float(), radii.float(), stats={"nn_dist_median": med})
     enc = SSAVLAD(cb, compile_weights=True, max_elems=2000)  # several chunks, two chunk sizes
