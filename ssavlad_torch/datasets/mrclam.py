@@ -16,10 +16,20 @@ its own subject number cannot be a real one and is dropped and counted
 (``dropped_unknown_barcodes``). Landmark indices in :class:`~.types.Sightings` are positions in
 ``Dataset.landmarks`` (ordered as in ``Landmark_Groundtruth.dat``); ``Dataset.landmarks.ids`` holds
 the subject numbers. Rows are sorted by time where a file is not (counted as ``resorted_rows``).
+
+Fallbacks for recordings unlike Dataset6 (each counted in ``Dataset.stats``, a key present only
+when it happened, and logged with the file's name): an odometry or ground-truth file with fewer
+than 2 data rows (header only, empty) leaves that stream ``None`` (``robots_without_odometry``,
+``robots_without_ground_truth``); the experiments skip such a robot
+(:func:`~ssavlad_torch.evaluation.mrclam.filter_robots`). An empty or header-only measurement file
+is a robot that sighted nothing. LF or CRLF line ends, blank lines and trailing whitespace are all
+accepted. A missing file is still an error naming it (a folder with a robot's file missing is
+more likely a wrong folder than a recording).
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import re
 from pathlib import Path
@@ -34,6 +44,7 @@ __all__ = ["load_mrclam", "MRCLAM_WHEEL_BASE"]
 # iRobot Create (the MRCLAM robots) axle length, as in the Create drivers. The odometry is given as
 # (v, omega), so the wheel base only enters the wheel-travel noise model.
 MRCLAM_WHEEL_BASE = 0.26
+logger = logging.getLogger(__name__)
 _ROBOT_FILE = re.compile(r"^Robot(\d+)_Odometry\.dat$")
 
 
@@ -96,6 +107,18 @@ def _time_sorted(data: np.ndarray, stats: dict[str, int]) -> np.ndarray:
         stats["resorted_rows"] = stats.get("resorted_rows", 0) + int((order != np.arange(len(t))).sum())
         return data[order]
     return data
+
+
+def _track(data: np.ndarray, path: Path, what: str, stats: dict[str, int]) -> np.ndarray | None:
+    """``data`` (N, C), or None (counted as ``robots_without_<what>``, logged) when it has fewer than
+    the 2 rows a track needs (a header-only or empty file)."""
+    if len(data) >= 2:
+        return data
+    key = f"robots_without_{what}"
+    stats[key] = stats.get(key, 0) + 1
+    logger.warning("%s: %d data row(s), so no %s for this robot (%s)", path, len(data),
+                   what.replace("_", " "), key)
+    return None
 
 
 def _split_measurements(ms: np.ndarray, path: Path, rid: int, barcode_to_subject: dict[int, int],
@@ -163,16 +186,17 @@ def load_mrclam(dataset_dir: str | os.PathLike) -> Dataset:
     robots = []
     for rid in robot_ids:
         name = f"Robot{rid}"
-        od = _time_sorted(_read_numeric(root / f"{name}_Odometry.dat", 3), stats)
-        gt = _time_sorted(_read_numeric(root / f"{name}_Groundtruth.dat", 4), stats)
+        od_path, gt_path = root / f"{name}_Odometry.dat", root / f"{name}_Groundtruth.dat"
+        od = _track(_time_sorted(_read_numeric(od_path, 3), stats), od_path, "odometry", stats)
+        gt = _track(_time_sorted(_read_numeric(gt_path, 4), stats), gt_path, "ground_truth", stats)
         ms_path = root / f"{name}_Measurement.dat"
         ms = _time_sorted(_read_numeric(ms_path, 4), stats)
         sightings, robot_sightings = _split_measurements(ms, ms_path, rid, barcode_to_subject, landmarks,
                                                          robot_subjects, stats)
         robots.append(RobotLog(
             name=name,
-            odometry=Odometry(t=od[:, 0], v=od[:, 1], omega=od[:, 2]),
-            ground_truth=PoseTrack(t=gt[:, 0], x=gt[:, 1], y=gt[:, 2], theta=gt[:, 3]),
+            odometry=None if od is None else Odometry(t=od[:, 0], v=od[:, 1], omega=od[:, 2]),
+            ground_truth=None if gt is None else PoseTrack(t=gt[:, 0], x=gt[:, 1], y=gt[:, 2], theta=gt[:, 3]),
             sightings=sightings,
             robot_sightings=robot_sightings,
         ))

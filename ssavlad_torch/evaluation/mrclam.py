@@ -22,6 +22,7 @@ from typing import Any, Literal, Sequence
 import numpy as np
 import torch
 
+from ..datasets._csv import DatasetFormatError
 from ..datasets.mrclam import load_mrclam
 from ..datasets.types import Dataset, Odometry, RobotLog
 from ..ekf import UpdateMethod
@@ -301,13 +302,19 @@ def odometry_grid(robots: Sequence[RobotLog], cfg: MrclamConfig, wheel_base: flo
 def prepare_mrclam(dataset: Dataset, cfg: MrclamConfig) -> MrclamSetup:
     """Grid, initial poses, ground truth and padded sightings for every robot of ``dataset``."""
     robots = filter_robots(dataset)
-    if not robots:
-        raise ValueError(f"{dataset.name}: no robot has both odometry and ground truth")
+    if not robots:  # DatasetFormatError: one line in the CLI, naming the dataset
+        raise DatasetFormatError(f"{dataset.name}: no robot has both odometry and ground truth")
     wheel_base = cfg.motion.wheel_base or float(dataset.meta.get("wheel_base", 0.26))
-    grid = odometry_grid(robots, cfg, wheel_base, robot_starts(robots))
+    starts = robot_starts(robots)
+    apart = [r.name for r, t0 in zip(robots, starts) if not t0 < min(r.odometry.t[-1], r.ground_truth.t[-1])]
+    if apart:
+        raise DatasetFormatError(f"{dataset.name}: the odometry and ground truth of {', '.join(apart)} "
+                                 "do not overlap in time")
+    grid = odometry_grid(robots, cfg, wheel_base, starts)
     truth, tv = truth_on_grid(robots, grid)
     if not bool(tv[:, 0].all()):
-        raise ValueError(f"{dataset.name}: no ground truth at the grid start of some robot")
+        bad = [r.name for r, ok in zip(robots, tv[:, 0].tolist()) if not ok]
+        raise DatasetFormatError(f"{dataset.name}: no ground truth at the grid start of {', '.join(bad)}")
     m = cfg.motion
     motion = DiffDrive(wheel_base, k_x=m.k_x, k_y=m.k_y, k_s_theta=m.k_s_theta, k_theta_theta=m.k_theta_theta,
                        input_var=m.input_var, input_var_per_m=m.input_var_per_m,

@@ -147,7 +147,8 @@ def subset_dataset(dataset: Dataset, robots: Sequence[str] | None = None,
     """A copy of ``dataset`` with only ``robots`` (names, e.g. ``["Robot1", "Robot2"]``; None: all)
     and only the fraction ``time_fraction = (a, b)`` of each robot's run in time (its overlap of
     odometry and ground truth, e.g. ``(0, 0.5)`` the first half): for tuning on one part and
-    evaluating on another.
+    evaluating on another. A robot without odometry or ground truth, or whose two do not overlap in
+    time, is kept whole.
 
     Raises:
         KeyError: an unknown robot name. ValueError: a bad fraction.
@@ -163,6 +164,9 @@ def subset_dataset(dataset: Dataset, robots: Sequence[str] | None = None,
             continue
         t0 = max(r.odometry.t[0], r.ground_truth.t[0])
         t1 = min(r.odometry.t[-1], r.ground_truth.t[-1])
+        if t1 <= t0:  # no overlap to cut: kept whole, for prepare_mrclam's error naming the robot
+            out.append(r)
+            continue
         lo, hi = t0 + a * (t1 - t0), t0 + b * (t1 - t0)
         od, gt, s, rs = r.odometry, r.ground_truth, r.sightings, r.robot_sightings
         out.append(dataclasses.replace(
@@ -413,6 +417,9 @@ def tune_mrclam(
 
     Returns:
         :class:`TuneResult`.
+
+    Raises:
+        ValueError: a bad search setting, no usable robot, or (``objective="nll"``) no sighting.
     """
     cfg = cfg or MrclamConfig()
     params = default_params(cfg) if params is None else list(params)
@@ -420,6 +427,9 @@ def tune_mrclam(
     p = len(params)
     t0 = time.perf_counter()
     setup = prepare_mrclam(dataset, cfg)
+    if objective == "nll" and not bool(setup.s_valid.any()):  # else a fit to nothing: NLL 0 anywhere
+        raise ValueError(f"{dataset.name}: no landmark sightings in the robots with odometry and ground "
+                         "truth: nothing to fit the noise on by the innovation likelihood")
     centre = np.log(_start_values(cfg, params))
     radius = math.log(factor)
     fit_ok = (p + 1) * (p + 2) // 2 <= candidates - 1
