@@ -8,8 +8,8 @@ import shutil
 from pathlib import Path
 
 import numpy as np
-
 from mrclam_variants import barcodes, header_only, short_mrclam
+
 from ssavlad_torch.cli import main
 from ssavlad_torch.datasets.mrclam import load_mrclam
 

@@ -196,7 +196,8 @@ def load_mrclam(dataset_dir: str | os.PathLike) -> Dataset:
         robots.append(RobotLog(
             name=name,
             odometry=None if od is None else Odometry(t=od[:, 0], v=od[:, 1], omega=od[:, 2]),
-            ground_truth=None if gt is None else PoseTrack(t=gt[:, 0], x=gt[:, 1], y=gt[:, 2], theta=gt[:, 3]),
+            ground_truth=None if gt is None else PoseTrack(t=gt[:, 0], x=gt[:, 1], y=gt[:, 2],
+                                                           theta=gt[:, 3]),
             sightings=sightings,
             robot_sightings=robot_sightings,
         ))
