@@ -42,7 +42,7 @@ def residuals(ds) -> dict[str, float]:
         s = r.robot_sightings
         for k in np.unique(s.subject):
             other = by_name.get(subj.get(int(k), ""))
-            if other is None:
+            if other is None or other.ground_truth is None or r.ground_truth is None:
                 continue
             m = s.subject == k
             pi, oki = r.ground_truth.interp(s.t[m])
@@ -51,7 +51,10 @@ def residuals(ds) -> dict[str, float]:
             d = pj[ok, :2] - pi[ok, :2]
             dr.append(s.range[m][ok] - np.hypot(d[:, 0], d[:, 1]))
             db.append(np.angle(np.exp(1j * (s.bearing[m][ok] - np.arctan2(d[:, 1], d[:, 0]) + pi[ok, 2]))))
-    e_r, e_b = np.concatenate(dr), np.concatenate(db)
+    e_r, e_b = np.concatenate(dr or [np.zeros(0)]), np.concatenate(db or [np.zeros(0)])
+    if not e_r.size:  # no sighting between robots with ground truth
+        return {"n": 0, **{k: float("nan") for k in ("range_median", "range_robust_std", "bearing_median",
+                                                     "bearing_robust_std")}}
 
     def robust(e: np.ndarray) -> float:
         return float(1.4826 * np.median(np.abs(e - np.median(e))))

@@ -35,6 +35,10 @@ def residuals(ds: Dataset) -> list[float]:
     print(f"{ds.name}: sightings vs Vicon      n   range median  range rstd  bearing median  bearing rstd")
     for r in ds.robots:
         s = r.sightings
+        if r.ground_truth is None or s is None or len(s) == 0:  # nothing to score: named, 0 for the oracle
+            print(f"{r.name:<28}      0  (skipped: {'no sightings' if r.ground_truth else 'no ground truth'})")
+            medians.append(0.0)
+            continue
         pose, ok = r.ground_truth.interp(s.t)
         d = lm[s.landmark] - pose[:, :2]
         rt = np.hypot(d[:, 0], d[:, 1])
@@ -44,6 +48,8 @@ def residuals(ds: Dataset) -> list[float]:
         medians.append(float(np.median(eb)))
         print(f"{r.name:<28}{len(er):7d}  {np.median(er):12.3f}  {_rstd(er):10.3f}  {np.median(eb):14.4f}  "
               f"{_rstd(eb):12.4f}")
+    if not rows:
+        return medians
     rt, er, eb = (np.concatenate(c) for c in zip(*rows))
     print("true range (m)      n   range median  range rstd  rstd / range  bearing rstd")
     for lo, hi in ((0, 2), (2, 3), (3, 4), (4, 7)):
