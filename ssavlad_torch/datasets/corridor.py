@@ -5,12 +5,20 @@ Layout: ``ref/*.jpg`` (the database traversal), ``query/*.jpg`` (a second traver
 corridor), ``ground_truth_new.npy`` (object array (Q, 2): ``[query index, list of ref indices]``).
 There are no poses or timestamps: frame poses are NaN, ``t`` is the frame index, and the ground
 truth is ``Dataset.correspondences`` (for query frame ``i``, the ref frames that show its place).
+
+Other sequences of this layout may differ: any number of frames in each folder, any image size
+(the same within a run for the dense-grid re-ranking, else an error naming the first odd image),
+JPEG or PNG, colour or grayscale (SIFT reads every image as 8-bit gray). Frames are ordered by the
+numbers in their names (``2.jpg`` before ``10.jpg``; zero-padded names as by text). A query with an
+empty list of matches is kept (it counts as a miss at every rank). An unreadable image stops the
+run with an error naming it: leaving it out would shift the ground truth's frame indices.
 """
 
 from __future__ import annotations
 
 import os
 import pickle
+import re
 from pathlib import Path
 
 import numpy as np
@@ -23,10 +31,16 @@ __all__ = ["load_corridor"]
 _IMAGE_EXT = (".jpg", ".jpeg", ".png")
 
 
+def _frame_order(p: Path) -> tuple:
+    """Sort key: file names in numeric order (``2.jpg`` before ``10.jpg``); zero-padded names, as in
+    the shared Corridor, sort as they would by plain text."""
+    return tuple((0, int(t), "") if t.isdigit() else (1, 0, t) for t in re.split(r"(\d+)", p.name) if t)
+
+
 def _images(folder: Path) -> list[Path]:
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: folder not found (expected the Corridor layout ref/, query/)")
-    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in _IMAGE_EXT)
+    files = sorted((p for p in folder.iterdir() if p.suffix.lower() in _IMAGE_EXT), key=_frame_order)
     if not files:
         raise FileNotFoundError(f"{folder}: no images (.jpg, .png)")
     return files

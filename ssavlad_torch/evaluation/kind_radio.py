@@ -23,7 +23,7 @@ import torch
 
 from .. import __version__
 from ..config import ConfigError, load_config, to_plain
-from ..datasets import Dataset, load_ble_flat, load_ble_tracks, load_librsf
+from ..datasets import Dataset, DatasetFormatError, load_ble_flat, load_ble_tracks, load_librsf
 from ..wsn.rss_grid import area_grid
 from .metrics import stat_values
 from .parts import Part, Unit
@@ -94,6 +94,10 @@ def uwb_segment(ds: Dataset, part: str, split: float) -> UwbSegment:
     or before it (a later range in the same epoch replaces an earlier one)."""
     r = ds.robots[0]
     o, s, b = r.odometry, r.sightings, ds.meta["wheel_base"]
+    for what, v in (("odometry (odom2diff lines)", o), ("ranges (range2 lines)", s),
+                    ("ground truth (the _GT file's point2 lines)", r.ground_truth)):
+        if v is None or len(v) == 0:
+            raise DatasetFormatError(f"{ds.root}: {ds.name}: no {what}: the UWB experiment needs them")
     k = np.clip(np.searchsorted(o.t, s.t, side="right") - 1, 0, len(o.t) - 1)
     rng = np.full(len(o.t), np.nan)
     anc = np.full(len(o.t), -1, dtype=np.int64)
@@ -175,7 +179,10 @@ class RadioRunner:
         cal_s = [s for d, p in cal for s in seg(d, p)]
         ev_s = [s for d, p in ev for s in seg(d, p)]
         area = ble_area(cal[0][0], c)
-        fit = fit_methods(cal_s, axy, c, area)
+        try:
+            fit = fit_methods(cal_s, axy, c, area)
+        except DatasetFormatError as e:  # one line naming the calibration files
+            raise DatasetFormatError(f"{', '.join(map(str, self.spec.calibrate))}: {e}") from None
         res = run_methods(ev_s, axy, fit, c, area)
         info: dict = {"settings": fit["settings"], "cv_mean": fit["cv_mean"],
                       "track": {m: {k: (v.tolist() if torch.is_tensor(v) else v) for k, v in tk.items()}
@@ -194,7 +201,10 @@ class RadioRunner:
     def _run_uwb(self, cal, ev, axy):
         c = self.radio.uwb
         cal_s = [uwb_segment(d, p, self.spec.split) for d, p in cal]
-        fit = fit_uwb(cal_s[0], axy, c)  # one calibration recording (the first)
+        try:
+            fit = fit_uwb(cal_s[0], axy, c)  # one calibration recording (the first)
+        except DatasetFormatError as e:
+            raise DatasetFormatError(f"{self.spec.calibrate[0]}: {e}") from None
         res: dict = {}
         gt0 = None
         for d, p in ev:

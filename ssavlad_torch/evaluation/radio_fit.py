@@ -29,6 +29,7 @@ import itertools
 
 import torch
 
+from ..datasets._csv import DatasetFormatError
 from ..wsn.calibration import calibrate_fix_covariance
 from .radio_ble import FIXES, RadioConfig, Segment, _err, fixes, track, train, train_key
 
@@ -90,7 +91,11 @@ def _grid(method: str, cfg: RadioConfig, wc: dict | None) -> list[dict]:
 
 def select_setting(method: str, folds: Folds, axy, area, cfg, wc: dict | None) -> tuple[dict, float, list]:
     """The setting of ``method`` on its grid (``cfg``) with the smallest CV error over ``folds``:
-    ``(setting, CV mean error (m), out-of-fold fixes per fold)``; ``wc``: multilateration's start."""
+    ``(setting, CV mean error (m), out-of-fold fixes per fold)``; ``wc``: multilateration's start.
+
+    Raises:
+        DatasetFormatError: no setting gives a usable fix (a recording the method cannot work on).
+    """
     best: tuple = (float("inf"), None, None)
     cache: dict = {}
     for st in _grid(method, cfg, wc):  # a small grid of settings; each runs all fixes batched
@@ -100,9 +105,10 @@ def select_setting(method: str, folds: Folds, axy, area, cfg, wc: dict | None) -
             continue
         if sc < best[0]:
             best = (sc, st, fx)
-    if best[1] is None:
-        raise ValueError(f"{method}: no setting on the grid reaches min_coverage={cfg.min_coverage} "
-                         "on the calibration data")
+    if best[1] is None:  # the recording cannot support the method (e.g. too few anchors ever heard)
+        need = (f"reaches min_coverage={cfg.min_coverage}" if method == "centroid" else
+                "gives a fix (too few anchors heard in any window?)")
+        raise DatasetFormatError(f"{method}: no setting on the grid {need} on the calibration data")
     return best[1], best[0], best[2]
 
 

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from ..datasets._csv import DatasetFormatError
 from ..motion import DiffDrive
 from ..wsn.multilateration import multilaterate
 from ..wsn.range_model import RangeOnly
@@ -82,7 +83,11 @@ def per_epoch_multilateration(seg: UwbSegment, axy: torch.Tensor, sd: float | to
 
 
 def fit_uwb(cal: UwbSegment, axy: torch.Tensor, cfg: UwbConfig) -> dict:
-    """Range bias / sigma per anchor, then the noise scale (module docstring)."""
+    """Range bias / sigma per anchor, then the noise scale (module docstring).
+
+    Raises:
+        DatasetFormatError: the EKF never starts on ``cal`` (no epoch with a multilateration fix).
+    """
     A = len(axy)
     ok = torch.isfinite(cal.r) & cal.gt_ok
     res = cal.r[ok] - (cal.gt[ok] - axy[cal.anchor[ok]]).norm(dim=-1)
@@ -102,6 +107,10 @@ def fit_uwb(cal: UwbSegment, axy: torch.Tensor, cfg: UwbConfig) -> dict:
             rmse = float(torch.sqrt(torch.nanmean(e**2)))
             if rmse < best[0]:
                 best = (rmse, sigma, s)
+    if len(best) == 1:  # no finite RMSE: the EKF never started (no multilateration fix to start from)
+        raise DatasetFormatError(f"UWB: no epoch of the calibration segment has a multilateration fix "
+                                 f"(ranges to all {A} anchor(s); one anchor cannot fix a position) to "
+                                 "start the EKF from")
     return {"bias": bias, "sigma": best[1], "noise_scale": best[2], "cal_rmse": best[0],
             "sigma_model": "pooled" if isinstance(best[1], float) else "per anchor"}
 

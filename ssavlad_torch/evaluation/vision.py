@@ -15,9 +15,10 @@ import torch
 
 from .._io import stable_hash
 from ..codebook import Codebook, CodebookFileError, train_codebook
+from ..datasets._csv import DatasetFormatError
 from ..datasets.types import Dataset, Frames
 from ..encoders import _VLADBase, build_encoder, encode_multi, encoder_options
-from ..features import FeatureCache, FeatureSet, SIFTConfig, extract_folder, pad_descriptors
+from ..features import FeatureCache, FeatureSet, ImageReadError, SIFTConfig, extract_folder, pad_descriptors
 from .sweep_config import CodebookSpec, EncoderSpec
 
 __all__ = ["Variant", "ImageSet", "load_features", "cached_codebook", "variant_encoders", "encode_variants",
@@ -83,14 +84,18 @@ def load_features(
     progress: bool = True,
 ) -> dict[str, ImageSet]:
     """SIFT of every robot's frames (cached), keyed by robot name. A frame whose image cannot be read
-    is an error naming the file: dataset images are expected to be readable."""
+    is an error naming the file (a :class:`DatasetFormatError`, one line in the CLI): dataset images are
+    expected to be readable, and leaving one out would shift the frame indices of the ground truth."""
     cache = FeatureCache(Path(cache_dir) / "features")
     out = {}
     for r in dataset.robots:
         if r.frames is None or len(r.frames) == 0:
             continue
-        fs = extract_folder(r.frames.image, sift, cache=cache, num_workers=workers, progress=progress,
-                            desc=f"SIFT {dataset.name}/{r.name}")
+        try:
+            fs = extract_folder(r.frames.image, sift, cache=cache, num_workers=workers, progress=progress,
+                                desc=f"SIFT {dataset.name}/{r.name}")
+        except ImageReadError as e:
+            raise DatasetFormatError(str(e)) from None
         out[r.name] = ImageSet(r.name, r.frames, fs)
     return out
 

@@ -89,6 +89,10 @@ def multilaterate(
         lam = torch.where(acc, lam / 10, lam * 10).clamp(1e-9, 1e9)
     det = JtJ[:, 0, 0] * JtJ[:, 1, 1] - JtJ[:, 0, 1] ** 2
     valid = valid & (det > 0) & torch.isfinite(x).all(-1)
-    cov = torch.linalg.inv(torch.where(valid[:, None, None], JtJ, eye.expand_as(JtJ)))
+    # inv_ex: a J^T W J that is singular to LAPACK although det > 0 in rounding (near-collinear
+    # anchors) is a fix not solved, not an exception; the other fixes' covariances are inv's.
+    cov, info = torch.linalg.inv_ex(torch.where(valid[:, None, None], JtJ, eye.expand_as(JtJ)))
+    valid = valid & (info == 0)
+    cov = torch.where(valid[:, None, None], cov, eye.expand_as(cov))
     nan = torch.full_like(x, float("nan"))
     return torch.where(valid[:, None], x, nan), cov, valid
