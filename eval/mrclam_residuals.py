@@ -36,7 +36,8 @@ def residuals(ds: Dataset) -> list[float]:
     for r in ds.robots:
         s = r.sightings
         if r.ground_truth is None or s is None or len(s) == 0:  # nothing to score: named, 0 for the oracle
-            print(f"{r.name:<28}      0  (skipped: {'no sightings' if r.ground_truth else 'no ground truth'})")
+            why = "no ground truth" if r.ground_truth is None else "no sightings"
+            print(f"{r.name:<28}      0  (skipped: {why})")
             medians.append(0.0)
             continue
         pose, ok = r.ground_truth.interp(s.t)

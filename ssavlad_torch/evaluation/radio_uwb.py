@@ -109,8 +109,8 @@ def fit_uwb(cal: UwbSegment, axy: torch.Tensor, cfg: UwbConfig) -> dict:
                 best = (rmse, sigma, s)
     if len(best) == 1:  # no finite RMSE: the EKF never started (no multilateration fix to start from)
         raise DatasetFormatError(f"UWB: no epoch of the calibration segment has a multilateration fix "
-                                 f"(ranges to all {A} anchor(s); one anchor cannot fix a position) to "
-                                 "start the EKF from")
+                                 f"to start the EKF from (it needs ranges to all {A} anchor(s), at least 3 "
+                                 "not on one line: fewer leave the position ambiguous)")
     return {"bias": bias, "sigma": best[1], "noise_scale": best[2], "cal_rmse": best[0],
             "sigma_model": "pooled" if isinstance(best[1], float) else "per anchor"}
 
