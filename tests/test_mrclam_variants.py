@@ -111,3 +111,24 @@ def test_one_robot(mrclam_dir: Path, tmp_path: Path, capsys) -> None:
     res = json.loads(out.read_text())
     assert res["robots"] == ["Robot3"]
     assert all(np.isfinite(v["overall"]["rmse"]) for k, v in res["variants"].items() if k != "centroid")
+
+
+def test_landmark_missing_from_ground_truth_is_not_a_robot(mrclam_dir: Path, tmp_path: Path) -> None:
+    d = short_mrclam(mrclam_dir, tmp_path / "v", robots=(1, 2), seconds=30)
+    full = load_mrclam(d)
+    counts = np.bincount(np.concatenate([r.sightings.landmark for r in full.robots]), minlength=15)
+    idx = int(np.argmax(counts))
+    subj = int(full.landmarks.ids[idx])  # still in Barcodes.dat, no longer in the landmarks
+    p = d / "Landmark_Groundtruth.dat"
+    p.write_bytes(b"\n".join(ln for ln in p.read_bytes().split(b"\n")
+                             if not ln.strip() or ln.startswith(b"#") or int(ln.split()[0]) != subj))
+    ds = load_mrclam(d)
+    assert sorted(ds.meta["robot_subjects"]) == [1, 2, 3, 4, 5] and len(ds.landmarks) == 14
+    assert counts[idx] > 0 and ds.stats["dropped_unmapped_subjects"] == counts[idx]
+    assert ds.stats["dropped_robot_sightings"] == full.stats["dropped_robot_sightings"]
+
+
+def test_time_fraction_too_short_names_the_robot(mrclam_dir: Path, tmp_path: Path, capsys) -> None:
+    d = short_mrclam(mrclam_dir, tmp_path / "v", robots=(1,), seconds=20)
+    rc, _, err = _run([str(d), "--out", str(tmp_path / "r.json"), "--time-fraction", "0,0.0001"], capsys)
+    assert rc == 2 and err.count("\n") == 1 and "Robot1: the fraction 0-0.0001" in err

@@ -13,7 +13,9 @@ subject number; ``Dataset.meta["robot_subjects"]`` maps subject ``k`` to ``"Robo
 in ``Dataset.stats["dropped_robot_sightings"]`` (dropped from ``sightings``); a robot's sighting of
 its own subject number cannot be a real one and is dropped and counted
 (``dropped_self_sightings``). Barcodes absent from ``Barcodes.dat`` are dropped and counted
-(``dropped_unknown_barcodes``). Landmark indices in :class:`~.types.Sightings` are positions in
+(``dropped_unknown_barcodes``); so are sightings of a subject numbered among the landmarks but
+absent from ``Landmark_Groundtruth.dat`` (``dropped_unmapped_subjects``; robots are the subjects
+numbered below the first landmark). Landmark indices in :class:`~.types.Sightings` are positions in
 ``Dataset.landmarks`` (ordered as in ``Landmark_Groundtruth.dat``); ``Dataset.landmarks.ids`` holds
 the subject numbers. Rows are sorted by time where a file is not (counted as ``resorted_rows``).
 
@@ -181,7 +183,11 @@ def load_mrclam(dataset_dir: str | os.PathLike) -> Dataset:
     robot_ids = sorted(int(m.group(1)) for f in os.listdir(root) if (m := _ROBOT_FILE.match(f)))
     if not robot_ids:
         raise DatasetFormatError(f"{root}: no RobotN_Odometry.dat files")
-    robot_subjects = set(subjects.tolist()) - set(lm_ids.tolist())
+    # Robots are numbered before the landmarks (MRCLAM: 1-5, 6-20): a subject of Barcodes.dat that is
+    # absent from Landmark_Groundtruth.dat but numbered among the landmarks is not a robot (its
+    # sightings are dropped as dropped_unmapped_subjects).
+    first_landmark = int(lm_ids.min()) if len(lm_ids) else np.inf
+    robot_subjects = {s for s in set(subjects.tolist()) - set(lm_ids.tolist()) if s < first_landmark}
 
     robots = []
     for rid in robot_ids:

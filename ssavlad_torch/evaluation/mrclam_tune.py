@@ -151,7 +151,8 @@ def subset_dataset(dataset: Dataset, robots: Sequence[str] | None = None,
     time, is kept whole.
 
     Raises:
-        KeyError: an unknown robot name. ValueError: a bad fraction.
+        KeyError: an unknown robot name. ValueError: a bad fraction, or one that leaves a robot
+            fewer than 2 odometry or ground-truth rows (naming the robot).
     """
     a, b = (float(v) for v in time_fraction)
     if not 0.0 <= a < b <= 1.0:
@@ -169,6 +170,10 @@ def subset_dataset(dataset: Dataset, robots: Sequence[str] | None = None,
             continue
         lo, hi = t0 + a * (t1 - t0), t0 + b * (t1 - t0)
         od, gt, s, rs = r.odometry, r.ground_truth, r.sightings, r.robot_sightings
+        kept = min(int(((t >= lo) & (t <= hi)).sum()) for t in (od.t, gt.t))
+        if kept < 2:
+            raise ValueError(f"{r.name}: the fraction {a:g}-{b:g} of its run ({hi - lo:.3g} s) holds {kept} "
+                             "odometry or ground-truth row(s); at least 2 are needed")
         out.append(dataclasses.replace(
             r, odometry=Odometry(*(_cut(v, od.t, lo, hi) for v in (od.t, od.v, od.omega))),
             ground_truth=PoseTrack(*(_cut(v, gt.t, lo, hi) for v in (gt.t, gt.x, gt.y, gt.theta))),
