@@ -312,8 +312,7 @@ def prepare_mrclam(dataset: Dataset, cfg: MrclamConfig) -> MrclamSetup:
                                  "do not overlap in time")
     grid = odometry_grid(robots, cfg, wheel_base, starts)
     truth, tv = truth_on_grid(robots, grid)
-    if not bool(tv[:, 0].all()):
-        bad = [r.name for r, ok in zip(robots, tv[:, 0].tolist()) if not ok]
+    if bad := [r.name for r, ok in zip(robots, tv[:, 0].tolist()) if not ok]:
         raise DatasetFormatError(f"{dataset.name}: no ground truth at the grid start of {', '.join(bad)}")
     m = cfg.motion
     motion = DiffDrive(wheel_base, k_x=m.k_x, k_y=m.k_y, k_s_theta=m.k_s_theta, k_theta_theta=m.k_theta_theta,

@@ -385,6 +385,16 @@ def _score_round(
     return logs, scored[objective].numpy(), scored["rmse"].numpy()
 
 
+def _prepare(dataset: Dataset, cfg: MrclamConfig, objective: str) -> MrclamSetup:
+    """:func:`~.mrclam.prepare_mrclam`; with ``objective="nll"`` a ValueError if no robot it runs
+    sighted anything (a fit to nothing: the NLL is 0 at every setting)."""
+    setup = prepare_mrclam(dataset, cfg)
+    if objective == "nll" and not bool(setup.s_valid.any()):
+        raise ValueError(f"{dataset.name}: no landmark sightings in the robots with odometry and ground "
+                         "truth: nothing to fit the noise on by the innovation likelihood")
+    return setup
+
+
 def tune_mrclam(
     dataset: Dataset,
     cfg: MrclamConfig | None = None,
@@ -431,10 +441,7 @@ def tune_mrclam(
     _check_search(params, objective, rounds, factor, candidates)
     p = len(params)
     t0 = time.perf_counter()
-    setup = prepare_mrclam(dataset, cfg)
-    if objective == "nll" and not bool(setup.s_valid.any()):  # else a fit to nothing: NLL 0 anywhere
-        raise ValueError(f"{dataset.name}: no landmark sightings in the robots with odometry and ground "
-                         "truth: nothing to fit the noise on by the innovation likelihood")
+    setup = _prepare(dataset, cfg, objective)
     centre = np.log(_start_values(cfg, params))
     radius = math.log(factor)
     fit_ok = (p + 1) * (p + 2) // 2 <= candidates - 1
