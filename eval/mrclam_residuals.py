@@ -31,12 +31,20 @@ def residuals(ds: Dataset) -> list[float]:
     rows, medians = [], []
     print(f"{ds.name}: sightings vs Vicon      n   range median  range rstd  bearing median  bearing rstd")
     for r in ds.robots:  # 5 robots; each robot's sightings are vectorised in sighting_residuals
+        s = r.sightings
+        if r.ground_truth is None or s is None or len(s) == 0:  # nothing to score: named, 0 for the oracle
+            why = "no ground truth" if r.ground_truth is None else "no sightings"
+            print(f"{r.name:<28}      0  (skipped: {why})")
+            medians.append(0.0)
+            continue
         res = sighting_residuals(dataclasses.replace(ds, robots=[r]))
         rt, er, eb = res.true_range, res.range_residual, res.bearing_residual
         rows.append((rt, er, eb))
         medians.append(float(np.median(eb)))
         print(f"{r.name:<28}{len(er):7d}  {np.median(er):12.3f}  {robust_std(er):10.3f}  "
               f"{np.median(eb):14.4f}  {robust_std(eb):12.4f}")
+    if not rows:
+        return medians
     rt, er, eb = (np.concatenate(c) for c in zip(*rows))
     print("true range (m)      n   range median  range rstd  rstd / range  bearing rstd")
     for lo, hi in ((0, 2), (2, 3), (3, 4), (4, 7)):

@@ -147,10 +147,12 @@ def subset_dataset(dataset: Dataset, robots: Sequence[str] | None = None,
     """A copy of ``dataset`` with only ``robots`` (names, e.g. ``["Robot1", "Robot2"]``; None: all)
     and only the fraction ``time_fraction = (a, b)`` of each robot's run in time (its overlap of
     odometry and ground truth, e.g. ``(0, 0.5)`` the first half): for tuning on one part and
-    evaluating on another.
+    evaluating on another. A robot without odometry or ground truth, or whose two do not overlap in
+    time, is kept whole.
 
     Raises:
-        KeyError: an unknown robot name. ValueError: a bad fraction.
+        KeyError: an unknown robot name. ValueError: a bad fraction, or one that leaves a robot
+            fewer than 2 odometry or ground-truth rows (naming the robot).
     """
     a, b = (float(v) for v in time_fraction)
     if not 0.0 <= a < b <= 1.0:
@@ -163,8 +165,15 @@ def subset_dataset(dataset: Dataset, robots: Sequence[str] | None = None,
             continue
         t0 = max(r.odometry.t[0], r.ground_truth.t[0])
         t1 = min(r.odometry.t[-1], r.ground_truth.t[-1])
+        if t1 <= t0:  # no overlap to cut: kept whole, for prepare_mrclam's error naming the robot
+            out.append(r)
+            continue
         lo, hi = t0 + a * (t1 - t0), t0 + b * (t1 - t0)
         od, gt, s, rs = r.odometry, r.ground_truth, r.sightings, r.robot_sightings
+        kept = min(int(((t >= lo) & (t <= hi)).sum()) for t in (od.t, gt.t))
+        if kept < 2:
+            raise ValueError(f"{r.name}: the fraction {a:g}-{b:g} of its run ({hi - lo:.3g} s) holds {kept} "
+                             "odometry or ground-truth row(s); at least 2 are needed")
         out.append(dataclasses.replace(
             r, odometry=Odometry(*(_cut(v, od.t, lo, hi) for v in (od.t, od.v, od.omega))),
             ground_truth=PoseTrack(*(_cut(v, gt.t, lo, hi) for v in (gt.t, gt.x, gt.y, gt.theta))),
@@ -376,6 +385,16 @@ def _score_round(
     return logs, scored[objective].numpy(), scored["rmse"].numpy()
 
 
+def _prepare(dataset: Dataset, cfg: MrclamConfig, objective: str) -> MrclamSetup:
+    """:func:`~.mrclam.prepare_mrclam`; with ``objective="nll"`` a ValueError if no robot it runs
+    sighted anything (a fit to nothing: the NLL is 0 at every setting)."""
+    setup = prepare_mrclam(dataset, cfg)
+    if objective == "nll" and not bool(setup.s_valid.any()):
+        raise ValueError(f"{dataset.name}: no landmark sightings in the robots with odometry and ground "
+                         "truth: nothing to fit the noise on by the innovation likelihood")
+    return setup
+
+
 def tune_mrclam(
     dataset: Dataset,
     cfg: MrclamConfig | None = None,
@@ -413,13 +432,16 @@ def tune_mrclam(
 
     Returns:
         :class:`TuneResult`.
+
+    Raises:
+        ValueError: a bad search setting, no usable robot, or (``objective="nll"``) no sighting.
     """
     cfg = cfg or MrclamConfig()
     params = default_params(cfg) if params is None else list(params)
     _check_search(params, objective, rounds, factor, candidates)
     p = len(params)
     t0 = time.perf_counter()
-    setup = prepare_mrclam(dataset, cfg)
+    setup = _prepare(dataset, cfg, objective)
     centre = np.log(_start_values(cfg, params))
     radius = math.log(factor)
     fit_ok = (p + 1) * (p + 2) // 2 <= candidates - 1
