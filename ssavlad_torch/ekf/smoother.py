@@ -57,15 +57,24 @@ from ..geometry import POSE_DIM, wrap_angle
 __all__ = ["rts_smooth", "motion_priors", "smooth_poses"]
 
 
+def _rows(F: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
+    """``Fbar M`` for ``Fbar = blockdiag(F, I)``: F (B, p, p) acting on the first p rows of M (B, n, k)."""
+    p = F.shape[-1]
+    if p == M.shape[1]:
+        return F @ M
+    return torch.cat([F @ M[:, :p], M[:, p:]], 1)
+
+
 def rts_smooth(
     x: torch.Tensor,
     P: torch.Tensor,
     x_prior: torch.Tensor,
-    P_prior: torch.Tensor,
+    P_prior: torch.Tensor | None,
     F: torch.Tensor,
     valid: torch.Tensor | None = None,
     *,
     angle_dims: Sequence[int] = (2,),
+    Q: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The RTS backward pass over B filter runs at once (see the module docstring).
 
@@ -73,42 +82,67 @@ def rts_smooth(
         x: (B, T, n) filtered means ``x_k|k``.
         P: (B, T, n, n) filtered covariances ``P_k|k``.
         x_prior: (B, T, n) predicted means ``x_k|k-1`` (step 0's is unused).
-        P_prior: (B, T, n, n) predicted covariances ``P_k|k-1``, positive definite where used
-            (step 0's is unused).
-        F: (B, T, n, n) Jacobian of the time update from k - 1 into k (step 0's is unused).
+        P_prior: (B, T, n, n) predicted covariances ``P_k|k-1`` (step 0's is unused), or None:
+            recomputed at each step as ``Fbar P_k-1|k-1 Fbar^T + Q_k``, which bounds the memory to
+            the filtered covariances (an EKF-SLAM state of 3 + 2 L columns).
+        F: (B, T, n, n) Jacobian of the time update from k - 1 into k (step 0's is unused); or
+            (B, T, p, p), p < n: the Jacobian of the first p columns, the others static
+            (``Fbar = blockdiag(F, I)``: EKF-SLAM's landmark columns, identity transition, no noise).
         valid: (B, T) bool, False on padding after a trajectory's end (default: all valid).
         angle_dims: state components that are angles: their differences are wrapped to
             (-pi, pi] and so are their smoothed values (default: the heading of a pose state).
+        Q: (B, T, p, p) the process noise of the first p columns, with ``P_prior=None`` only.
+
+    A column whose predicted variance is zero (a SLAM landmark not yet initialised: zeros in its
+    rows of P) gets a unit variance in the factorisation, so its column of the gain is zero and
+    the others are the gain of the reduced state.
 
     Returns:
         Smoothed means (B, T, n) and covariances (B, T, n, n) (symmetrised), in ``x``'s dtype.
 
     Raises:
-        ValueError: on mismatched shapes.
+        ValueError: on mismatched shapes, or a predicted covariance that is not positive definite.
     """
     B, T, n = x.shape
+    p = F.shape[-1]
     check_shape(P, "P", ("B", "T", "n", "n"), B=B, T=T, n=n)
     check_shape(x_prior, "x_prior", ("B", "T", "n"), B=B, T=T, n=n)
-    check_shape(P_prior, "P_prior", ("B", "T", "n", "n"), B=B, T=T, n=n)
-    check_shape(F, "F", ("B", "T", "n", "n"), B=B, T=T, n=n)
+    check_shape(F, "F", ("B", "T", "p", "p"), B=B, T=T, p=p)
+    if p > n:
+        raise ValueError(f"F: expected (B, T, p, p) with p <= n={n}, got {tuple(F.shape)}")
+    if P_prior is None:
+        if Q is None:
+            raise ValueError("Q: needed when P_prior is None")
+        check_shape(Q, "Q", ("B", "T", "p", "p"), B=B, T=T, p=p)
+    else:
+        check_shape(P_prior, "P_prior", ("B", "T", "n", "n"), B=B, T=T, n=n)
     if valid is None:
         valid = torch.ones(B, T, dtype=torch.bool, device=x.device)
     check_shape(valid, "valid", ("B", "T"), B=B, T=T)
     angles = torch.zeros(n, dtype=torch.bool, device=x.device)
     angles[list(angle_dims)] = True
     eye = torch.eye(n, dtype=x.dtype, device=x.device)
+    eye_p = torch.eye(p, dtype=x.dtype, device=x.device)
     xs = x.clone()
     Ps = P.clone()
     for k in range(T - 2, -1, -1):
         nxt = valid[:, k + 1] & valid[:, k]  # a later step to smooth from
         # Padding and the unused step-0 priors may hold anything: give them a harmless identity.
-        Pp = torch.where(nxt[:, None, None], P_prior[:, k + 1], eye)
-        Fk = torch.where(nxt[:, None, None], F[:, k + 1], eye)
+        Fk = torch.where(nxt[:, None, None], F[:, k + 1], eye_p)
+        FP = _rows(Fk, P[:, k])  # Fbar P_k|k
+        if P_prior is None:
+            Pp = _rows(Fk, FP.transpose(1, 2)).transpose(1, 2)
+            Pp = torch.cat([torch.cat([Pp[:, :p, :p] + Q[:, k + 1], Pp[:, :p, p:]], 2), Pp[:, p:]], 1)
+            Pp = 0.5 * (Pp + Pp.transpose(1, 2))
+        else:
+            Pp = P_prior[:, k + 1]
+        Pp = torch.where(nxt[:, None, None], Pp, eye)
+        Pp = Pp + torch.diag_embed((Pp.diagonal(dim1=1, dim2=2) == 0).to(x.dtype))  # static, unknown
         L, info = torch.linalg.cholesky_ex(Pp)
         if bool((info[nxt] != 0).any()):
             b = int(torch.nonzero(nxt & (info != 0))[0])
             raise ValueError(f"P_prior[{b}, {k + 1}]: not positive definite")
-        Ct = torch.cholesky_solve(Fk @ P[:, k], L)  # (B, n, n) = P_prior^-1 F P = C^T
+        Ct = torch.cholesky_solve(FP, L)  # (B, n, n) = P_prior^-1 Fbar P = C^T
         C = Ct.transpose(1, 2)
         dx = xs[:, k + 1] - x_prior[:, k + 1]
         dx = torch.where(angles, wrap_angle(dx), dx)

@@ -1,0 +1,298 @@
+"""The iterated extended Kalman smoother for EKF-SLAM (fusion/ieks.py) and the RTS smoother over a
+SLAM state (ekf/smoother.py): the smoother against FilterPy and a plain numpy loop, the IEKS's
+fixed point against the batch normal equations (autograd over the whole run), batched against
+per-trajectory, and a run with a heading excursion where the online map is rotated and the
+IEKS's is not."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from filterpy.kalman import KalmanFilter
+
+from ssavlad_torch.ekf.smoother import rts_smooth
+from ssavlad_torch.evaluation.mrclam_slam import rigid_align_2d
+from ssavlad_torch.fusion import Stream, TimeGrid, run_filter
+from ssavlad_torch.fusion.ieks import ieks_slam
+from ssavlad_torch.geometry import wrap_angle
+from ssavlad_torch.motion import DiffDrive
+from ssavlad_torch.observation import RangeBearing
+
+f64 = torch.float64
+MOTION = DiffDrive(0.26, alpha=(0.5, 0.02, 0.8, 0.5))
+R_Z = np.diag([0.05**2, 0.02**2])
+P0 = torch.diag(torch.tensor([1e-4, 1e-4, 1e-4], dtype=f64))
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Small matrices in a loop over steps: one thread is several times faster (and the CI is shared)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+# -- the RTS smoother over a SLAM state ------------------------------------------------------------
+def _linear_slam_run(T: int, L: int, seed: int):
+    """A linear filter on a SLAM-like state (3 pose columns moved by a random F with noise Q, 2 L
+    static columns), observed through random H from step 0 on (every column known)."""
+    rng = np.random.default_rng(seed)
+    n = 3 + 2 * L
+    F3 = np.eye(3) + 0.1 * rng.normal(size=(3, 3))
+    Q3 = np.diag([0.01, 0.02, 0.005])
+    F, Q = np.eye(n), np.zeros((n, n))
+    F[:3, :3], Q[:3, :3] = F3, Q3
+    H, R = rng.normal(size=(4, n)), 0.1 * np.eye(4)
+    kf = KalmanFilter(dim_x=n, dim_z=4)
+    kf.x, kf.P, kf.F, kf.Q, kf.H, kf.R = rng.normal(size=n), np.eye(n), F, Q, H, R
+    xs, Ps, xp, Pp = [], [], [], []
+    for k in range(T):
+        if k:
+            kf.predict()
+        xp.append(kf.x.copy())
+        Pp.append(kf.P.copy())
+        kf.update(rng.normal(size=4))
+        xs.append(kf.x.copy())
+        Ps.append(kf.P.copy())
+    xs, Ps = np.array(xs), np.array(Ps)
+    sx, sP, _, _ = kf.rts_smoother(xs, Ps, np.repeat(F[None], T, 0), np.repeat(Q[None], T, 0))
+    return xs, Ps, np.array(xp), np.array(Pp), F3, Q3, sx, sP
+
+
+def _numpy_rts(x, P, F, Q):
+    """The RTS recursion of the module docstring, one trajectory, dense (n, n) matrices."""
+    xs, Ps = x.copy(), P.copy()
+    for k in range(len(x) - 2, -1, -1):
+        Pp = F @ P[k] @ F.T + Q
+        C = P[k] @ F.T @ np.linalg.inv(Pp)
+        xs[k] = x[k] + C @ (xs[k + 1] - F @ x[k])
+        Ps[k] = P[k] + C @ (Ps[k + 1] - Pp) @ C.T
+    return xs, Ps
+
+
+def test_rts_over_a_slam_state_matches_filterpy_and_a_numpy_loop() -> None:
+    """Pose-block F and Q with the priors recomputed (P_prior=None) == FilterPy's rts_smoother
+    and a plain numpy loop over the full (3 + 2 L) state; batched (B = 2) == per trajectory."""
+    T, L = 25, 2
+    runs = [_linear_slam_run(T, L, seed) for seed in (0, 1)]
+    x = torch.as_tensor(np.stack([r[0] for r in runs]))
+    P = torch.as_tensor(np.stack([r[1] for r in runs]))
+    xp = torch.as_tensor(np.stack([r[2] for r in runs]))
+    F3 = torch.as_tensor(np.stack([np.repeat(r[4][None], T, 0) for r in runs]))
+    Q3 = torch.as_tensor(np.stack([np.repeat(r[5][None], T, 0) for r in runs]))
+    xs, Ps = rts_smooth(x, P, xp, None, F3, angle_dims=(), Q=Q3)
+    dense_F = torch.eye(3 + 2 * L, dtype=f64).repeat(2, T, 1, 1)
+    dense_F[..., :3, :3] = F3
+    xd, Pd = rts_smooth(x, P, xp, torch.as_tensor(np.stack([r[3] for r in runs])), dense_F, angle_dims=())
+    for b, r in enumerate(runs):
+        np.testing.assert_allclose(xs[b].numpy(), r[6], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(Ps[b].numpy(), r[7], rtol=0, atol=1e-9)
+        F = dense_F[b, 0].numpy()
+        Q = np.zeros_like(F)
+        Q[:3, :3] = r[5]
+        nx, nP = _numpy_rts(r[0], r[1], F, Q)
+        np.testing.assert_allclose(xs[b].numpy(), nx, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(Ps[b].numpy(), nP, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(xs.numpy(), xd.numpy(), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(Ps.numpy(), Pd.numpy(), rtol=0, atol=1e-9)
+
+
+def test_rts_with_an_uninitialised_landmark_equals_the_reduced_state() -> None:
+    """A static column pair with zero covariance until a step (a landmark not yet initialised)
+    leaves the other columns' smoothing as that of the state without it."""
+    T, L = 12, 1
+    xs_, Ps_, xp_, _, F3, Q3, _, _ = _linear_slam_run(T, L, 2)
+    x, P, xp = xs_.copy(), Ps_.copy(), xp_.copy()
+    x[:6, 3:], P[:6, 3:, :], P[:6, :, 3:], xp[:7, 3:] = 0.0, 0.0, 0.0, 0.0  # unknown before step 6
+    t = lambda a: torch.as_tensor(a)[None]  # noqa: E731
+    F = t(np.repeat(F3[None], T, 0))
+    Q = t(np.repeat(Q3[None], T, 0))
+    full, Pf = rts_smooth(t(x), t(P), t(xp), None, F, angle_dims=(), Q=Q)
+    pose, Pp = rts_smooth(t(x[:6, :3]), t(P[:6, :3, :3]), t(xp[:6, :3]), None, F[:, :6], angle_dims=(),
+                          Q=Q[:, :6])
+    # before the landmark exists, the pose's smoothed estimate is that of the pose-only chain
+    # ending at step 5 with step 5's smoothed value from the full run as its end
+    assert torch.isfinite(Pf).all()
+    np.testing.assert_allclose(Pf[0, :6, 3:].numpy(), 0.0, atol=0)
+    chain_x, chain_P = _numpy_rts(x[:6, :3], P[:6, :3, :3], F3, Q3)
+    assert chain_x.shape == (6, 3) and pose.shape == (1, 6, 3)
+    np.testing.assert_allclose(pose[0].numpy(), chain_x, rtol=0, atol=1e-9)
+    ref_x, ref_P = x[:6, :3].copy(), P[:6, :3, :3].copy()
+    ref_xs, ref_Ps = ref_x.copy(), ref_P.copy()
+    ref_xs[5], ref_Ps[5] = full[0, 5, :3].numpy(), Pf[0, 5, :3, :3].numpy()
+    for k in range(4, -1, -1):
+        Ppk = F3 @ ref_P[k] @ F3.T + Q3
+        C = ref_P[k] @ F3.T @ np.linalg.inv(Ppk)
+        ref_xs[k] = ref_x[k] + C @ (ref_xs[k + 1] - F3 @ ref_x[k])
+        ref_Ps[k] = ref_P[k] + C @ (ref_Ps[k + 1] - Ppk) @ C.T
+    np.testing.assert_allclose(full[0, :6, :3].numpy(), ref_xs, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(Pf[0, :6, :3, :3].numpy(), ref_Ps, rtol=0, atol=1e-9)
+
+
+# -- a simulated SLAM run --------------------------------------------------------------------------
+def _simulate(B: int, T: int, seed: int, landmarks: np.ndarray, sees, turn_bias: float = 0.0):
+    """A robot driving an arc (``T`` steps of 0.1 s); the odometry it reports has ``turn_bias`` rad
+    per step less turn than it makes. ``sees(k)`` lists the landmarks it sights at step k (from
+    the true pose, with noise ``R_Z``). Returns the grid, the stream, the true poses (B, T, 3)."""
+    gen = np.random.default_rng(seed)
+    u_true = np.stack([np.full(T, 0.05), np.full(T, 0.058)], -1)[None].repeat(B, 0)
+    u_true = u_true + gen.normal(0, 0.002, (B, T, 2))
+    u_true[:, 0] = 0.0
+    true = MOTION.pose_trajectory(torch.zeros(B, 3, dtype=f64), torch.as_tensor(u_true[:, 1:])).numpy()
+    u_odo = u_true.copy()
+    u_odo[:, 1:, 0] += 0.5 * turn_bias * MOTION.wheel_base
+    u_odo[:, 1:, 1] -= 0.5 * turn_bias * MOTION.wheel_base
+    t = np.arange(T) * 0.1
+    ts, zs, ls = [[] for _ in range(B)], [[] for _ in range(B)], [[] for _ in range(B)]
+    for k in range(1, T):
+        for i in sees(k):
+            d = landmarks[i] - true[:, k, :2]
+            r = np.hypot(d[:, 0], d[:, 1]) + gen.normal(0, np.sqrt(R_Z[0, 0]), B)
+            a = np.arctan2(d[:, 1], d[:, 0]) - true[:, k, 2] + gen.normal(0, np.sqrt(R_Z[1, 1]), B)
+            for b in range(B):
+                ts[b].append(t[k])
+                zs[b].append([r[b], float(wrap_angle(torch.tensor(a[b])))])
+                ls[b].append(i)
+    E = max(len(v) for v in ts)
+    st = torch.full((B, E), float("nan"), dtype=f64)
+    z = torch.full((B, E, 2), float("nan"), dtype=f64)
+    lm = torch.zeros(B, E, dtype=torch.long)
+    for b in range(B):
+        st[b, :len(ts[b])] = torch.tensor(ts[b], dtype=f64)
+        z[b, :len(ts[b])] = torch.tensor(zs[b], dtype=f64)
+        lm[b, :len(ts[b])] = torch.tensor(ls[b])
+    grid = TimeGrid(t=torch.as_tensor(t, dtype=f64).expand(B, T).clone(), u=torch.as_tensor(u_odo),
+                    valid=torch.ones(B, T, dtype=torch.bool), dt=0.1, wheel_base=MOTION.wheel_base)
+    stream = Stream(name="landmarks", t=st, z=z, R=torch.as_tensor(R_Z), valid=~torch.isnan(st),
+                    model=RangeBearing(), landmark=lm, gate=0.999)
+    return grid, stream, torch.as_tensor(true)
+
+
+LM4 = np.array([[2.0, 1.5], [0.5, 3.0], [-1.0, 2.0], [1.5, -0.5]])
+
+
+def _run(grid, stream, L, **kw):
+    x0 = torch.zeros(grid.batch_size, 3, dtype=f64)
+    fej = run_filter(grid, MOTION, x0, P0, [stream], num_landmarks=L, record_cov=False, first_estimates=True)
+    return fej, ieks_slam(grid, MOTION, x0, P0, stream, L, fej, **kw)
+
+
+def _negative_log_posterior(grid, stream, res, poses, lm):
+    """The batch problem at visited-step poses (B, K, 3) and landmarks (B, L, 2): prior, composite
+    motion factors (their Qc at the fixed point, held), every sighting the last pass used or that
+    placed a landmark; written from the module docstring, independently of the filter."""
+    from ssavlad_torch.fusion.runner import _schedule
+    from ssavlad_torch.fusion.streams import _bin
+    bs = _bin(grid, stream, None, torch.Generator())
+    sched = _schedule([bs.n_slots], grid.batch_size, grid.num_steps, record_cov=False)
+    x0 = torch.zeros(grid.batch_size, 3, dtype=f64)
+    wrap = lambda d: torch.cat([d[..., :2], wrap_angle(d[..., 2:])], -1)  # noqa: E731
+    d0 = wrap(poses[:, 0] - x0)
+    nll = 0.5 * (d0 @ torch.linalg.inv(P0) * d0).sum()
+    rb, Rinv = RangeBearing(), torch.linalg.inv(torch.as_tensor(R_Z))
+    used = res.used
+    for j, st in enumerate(sched):
+        if j:
+            sl = slice(st.prev + 1, st.k + 1)
+            with torch.no_grad():
+                _, _, Qc = MOTION.propagate(res.poses[:, j - 1], grid.u[:, sl])
+            end = MOTION.propagate(poses[:, j - 1], grid.u[:, sl])[0][:, -1]
+            r = wrap(poses[:, j] - end)
+            nll = nll + 0.5 * (r[:, None, :] @ torch.linalg.solve(Qc, r[:, :, None])).sum()
+        for _, s in st.updates:
+            k = st.k
+            take = (used[:, k, s] | _first(bs, k, s)) & bs.has[:, k, s]
+            x = torch.cat([poses[:, j], lm.reshape(grid.batch_size, -1)], 1)
+            y = rb.residual(bs.z[:, k, s], rb.h(x, bs.landmark[:, k, s]))
+            y = torch.where(take[:, None], torch.nan_to_num(y), 0.0)
+            nll = nll + 0.5 * (y @ Rinv * y).sum()
+    return nll
+
+
+def _first(bs, k, s):
+    """Whether slot (k, s) holds each trajectory's first sighting of its landmark."""
+    lm = bs.landmark
+    b = torch.arange(lm.shape[0])
+    flat_has = bs.has.reshape(lm.shape[0], -1)
+    flat_lm = lm.reshape(lm.shape[0], -1)
+    idx = k * lm.shape[2] + s
+    earlier = flat_has[:, :idx] & (flat_lm[:, :idx] == flat_lm[b, idx][:, None])
+    return ~earlier.any(1)
+
+
+def _sees_ring(k: int) -> list[int]:
+    return [(k // 5) % 4] if k % 2 == 0 else []
+
+
+def test_ieks_fixed_point_satisfies_the_batch_normal_equations() -> None:
+    """At convergence the gradient of the whole run's negative log posterior (autograd over every
+    visited pose and landmark) is ~0, while at the FEJ filter's answer it is not: the IEKS is
+    Gauss-Newton's answer."""
+    grid, stream, _ = _simulate(2, 60, 0, LM4, _sees_ring, turn_bias=0.004)
+    fej, res = _run(grid, stream, 4, tolerance=1e-11, max_iterations=40)
+    assert res.converged and res.iterations > 1, res.steps
+    poses = res.poses.clone().requires_grad_(True)
+    lm = res.landmarks.clone().requires_grad_(True)
+    g = torch.autograd.grad(_negative_log_posterior(grid, stream, res, poses, lm), (poses, lm))
+    start_p = fej.x[:, res.visited].clone().requires_grad_(True)
+    start_l = fej.landmarks.clone().requires_grad_(True)
+    g0 = torch.autograd.grad(_negative_log_posterior(grid, stream, res, start_p, start_l), (start_p, start_l))
+    gnorm = max(float(v.abs().max()) for v in g)
+    g0norm = max(float(v.abs().max()) for v in g0)
+    assert gnorm < 1e-6 * g0norm and g0norm > 1.0, (gnorm, g0norm)
+
+
+def test_ieks_batched_equals_per_trajectory() -> None:
+    """B = 3 in one call == each trajectory alone (the iterations stop for the batch as a whole,
+    so the runs alone use the batch's iteration count)."""
+    grid, stream, _ = _simulate(3, 40, 3, LM4, _sees_ring, turn_bias=0.003)
+    _, res = _run(grid, stream, 4, tolerance=1e-9, max_iterations=8)
+    for b in range(3):
+        g = TimeGrid(t=grid.t[b:b + 1], u=grid.u[b:b + 1], valid=grid.valid[b:b + 1], dt=grid.dt,
+                     wheel_base=grid.wheel_base)
+        _, one = _run(g, stream.take([b]), 4, tolerance=1e-300, max_iterations=res.iterations)
+        np.testing.assert_allclose(one.x[0].numpy(), res.x[b].numpy(), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(one.landmarks[0].numpy(), res.landmarks[b].numpy(), rtol=0, atol=1e-9)
+        assert torch.equal(one.used[0], res.used[b, :, :one.used.shape[2]])
+
+
+def test_ieks_unrotates_a_map_after_a_heading_excursion() -> None:
+    """Landmarks 0-1 mapped at the start; a stretch without sightings while the odometry under-
+    reports the turn; landmarks 2-3 placed in the drifted frame; then all four re-sighted. The
+    online FEJ map stays rotated; the IEKS's is within a fraction of it."""
+    T = 160
+    lms = np.array([[2.0, 0.5], [1.5, 2.0], [-2.0, 3.0], [-2.5, 0.5], ])
+
+    def sees(k: int) -> list[int]:
+        if k < 20:
+            return [k % 2]
+        if k < 90:
+            return []
+        if k < 110:
+            return [2 + k % 2]
+        return [k % 4]
+
+    grid, stream, true = _simulate(1, T, 5, lms, sees, turn_bias=0.006)
+    fej, res = _run(grid, stream, 4, tolerance=1e-6, max_iterations=10)
+
+    def rotation(xy):
+        Rot, _ = rigid_align_2d(xy[0], torch.as_tensor(lms))
+        return abs(float(torch.atan2(Rot[1, 0], Rot[0, 0])))
+
+    err = lambda xy: float((xy[0] - torch.as_tensor(lms)).norm(dim=-1).mean())  # noqa: E731
+    assert rotation(fej.landmarks) > 0.05, rotation(fej.landmarks)
+    assert rotation(res.landmarks) < 0.1 * rotation(fej.landmarks), (rotation(res.landmarks), res.steps)
+    assert err(res.landmarks) < 0.5 * err(fej.landmarks)
+    # the online filter gated out re-sightings; the IEKS, gating at its smoothed estimate, uses them
+    rejected = int(fej.counts["landmarks"]["rejected"].sum())
+    assert rejected > 5 and int(res.counts["landmarks"]["rejected"].sum()) < rejected
+
+
+def test_ieks_rejects_bad_settings() -> None:
+    grid, stream, _ = _simulate(1, 10, 0, LM4, _sees_ring)
+    fej = run_filter(grid, MOTION, torch.zeros(1, 3, dtype=f64), P0, [stream], num_landmarks=4,
+                     record_cov=False, first_estimates=True)
+    with pytest.raises(ValueError, match="max_iterations"):
+        ieks_slam(grid, MOTION, torch.zeros(1, 3, dtype=f64), P0, stream, 4, fej, max_iterations=0)
