@@ -167,6 +167,13 @@ class SlamConfig:
     estimates the per-robot filter runs the standard update (Eq. 13) whatever
     ``range_bearing.update`` says: the robust and iterated updates relinearise at the estimate.
 
+    ``smoother_tolerance``, ``smoother_max_iterations``: the iterated extended Kalman smoother of
+    ``ekf_slam_smoothed`` (:mod:`ssavlad_torch.fusion.ieks`, Gauss-Newton on the whole run): it stops
+    when no visited pose component (m, rad) and no landmark coordinate (m) moves by more than the
+    tolerance between iterations, or after the maximum. A priori (issue 13, docs/results.md
+    "Smoothing the per-robot SLAM run"): 1e-3, as the results are reported to the millimetre and
+    Gauss-Newton converges fast near its solution; 10 iterations, each about one filter pass.
+
     ``sigma_range``, ``sigma_range_per_m``, ``sigma_bearing``: the per-robot filter's sighting noise
     (``sigma_range + sigma_range_per_m r`` m, rad); each None takes ``range_bearing``'s. A filter that
     builds its map from the sightings wants the sensor's noise, which ``ssavlad mrclam
@@ -181,8 +188,15 @@ class SlamConfig:
     sigma_range: float | None = None
     sigma_range_per_m: float | None = None
     sigma_bearing: float | None = None
+    smoother_tolerance: float = 1e-3
+    smoother_max_iterations: int = 10
 
     def __post_init__(self) -> None:
+        tol, its = float(self.smoother_tolerance), self.smoother_max_iterations
+        if not (math.isfinite(tol) and tol > 0):
+            raise ValueError(f"slam.smoother_tolerance: expected a finite number > 0, got {tol!r}")
+        if isinstance(its, bool) or int(its) != its or int(its) < 1:
+            raise ValueError(f"slam.smoother_max_iterations: expected an integer >= 1, got {its!r}")
         for key in ("sigma_range", "sigma_range_per_m", "sigma_bearing"):
             val = getattr(self, key)
             if val is None:
@@ -373,7 +387,9 @@ VARIANTS = VARIANTS + SLAM_VARIANTS
 # sightings"); ekf_slam_shared_coop is opt-in (--variants; it costs a second joint run).
 COOP_VARIANTS = ("ekf_range_bearing_coop", "ekf_slam_shared_coop")
 VARIANTS = VARIANTS + ("ekf_range_bearing_coop",)
-OPT_IN_VARIANTS = ("ekf_slam_shared_coop",)
+# ekf_slam_smoothed (the IEKS over ekf_slam's run, evaluation/mrclam_slam.py) is opt-in: it costs up
+# to slam.smoother_max_iterations more filter passes.
+OPT_IN_VARIANTS = ("ekf_slam_shared_coop", "ekf_slam_smoothed")
 
 
 def _range_bearing_stream(setup: MrclamSetup, c: RangeBearingConfig | None = None) -> Stream:
@@ -438,7 +454,7 @@ def run_variant(
     if variant in COOP_VARIANTS:
         from .mrclam_coop import run_coop_variant
         return run_coop_variant(setup, variant, progress=progress)
-    if variant in SLAM_VARIANTS:
+    if variant in SLAM_VARIANTS + ("ekf_slam_smoothed",):
         from .mrclam_slam import run_slam_variant
         return run_slam_variant(setup, variant, progress=progress)
     gated = setup.cfg.centroid.gated_max_range if variant.endswith("_range_gated") else None
@@ -524,9 +540,11 @@ def evaluate_mrclam(
                 s: {k: [int(c) for c in val] for k, val in cnt.items()} for s, cnt in res.counts.items()
             }
             entry["filter"]["reacquisitions"] = [int(c) for c in res.reacquisitions]
-        if v in SLAM_VARIANTS + ("ekf_slam_shared_coop",):
+        if v in SLAM_VARIANTS + ("ekf_slam_shared_coop", "ekf_slam_smoothed"):
             from .mrclam_slam import slam_landmarks_entry
             entry["landmarks"] = slam_landmarks_entry(setup, res, names)
+        if hasattr(res, "summary"):  # the IEKS's iterations (ekf_slam_smoothed)
+            entry["smoother"] = res.summary()
         out["variants"][v] = entry
         logger.info("%s: %s RMSE %.3f m", dataset.name, v, entry["overall"]["rmse"])
     return out

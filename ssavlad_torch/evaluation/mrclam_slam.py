@@ -13,7 +13,10 @@ re-acquisition of ``ekf_range_bearing`` and every robot's initial pose from Vico
   (``P = (sum_b P_b^-1)^-1``, ``m = P sum_b P_b^-1 m_b``; the robots' maps are treated as
   independent, which they are up to the shared initial frame); its trajectories are ``ekf_slam``'s;
 - ``ekf_slam_shared``: one joint state (5 poses + 15 landmarks), one map shared by all robots
-  (:func:`~ssavlad_torch.fusion.joint_slam.run_joint_slam`).
+  (:func:`~ssavlad_torch.fusion.joint_slam.run_joint_slam`);
+- ``ekf_slam_smoothed`` (opt-in): ``ekf_slam``'s run smoothed by the iterated extended Kalman
+  smoother (:func:`~ssavlad_torch.fusion.ieks.ieks_slam`, Gauss-Newton on each robot's whole run;
+  ``cfg.slam.smoother_tolerance`` / ``smoother_max_iterations``); the smoother does not re-acquire.
 
 The frame: each robot's initial pose is Vicon's at the grid start (as in every MRCLAM variant), so
 the map is in Vicon's frame and the landmark errors are reported **unaligned**. The same errors
@@ -21,8 +24,9 @@ after a rigid SE(2) alignment of the estimated landmarks onto the true ones (Ume
 as evo's APE ``--align``) are reported beside them (``aligned_se2``): they show how much of the
 error is a common rotation / shift of the map.
 
-The map is the filter's estimate at the end of the run. A Rauch-Tung-Striebel smoother would not
-change it: landmarks are static, so their smoothed estimate at any time is the final filtered one.
+The map is the filter's estimate at the end of the run. A Rauch-Tung-Striebel smoother over one
+linearisation would not change it: landmarks are static, so their smoothed estimate at any time is
+the final filtered one. The iterated smoother relinearises about the smoothed trajectory, which can.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ import numpy as np
 import torch
 
 from ..fusion import FilterResult, Reacquire, run_filter
+from ..fusion.ieks import IEKSResult, ieks_slam
 from ..fusion.joint_slam import JointSLAMResult, run_joint_slam
 from ..observation import RangeBearing
 from .mrclam import SLAM_VARIANTS, MrclamSetup, _range_bearing_stream
@@ -132,12 +137,13 @@ def landmark_report(xy: torch.Tensor, initialized: torch.Tensor, true: np.ndarra
 
 def run_slam_variant(
     setup: MrclamSetup, variant: str, *, progress: bool = False
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, FilterResult | JointSLAMResult, None]:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, FilterResult | JointSLAMResult | IEKSResult, None]:
     """Run one SLAM variant for all robots; the same return as :func:`.mrclam.run_variant`, whose
     result carries the map(s): ``landmarks`` (M, L, 2), ``landmark_cov``, ``landmark_initialized``
-    with M = B (``ekf_slam``) or 1 (fused, shared)."""
-    if variant not in SLAM_VARIANTS:
-        raise ValueError(f"variant: expected one of {list(SLAM_VARIANTS)}, got {variant!r}")
+    with M = B (``ekf_slam``, ``ekf_slam_smoothed``) or 1 (fused, shared)."""
+    known = SLAM_VARIANTS + ("ekf_slam_smoothed",)
+    if variant not in known:
+        raise ValueError(f"variant: expected one of {list(known)}, got {variant!r}")
     fej = setup.cfg.slam.jacobians == "first_estimates"
     cfg = setup.cfg
     noise = cfg.range_bearing if variant == "ekf_slam_shared" else cfg.slam.range_bearing(cfg.range_bearing)
@@ -157,13 +163,17 @@ def run_slam_variant(
                          reacquire=_reacquire(setup), record_cov=False, progress=progress,
                          first_estimates=fej)
         _LAST_PER_ROBOT[:] = [setup, res]
+    if variant == "ekf_slam_smoothed":  # iteration 0 is ekf_slam's run
+        sm = ieks_slam(setup.grid, setup.motion, setup.x0, setup.P0, stream, L, res,
+                       tolerance=cfg.slam.smoother_tolerance, max_iterations=cfg.slam.smoother_max_iterations)
+        return sm.x[..., :2], truth, setup.truth_valid, sm, None
     if variant == "ekf_slam_fused":
         m, P, ok = fuse_maps(res.landmarks, res.landmark_cov, res.landmark_initialized)
         res = dataclasses.replace(res, landmarks=m[None], landmark_cov=P[None], landmark_initialized=ok[None])
     return res.x[..., :2], truth, setup.truth_valid, res, None
 
 
-def slam_landmarks_entry(setup: MrclamSetup, res: FilterResult | JointSLAMResult,
+def slam_landmarks_entry(setup: MrclamSetup, res: FilterResult | JointSLAMResult | IEKSResult,
                          robot_names: list[str]) -> dict[str, Any]:
     """The ``variants/<slam variant>/landmarks`` JSON entry of a result of :func:`run_slam_variant`."""
     lm = setup.dataset.landmarks
