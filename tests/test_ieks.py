@@ -296,3 +296,34 @@ def test_ieks_rejects_bad_settings() -> None:
                      record_cov=False, first_estimates=True)
     with pytest.raises(ValueError, match="max_iterations"):
         ieks_slam(grid, MOTION, torch.zeros(1, 3, dtype=f64), P0, stream, 4, fej, max_iterations=0)
+
+
+# -- the MRCLAM variant ----------------------------------------------------------------------------
+def test_real_data_ekf_slam_smoothed_entry_on_a_dataset6_slice(mrclam_dir) -> None:
+    """``ekf_slam_smoothed`` is opt-in; its JSON entry has ekf_slam's layout plus the iterations;
+    iteration 0 is ekf_slam's run, and on the first 25 s of Dataset6 the smoother changes it (the
+    map included), within the iteration budget."""
+    from test_mrclam_slam import _first_seconds
+
+    from ssavlad_torch.datasets.mrclam import load_mrclam
+    from ssavlad_torch.evaluation.mrclam import OPT_IN_VARIANTS, VARIANTS, MrclamConfig, evaluate_mrclam
+
+    assert "ekf_slam_smoothed" in OPT_IN_VARIANTS and "ekf_slam_smoothed" not in VARIANTS
+    ds = _first_seconds(load_mrclam(mrclam_dir), 25.0)
+    out = evaluate_mrclam(ds, MrclamConfig(), variants=["ekf_slam", "ekf_slam_smoothed"])
+    a, b = out["variants"]["ekf_slam"], out["variants"]["ekf_slam_smoothed"]
+    assert set(a["overall"]) == set(b["overall"]) and set(a["landmarks"]) <= set(b["landmarks"])
+    sm = b["smoother"]
+    assert 1 <= sm["iterations"] <= MrclamConfig().slam.smoother_max_iterations
+    assert sm["converged"] == (sm["steps"][-1] <= MrclamConfig().slam.smoother_tolerance)
+    assert b["landmarks"]["initialized"] == a["landmarks"]["initialized"]  # the same first sightings
+    assert b["landmarks"]["mean"] != a["landmarks"]["mean"] and b["overall"]["rmse"] != a["overall"]["rmse"]
+
+
+def test_smoother_settings_are_checked() -> None:
+    from ssavlad_torch.evaluation.mrclam import SlamConfig
+
+    with pytest.raises(ValueError, match="slam.smoother_tolerance"):
+        SlamConfig(smoother_tolerance=0.0)
+    with pytest.raises(ValueError, match="slam.smoother_max_iterations"):
+        SlamConfig(smoother_max_iterations=0)
