@@ -65,6 +65,27 @@ def _rows(F: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
     return torch.cat([F @ M[:, :p], M[:, p:]], 1)
 
 
+def _check_inputs(x, P, x_prior, P_prior, F, valid, Q) -> torch.Tensor:
+    """:func:`rts_smooth`'s shapes checked; returns ``valid`` (all True where None)."""
+    B, T, n = x.shape
+    p = F.shape[-1]
+    check_shape(P, "P", ("B", "T", "n", "n"), B=B, T=T, n=n)
+    check_shape(x_prior, "x_prior", ("B", "T", "n"), B=B, T=T, n=n)
+    check_shape(F, "F", ("B", "T", "p", "p"), B=B, T=T, p=p)
+    if p > n:
+        raise ValueError(f"F: expected (B, T, p, p) with p <= n={n}, got {tuple(F.shape)}")
+    if P_prior is None:
+        if Q is None:
+            raise ValueError("Q: needed when P_prior is None")
+        check_shape(Q, "Q", ("B", "T", "p", "p"), B=B, T=T, p=p)
+    else:
+        check_shape(P_prior, "P_prior", ("B", "T", "n", "n"), B=B, T=T, n=n)
+    if valid is None:
+        valid = torch.ones(B, T, dtype=torch.bool, device=x.device)
+    check_shape(valid, "valid", ("B", "T"), B=B, T=T)
+    return valid
+
+
 def rts_smooth(
     x: torch.Tensor,
     P: torch.Tensor,
@@ -105,20 +126,7 @@ def rts_smooth(
     """
     B, T, n = x.shape
     p = F.shape[-1]
-    check_shape(P, "P", ("B", "T", "n", "n"), B=B, T=T, n=n)
-    check_shape(x_prior, "x_prior", ("B", "T", "n"), B=B, T=T, n=n)
-    check_shape(F, "F", ("B", "T", "p", "p"), B=B, T=T, p=p)
-    if p > n:
-        raise ValueError(f"F: expected (B, T, p, p) with p <= n={n}, got {tuple(F.shape)}")
-    if P_prior is None:
-        if Q is None:
-            raise ValueError("Q: needed when P_prior is None")
-        check_shape(Q, "Q", ("B", "T", "p", "p"), B=B, T=T, p=p)
-    else:
-        check_shape(P_prior, "P_prior", ("B", "T", "n", "n"), B=B, T=T, n=n)
-    if valid is None:
-        valid = torch.ones(B, T, dtype=torch.bool, device=x.device)
-    check_shape(valid, "valid", ("B", "T"), B=B, T=T)
+    valid = _check_inputs(x, P, x_prior, P_prior, F, valid, Q)
     angles = torch.zeros(n, dtype=torch.bool, device=x.device)
     angles[list(angle_dims)] = True
     eye = torch.eye(n, dtype=x.dtype, device=x.device)

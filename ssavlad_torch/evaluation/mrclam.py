@@ -167,12 +167,9 @@ class SlamConfig:
     estimates the per-robot filter runs the standard update (Eq. 13) whatever
     ``range_bearing.update`` says: the robust and iterated updates relinearise at the estimate.
 
-    ``smoother_tolerance``, ``smoother_max_iterations``: the iterated extended Kalman smoother of
-    ``ekf_slam_smoothed`` (:mod:`ssavlad_torch.fusion.ieks`, Gauss-Newton on the whole run): it stops
-    when no visited pose component (m, rad) and no landmark coordinate (m) moves by more than the
-    tolerance between iterations, or after the maximum. A priori (issue 13, docs/results.md
-    "Smoothing the per-robot SLAM run"): 1e-3, as the results are reported to the millimetre and
-    Gauss-Newton converges fast near its solution; 10 iterations, each about one filter pass.
+    ``smoother_tolerance`` (m, rad), ``smoother_max_iterations``: when ``ekf_slam_smoothed``'s IEKS
+    (:mod:`ssavlad_torch.fusion.ieks`) stops; a priori (docs/results.md, "Smoothing the per-robot
+    SLAM run"): results are reported to the mm, and each iteration costs about one filter pass.
 
     ``sigma_range``, ``sigma_range_per_m``, ``sigma_bearing``: the per-robot filter's sighting noise
     (``sigma_range + sigma_range_per_m r`` m, rad); each None takes ``range_bearing``'s. A filter that

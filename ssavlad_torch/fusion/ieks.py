@@ -225,7 +225,8 @@ def _sight(bs: _Binned, k: int, s: int, x, P, initialized, x_ref, ref_ok, accept
     if bool(init.any()):
         x_in, P_in = slam.initialize(model, x, P, z, R, lm)
         x, P = torch.where(init[:, None], x_in, x), torch.where(init[:, None, None], P_in, P)
-        initialized = initialized | (torch.nn.functional.one_hot(lm, initialized.shape[1]).bool() & init[:, None])
+        onehot = torch.nn.functional.one_hot(lm, initialized.shape[1]).bool()
+        initialized = initialized | (onehot & init[:, None])
     return x, P, initialized, used, init
 
 
@@ -237,8 +238,8 @@ def _affine_pass(schedule, bs: _Binned, grid: TimeGrid, motion, x0, P0, L: int, 
     x, P, _ = state.initial_state(x0, P0, L, None, dt, dev)
     B, n = x.shape
     K = len(schedule)
-    f_end, Phis, Qcs = _reference_windows(motion, grid, torch.as_tensor([st.k for st in schedule], device=dev),
-                                          pose_ref)
+    visited = torch.as_tensor([st.k for st in schedule], device=dev)
+    f_end, Phis, Qcs = _reference_windows(motion, grid, visited, pose_ref)
     xs = torch.zeros(B, K, n, dtype=dt, device=dev)
     Ps = torch.zeros(B, K, n, n, dtype=dt, device=dev)
     xp = torch.zeros_like(xs)
@@ -295,7 +296,7 @@ def _reference_gate(bs: _Binned, visited: torch.Tensor, xs: torch.Tensor, Ps: to
 def _fill_windows(motion, grid: TimeGrid, visited: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
     """(B, T, 3) poses at every grid step: ``poses`` (B, K, 3) at the visited steps, dead reckoning
     from the last visited step's pose in between (segmented cumulative sums, no loop)."""
-    B, T = grid.batch_size, grid.num_steps
+    T = grid.num_steps
     dev, dt = poses.device, poses.dtype
     u = grid.u.to(device=dev, dtype=dt).masked_fill(~grid.valid.to(dev)[..., None], 0.0)
     last = torch.zeros(T, dtype=torch.long, device=dev)
