@@ -72,10 +72,12 @@ def _numpy_rts(x, P, F, Q):
     return xs, Ps
 
 
-def test_rts_over_a_slam_state_matches_filterpy_and_a_numpy_loop() -> None:
+@pytest.mark.parametrize("L", [0, 2])
+def test_rts_over_a_slam_state_matches_filterpy_and_a_numpy_loop(L: int) -> None:
     """Pose-block F and Q with the priors recomputed (P_prior=None) == FilterPy's rts_smoother
-    and a plain numpy loop over the full (3 + 2 L) state; batched (B = 2) == per trajectory."""
-    T, L = 25, 2
+    and a plain numpy loop over the full (3 + 2 L) state (L = 0: the pose-only case); batched
+    (B = 2) == per trajectory."""
+    T = 25
     runs = [_linear_slam_run(T, L, seed) for seed in (0, 1)]
     x = torch.as_tensor(np.stack([r[0] for r in runs]))
     P = torch.as_tensor(np.stack([r[1] for r in runs]))
@@ -211,6 +213,14 @@ def _negative_log_posterior(grid, stream, res, poses, lm):
     return nll
 
 
+def _one(grid, stream, res, b: int):
+    """Trajectory b of a run: its grid, stream and (a view of) the result's used sightings."""
+    g = TimeGrid(t=grid.t[b:b + 1], u=grid.u[b:b + 1], valid=grid.valid[b:b + 1], dt=grid.dt,
+                 wheel_base=grid.wheel_base)
+    one = type("One", (), {"used": res.used[b:b + 1], "poses": res.poses[b:b + 1]})
+    return g, stream.take([b]), one
+
+
 def _first(bs, k, s):
     """Whether slot (k, s) holds each trajectory's first sighting of its landmark."""
     lm = bs.landmark
@@ -239,6 +249,10 @@ def test_ieks_fixed_point_satisfies_the_batch_normal_equations() -> None:
     start_p = fej.x[:, res.visited].clone().requires_grad_(True)
     start_l = fej.landmarks.clone().requires_grad_(True)
     g0 = torch.autograd.grad(_negative_log_posterior(grid, stream, res, start_p, start_l), (start_p, start_l))
+    # the library's batch cost at the fixed point is this independent one (float64 rounding apart)
+    nll = [float(_negative_log_posterior(*_one(grid, stream, res, b), res.poses[b:b + 1],
+                                         res.landmarks[b:b + 1])) for b in range(2)]
+    np.testing.assert_allclose(res.costs[-1], nll, rtol=1e-8)
     gnorm = max(float(v.abs().max()) for v in g)
     g0norm = max(float(v.abs().max()) for v in g0)
     assert gnorm < 1e-6 * g0norm and g0norm > 1.0, (gnorm, g0norm)

@@ -69,7 +69,9 @@ class IEKSResult:
         landmarks, landmark_cov, landmark_initialized: the map (B, L, 2), (B, L, 2, 2), (B, L).
         used: (B, T, S) bool, the sightings the last pass updated with (first sightings excluded).
         iterations: passes run (iteration 0, the start, excluded); converged: whether the last
-            step was within the tolerance; steps: the largest change of each iteration.
+            step was within the tolerance; steps: the largest change of each iteration; costs:
+            per iteration, each trajectory's negative log posterior at the smoothed estimate
+            (its motion noise along it, the sightings the pass used): stationary at a fixed point.
         counts: per stream name, ``accepted`` / ``rejected`` / ``initialized`` (B,) of the last pass.
         reacquisitions: (B,) zeros (the smoother does not re-acquire).
         seconds: wall time of the iterations.
@@ -85,6 +87,7 @@ class IEKSResult:
     iterations: int
     converged: bool
     steps: list[float] = field(default_factory=list)
+    costs: list[list[float]] = field(default_factory=list)
     counts: dict[str, dict[str, torch.Tensor]] = field(default_factory=dict)
     reacquisitions: torch.Tensor | None = None
     seconds: float = 0.0
@@ -92,7 +95,8 @@ class IEKSResult:
     def summary(self) -> dict:
         """The JSON entry of the iterations."""
         return {"iterations": self.iterations, "converged": self.converged,
-                "steps": [float(s) for s in self.steps], "seconds": round(self.seconds, 3)}
+                "steps": [float(s) for s in self.steps], "costs": self.costs,
+                "seconds": round(self.seconds, 3)}
 
 
 class _AffineRangeBearing:
@@ -293,6 +297,38 @@ def _reference_gate(bs: _Binned, visited: torch.Tensor, xs: torch.Tensor, Ps: to
     return out
 
 
+def _batch_cost(bs: _Binned, grid: TimeGrid, motion, visited: torch.Tensor, x0: torch.Tensor,
+                P0: torch.Tensor, poses: torch.Tensor, lm: torch.Tensor, use: torch.Tensor,
+                chunk: int = 512) -> torch.Tensor:
+    """(B,) the batch problem's negative log posterior (up to a constant) at poses (B, K, 3) and
+    landmarks (B, L, 2): the prior, every window's motion factor with its noise along ``poses``, and
+    the sightings ``use`` (B, T, S) (a window without motion, ``Qc = 0``, adds nothing)."""
+    B, K, _ = poses.shape
+    wrap = lambda d: torch.cat([d[..., :2], wrap_angle(d[..., 2:])], -1)  # noqa: E731
+    d0 = wrap(poses[:, 0] - x0.to(poses))
+    P0 = P0.to(poses).expand(B, 3, 3)
+    cost = (d0[:, None, :] @ torch.linalg.solve(P0, d0[:, :, None]))[:, 0, 0]
+    f_end, _, Qc = _reference_windows(motion, grid, visited, poses)
+    r = wrap(poses[:, 1:] - f_end[:, 1:])
+    still = Qc[:, 1:].diagonal(dim1=-2, dim2=-1) == 0
+    Qr = Qc[:, 1:] + torch.diag_embed(still.to(poses.dtype))
+    cost = cost + (r[..., None, :] @ torch.linalg.solve(Qr, r[..., None]))[..., 0, 0].sum(1)
+    rb, S = RangeBearing(), bs.has.shape[2]
+    flat = lm.reshape(B, -1)
+    for a in range(0, K, chunk):
+        steps = visited[a:a + chunk]
+        c = steps.numel()
+        x = torch.cat([poses[:, a:a + c, None, :].expand(B, c, S, 3),
+                       flat[:, None, None, :].expand(B, c, S, flat.shape[1])], -1).reshape(B * c * S, -1)
+        z = bs.z[:, steps].to(poses).reshape(-1, 2)
+        R = bs.R[:, steps] if bs.stream.per_event_R else bs.R.expand(B, c, S, 2, 2)
+        R = R.to(poses).reshape(-1, 2, 2)
+        y = torch.nan_to_num(rb.residual(z, rb.h(x, bs.landmark[:, steps].reshape(-1))))
+        e = (y[:, None, :] @ torch.linalg.solve(R, y[:, :, None]))[:, 0, 0].reshape(B, c, S)
+        cost = cost + torch.where(use[:, steps], e, 0.0).sum((1, 2))
+    return 0.5 * cost
+
+
 def _fill_windows(motion, grid: TimeGrid, visited: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
     """(B, T, 3) poses at every grid step: ``poses`` (B, K, 3) at the visited steps, dead reckoning
     from the last visited step's pose in between (segmented cumulative sums, no loop)."""
@@ -360,6 +396,7 @@ def ieks_slam(grid: TimeGrid, motion, x0: torch.Tensor, P0: torch.Tensor, stream
     lm_ref = torch.nan_to_num(start.landmarks.to(dt))
     accept = start.accepted[stream.name].to(dev)
     steps: list[float] = []
+    costs: list[list[float]] = []
     converged = False
     for it in range(1, int(max_iterations) + 1):
         run = _affine_pass(schedule, bs, grid, motion, x0, P0, L, pose_ref, lm_ref, lm_ok, accept)
@@ -367,6 +404,8 @@ def ieks_slam(grid: TimeGrid, motion, x0: torch.Tensor, P0: torch.Tensor, stream
         pose_new = xs[..., :POSE_DIM]
         lm_new = xs[:, -1, POSE_DIM:].reshape(B, L, 2)
         steps.append(_step_size(pose_ref, pose_new, lm_ref, lm_new, valid_vis, run.initialized))
+        cost = _batch_cost(bs, grid, motion, visited, x0, P0, pose_new, lm_new, run.used | run.init)
+        costs.append(cost.tolist())
         accept = _reference_gate(bs, visited, xs, Ps, stream.gate)
         pose_ref, lm_ref, lm_ok = pose_new, lm_new, run.initialized
         logger.info("IEKS iteration %d: largest step %.3g (%.1f s)", it, steps[-1], time.perf_counter() - t0)
@@ -379,6 +418,6 @@ def ieks_slam(grid: TimeGrid, motion, x0: torch.Tensor, P0: torch.Tensor, stream
                             "initialized": run.init.sum((1, 2))}}
     return IEKSResult(x=_fill_windows(motion, grid, visited, pose_ref), visited=visited, poses=pose_ref,
                       landmarks=lms, landmark_cov=lcov, landmark_initialized=run.initialized, used=run.used,
-                      iterations=it, converged=converged, steps=steps, counts=counts,
+                      iterations=it, converged=converged, steps=steps, costs=costs, counts=counts,
                       reacquisitions=torch.zeros(B, dtype=torch.long, device=dev),
                       seconds=time.perf_counter() - t0)
