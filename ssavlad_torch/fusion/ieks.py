@@ -302,7 +302,8 @@ def _batch_cost(bs: _Binned, grid: TimeGrid, motion, visited: torch.Tensor, x0: 
                 chunk: int = 512) -> torch.Tensor:
     """(B,) the batch problem's negative log posterior (up to a constant) at poses (B, K, 3) and
     landmarks (B, L, 2): the prior, every window's motion factor with its noise along ``poses``, and
-    the sightings ``use`` (B, T, S) (a window without motion, ``Qc = 0``, adds nothing)."""
+    the sightings ``use`` (B, T, S) (a singular ``Qc``, e.g. a window without motion, counts
+    through its pseudo-inverse: the filter keeps its null space exactly)."""
     B, K, _ = poses.shape
     wrap = lambda d: torch.cat([d[..., :2], wrap_angle(d[..., 2:])], -1)  # noqa: E731
     d0 = wrap(poses[:, 0] - x0.to(poses))
@@ -310,9 +311,8 @@ def _batch_cost(bs: _Binned, grid: TimeGrid, motion, visited: torch.Tensor, x0: 
     cost = (d0[:, None, :] @ torch.linalg.solve(P0, d0[:, :, None]))[:, 0, 0]
     f_end, _, Qc = _reference_windows(motion, grid, visited, poses)
     r = wrap(poses[:, 1:] - f_end[:, 1:])
-    still = Qc[:, 1:].diagonal(dim1=-2, dim2=-1) == 0
-    Qr = Qc[:, 1:] + torch.diag_embed(still.to(poses.dtype))
-    cost = cost + (r[..., None, :] @ torch.linalg.solve(Qr, r[..., None]))[..., 0, 0].sum(1)
+    Qinv = torch.linalg.pinv(Qc[:, 1:], hermitian=True)  # a singular Qc: its null space is a constraint
+    cost = cost + (r[..., None, :] @ Qinv @ r[..., None])[..., 0, 0].sum(1)
     rb, S = RangeBearing(), bs.has.shape[2]
     flat = lm.reshape(B, -1)
     for a in range(0, K, chunk):
