@@ -315,21 +315,28 @@ def test_ieks_rejects_bad_settings() -> None:
 # -- the MRCLAM variant ----------------------------------------------------------------------------
 def test_real_data_ekf_slam_smoothed_entry_on_a_dataset6_slice(mrclam_dir) -> None:
     """``ekf_slam_smoothed`` is opt-in; its JSON entry has ekf_slam's layout plus the iterations;
-    iteration 0 is ekf_slam's run, and on the first 25 s of Dataset6 the smoother changes it (the
-    map included), within the iteration budget."""
+    iteration 0 is ekf_slam's run, and on the first 20 s of Dataset6 the smoother changes it (the
+    map included), within the iteration budget (3 here, for CI time)."""
     from test_mrclam_slam import _first_seconds
 
     from ssavlad_torch.datasets.mrclam import load_mrclam
-    from ssavlad_torch.evaluation.mrclam import OPT_IN_VARIANTS, VARIANTS, MrclamConfig, evaluate_mrclam
+    from ssavlad_torch.evaluation.mrclam import (
+        OPT_IN_VARIANTS,
+        VARIANTS,
+        MrclamConfig,
+        SlamConfig,
+        evaluate_mrclam,
+    )
 
     assert "ekf_slam_smoothed" in OPT_IN_VARIANTS and "ekf_slam_smoothed" not in VARIANTS
-    ds = _first_seconds(load_mrclam(mrclam_dir), 25.0)
-    out = evaluate_mrclam(ds, MrclamConfig(), variants=["ekf_slam", "ekf_slam_smoothed"])
+    ds = _first_seconds(load_mrclam(mrclam_dir), 20.0)
+    cfg = MrclamConfig(slam=SlamConfig(smoother_max_iterations=3))  # CI time: the layout, not the answer
+    out = evaluate_mrclam(ds, cfg, variants=["ekf_slam", "ekf_slam_smoothed"])
     a, b = out["variants"]["ekf_slam"], out["variants"]["ekf_slam_smoothed"]
     assert set(a["overall"]) == set(b["overall"]) and set(a["landmarks"]) <= set(b["landmarks"])
     sm = b["smoother"]
-    assert 1 <= sm["iterations"] <= MrclamConfig().slam.smoother_max_iterations
-    assert sm["converged"] == (sm["steps"][-1] <= MrclamConfig().slam.smoother_tolerance)
+    assert 1 <= sm["iterations"] <= 3 and len(sm["steps"]) == len(sm["costs"]) == sm["iterations"]
+    assert sm["converged"] == (sm["steps"][-1] <= cfg.slam.smoother_tolerance)
     assert b["landmarks"]["initialized"] == a["landmarks"]["initialized"]  # the same first sightings
     assert b["landmarks"]["mean"] != a["landmarks"]["mean"] and b["overall"]["rmse"] != a["overall"]["rmse"]
 
