@@ -6,6 +6,8 @@ IEKS's is not."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -239,7 +241,8 @@ def _sees_ring(k: int) -> list[int]:
 def test_ieks_fixed_point_satisfies_the_batch_normal_equations() -> None:
     """At convergence the gradient of the whole run's negative log posterior (autograd over every
     visited pose and landmark) is ~0, while at the FEJ filter's answer it is not: the IEKS is
-    Gauss-Newton's answer."""
+    Gauss-Newton's answer (the line search's too where it takes full steps: see the bit-for-bit
+    test below)."""
     grid, stream, _ = _simulate(2, 60, 0, LM4, _sees_ring, turn_bias=0.004)
     fej, res = _run(grid, stream, 4, tolerance=1e-11, max_iterations=40)
     assert res.converged and res.iterations > 1, res.steps
@@ -304,12 +307,66 @@ def test_ieks_unrotates_a_map_after_a_heading_excursion() -> None:
     assert rejected > 5 and int(res.counts["landmarks"]["rejected"].sum()) < rejected
 
 
+def _excursion(B: int = 1, seed: int = 5):
+    """Landmarks 0-1 mapped, 10 s without sightings while the odometry under-reports the turn
+    (0.01 rad per step), landmarks 2-3 placed in the drifted frame, then all four re-sighted; no
+    gate (the sightings used, and so the batch cost, are the same in every pass)."""
+    lms = np.array([[2.0, 0.5], [1.5, 2.0], [-2.0, 3.0], [-2.5, 0.5]])
+
+    def sees(k: int) -> list[int]:
+        return [k % 2] if k < 20 else [] if k < 120 else [2 + k % 2] if k < 140 else [k % 4]
+
+    grid, stream, _ = _simulate(B, 170, seed, lms, sees, turn_bias=0.01)
+    return grid, dataclasses.replace(stream, gate=None)
+
+
+def test_line_search_cost_never_increases_where_gauss_newton_overshoots() -> None:
+    """After a large heading excursion a plain Gauss-Newton step raises the batch cost; with the
+    line search the cost never rises, a step is halved, and the iteration converges."""
+    grid, stream = _excursion()
+    _, gn = _run(grid, stream, 4, tolerance=1e-6, max_iterations=10)
+    _, ls = _run(grid, stream, 4, tolerance=1e-6, max_iterations=10, step="line_search")
+    c_gn, c_ls = np.array(gn.costs)[:, 0], np.array(ls.costs)[:, 0]
+    assert (np.diff(c_gn) > 0).any(), c_gn  # plain GN overshoots
+    assert (np.diff(c_ls) <= 0).all(), c_ls
+    a = np.array(ls.alphas)[:, 0]
+    assert ((a > 0) & (a < 1)).any() and ls.converged and ls.robot_converged == [True], (a, ls.steps)
+    assert set(a.tolist()) <= {0.0} | {0.5**h for h in range(9)}
+
+
+def test_line_search_with_full_steps_is_the_plain_ieks_bit_for_bit() -> None:
+    """Where every step length is 1 the line search is the plain IEKS exactly (its fixed point too)."""
+    grid, stream, _ = _simulate(1, 60, 2, LM4, _sees_ring, turn_bias=0.004)
+    _, gn = _run(grid, stream, 4, tolerance=1e-4, max_iterations=20)
+    _, ls = _run(grid, stream, 4, tolerance=1e-4, max_iterations=20, step="line_search")
+    assert ls.alphas == [[1.0]] * ls.iterations and ls.iterations == gn.iterations > 1
+    for name in ("x", "poses", "landmarks", "landmark_cov", "used"):
+        assert torch.equal(getattr(ls, name), getattr(gn, name)), name
+    assert ls.costs == gn.costs and ls.steps == gn.steps and ls.converged and gn.converged
+
+
+def test_line_search_batched_equals_per_trajectory() -> None:
+    """B = 3 in one call == each trajectory alone: each stops on its own (alone, the same count)."""
+    grid, stream = _excursion(3, 7)
+    _, res = _run(grid, stream, 4, tolerance=1e-6, max_iterations=8, step="line_search")
+    alphas = np.array(res.alphas)
+    for b in range(3):
+        g, st, _ = _one(grid, stream, res, b)
+        _, one = _run(g, st, 4, tolerance=1e-6, max_iterations=8, step="line_search")
+        np.testing.assert_allclose(one.x[0].numpy(), res.x[b].numpy(), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(one.landmarks[0].numpy(), res.landmarks[b].numpy(), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(np.array(one.alphas)[:, 0], alphas[:one.iterations, b])
+        assert (alphas[one.iterations:, b] == 0).all() and one.robot_converged[0] == res.robot_converged[b]
+
+
 def test_ieks_rejects_bad_settings() -> None:
     grid, stream, _ = _simulate(1, 10, 0, LM4, _sees_ring)
     fej = run_filter(grid, MOTION, torch.zeros(1, 3, dtype=f64), P0, [stream], num_landmarks=4,
                      record_cov=False, first_estimates=True)
     with pytest.raises(ValueError, match="max_iterations"):
         ieks_slam(grid, MOTION, torch.zeros(1, 3, dtype=f64), P0, stream, 4, fej, max_iterations=0)
+    with pytest.raises(ValueError, match="step"):
+        ieks_slam(grid, MOTION, torch.zeros(1, 3, dtype=f64), P0, stream, 4, fej, step="newton")
 
 
 # -- the MRCLAM variant ----------------------------------------------------------------------------
@@ -348,3 +405,7 @@ def test_smoother_settings_are_checked() -> None:
         SlamConfig(smoother_tolerance=0.0)
     with pytest.raises(ValueError, match="slam.smoother_max_iterations"):
         SlamConfig(smoother_max_iterations=0)
+    with pytest.raises(ValueError, match="slam.smoother_step"):
+        SlamConfig(smoother_step="newton")
+    with pytest.raises(ValueError, match="slam.smoother_max_halvings"):
+        SlamConfig(smoother_max_halvings=-1)

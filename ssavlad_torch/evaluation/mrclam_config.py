@@ -126,8 +126,13 @@ class SlamConfig:
     ``range_bearing.update`` says: the robust and iterated updates relinearise at the estimate.
 
     ``smoother_tolerance`` (m, rad), ``smoother_max_iterations``: when ``ekf_slam_smoothed``'s IEKS
-    (:mod:`ssavlad_torch.fusion.ieks`) stops; a priori (docs/results.md, "Smoothing the per-robot
-    SLAM run"): results are reported to the mm, and each iteration costs about one filter pass.
+    (:mod:`ssavlad_torch.fusion.ieks`) stops: after a Gauss-Newton step within the tolerance (with
+    ``smoother_step="line_search"`` each robot on its own, also when its cost falls at no step
+    length), or after that many passes; a priori (docs/results.md, "Smoothing the per-robot SLAM
+    run"): results are reported to the mm, and each iteration costs about one filter pass.
+    ``smoother_step``: ``gauss_newton`` (the plain IEKS) or ``line_search`` (backtracking along the
+    Gauss-Newton step, at most ``smoother_max_halvings`` halvings; docs/results.md, "The
+    line-search IEKS").
 
     ``sigma_range``, ``sigma_range_per_m``, ``sigma_bearing``: the per-robot filter's sighting noise
     (``sigma_range + sigma_range_per_m r`` m, rad); each None takes ``range_bearing``'s. A filter that
@@ -145,6 +150,8 @@ class SlamConfig:
     sigma_bearing: float | None = None
     smoother_tolerance: float = 1e-3
     smoother_max_iterations: int = 10
+    smoother_step: Literal["gauss_newton", "line_search"] = "gauss_newton"
+    smoother_max_halvings: int = 8
 
     def __post_init__(self) -> None:
         tol, its = float(self.smoother_tolerance), self.smoother_max_iterations
@@ -152,6 +159,12 @@ class SlamConfig:
             raise ValueError(f"slam.smoother_tolerance: expected a finite number > 0, got {tol!r}")
         if isinstance(its, bool) or int(its) != its or int(its) < 1:
             raise ValueError(f"slam.smoother_max_iterations: expected an integer >= 1, got {its!r}")
+        if self.smoother_step not in ("gauss_newton", "line_search"):
+            raise ValueError(f"slam.smoother_step: expected 'gauss_newton' or 'line_search', got "
+                             f"{self.smoother_step!r}")
+        hv = self.smoother_max_halvings
+        if isinstance(hv, bool) or int(hv) != hv or int(hv) < 0:
+            raise ValueError(f"slam.smoother_max_halvings: expected an integer >= 0, got {hv!r}")
         for key in ("sigma_range", "sigma_range_per_m", "sigma_bearing"):
             val = getattr(self, key)
             if val is None:

@@ -16,7 +16,8 @@ re-acquisition of ``ekf_range_bearing`` and every robot's initial pose from Vico
   (:func:`~ssavlad_torch.fusion.joint_slam.run_joint_slam`);
 - ``ekf_slam_smoothed`` (opt-in): ``ekf_slam``'s run smoothed by the iterated extended Kalman
   smoother (:func:`~ssavlad_torch.fusion.ieks.ieks_slam`, Gauss-Newton on each robot's whole run;
-  ``cfg.slam.smoother_tolerance`` / ``smoother_max_iterations``); the smoother does not re-acquire.
+  ``cfg.slam.smoother_tolerance`` / ``smoother_max_iterations`` / ``smoother_step``); the smoother
+  does not re-acquire.
 
 The frame: each robot's initial pose is Vicon's at the grid start (as in every MRCLAM variant), so
 the map is in Vicon's frame and the landmark errors are reported **unaligned**. The same errors
@@ -165,7 +166,8 @@ def run_slam_variant(
         _LAST_PER_ROBOT[:] = [setup, res]
     if variant == "ekf_slam_smoothed":  # iteration 0 is ekf_slam's run
         sm = ieks_slam(setup.grid, setup.motion, setup.x0, setup.P0, stream, L, res,
-                       tolerance=cfg.slam.smoother_tolerance, max_iterations=cfg.slam.smoother_max_iterations)
+                       tolerance=cfg.slam.smoother_tolerance, max_iterations=cfg.slam.smoother_max_iterations,
+                       step=cfg.slam.smoother_step, max_halvings=cfg.slam.smoother_max_halvings)
         return sm.x[..., :2], truth, setup.truth_valid, sm, None
     if variant == "ekf_slam_fused":
         m, P, ok = fuse_maps(res.landmarks, res.landmark_cov, res.landmark_initialized)

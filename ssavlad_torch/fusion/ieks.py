@@ -29,6 +29,17 @@ The gate is applied at the reference: a sighting is used if its NIS at the smoot
 with the smoothed covariance, is within the stream's chi-square gate, so sightings the online
 filter rejected can come back. First sightings always place their landmark.
 
+Plain Gauss-Newton steps can overshoot (a large heading error: the cost rises, and the iteration
+may not converge). ``step="line_search"`` (Saerkkae and Svensson 2020, "Levenberg-Marquardt and
+line-search extended Kalman smoothers", ICASSP) takes, per trajectory, the first of
+``x_ref + alpha (x_gn - x_ref)``, ``alpha = 1, 1/2, 1/4, ...`` (trajectory and map) whose batch cost,
+with the sightings the pass used and the motion noise along it (``IEKSResult.costs``), is below
+the reference's; a trajectory whose cost falls at no
+alpha keeps its estimate and stops. The returned covariances are the last pass's, linearised at
+its reference: for a trajectory that stopped they are those of its estimate exactly (its last
+pass ran about it), else (``max_iterations`` reached) those of the previous reference, as for
+the plain IEKS.
+
 Memory: the pass records the filtered state and covariance of every visited step, (B, K, n, n)
 with ``n = 3 + 2 L``; the smoother recomputes the predicted covariances from them.
 Batched over trajectories, any device, the state's dtype (float64).
@@ -68,10 +79,13 @@ class IEKSResult:
         visited: (K,) the visited grid steps; poses: (B, K, 3) the smoothed poses there.
         landmarks, landmark_cov, landmark_initialized: the map (B, L, 2), (B, L, 2, 2), (B, L).
         used: (B, T, S) bool, the sightings the last pass updated with (first sightings excluded).
-        iterations: passes run (iteration 0, the start, excluded); converged: whether the last
-            step was within the tolerance; steps: the largest change of each iteration; costs:
-            per iteration, each trajectory's negative log posterior at the smoothed estimate
-            (its motion noise along it, the sightings the pass used): stationary at a fixed point.
+        iterations: passes run (iteration 0, the start, excluded); converged: whether every
+            trajectory stopped by the rule (:func:`ieks_slam`'s ``tolerance``), robot_converged
+            (B,) each one's; steps: the largest Gauss-Newton step of each iteration (over the
+            trajectories not yet stopped); costs: per iteration, each trajectory's negative log
+            posterior at the new estimate (its motion noise along it, the sightings the pass
+            used): stationary at a fixed point; alphas (line search): per iteration each
+            trajectory's step length (0: kept its estimate).
         counts: per stream name, ``accepted`` / ``rejected`` / ``initialized`` (B,) of the last pass.
         reacquisitions: (B,) zeros (the smoother does not re-acquire).
         seconds: wall time of the iterations.
@@ -88,6 +102,8 @@ class IEKSResult:
     converged: bool
     steps: list[float] = field(default_factory=list)
     costs: list[list[float]] = field(default_factory=list)
+    alphas: list[list[float]] = field(default_factory=list)
+    robot_converged: list[bool] = field(default_factory=list)
     counts: dict[str, dict[str, torch.Tensor]] = field(default_factory=dict)
     reacquisitions: torch.Tensor | None = None
     seconds: float = 0.0
@@ -95,6 +111,7 @@ class IEKSResult:
     def summary(self) -> dict:
         """The JSON entry of the iterations."""
         return {"iterations": self.iterations, "converged": self.converged,
+                "robot_converged": self.robot_converged, "alphas": self.alphas,
                 "steps": [float(s) for s in self.steps], "costs": self.costs,
                 "seconds": round(self.seconds, 3)}
 
@@ -354,17 +371,54 @@ def _fill_windows(motion, grid: TimeGrid, visited: torch.Tensor, poses: torch.Te
     return torch.cat([xy, wrap_angle(th)[..., None]], -1)
 
 
-def _step_size(pose_a, pose_b, lm_a, lm_b, valid_vis, lm_ok) -> float:
-    """The largest change of a valid visited pose component or a known landmark coordinate."""
+def _step_sizes(pose_a, pose_b, lm_a, lm_b, valid_vis, lm_ok) -> torch.Tensor:
+    """(B,) each trajectory's largest change of a valid visited pose component or a known landmark
+    coordinate."""
     d = pose_b - pose_a
     d = torch.cat([d[..., :2], wrap_angle(d[..., 2:])], -1).abs().amax(-1)
-    dp = float(torch.where(valid_vis, d, 0.0).max())
+    dp = torch.where(valid_vis, d, 0.0).amax(1)
     dl = torch.where(lm_ok[..., None], (lm_b - lm_a).abs(), 0.0)
-    return max(dp, float(dl.max()) if dl.numel() else 0.0)
+    return torch.maximum(dp, dl.flatten(1).amax(1)) if dl.numel() else dp
+
+
+def _line_search(cost, pose_ref, lm_ref, lm_ok, pose_gn, lm_gn, frozen, max_halvings: int):
+    """Backtracking along the Gauss-Newton step (Saerkkae and Svensson 2020): per trajectory the
+    first of ``alpha = 1, 1/2, ..., 2^-max_halvings`` with ``cost(x_ref + alpha (x_gn - x_ref)) <
+    cost(x_ref)``; ``cost(poses, lm)`` -> (B,). A landmark without a reference (``lm_ok`` False)
+    takes its Gauss-Newton value. ``alpha = 1`` is ``x_gn`` itself (bit for bit); trajectories in
+    ``frozen`` (B,), and those whose cost falls at no alpha, keep ``x_ref`` (alpha 0).
+
+    Returns poses (B, K, 3), landmarks (B, L, 2), alpha (B,), the cost there (B,)."""
+    lm_cur = torch.where(lm_ok[..., None], lm_ref, lm_gn)
+    d = pose_gn - pose_ref
+    d = torch.cat([d[..., :2], wrap_angle(d[..., 2:])], -1)
+    best = cost(pose_ref, lm_cur)
+    alpha = torch.zeros_like(best)
+    found = frozen.clone()
+    pose, lm = pose_ref, lm_cur
+    for h in range(int(max_halvings) + 1):  # a loop over step lengths, each batched over trajectories
+        a = 0.5**h
+        if h:
+            p_c = pose_ref + a * d
+            p_c = torch.cat([p_c[..., :2], wrap_angle(p_c[..., 2:])], -1)
+            l_c = lm_cur + a * (lm_gn - lm_cur)
+        else:
+            p_c, l_c = pose_gn, lm_gn
+        c = cost(p_c, l_c)
+        take = ~found & (c < best)
+        pose = torch.where(take[:, None, None], p_c, pose)
+        lm = torch.where(take[:, None, None], l_c, lm)
+        alpha = torch.where(take, a, alpha)
+        best = torch.where(take, c, best)
+        found = found | take
+        if bool(found.all()):
+            break
+    return pose, lm, alpha, best
 
 
 def ieks_slam(grid: TimeGrid, motion, x0: torch.Tensor, P0: torch.Tensor, stream: Stream, num_landmarks: int,
-              start: FilterResult, *, tolerance: float = 1e-3, max_iterations: int = 10) -> IEKSResult:
+              start: FilterResult, *, tolerance: float = 1e-3, max_iterations: int = 10,
+              step: str = "gauss_newton", max_halvings: int = 8) -> IEKSResult:
     """The IEKS over an EKF-SLAM run (see the module docstring).
 
     Args:
@@ -373,9 +427,14 @@ def ieks_slam(grid: TimeGrid, motion, x0: torch.Tensor, P0: torch.Tensor, stream
         start: iteration 0, the filter's run (:func:`~ssavlad_torch.fusion.run_filter`; e.g. the
             FEJ EKF-SLAM): its poses and final map are the first reference, its gate decisions
             those of the first pass.
-        tolerance: stop when no visited pose component (m, rad) and no landmark coordinate (m)
-            moves more than this between references.
+        tolerance: a Gauss-Newton step (the smoother's estimate against the reference) with no
+            visited pose component (m, rad) and no landmark coordinate (m) moving more than this
+            is the last. ``gauss_newton``: the iterations stop when every trajectory's is;
+            ``line_search``: each trajectory stops on its own (it keeps its estimate while the
+            others go on), also when its cost falls at no step length.
         max_iterations: the most passes.
+        step: ``gauss_newton`` (the next reference is the smoother's estimate) or ``line_search``
+            (backtracking along it, :func:`_line_search`, ``max_halvings`` halvings at most).
 
     Returns:
         :class:`IEKSResult`.
@@ -384,6 +443,9 @@ def ieks_slam(grid: TimeGrid, motion, x0: torch.Tensor, P0: torch.Tensor, stream
         raise ValueError(f"stream {stream.name!r}: expected a range-bearing stream in SLAM mode")
     if int(max_iterations) < 1 or not tolerance > 0:
         raise ValueError(f"max_iterations >= 1 and tolerance > 0 expected, got {max_iterations}, {tolerance}")
+    if step not in ("gauss_newton", "line_search") or int(max_halvings) < 0:
+        raise ValueError(f"step 'gauss_newton' or 'line_search' and max_halvings >= 0 expected, got "
+                         f"{step!r}, {max_halvings}")
     t0 = time.perf_counter()
     dev, dt = start.x.device, start.x.dtype
     B, T, L = grid.batch_size, grid.num_steps, int(num_landmarks)
@@ -395,29 +457,46 @@ def ieks_slam(grid: TimeGrid, motion, x0: torch.Tensor, P0: torch.Tensor, stream
     lm_ok = start.landmark_initialized.to(dev)
     lm_ref = torch.nan_to_num(start.landmarks.to(dt))
     accept = start.accepted[stream.name].to(dev)
+    done = torch.zeros(B, dtype=torch.bool, device=dev)  # line_search: the trajectories that stopped
     steps: list[float] = []
     costs: list[list[float]] = []
-    converged = False
+    alphas: list[list[float]] = []
     for it in range(1, int(max_iterations) + 1):
         run = _affine_pass(schedule, bs, grid, motion, x0, P0, L, pose_ref, lm_ref, lm_ok, accept)
         xs, Ps = rts_smooth(run.x, run.P, run.x_prior, None, run.Phi, valid_vis, angle_dims=(2,), Q=run.Qc)
-        pose_new = xs[..., :POSE_DIM]
-        lm_new = xs[:, -1, POSE_DIM:].reshape(B, L, 2)
-        steps.append(_step_size(pose_ref, pose_new, lm_ref, lm_new, valid_vis, run.initialized))
-        cost = _batch_cost(bs, grid, motion, visited, x0, P0, pose_new, lm_new, run.used | run.init)
+        pose_gn = xs[..., :POSE_DIM]
+        lm_gn = xs[:, -1, POSE_DIM:].reshape(B, L, 2)
+        gn_step = _step_sizes(pose_ref, pose_gn, lm_ref, lm_gn, valid_vis, run.initialized)
+        use = run.used | run.init
+        cost_at = lambda p, m: _batch_cost(bs, grid, motion, visited, x0, P0, p, m, use)  # noqa: B023, E731
+        if step == "line_search":
+            pose_new, lm_new, alpha, cost = _line_search(cost_at, pose_ref, lm_ref, lm_ok, pose_gn, lm_gn,
+                                                         done, max_halvings)
+            xs = torch.cat([pose_new, xs[..., POSE_DIM:] + (lm_new - lm_gn).reshape(B, 1, 2 * L)], -1)
+            gate = _reference_gate(bs, visited, xs, Ps, stream.gate)  # at the accepted point
+            accept = torch.where(done[:, None, None], accept, gate)
+            steps.append(float(torch.where(done, 0.0, gn_step).max()))
+            alphas.append(alpha.tolist())
+            done = done | (gn_step <= tolerance) | (alpha == 0)
+        else:
+            pose_new, lm_new, cost = pose_gn, lm_gn, cost_at(pose_gn, lm_gn)
+            accept = _reference_gate(bs, visited, xs, Ps, stream.gate)
+            steps.append(float(gn_step.max()))
+            done = done | bool(steps[-1] <= tolerance)
         costs.append(cost.tolist())
-        accept = _reference_gate(bs, visited, xs, Ps, stream.gate)
         pose_ref, lm_ref, lm_ok = pose_new, lm_new, run.initialized
         logger.info("IEKS iteration %d: largest step %.3g (%.1f s)", it, steps[-1], time.perf_counter() - t0)
-        if steps[-1] <= tolerance:
-            converged = True
+        if bool(done.all()):
             break
-    lms, lcov = slam.landmark_estimates(run.x[:, -1], run.P[:, -1], run.initialized)
+    x_end = torch.cat([run.x[:, -1, :POSE_DIM], lm_ref.reshape(B, 2 * L)], 1) if step == "line_search" \
+        else run.x[:, -1]
+    lms, lcov = slam.landmark_estimates(x_end, run.P[:, -1], run.initialized)
     present = bs.has & ~torch.isnan(bs.z).all(-1) & ~run.init
     counts = {stream.name: {"accepted": run.used.sum((1, 2)), "rejected": (present & ~run.used).sum((1, 2)),
                             "initialized": run.init.sum((1, 2))}}
     return IEKSResult(x=_fill_windows(motion, grid, visited, pose_ref), visited=visited, poses=pose_ref,
                       landmarks=lms, landmark_cov=lcov, landmark_initialized=run.initialized, used=run.used,
-                      iterations=it, converged=converged, steps=steps, costs=costs, counts=counts,
+                      iterations=it, converged=bool(done.all()), steps=steps, costs=costs, alphas=alphas,
+                      robot_converged=done.tolist(), counts=counts,
                       reacquisitions=torch.zeros(B, dtype=torch.long, device=dev),
                       seconds=time.perf_counter() - t0)
