@@ -398,6 +398,25 @@ def test_real_data_ekf_slam_smoothed_entry_on_a_dataset6_slice(mrclam_dir) -> No
     assert b["landmarks"]["mean"] != a["landmarks"]["mean"] and b["overall"]["rmse"] != a["overall"]["rmse"]
 
 
+def test_real_data_line_search_entry_on_a_dataset6_slice(mrclam_dir) -> None:
+    """``slam.smoother_step=line_search`` through the MRCLAM variant: per iteration each robot's step
+    length (halvings of 1, or 0 where it kept its estimate) and whether each robot stopped; a robot
+    that stopped keeps alpha 0 to the end."""
+    from test_mrclam_slam import _first_seconds
+
+    from ssavlad_torch.datasets.mrclam import load_mrclam
+    from ssavlad_torch.evaluation.mrclam import MrclamConfig, SlamConfig, evaluate_mrclam
+
+    ds = _first_seconds(load_mrclam(mrclam_dir), 20.0)
+    cfg = MrclamConfig(slam=SlamConfig(smoother_max_iterations=3, smoother_step="line_search"))
+    sm = evaluate_mrclam(ds, cfg, variants=["ekf_slam_smoothed"])["variants"]["ekf_slam_smoothed"]["smoother"]
+    a = np.array(sm["alphas"])
+    assert a.shape == (sm["iterations"], 5) and len(sm["robot_converged"]) == 5
+    assert set(a.ravel().tolist()) <= {0.0} | {0.5**h for h in range(9)} and (a[0] > 0).all()
+    stopped = np.cumsum(a == 0, 0) > 0
+    assert (a[stopped] == 0).all() and sm["converged"] == all(sm["robot_converged"])
+
+
 def test_smoother_settings_are_checked() -> None:
     from ssavlad_torch.evaluation.mrclam import SlamConfig
 
