@@ -359,6 +359,26 @@ def test_line_search_batched_equals_per_trajectory() -> None:
         assert (alphas[one.iterations:, b] == 0).all() and one.robot_converged[0] == res.robot_converged[b]
 
 
+def test_line_search_stopped_robot_keeps_its_estimate_and_gate(monkeypatch) -> None:
+    """A robot that stopped keeps its estimate and its gate decisions while the others go on, so
+    its cost stays; with a gate that changes its mind every pass (a random 80 % of the sightings)."""
+    import ssavlad_torch.fusion.ieks as ieks
+
+    gen = torch.Generator().manual_seed(0)
+
+    def random_gate(bs, visited, xs, Ps, gate):
+        return bs.has.to(xs.device) & (torch.rand(bs.has.shape, generator=gen) < 0.8)
+
+    monkeypatch.setattr(ieks, "_reference_gate", random_gate)
+    grid, stream = _excursion(3, 7)
+    _, res = _run(grid, stream, 4, tolerance=0.05, max_iterations=8, step="line_search")
+    a, c = np.array(res.alphas), np.array(res.costs)
+    # here robot 0 stops by the tolerance at iteration 6 (it takes that step), the others go on
+    assert a[:, 0].tolist() == [1.0] * 6 + [0.0] * 2 and (a[:, 1:] > 0).all(), a
+    np.testing.assert_allclose(c[5:, 0], c[5, 0], rtol=1e-12)
+    assert res.robot_converged == [True, False, False] and not res.converged
+
+
 def test_ieks_rejects_bad_settings() -> None:
     grid, stream, _ = _simulate(1, 10, 0, LM4, _sees_ring)
     fej = run_filter(grid, MOTION, torch.zeros(1, 3, dtype=f64), P0, [stream], num_landmarks=4,

@@ -473,11 +473,12 @@ def ieks_slam(grid: TimeGrid, motion, x0: torch.Tensor, P0: torch.Tensor, stream
             pose_new, lm_new, alpha, cost = _line_search(cost_at, pose_ref, lm_ref, lm_ok, pose_gn, lm_gn,
                                                          done, max_halvings)
             xs = torch.cat([pose_new, xs[..., POSE_DIM:] + (lm_new - lm_gn).reshape(B, 1, 2 * L)], -1)
-            gate = _reference_gate(bs, visited, xs, Ps, stream.gate)  # at the accepted point
-            accept = torch.where(done[:, None, None], accept, gate)
             steps.append(float(torch.where(done, 0.0, gn_step).max()))
             alphas.append(alpha.tolist())
             done = done | (gn_step <= tolerance) | (alpha == 0)
+            # a stopped robot keeps its gate decisions: its later passes, about its estimate, use the same
+            gate = _reference_gate(bs, visited, xs, Ps, stream.gate)  # at the accepted point
+            accept = torch.where(done[:, None, None], accept, gate)
         else:
             pose_new, lm_new, cost = pose_gn, lm_gn, cost_at(pose_gn, lm_gn)
             accept = _reference_gate(bs, visited, xs, Ps, stream.gate)
