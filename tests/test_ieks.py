@@ -376,6 +376,8 @@ def test_line_search_stopped_robot_keeps_its_estimate_and_gate(monkeypatch) -> N
     # here robot 0 stops by the tolerance at iteration 6 (it takes that step), the others go on
     assert a[:, 0].tolist() == [1.0] * 6 + [0.0] * 2 and (a[:, 1:] > 0).all(), a
     np.testing.assert_allclose(c[5:, 0], c[5, 0], rtol=1e-12)
+    st = np.array(res.robot_steps)
+    assert st[5, 0] <= 0.05 < st[4, 0] and (st[6:, 0] == 0).all() and (st[:, 1:] > 0.05).all()
     assert res.robot_converged == [True, False, False] and not res.converged
 
 

@@ -85,7 +85,8 @@ class IEKSResult:
             trajectories not yet stopped); costs: per iteration, each trajectory's negative log
             posterior at the new estimate (its motion noise along it, the sightings the pass
             used): stationary at a fixed point; alphas (line search): per iteration each
-            trajectory's step length (0: kept its estimate).
+            trajectory's step length (0: kept its estimate); robot_steps: per iteration each
+            trajectory's Gauss-Newton step (0 once it stopped).
         counts: per stream name, ``accepted`` / ``rejected`` / ``initialized`` (B,) of the last pass.
         reacquisitions: (B,) zeros (the smoother does not re-acquire).
         seconds: wall time of the iterations.
@@ -103,6 +104,7 @@ class IEKSResult:
     steps: list[float] = field(default_factory=list)
     costs: list[list[float]] = field(default_factory=list)
     alphas: list[list[float]] = field(default_factory=list)
+    robot_steps: list[list[float]] = field(default_factory=list)
     robot_converged: list[bool] = field(default_factory=list)
     counts: dict[str, dict[str, torch.Tensor]] = field(default_factory=dict)
     reacquisitions: torch.Tensor | None = None
@@ -112,6 +114,7 @@ class IEKSResult:
         """The JSON entry of the iterations."""
         return {"iterations": self.iterations, "converged": self.converged,
                 "robot_converged": self.robot_converged, "alphas": self.alphas,
+                "robot_steps": self.robot_steps,
                 "steps": [float(s) for s in self.steps], "costs": self.costs,
                 "seconds": round(self.seconds, 3)}
 
@@ -461,6 +464,7 @@ def ieks_slam(grid: TimeGrid, motion, x0: torch.Tensor, P0: torch.Tensor, stream
     steps: list[float] = []
     costs: list[list[float]] = []
     alphas: list[list[float]] = []
+    robot_steps: list[list[float]] = []
     for it in range(1, int(max_iterations) + 1):
         run = _affine_pass(schedule, bs, grid, motion, x0, P0, L, pose_ref, lm_ref, lm_ok, accept)
         xs, Ps = rts_smooth(run.x, run.P, run.x_prior, None, run.Phi, valid_vis, angle_dims=(2,), Q=run.Qc)
@@ -473,7 +477,8 @@ def ieks_slam(grid: TimeGrid, motion, x0: torch.Tensor, P0: torch.Tensor, stream
             pose_new, lm_new, alpha, cost = _line_search(cost_at, pose_ref, lm_ref, lm_ok, pose_gn, lm_gn,
                                                          done, max_halvings)
             xs = torch.cat([pose_new, xs[..., POSE_DIM:] + (lm_new - lm_gn).reshape(B, 1, 2 * L)], -1)
-            steps.append(float(torch.where(done, 0.0, gn_step).max()))
+            robot_steps.append(torch.where(done, 0.0, gn_step).tolist())
+            steps.append(max(robot_steps[-1]))
             alphas.append(alpha.tolist())
             done = done | (gn_step <= tolerance) | (alpha == 0)
             # a stopped robot keeps its gate decisions: its later passes, about its estimate, use the same
@@ -482,6 +487,7 @@ def ieks_slam(grid: TimeGrid, motion, x0: torch.Tensor, P0: torch.Tensor, stream
         else:
             pose_new, lm_new, cost = pose_gn, lm_gn, cost_at(pose_gn, lm_gn)
             accept = _reference_gate(bs, visited, xs, Ps, stream.gate)
+            robot_steps.append(gn_step.tolist())
             steps.append(float(gn_step.max()))
             done = done | bool(steps[-1] <= tolerance)
         costs.append(cost.tolist())
@@ -498,6 +504,6 @@ def ieks_slam(grid: TimeGrid, motion, x0: torch.Tensor, P0: torch.Tensor, stream
     return IEKSResult(x=_fill_windows(motion, grid, visited, pose_ref), visited=visited, poses=pose_ref,
                       landmarks=lms, landmark_cov=lcov, landmark_initialized=run.initialized, used=run.used,
                       iterations=it, converged=bool(done.all()), steps=steps, costs=costs, alphas=alphas,
-                      robot_converged=done.tolist(), counts=counts,
+                      robot_steps=robot_steps, robot_converged=done.tolist(), counts=counts,
                       reacquisitions=torch.zeros(B, dtype=torch.long, device=dev),
                       seconds=time.perf_counter() - t0)
