@@ -409,7 +409,7 @@ def test_real_data_ekf_slam_smoothed_entry_on_a_dataset6_slice(mrclam_dir) -> No
 
     assert "ekf_slam_smoothed" in OPT_IN_VARIANTS and "ekf_slam_smoothed" not in VARIANTS
     ds = _first_seconds(load_mrclam(mrclam_dir), 20.0)
-    cfg = MrclamConfig(slam=SlamConfig(smoother_max_iterations=3))  # CI time: the layout, not the answer
+    cfg = MrclamConfig(slam=SlamConfig(smoother_max_iterations=3, smoother_step="gauss_newton"))  # CI time
     out = evaluate_mrclam(ds, cfg, variants=["ekf_slam", "ekf_slam_smoothed"])
     a, b = out["variants"]["ekf_slam"], out["variants"]["ekf_slam_smoothed"]
     assert set(a["overall"]) == set(b["overall"]) and set(a["landmarks"]) <= set(b["landmarks"])

@@ -130,9 +130,9 @@ class SlamConfig:
     ``smoother_step="line_search"`` each robot on its own, also when its cost falls at no step
     length), or after that many passes; a priori (docs/results.md, "Smoothing the per-robot SLAM
     run"): results are reported to the mm, and each iteration costs about one filter pass.
-    ``smoother_step``: ``gauss_newton`` (the plain IEKS) or ``line_search`` (backtracking along the
-    Gauss-Newton step, at most ``smoother_max_halvings`` halvings; docs/results.md, "The
-    line-search IEKS").
+    ``smoother_step``: ``line_search`` (backtracking along the Gauss-Newton step, at most
+    ``smoother_max_halvings`` halvings; the default by the rule of docs/results.md, "The line-search
+    IEKS") or ``gauss_newton`` (the plain IEKS).
 
     ``sigma_range``, ``sigma_range_per_m``, ``sigma_bearing``: the per-robot filter's sighting noise
     (``sigma_range + sigma_range_per_m r`` m, rad); each None takes ``range_bearing``'s. A filter that
@@ -150,7 +150,7 @@ class SlamConfig:
     sigma_bearing: float | None = None
     smoother_tolerance: float = 1e-3
     smoother_max_iterations: int = 10
-    smoother_step: Literal["gauss_newton", "line_search"] = "gauss_newton"
+    smoother_step: Literal["gauss_newton", "line_search"] = "line_search"
     smoother_max_halvings: int = 8
 
     def __post_init__(self) -> None:
