@@ -320,6 +320,40 @@ def _excursion(B: int = 1, seed: int = 5):
     return grid, dataclasses.replace(stream, gate=None)
 
 
+def test_line_search_step_lengths_against_a_plain_loop() -> None:
+    """ieks_step.line_search on a cost with a known answer per trajectory == a loop over the
+    trajectories and the halvings; frozen trajectories and ones whose cost never falls keep x_ref."""
+    from ssavlad_torch.fusion.ieks_step import line_search
+
+    gen = torch.Generator().manual_seed(0)
+    B, K, L = 5, 4, 2
+    rand = lambda *shape: 0.5 * torch.randn(*shape, generator=gen, dtype=f64)  # noqa: E731 (headings: no wrap)
+    pose_ref, pose_gn, lm_ref, lm_gn = rand(B, K, 3), rand(B, K, 3), rand(B, L, 2), rand(B, L, 2)
+    lm_ok = torch.ones(B, L, dtype=torch.bool)
+    frac = torch.tensor([1.0, 0.3, 0.01, 1e-9, 0.6], dtype=f64)[:, None, None]
+    target = pose_ref + frac * (pose_gn - pose_ref)
+
+    def cost(p, m):  # minimised at a fraction of the step (trajectory 3: practically at x_ref)
+        return ((p - target) ** 2).sum((1, 2)) + 0.0 * m.sum((1, 2))
+
+    frozen = torch.tensor([False, False, False, False, True])
+    pose, lm, alpha, best = line_search(cost, pose_ref, lm_ref, lm_ok, pose_gn, lm_gn, frozen, 8)
+    for b in range(B):
+        c0, want = float(cost(pose_ref, lm_ref)[b]), 0.0
+        for h in range(9):
+            a = 0.5**h
+            p = pose_ref[b:b + 1] + a * (pose_gn[b:b + 1] - pose_ref[b:b + 1])
+            p = torch.cat([p[..., :2], wrap_angle(p[..., 2:])], -1)
+            if not frozen[b] and float(((p - target[b:b + 1]) ** 2).sum()) < c0:
+                want = a
+                break
+        assert float(alpha[b]) == want, (b, alpha)
+        expect = pose_gn[b] if want == 1 else pose_ref[b] + want * (pose_gn[b] - pose_ref[b])
+        assert torch.equal(pose[b], expect) if want in (0.0, 1.0) else torch.allclose(pose[b], expect)
+        assert float(best[b]) == float(cost(pose, lm)[b])
+    assert alpha.tolist()[3:] == [0.0, 0.0] and torch.equal(lm[4], lm_ref[4])
+
+
 def test_line_search_cost_never_increases_where_gauss_newton_overshoots() -> None:
     """After a large heading excursion a plain Gauss-Newton step raises the batch cost; with the
     line search the cost never rises, a step is halved, and the iteration converges."""

@@ -61,6 +61,7 @@ from ..geometry import POSE_DIM, landmark_columns, wrap_angle
 from ..motion import process_noise, sinc
 from ..observation import RangeBearing
 from .grid import TimeGrid
+from .ieks_step import line_search, step_sizes
 from .runner import FilterResult, _schedule
 from .streams import Stream, _bin, _Binned
 
@@ -374,51 +375,6 @@ def _fill_windows(motion, grid: TimeGrid, visited: torch.Tensor, poses: torch.Te
     return torch.cat([xy, wrap_angle(th)[..., None]], -1)
 
 
-def _step_sizes(pose_a, pose_b, lm_a, lm_b, valid_vis, lm_ok) -> torch.Tensor:
-    """(B,) each trajectory's largest change of a valid visited pose component or a known landmark
-    coordinate."""
-    d = pose_b - pose_a
-    d = torch.cat([d[..., :2], wrap_angle(d[..., 2:])], -1).abs().amax(-1)
-    dp = torch.where(valid_vis, d, 0.0).amax(1)
-    dl = torch.where(lm_ok[..., None], (lm_b - lm_a).abs(), 0.0)
-    return torch.maximum(dp, dl.flatten(1).amax(1)) if dl.numel() else dp
-
-
-def _line_search(cost, pose_ref, lm_ref, lm_ok, pose_gn, lm_gn, frozen, max_halvings: int):
-    """Backtracking along the Gauss-Newton step (Saerkkae and Svensson 2020): per trajectory the
-    first of ``alpha = 1, 1/2, ..., 2^-max_halvings`` with ``cost(x_ref + alpha (x_gn - x_ref)) <
-    cost(x_ref)``; ``cost(poses, lm)`` -> (B,). A landmark without a reference (``lm_ok`` False)
-    takes its Gauss-Newton value. ``alpha = 1`` is ``x_gn`` itself (bit for bit); trajectories in
-    ``frozen`` (B,), and those whose cost falls at no alpha, keep ``x_ref`` (alpha 0).
-
-    Returns poses (B, K, 3), landmarks (B, L, 2), alpha (B,), the cost there (B,)."""
-    lm_cur = torch.where(lm_ok[..., None], lm_ref, lm_gn)
-    d = pose_gn - pose_ref
-    d = torch.cat([d[..., :2], wrap_angle(d[..., 2:])], -1)
-    best = cost(pose_ref, lm_cur)
-    alpha = torch.zeros_like(best)
-    found = frozen.clone()
-    pose, lm = pose_ref, lm_cur
-    for h in range(int(max_halvings) + 1):  # a loop over step lengths, each batched over trajectories
-        a = 0.5**h
-        if h:
-            p_c = pose_ref + a * d
-            p_c = torch.cat([p_c[..., :2], wrap_angle(p_c[..., 2:])], -1)
-            l_c = lm_cur + a * (lm_gn - lm_cur)
-        else:
-            p_c, l_c = pose_gn, lm_gn
-        c = cost(p_c, l_c)
-        take = ~found & (c < best)
-        pose = torch.where(take[:, None, None], p_c, pose)
-        lm = torch.where(take[:, None, None], l_c, lm)
-        alpha = torch.where(take, a, alpha)
-        best = torch.where(take, c, best)
-        found = found | take
-        if bool(found.all()):
-            break
-    return pose, lm, alpha, best
-
-
 def ieks_slam(grid: TimeGrid, motion, x0: torch.Tensor, P0: torch.Tensor, stream: Stream, num_landmarks: int,
               start: FilterResult, *, tolerance: float = 1e-3, max_iterations: int = 10,
               step: str = "gauss_newton", max_halvings: int = 8) -> IEKSResult:
@@ -437,18 +393,12 @@ def ieks_slam(grid: TimeGrid, motion, x0: torch.Tensor, P0: torch.Tensor, stream
             others go on), also when its cost falls at no step length.
         max_iterations: the most passes.
         step: ``gauss_newton`` (the next reference is the smoother's estimate) or ``line_search``
-            (backtracking along it, :func:`_line_search`, ``max_halvings`` halvings at most).
+            (backtracking along it, :func:`~.ieks_step.line_search`, ``max_halvings`` halvings at most).
 
     Returns:
         :class:`IEKSResult`.
     """
-    if not stream.model.in_state or not isinstance(stream.model, RangeBearing):
-        raise ValueError(f"stream {stream.name!r}: expected a range-bearing stream in SLAM mode")
-    if int(max_iterations) < 1 or not tolerance > 0:
-        raise ValueError(f"max_iterations >= 1 and tolerance > 0 expected, got {max_iterations}, {tolerance}")
-    if step not in ("gauss_newton", "line_search") or int(max_halvings) < 0:
-        raise ValueError(f"step 'gauss_newton' or 'line_search' and max_halvings >= 0 expected, got "
-                         f"{step!r}, {max_halvings}")
+    _check(stream, tolerance, max_iterations, step, max_halvings)
     t0 = time.perf_counter()
     dev, dt = start.x.device, start.x.dtype
     B, T, L = grid.batch_size, grid.num_steps, int(num_landmarks)
@@ -470,11 +420,11 @@ def ieks_slam(grid: TimeGrid, motion, x0: torch.Tensor, P0: torch.Tensor, stream
         xs, Ps = rts_smooth(run.x, run.P, run.x_prior, None, run.Phi, valid_vis, angle_dims=(2,), Q=run.Qc)
         pose_gn = xs[..., :POSE_DIM]
         lm_gn = xs[:, -1, POSE_DIM:].reshape(B, L, 2)
-        gn_step = _step_sizes(pose_ref, pose_gn, lm_ref, lm_gn, valid_vis, run.initialized)
+        gn_step = step_sizes(pose_ref, pose_gn, lm_ref, lm_gn, valid_vis, run.initialized)
         use = run.used | run.init
         cost_at = lambda p, m: _batch_cost(bs, grid, motion, visited, x0, P0, p, m, use)  # noqa: B023, E731
         if step == "line_search":
-            pose_new, lm_new, alpha, cost = _line_search(cost_at, pose_ref, lm_ref, lm_ok, pose_gn, lm_gn,
+            pose_new, lm_new, alpha, cost = line_search(cost_at, pose_ref, lm_ref, lm_ok, pose_gn, lm_gn,
                                                          done, max_halvings)
             xs = torch.cat([pose_new, xs[..., POSE_DIM:] + (lm_new - lm_gn).reshape(B, 1, 2 * L)], -1)
             robot_steps.append(torch.where(done, 0.0, gn_step).tolist())
@@ -497,13 +447,31 @@ def ieks_slam(grid: TimeGrid, motion, x0: torch.Tensor, P0: torch.Tensor, stream
             break
     x_end = torch.cat([run.x[:, -1, :POSE_DIM], lm_ref.reshape(B, 2 * L)], 1) if step == "line_search" \
         else run.x[:, -1]
+    return IEKSResult(x=_fill_windows(motion, grid, visited, pose_ref), visited=visited, poses=pose_ref,
+                      **_map_and_counts(run, x_end, bs, stream.name), iterations=it,
+                      converged=bool(done.all()), steps=steps, costs=costs, alphas=alphas,
+                      robot_steps=robot_steps, robot_converged=done.tolist(),
+                      seconds=time.perf_counter() - t0,
+                      reacquisitions=torch.zeros(B, dtype=torch.long, device=dev))
+
+
+def _check(stream: Stream, tolerance: float, max_iterations: int, step: str, max_halvings: int) -> None:
+    """:func:`ieks_slam`'s arguments checked (a ValueError naming the culprit)."""
+    if not stream.model.in_state or not isinstance(stream.model, RangeBearing):
+        raise ValueError(f"stream {stream.name!r}: expected a range-bearing stream in SLAM mode")
+    if int(max_iterations) < 1 or not tolerance > 0:
+        raise ValueError(f"max_iterations >= 1 and tolerance > 0 expected, got {max_iterations}, {tolerance}")
+    if step not in ("gauss_newton", "line_search") or int(max_halvings) < 0:
+        raise ValueError(f"step 'gauss_newton' or 'line_search' and max_halvings >= 0 expected, got "
+                         f"{step!r}, {max_halvings}")
+
+
+def _map_and_counts(run: _Pass, x_end: torch.Tensor, bs: _Binned, name: str) -> dict:
+    """The last pass's map (the landmarks of ``x_end`` (B, n), its covariances), used sightings and
+    counts, as :class:`IEKSResult` fields."""
     lms, lcov = slam.landmark_estimates(x_end, run.P[:, -1], run.initialized)
     present = bs.has & ~torch.isnan(bs.z).all(-1) & ~run.init
-    counts = {stream.name: {"accepted": run.used.sum((1, 2)), "rejected": (present & ~run.used).sum((1, 2)),
-                            "initialized": run.init.sum((1, 2))}}
-    return IEKSResult(x=_fill_windows(motion, grid, visited, pose_ref), visited=visited, poses=pose_ref,
-                      landmarks=lms, landmark_cov=lcov, landmark_initialized=run.initialized, used=run.used,
-                      iterations=it, converged=bool(done.all()), steps=steps, costs=costs, alphas=alphas,
-                      robot_steps=robot_steps, robot_converged=done.tolist(), counts=counts,
-                      reacquisitions=torch.zeros(B, dtype=torch.long, device=dev),
-                      seconds=time.perf_counter() - t0)
+    counts = {name: {"accepted": run.used.sum((1, 2)), "rejected": (present & ~run.used).sum((1, 2)),
+                     "initialized": run.init.sum((1, 2))}}
+    return {"landmarks": lms, "landmark_cov": lcov, "landmark_initialized": run.initialized, "used": run.used,
+            "counts": counts}
