@@ -139,3 +139,25 @@ def test_cli_fit_error_is_one_line(tmp_path: Path, capsys) -> None:
     assert code != 0 and len(err) == 1, err
     assert "calibrate-sightings" in err[0], err
     assert "0 landmark sightings with ground truth (1 without)" in err[0], err
+
+
+def test_zero_range_noise_is_one_config_error_naming_the_keys() -> None:
+    keys = r"slam\.sigma_range / slam\.sigma_range_per_m"
+    with pytest.raises(ConfigError, match=keys + r": .*zero at every range"):
+        load_config(MrclamConfig, data={"slam": {"sigma_range": 0.0}})
+    load_config(MrclamConfig, data={"slam": {"sigma_range": 0.0, "sigma_range_per_m": 0.03}})  # a line: fine
+
+
+def test_cli_degenerate_fit_is_one_line(tmp_path: Path, capsys) -> None:
+    (tmp_path / "Barcodes.dat").write_text("# subject barcode\n1 5\n6 72\n")
+    (tmp_path / "Landmark_Groundtruth.dat").write_text("# s x y sx sy\n6 1.0 2.0 0.0 0.0\n")
+    (tmp_path / "Robot1_Odometry.dat").write_text("# t v w\n0 0 0\n2 0 0\n")
+    gt = "".join(f"{0.1 * i:.1f} 0 0 0\n" for i in range(21))
+    (tmp_path / "Robot1_Groundtruth.dat").write_text("# t x y th\n" + gt)
+    r, b = np.sqrt(5.0), np.arctan2(2.0, 1.0)
+    exact = "".join(f"{0.05 * (i + 1):.2f} 72 {r:.12f} {b:.12f}\n" for i in range(30))
+    (tmp_path / "Robot1_Measurement.dat").write_text("# t barcode r b\n" + exact)  # noise-free: every std 0
+    code = main(["mrclam", "calibrate-sightings", str(tmp_path), "--out", str(tmp_path / "s.yaml")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code != 0 and len(err) == 1 and "the fitted noise is unusable" in err[0], err
+    assert not (tmp_path / "s.yaml").exists()

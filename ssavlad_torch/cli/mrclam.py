@@ -235,7 +235,11 @@ def _run_sightings(args: argparse.Namespace, cfg: MrclamConfig) -> int:
              "Load with: ssavlad mrclam DATASET_DIR --config THIS_FILE --out OUT.json"]
     print("\n".join(lines[2:4]))
     if args.out:
-        slam = dataclasses.replace(cfg.slam, sigma_range=sr, sigma_range_per_m=srm, sigma_bearing=sb)
+        try:  # a degenerate fit (e.g. every bearing residual equal: sigma_bearing 0) fails the checks
+            slam = dataclasses.replace(cfg.slam, sigma_range=sr, sigma_range_per_m=srm, sigma_bearing=sb)
+            dataclasses.replace(cfg, slam=slam)
+        except ValueError as e:
+            raise ConfigError(f"calibrate-sightings: the fitted noise is unusable: {e}") from None
         out = to_plain(dataclasses.replace(cfg, slam=slam))
         text = "".join(f"# {h}\n" for h in lines) + yaml.safe_dump(out, sort_keys=False)
         atomic_write_text(args.out, text)

@@ -246,5 +246,10 @@ class MrclamConfig:
     slam: SlamConfig = field(default_factory=SlamConfig)
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
 
+    def __post_init__(self) -> None:
+        # the per-robot SLAM's noise combines two sections: check it when the config is read (one
+        # line naming the keys), not when the first SLAM stream is built
+        self.slam.range_bearing(self.range_bearing)
+
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
