@@ -392,6 +392,20 @@ class DiffDrive:
         Phi[:, :2, 2] = total
         return poses[:, 1:], Phi, 0.5 * (Qc + Qc.transpose(-1, -2))
 
+    def chords(self, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each step's chord length and turn from wheel travels ``u`` (..., 2) = (s_l, s_r): the
+        robot moves ``d = s sinc(dth / 2)`` along its mid-step heading and turns
+        ``dth = (s_r - s_l) / b``, ``s = (s_l + s_r) / 2`` (Eq. 12's mean). Returns (d, dth), (...,).
+
+        >>> u = torch.tensor([[0.1, 0.1], [0.0, 0.5]], dtype=torch.float64)  # straight; a 1 rad turn
+        >>> d, dth = DiffDrive(wheel_base=0.5).chords(u)
+        >>> [round(v, 4) for v in d.tolist()], dth.tolist()
+        ([0.1, 0.2397], [0.0, 1.0])
+        """
+        s = 0.5 * (u[..., 0] + u[..., 1])
+        dth = (u[..., 1] - u[..., 0]) / self.wheel_base
+        return s * sinc(0.5 * dth), dth
+
     def pose_trajectory(self, x0: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Dead reckoning: integrate ``u`` (B, T, 2) from ``x0`` (B, 3) -> poses (B, T + 1, 3).
 
@@ -402,11 +416,9 @@ class DiffDrive:
         check_shape(x0, "x0", ("B", 3))
         u = as_tensor(u, "u", dtype=x0.dtype, device=x0.device)
         check_shape(u, "u", ("B", "T", 2), B=x0.shape[0])
-        s = 0.5 * (u[..., 0] + u[..., 1])
-        dth = (u[..., 1] - u[..., 0]) / self.wheel_base
+        d, dth = self.chords(u)
         th = x0[:, 2:3] + torch.cumsum(dth, dim=1)
         phi = th - 0.5 * dth
-        d = s * sinc(0.5 * dth)
         xs = x0[:, 0:1] + torch.cumsum(d * torch.cos(phi), dim=1)
         ys = x0[:, 1:2] + torch.cumsum(d * torch.sin(phi), dim=1)
         steps = torch.stack([xs, ys, wrap_angle(th)], dim=-1)

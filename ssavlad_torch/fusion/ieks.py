@@ -58,7 +58,7 @@ from ..ekf import batch_first, slam, state
 from ..ekf.gating import chi2_quantile
 from ..ekf.smoother import rts_smooth
 from ..geometry import POSE_DIM, landmark_columns, wrap_angle
-from ..motion import process_noise, sinc
+from ..motion import process_noise
 from ..observation import RangeBearing
 from .grid import TimeGrid
 from .ieks_step import line_search, step_sizes
@@ -359,13 +359,11 @@ def _fill_windows(motion, grid: TimeGrid, visited: torch.Tensor, poses: torch.Te
     last = torch.zeros(T, dtype=torch.long, device=dev)
     last[visited] = torch.arange(visited.numel(), device=dev)
     last = last.cummax(0).values  # (T,) index of the last visited step at or before each step
-    s = 0.5 * (u[..., 0] + u[..., 1])
-    dth = (u[..., 1] - u[..., 0]) / motion.wheel_base
+    d, dth = motion.chords(u)  # the dead reckoning of DiffDrive.pose_trajectory, restarted per window
     cum = torch.cumsum(dth, 1)
     start = poses[:, last]  # (B, T, 3)
     base = cum[:, visited][:, last]
     th = start[..., 2] + cum - base  # heading after each step, restarted at each visited step
-    d = s * sinc(0.5 * dth)
     step_xy = torch.stack([d * torch.cos(th - 0.5 * dth), d * torch.sin(th - 0.5 * dth)], -1)
     fresh = torch.zeros(T, dtype=torch.bool, device=dev)
     fresh[visited] = True
